@@ -1,0 +1,236 @@
+//! The DINOv2 backbone on the GPU. Weights are uploaded once per precision; for each input
+//! size a `Plan` holds every buffer and recorded dispatch (including the position
+//! embeddings resized for that grid, computed once), so steady-state frames only write the
+//! input, replay the plan and read the features: no new buffers, no new pipelines.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use super::cpu::Epilogue;
+use super::ops::{self, MatmulKernel, MatmulShape};
+use super::vit::{LN_EPS, PATCH, VitConfig, VitWeights, check_input_size};
+use crate::error::{Error, Result};
+use crate::gpu::{Elem, Gpu, Precision, Step};
+
+struct GpuLinear {
+    weight: wgpu::Buffer,
+    bias: wgpu::Buffer,
+}
+
+struct GpuBlock {
+    norm1: (wgpu::Buffer, wgpu::Buffer),
+    qkv: GpuLinear,
+    proj: GpuLinear,
+    ls1: wgpu::Buffer,
+    norm2: (wgpu::Buffer, wgpu::Buffer),
+    fc1: GpuLinear,
+    fc2: GpuLinear,
+    ls2: wgpu::Buffer,
+}
+
+/// Every buffer and dispatch of one forward pass at one input size.
+pub struct Plan {
+    pub height: usize,
+    pub width: usize,
+    pub grid_h: usize,
+    pub grid_w: usize,
+    /// (3, H, W) normalised f32 input.
+    pub input: wgpu::Buffer,
+    /// (grid_h * grid_w, D) f32 patch features, row-major over the grid.
+    pub features: wgpu::Buffer,
+    pub steps: Vec<Step>,
+    _keep: Vec<wgpu::Buffer>,
+}
+
+pub struct Backbone {
+    pub gpu: Arc<Gpu>,
+    pub config: VitConfig,
+    pub precision: Precision,
+    pub matmul: MatmulKernel,
+    cls: wgpu::Buffer,
+    registers: wgpu::Buffer,
+    pos_embed: wgpu::Buffer,
+    patch: GpuLinear,
+    blocks: Vec<GpuBlock>,
+    norm: (wgpu::Buffer, wgpu::Buffer),
+    dummy: wgpu::Buffer,
+    plans: Mutex<HashMap<(usize, usize), Arc<Plan>>>,
+}
+
+impl Backbone {
+    pub fn new(gpu: Arc<Gpu>, weights: &VitWeights, precision: Precision) -> Result<Backbone> {
+        let precision = gpu.resolve_precision(precision);
+        let matmul = MatmulKernel::for_adapter(&gpu);
+        Self::with_kernel(gpu, weights, precision, matmul)
+    }
+
+    pub fn with_kernel(gpu: Arc<Gpu>, weights: &VitWeights, precision: Precision, matmul: MatmulKernel) -> Result<Backbone> {
+        let s = precision.elem();
+        let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
+        let lin = |label: &str, l: &super::vit::Linear| GpuLinear {
+            weight: up(label, &l.weight),
+            bias: up(label, &l.bias),
+        };
+        let blocks = weights
+            .blocks
+            .iter()
+            .map(|b| GpuBlock {
+                norm1: (up("norm1", &b.norm1.weight), up("norm1", &b.norm1.bias)),
+                qkv: lin("qkv", &b.qkv),
+                proj: lin("proj", &b.proj),
+                ls1: up("ls1", &b.ls1),
+                norm2: (up("norm2", &b.norm2.weight), up("norm2", &b.norm2.bias)),
+                fc1: lin("fc1", &b.fc1),
+                fc2: lin("fc2", &b.fc2),
+                ls2: up("ls2", &b.ls2),
+            })
+            .collect();
+        let backbone = Backbone {
+            config: weights.config.clone(),
+            precision,
+            matmul,
+            cls: gpu.upload("cls_token", &weights.cls_token),
+            registers: gpu.upload("register_tokens", &weights.register_tokens),
+            pos_embed: gpu.upload("pos_embed", &weights.pos_embed),
+            patch: lin("patch_embed", &weights.patch_embed),
+            blocks,
+            norm: (up("norm", &weights.norm.weight), up("norm", &weights.norm.bias)),
+            dummy: gpu.upload_elems("unused", &[0.0, 0.0], s),
+            plans: Mutex::new(HashMap::new()),
+            gpu,
+        };
+        backbone.gpu.check("uploading the backbone weights")?;
+        Ok(backbone)
+    }
+
+    /// The plan for an input size, built on first use.
+    pub fn plan(&self, h: usize, w: usize) -> Result<Arc<Plan>> {
+        check_input_size(h, w)?;
+        if let Some(p) = self.plans.lock().unwrap().get(&(h, w)) {
+            return Ok(p.clone());
+        }
+        let plan = Arc::new(self.build_plan(h, w)?);
+        self.plans.lock().unwrap().insert((h, w), plan.clone());
+        Ok(plan)
+    }
+
+    fn build_plan(&self, h: usize, w: usize) -> Result<Plan> {
+        let gpu = &*self.gpu;
+        let cfg = &self.config;
+        let s = self.precision.elem();
+        let d = cfg.embed_dim;
+        let (gh, gw) = (h / PATCH, w / PATCH);
+        let n = gh * gw;
+        let t = cfg.tokens(h, w);
+        let hid = cfg.mlp_hidden;
+        let k_patch = 3 * PATCH * PATCH;
+        let binding_limit = gpu.limits.max_storage_buffer_binding_size;
+        let largest = (t * hid) as u64 * s.bytes();
+        if largest > binding_limit {
+            return Err(Error::Input(format!(
+                "input {h}x{w} needs a {largest}-byte MLP buffer; adapter '{}' binds at most {binding_limit}",
+                gpu.info.name
+            )));
+        }
+        let input = gpu.storage_buffer("input image", (3 * h * w) as u64 * 4);
+        let features = gpu.storage_buffer("patch features", (n * d) as u64 * 4);
+        let cols = gpu.storage_buffer("patch columns", (n * k_patch) as u64 * s.bytes());
+        let x = gpu.storage_buffer("residual stream", (t * d) as u64 * 4);
+        let xn = gpu.storage_buffer("normed", (t * d) as u64 * s.bytes());
+        let qkv = gpu.storage_buffer("qkv", (t * 3 * d) as u64 * s.bytes());
+        let att = gpu.storage_buffer("attention", (t * d) as u64 * s.bytes());
+        let hidden = gpu.storage_buffer("mlp hidden", (t * hid) as u64 * s.bytes());
+
+        // Position embeddings for this grid: resized once here, kept with the plan.
+        let m = cfg.pos_grid;
+        let pos = if gh == m && gw == m {
+            None // Meta's model uses its embeddings untouched at the training grid
+        } else {
+            let pos = gpu.storage_buffer("resized pos embed", ((1 + n) * d) as u64 * 4);
+            let step = ops::resize_pos_embed(gpu, d, m, gh, gw, &self.pos_embed, &pos)?;
+            gpu.run("resizing position embeddings", &[step])?;
+            Some(pos)
+        };
+        let pos_ref = pos.as_ref().unwrap_or(&self.pos_embed);
+
+        let mm = |epi: Epilogue, o: Elem, m_: usize, n_: usize, k_: usize, off: usize, a: &wgpu::Buffer, lw: &GpuLinear, gamma: Option<&wgpu::Buffer>, c: &wgpu::Buffer| {
+            ops::matmul(
+                gpu,
+                self.matmul,
+                s,
+                o,
+                epi,
+                MatmulShape { m: m_, n: n_, k: k_, c_row_offset: off },
+                a,
+                &lw.weight,
+                &lw.bias,
+                gamma.unwrap_or(&self.dummy),
+                c,
+            )
+        };
+        let prefix = 1 + cfg.registers;
+        let mut steps = vec![
+            ops::patch_columns(gpu, s, h, w, &input, &cols)?,
+            mm(Epilogue::Bias, Elem::F32, n, d, k_patch, prefix, &cols, &self.patch, None, &x)?,
+            ops::embed_tokens(gpu, t, d, cfg.registers, &self.cls, &self.registers, pos_ref, &x)?,
+        ];
+        for b in &self.blocks {
+            steps.push(ops::layernorm(gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm1.0, &b.norm1.1, &xn)?);
+            steps.push(mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?);
+            steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?);
+            steps.push(mm(Epilogue::Residual, Elem::F32, t, d, d, 0, &att, &b.proj, Some(&b.ls1), &x)?);
+            steps.push(ops::layernorm(gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm2.0, &b.norm2.1, &xn)?);
+            steps.push(mm(Epilogue::BiasGelu, s, t, hid, d, 0, &xn, &b.fc1, None, &hidden)?);
+            steps.push(mm(Epilogue::Residual, Elem::F32, t, d, hid, 0, &hidden, &b.fc2, Some(&b.ls2), &x)?);
+        }
+        // Final norm straight into f32 features, skipping the class and register tokens.
+        steps.push(ops::layernorm(gpu, s, Elem::F32, n, d, prefix, LN_EPS, &x, &self.norm.0, &self.norm.1, &features)?);
+        let mut keep = vec![cols, x, xn, qkv, att, hidden];
+        keep.extend(pos);
+        gpu.check("building the backbone plan")?;
+        Ok(Plan {
+            height: h,
+            width: w,
+            grid_h: gh,
+            grid_w: gw,
+            input,
+            features,
+            steps,
+            _keep: keep,
+        })
+    }
+
+    /// Write a normalised (3, h, w) image into the plan's input buffer.
+    pub fn write_input(&self, plan: &Plan, image: &[f32]) -> Result<()> {
+        if image.len() != 3 * plan.height * plan.width {
+            return Err(Error::Input(format!(
+                "backbone input has {} values, expected 3x{}x{} = {}",
+                image.len(),
+                plan.height,
+                plan.width,
+                3 * plan.height * plan.width
+            )));
+        }
+        if let Some(i) = image.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!("backbone input holds a non-finite value at index {i}")));
+        }
+        self.gpu.queue.write_buffer(&plan.input, 0, bytemuck::cast_slice(image));
+        Ok(())
+    }
+
+    /// (grid_h * grid_w, D) features of a normalised (3, h, w) image, read back to the host.
+    pub fn features(&self, image: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
+        let plan = self.plan(h, w)?;
+        self.write_input(&plan, image)?;
+        self.gpu.run("backbone forward", &plan.steps)?;
+        self.gpu
+            .read::<f32>(&plan.features, (plan.grid_h * plan.grid_w * self.config.embed_dim) as u64 * 4)
+    }
+
+    /// Per-kernel GPU times of one forward (None without timestamp queries).
+    pub fn profile(&self, image: &[f32], h: usize, w: usize) -> Result<Option<Vec<(&'static str, f64)>>> {
+        let plan = self.plan(h, w)?;
+        self.write_input(&plan, image)?;
+        self.gpu.run_timed("backbone forward", &plan.steps)
+    }
+}

@@ -1,0 +1,12 @@
+//! stepp: STEPP (Semantic Traversability Estimation using Pose Projected Features) as a
+//! wgpu compute engine. The modules follow the paper's pipeline:
+//! `features` (DINOv2 ViT-S/14 backbone and its preprocessing) on the shared `gpu`
+//! machinery, with `weights` readers for the checkpoints it needs.
+
+pub mod error;
+pub mod features;
+pub mod gpu;
+pub mod npy;
+pub mod weights;
+
+pub use error::{Error, Result};

@@ -1,0 +1,92 @@
+//! Shared test helpers: one GPU per test binary, and comparisons whose tolerances follow
+//! the precision (f32: error relative to the reference's scale; f16: cosine similarity).
+#![allow(dead_code)]
+
+use std::sync::{Arc, OnceLock};
+
+use stepp::gpu::{Gpu, GpuOptions};
+
+/// The test GPU. With STEPP_REQUIRE_GPU=1 (set by scripts/test) a missing adapter fails;
+/// otherwise GPU tests print why they skip.
+pub fn gpu() -> Option<Arc<Gpu>> {
+    static GPU: OnceLock<Option<Arc<Gpu>>> = OnceLock::new();
+    GPU.get_or_init(|| match Gpu::new(GpuOptions::default()) {
+        Ok(g) => {
+            eprintln!("test adapter: {}", g.describe());
+            Some(Arc::new(g))
+        }
+        Err(e) => {
+            if std::env::var("STEPP_REQUIRE_GPU").as_deref() == Ok("1") {
+                panic!("STEPP_REQUIRE_GPU=1 but no adapter: {e}");
+            }
+            eprintln!("skipping GPU test: {e}");
+            None
+        }
+    })
+    .clone()
+}
+
+pub fn fixture(rel: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+}
+
+/// Max |got - want| / max |want|, with the worst index, after checking shapes and finiteness.
+pub fn rel_max_err(got: &[f32], want: &[f32]) -> (f32, usize) {
+    assert_eq!(got.len(), want.len(), "length mismatch");
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-12);
+    let mut worst = (0.0f32, 0usize);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(g.is_finite(), "non-finite output {g} at {i}");
+        let e = (g - w).abs() / scale;
+        if e > worst.0 {
+            worst = (e, i);
+        }
+    }
+    worst
+}
+
+pub fn assert_close_f32(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    let (e, i) = rel_max_err(got, want);
+    assert!(
+        e <= tol,
+        "{what}: max error {e:.3e} of scale > {tol:.1e}, worst at {i}: got {} want {}",
+        got[i],
+        want[i]
+    );
+}
+
+/// Cosine similarity of each row of `dim` values: (mean, min, argmin).
+pub fn row_cosines(got: &[f32], want: &[f32], dim: usize) -> (f64, f64, usize) {
+    assert_eq!(got.len(), want.len());
+    let rows = got.len() / dim;
+    let mut sum = 0.0;
+    let mut min = (f64::INFINITY, 0);
+    for r in 0..rows {
+        let (g, w) = (&got[r * dim..(r + 1) * dim], &want[r * dim..(r + 1) * dim]);
+        let dot: f64 = g.iter().zip(w).map(|(a, b)| *a as f64 * *b as f64).sum();
+        let ng: f64 = g.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+        let nw: f64 = w.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
+        let c = if ng == 0.0 && nw == 0.0 { 1.0 } else { dot / (ng * nw).max(1e-30) };
+        sum += c;
+        if c < min.0 {
+            min = (c, r);
+        }
+    }
+    (sum / rows as f64, min.0, min.1)
+}
+
+pub fn assert_cosine(what: &str, got: &[f32], want: &[f32], dim: usize, mean_min: f64, min_min: f64) {
+    let (mean, min, at) = row_cosines(got, want, dim);
+    assert!(
+        mean >= mean_min && min >= min_min,
+        "{what}: cosine mean {mean:.6} (need {mean_min}), min {min:.6} at row {at} (need {min_min})"
+    );
+}
+
+/// Deterministic pseudo-random values in [-scale, scale).
+pub fn random(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    stepp::weights::seeded::uniform(&format!("test-{seed}"), seed, n)
+        .into_iter()
+        .map(|v| v * scale)
+        .collect()
+}

@@ -1,0 +1,158 @@
+//! Each backbone kernel against its CPU twin, in f32 and f16, on small shapes that do not
+//! divide the tile sizes.
+
+mod common;
+
+use common::*;
+use stepp::features::cpu::{self, Epilogue};
+use stepp::features::ops::{self, MatmulKernel, MatmulShape};
+use stepp::gpu::{Elem, Gpu};
+
+fn f16_round(v: &[f32]) -> Vec<f32> {
+    v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
+}
+
+/// f32 must match to relative 1e-5; f16 storage is judged by cosine and scaled max error.
+fn check(what: &str, elem: Elem, got: &[f32], want: &[f32], dim: usize) {
+    match elem {
+        Elem::F32 => assert_close_f32(what, got, want, 1e-5),
+        Elem::F16 => {
+            assert_cosine(what, got, want, dim, 0.9995, 0.999);
+            assert_close_f32(what, got, want, 1e-2);
+        }
+    }
+}
+
+#[test]
+fn matmul_kernels_match_cpu() {
+    let Some(gpu) = gpu() else { return };
+    for kernel in [MatmulKernel::Register, MatmulKernel::Tiled] {
+        for elem in [Elem::F32, Elem::F16] {
+            for (m, n, k) in [(1, 1, 1), (37, 70, 13), (65, 130, 68), (130, 64, 588)] {
+                for epi in [Epilogue::Bias, Epilogue::BiasGelu, Epilogue::Residual] {
+                    run_matmul(&gpu, kernel, elem, epi, m, n, k);
+                }
+            }
+        }
+    }
+}
+
+fn run_matmul(gpu: &Gpu, kernel: MatmulKernel, elem: Elem, epi: Epilogue, m: usize, n: usize, k: usize) {
+    let seed = (m * 1000 + n * 10 + k) as u64;
+    let mut a = random(m * k, seed, 1.0);
+    let mut b = random(n * k, seed + 1, 1.0 / (k as f32).sqrt());
+    let mut bias = random(n, seed + 2, 0.5);
+    let mut gamma = random(n, seed + 3, 1.0);
+    if elem == Elem::F16 {
+        // The twin sees the same rounded operands the GPU stores.
+        for v in [&mut a, &mut b, &mut bias, &mut gamma] {
+            *v = f16_round(v);
+        }
+    }
+    let off = 2;
+    let c0 = random((m + off) * n, seed + 4, 1.0);
+    let out_elem = if epi == Epilogue::Residual { Elem::F32 } else { elem };
+    let mut want = if out_elem == Elem::F16 { f16_round(&c0) } else { c0.clone() };
+    cpu::matmul(&a, &b, &bias, &gamma, &mut want, m, n, k, off, epi);
+
+    let up = |v: &[f32]| gpu.upload_elems("t", v, elem);
+    let (ga, gb, gbias, ggamma) = (up(&a), up(&b), up(&bias), up(&gamma));
+    let gc = gpu.upload_elems("c", &c0, out_elem);
+    let step = ops::matmul(gpu, kernel, elem, out_elem, epi, MatmulShape { m, n, k, c_row_offset: off }, &ga, &gb, &gbias, &ggamma, &gc).unwrap();
+    gpu.run("matmul test", &[step]).unwrap();
+    let got = gpu.read_elems(&gc, (m + off) * n, out_elem).unwrap();
+    let what = format!("matmul {kernel:?} {elem:?} {epi:?} {m}x{n}x{k}");
+    check(&what, elem, &got, &want, n);
+    // Rows before the offset are untouched.
+    let untouched = if out_elem == Elem::F16 { f16_round(&c0[..off * n]) } else { c0[..off * n].to_vec() };
+    assert_eq!(&got[..off * n], &untouched[..], "{what}: wrote outside its rows");
+}
+
+#[test]
+fn layernorm_matches_cpu() {
+    let Some(gpu) = gpu() else { return };
+    for elem in [Elem::F32, Elem::F16] {
+        for (rows, dim, skip) in [(1, 64, 0), (19, 384, 3), (5, 100, 1)] {
+            let x: Vec<f32> = random(rows * dim, rows as u64, 3.0).iter().map(|v| v + 1.5).collect();
+            let mut w: Vec<f32> = random(dim, 9, 0.3).iter().map(|v| v + 1.0).collect();
+            let mut b = random(dim, 10, 0.2);
+            if elem == Elem::F16 {
+                w = f16_round(&w);
+                b = f16_round(&b);
+            }
+            let want = cpu::layernorm(&x[skip * dim..], &w, &b, rows - skip, dim, 1e-6);
+            let gx = gpu.upload("x", &x);
+            let (gw, gb) = (gpu.upload_elems("w", &w, elem), gpu.upload_elems("b", &b, elem));
+            let gy = gpu.storage_buffer("y", ((rows - skip) * dim * 4) as u64);
+            let step = ops::layernorm(&gpu, elem, elem, rows - skip, dim, skip, 1e-6, &gx, &gw, &gb, &gy).unwrap();
+            gpu.run("layernorm test", &[step]).unwrap();
+            let got = gpu.read_elems(&gy, (rows - skip) * dim, elem).unwrap();
+            check(&format!("layernorm {elem:?} {rows}x{dim}"), elem, &got, &want, dim);
+        }
+    }
+}
+
+#[test]
+fn attention_matches_cpu() {
+    let Some(gpu) = gpu() else { return };
+    for elem in [Elem::F32, Elem::F16] {
+        // token counts below, at and across the 32-key and 64-query tiles
+        for (tokens, heads) in [(1, 1), (17, 6), (33, 2), (130, 1)] {
+            let dim = heads * 64;
+            // std ~1.5 q/k entries: peaked attention, so a wrong softmax cannot hide
+            let mut qkv = random(tokens * 3 * dim, tokens as u64 * 7 + heads as u64, 2.5);
+            if elem == Elem::F16 {
+                qkv = f16_round(&qkv);
+            }
+            let want = cpu::attention(&qkv, tokens, dim);
+            let gq = gpu.upload_elems("qkv", &qkv, elem);
+            let go = gpu.storage_buffer("out", (tokens * dim * 4) as u64);
+            let step = ops::attention(&gpu, elem, tokens, dim, &gq, &go).unwrap();
+            gpu.run("attention test", &[step]).unwrap();
+            let got = gpu.read_elems(&go, tokens * dim, elem).unwrap();
+            check(&format!("attention {elem:?} T={tokens} H={heads}"), elem, &got, &want, 64);
+        }
+    }
+}
+
+#[test]
+fn patch_columns_match_cpu() {
+    let Some(gpu) = gpu() else { return };
+    for elem in [Elem::F32, Elem::F16] {
+        for (h, w) in [(14, 14), (42, 70)] {
+            let img = random(3 * h * w, (h * w) as u64, 2.0);
+            let want = cpu::patch_columns(&img, h, w);
+            let gi = gpu.upload("img", &img);
+            let gc = gpu.storage_buffer("cols", (want.len() * 4) as u64);
+            let step = ops::patch_columns(&gpu, elem, h, w, &gi, &gc).unwrap();
+            gpu.run("im2col test", &[step]).unwrap();
+            let got = gpu.read_elems(&gc, want.len(), elem).unwrap();
+            let want = if elem == Elem::F16 { f16_round(&want) } else { want };
+            assert_eq!(got, want, "patch columns {elem:?} {h}x{w}");
+        }
+    }
+}
+
+#[test]
+fn pos_embed_resize_matches_cpu() {
+    let Some(gpu) = gpu() else { return };
+    for (m, gh, gw) in [(37, 4, 4), (37, 5, 3), (37, 50, 50), (8, 3, 11)] {
+        let dim = 64;
+        let pos = random((1 + m * m) * dim, m as u64, 0.5);
+        let want = cpu::resize_pos_embed(&pos, m, dim, gh, gw);
+        let gp = gpu.upload("pos", &pos);
+        let gd = gpu.storage_buffer("dst", (want.len() * 4) as u64);
+        let step = ops::resize_pos_embed(&gpu, dim, m, gh, gw, &gp, &gd).unwrap();
+        gpu.run("pos test", &[step]).unwrap();
+        let got = gpu.read_elems(&gd, want.len(), Elem::F32).unwrap();
+        assert_close_f32(&format!("pos embed {m}->{gh}x{gw}"), &got, &want, 1e-5);
+    }
+}
+
+#[test]
+fn gelu_twin_is_exact_erf_gelu() {
+    // x * Phi(x) from Python's math.erf; the tanh form differs by up to 4e-4 here.
+    for (x, want) in [(-3.0f32, -0.0040496941), (-1.0, -0.15865525), (0.5, 0.34573123), (2.0, 1.95449974)] {
+        assert!((cpu::gelu(x) - want).abs() < 3e-7, "gelu({x}) = {} want {want}", cpu::gelu(x));
+    }
+}
