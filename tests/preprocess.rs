@@ -1,0 +1,46 @@
+//! Preprocessing against OpenCV's cv2.resize(INTER_LINEAR) (fixtures from
+//! scripts/make_preprocess_fixtures.py) and torchvision's normalisation.
+
+mod common;
+
+use common::fixture;
+use stepp::features::preprocess::{normalize, resize_linear, RgbImage, IMAGENET_MEAN, IMAGENET_STD};
+
+#[test]
+fn resize_matches_opencv_within_one_level() {
+    let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
+    for (w, h) in [(224, 224), (140, 98), (700, 700), (160, 120), (333, 250)] {
+        let want = RgbImage::open(&fixture(&format!("preprocess/cv2_{w}x{h}.png"))).unwrap();
+        let got = resize_linear(&src, w, h);
+        assert_eq!((got.width, got.height), (want.width, want.height));
+        let mut worst = 0i32;
+        let mut off = 0usize;
+        for (a, b) in got.data.iter().zip(&want.data) {
+            let d = (*a as i32 - *b as i32).abs();
+            worst = worst.max(d);
+            off += (d > 0) as usize;
+        }
+        assert!(worst <= 1, "{w}x{h}: max difference {worst}/255 from cv2");
+        eprintln!("{w}x{h}: {:.3}% of values off by 1", 100.0 * off as f64 / got.data.len() as f64);
+    }
+}
+
+#[test]
+fn normalisation_is_imagenet() {
+    let img = RgbImage { width: 2, height: 1, data: vec![0, 128, 255, 10, 20, 30] };
+    let x = normalize(&img);
+    assert_eq!(x.len(), 6);
+    assert!((x[0] - (0.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0]).abs() < 1e-6);
+    assert!((x[2] - (128.0 / 255.0 - IMAGENET_MEAN[1]) / IMAGENET_STD[1]).abs() < 1e-6);
+    assert!((x[5] - (30.0 / 255.0 - IMAGENET_MEAN[2]) / IMAGENET_STD[2]).abs() < 1e-6);
+}
+
+#[test]
+fn a_file_that_is_not_an_image_is_named_in_the_error() {
+    let dir = std::env::temp_dir().join(format!("stepp-pre-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let p = dir.join("notes.png");
+    std::fs::write(&p, b"this is text, not a PNG").unwrap();
+    let err = RgbImage::open(&p).unwrap_err().to_string();
+    assert!(err.contains("notes.png") && err.contains("not a readable"), "{err}");
+}
