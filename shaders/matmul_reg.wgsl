@@ -1,7 +1,9 @@
 // C[M,N] = epilogue(A[M,K] . B[N,K]^T + bias[N]), register-blocked, no workgroup memory.
-// B is a PyTorch Linear weight (out, in), so both operands are contiguous along K.
-// Each invocation owns a TM x TN block; on CPU adapters (lavapipe) this beats tiling
-// through workgroup memory, which there is just more memory traffic.
+// B is a PyTorch Linear weight (out, in), so both operands are contiguous along K and are
+// read as vec4 (the host only picks this kernel when K % 4 == 0).
+// Each invocation owns TM rows x TN columns. On CPU adapters (lavapipe) invocations are
+// SIMD lanes: the lanes of a row of the workgroup share A's rows (one broadcast load) and
+// gather B, so a tall TM amortises the gathers; workgroup memory there is only extra copies.
 // The host prepends the element aliases: S (activations/weights) and O (output).
 
 struct Params {
@@ -16,14 +18,14 @@ struct Params {
 override EPILOGUE: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<S>;
-@group(0) @binding(2) var<storage, read> b: array<S>;
+@group(0) @binding(1) var<storage, read> a: array<vec4<S>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<S>>;
 @group(0) @binding(3) var<storage, read> bias: array<S>;
 @group(0) @binding(4) var<storage, read> gamma: array<S>;
 @group(0) @binding(5) var<storage, read_write> c: array<O>;
 
-const TM: u32 = 8u;
-const TN: u32 = 8u;
+const TM: u32 = 16u;
+const TN: u32 = 4u;
 
 fn epilogue(row: u32, col: u32, acc: f32) {
     let v = acc + f32(bias[col]);
@@ -37,44 +39,26 @@ fn epilogue(row: u32, col: u32, acc: f32) {
     }
 }
 
-@compute @workgroup_size(8, 8, 1)
+@compute @workgroup_size(16, 4, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let col0 = gid.x * TN;
     let row0 = gid.y * TM;
     if row0 >= p.m || col0 >= p.n {
         return;
     }
-    // Clamp rows/cols so loads stay in bounds; the duplicated lanes are not stored.
-    var arow: array<u32, TM>;
-    var brow: array<u32, TN>;
-    for (var i = 0u; i < TM; i++) {
-        arow[i] = min(row0 + i, p.m - 1u) * p.k;
-    }
-    for (var j = 0u; j < TN; j++) {
-        brow[j] = min(col0 + j, p.n - 1u) * p.k;
-    }
-    var acc: array<array<f32, TN>, TM>;
-    let k4 = p.k & ~3u;
-    for (var kk = 0u; kk < k4; kk += 4u) {
-        var av: array<vec4<f32>, TM>;
+    let k4 = p.k / 4u;
+    // Rows/cols past the edge are clamped for loading and never stored.
+    let last_row = p.m - 1u;
+    let last_col = p.n - 1u;
+    var acc: array<vec4<f32>, TM>; // acc[i][j]: row row0 + i, column col0 + j
+    for (var kk = 0u; kk < k4; kk++) {
+        let b0 = vec4<f32>(b[min(col0, last_col) * k4 + kk]);
+        let b1 = vec4<f32>(b[min(col0 + 1u, last_col) * k4 + kk]);
+        let b2 = vec4<f32>(b[min(col0 + 2u, last_col) * k4 + kk]);
+        let b3 = vec4<f32>(b[min(col0 + 3u, last_col) * k4 + kk]);
         for (var i = 0u; i < TM; i++) {
-            let o = arow[i] + kk;
-            av[i] = vec4<f32>(f32(a[o]), f32(a[o + 1u]), f32(a[o + 2u]), f32(a[o + 3u]));
-        }
-        for (var j = 0u; j < TN; j++) {
-            let o = brow[j] + kk;
-            let bv = vec4<f32>(f32(b[o]), f32(b[o + 1u]), f32(b[o + 2u]), f32(b[o + 3u]));
-            for (var i = 0u; i < TM; i++) {
-                acc[i][j] += dot(av[i], bv);
-            }
-        }
-    }
-    for (var kk = k4; kk < p.k; kk++) {
-        for (var j = 0u; j < TN; j++) {
-            let bv = f32(b[brow[j] + kk]);
-            for (var i = 0u; i < TM; i++) {
-                acc[i][j] += f32(a[arow[i] + kk]) * bv;
-            }
+            let av = vec4<f32>(a[min(row0 + i, last_row) * k4 + kk]);
+            acc[i] += vec4<f32>(dot(av, b0), dot(av, b1), dot(av, b2), dot(av, b3));
         }
     }
     for (var i = 0u; i < TM; i++) {

@@ -34,7 +34,9 @@ pub enum Error {
     #[error("{path}: {message}")]
     Format { path: PathBuf, message: String },
 
-    #[error("{path}: pickle refers to '{global}', which a tensor state dict never needs; refusing to load it")]
+    #[error(
+        "{path}: pickle refers to '{global}', which a tensor state dict never needs; refusing to load it"
+    )]
     ForbiddenGlobal { path: PathBuf, global: String },
 
     #[error("{path}: tensor '{name}' {message}")]

@@ -3,6 +3,7 @@
 //! `features` (DINOv2 ViT-S/14 backbone and its preprocessing) on the shared `gpu`
 //! machinery, with `weights` readers for the checkpoints it needs.
 
+pub mod bench;
 pub mod error;
 pub mod features;
 pub mod gpu;

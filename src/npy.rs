@@ -7,8 +7,14 @@ use crate::error::{Error, Result};
 /// Write via a temporary file in the same folder and rename, so a failed run leaves no
 /// half-written output.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
     let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
     std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| {
@@ -22,7 +28,11 @@ fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
         1 => format!("({},)", shape[0]),
         _ => format!(
             "({})",
-            shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
+            shape
+                .iter()
+                .map(|s| s.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         ),
     };
     let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
@@ -63,7 +73,10 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
             if bytes.len() < 12 {
                 return Err(bad("truncated .npy header".into()));
             }
-            (u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize, 12)
+            (
+                u32::from_le_bytes(bytes[8..12].try_into().unwrap()) as usize,
+                12,
+            )
         }
         v => return Err(bad(format!("unsupported .npy version {v}"))),
     };
@@ -105,6 +118,10 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
             return Err(bad(format!("dtype '{other}' where float32 was expected")));
         }
     }
-    .ok_or_else(|| bad(format!("data is shorter than its shape {shape:?} needs (truncated?)")))?;
+    .ok_or_else(|| {
+        bad(format!(
+            "data is shorter than its shape {shape:?} needs (truncated?)"
+        ))
+    })?;
     Ok((shape, data))
 }

@@ -6,9 +6,9 @@ mod common;
 use std::sync::Arc;
 
 use common::*;
+use stepp::features::Backbone;
 use stepp::features::cpu;
 use stepp::features::vit::VitWeights;
-use stepp::features::Backbone;
 use stepp::gpu::Precision;
 use stepp::npy;
 use stepp::weights::seeded;
@@ -19,14 +19,26 @@ fn vits14() -> VitWeights {
 }
 
 fn reference(name: &str) -> Vec<f32> {
-    npy::read_f32(&fixture(&format!("backbone/{name}"))).unwrap().1
+    npy::read_f32(&fixture(&format!("backbone/{name}")))
+        .unwrap()
+        .1
 }
 
 #[test]
 fn seeded_weights_config_is_vits14() {
     let w = vits14();
     let c = &w.config;
-    assert_eq!((c.embed_dim, c.depth, c.heads, c.registers, c.mlp_hidden, c.pos_grid), (384, 12, 6, 0, 1536, 37));
+    assert_eq!(
+        (
+            c.embed_dim,
+            c.depth,
+            c.heads,
+            c.registers,
+            c.mlp_hidden,
+            c.pos_grid
+        ),
+        (384, 12, 6, 0, 1536, 37)
+    );
 }
 
 #[test]
@@ -61,7 +73,14 @@ fn gpu_backbone_matches_meta_f32_and_f16() {
         let img = seeded::image_input(h, wd, 1);
         let want = reference(&format!("vits14_seed1_{h}x{wd}.npy"));
         let got = f32_bb.features(&img, h, wd).unwrap();
-        assert_cosine(&format!("gpu f32 {h}x{wd}"), &got, &want, 384, 0.99999, 0.99999);
+        assert_cosine(
+            &format!("gpu f32 {h}x{wd}"),
+            &got,
+            &want,
+            384,
+            0.99999,
+            0.99999,
+        );
         assert_close_f32(&format!("gpu f32 {h}x{wd}"), &got, &want, 1e-3);
         if f16_bb.precision == Precision::F16 {
             let got = f16_bb.features(&img, h, wd).unwrap();
@@ -83,9 +102,17 @@ fn steady_state_frames_create_no_buffers() {
     let first = bb.features(&img, 56, 42).unwrap();
     let before = gpu.buffers_created();
     for _ in 0..3 {
-        assert_eq!(bb.features(&img, 56, 42).unwrap(), first, "repeated frames must agree exactly");
+        assert_eq!(
+            bb.features(&img, 56, 42).unwrap(),
+            first,
+            "repeated frames must agree exactly"
+        );
     }
-    assert_eq!(gpu.buffers_created(), before, "steady-state frames allocated GPU buffers");
+    assert_eq!(
+        gpu.buffers_created(),
+        before,
+        "steady-state frames allocated GPU buffers"
+    );
 }
 
 fn tiny(layout: &str) -> VitWeights {
@@ -100,7 +127,10 @@ fn both_real_layouts_load_the_same_register_model() {
     assert_eq!(meta.config.registers, 2);
     assert_eq!(meta.config.depth, 2);
     assert_eq!(meta.config.pos_grid, 8);
-    assert_eq!(meta.blocks[1].qkv.weight, hf.blocks[1].qkv.weight, "qkv split/merge differs");
+    assert_eq!(
+        meta.blocks[1].qkv.weight, hf.blocks[1].qkv.weight,
+        "qkv split/merge differs"
+    );
     assert_eq!(meta.pos_embed, hf.pos_embed);
     // A folder holding model.safetensors + config.json loads too.
     let dir = VitWeights::load(&fixture("backbone/tiny_reg")).unwrap();
@@ -116,11 +146,25 @@ fn register_model_matches_meta_on_cpu_and_gpu_in_both_layouts() {
             let img = seeded::image_input(h, wd, 7);
             let want = reference(&format!("tiny_reg/out_{h}x{wd}.npy"));
             let got = cpu::forward(&w, &img, h, wd);
-            assert_cosine(&format!("cpu {layout} {h}x{wd}"), &got, &want, 64, 0.99999, 0.99999);
+            assert_cosine(
+                &format!("cpu {layout} {h}x{wd}"),
+                &got,
+                &want,
+                64,
+                0.99999,
+                0.99999,
+            );
             if let Some(gpu) = &gpu {
                 let bb = Backbone::new(Arc::clone(gpu), &w, Precision::F32).unwrap();
                 let got = bb.features(&img, h, wd).unwrap();
-                assert_cosine(&format!("gpu {layout} {h}x{wd}"), &got, &want, 64, 0.99999, 0.99999);
+                assert_cosine(
+                    &format!("gpu {layout} {h}x{wd}"),
+                    &got,
+                    &want,
+                    64,
+                    0.99999,
+                    0.99999,
+                );
                 assert_close_f32(&format!("gpu {layout} {h}x{wd}"), &got, &want, 1e-3);
             }
         }
@@ -132,8 +176,14 @@ fn sizes_not_divisible_by_14_are_refused() {
     let Some(gpu) = gpu() else { return };
     let w = tiny("model.pth");
     let bb = Backbone::new(gpu, &w, Precision::F32).unwrap();
-    let err = bb.features(&vec![0.0; 3 * 50 * 56], 50, 56).unwrap_err().to_string();
-    assert!(err.contains("50x56") && err.contains("multiple of the 14"), "{err}");
+    let err = bb
+        .features(&vec![0.0; 3 * 50 * 56], 50, 56)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("50x56") && err.contains("multiple of the 14"),
+        "{err}"
+    );
     let err = bb.features(&vec![0.0; 10], 56, 56).unwrap_err().to_string();
     assert!(err.contains("expected 3x56x56"), "{err}");
     let mut nan = vec![0.0; 3 * 56 * 56];

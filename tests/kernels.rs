@@ -37,7 +37,15 @@ fn matmul_kernels_match_cpu() {
     }
 }
 
-fn run_matmul(gpu: &Gpu, kernel: MatmulKernel, elem: Elem, epi: Epilogue, m: usize, n: usize, k: usize) {
+fn run_matmul(
+    gpu: &Gpu,
+    kernel: MatmulKernel,
+    elem: Elem,
+    epi: Epilogue,
+    m: usize,
+    n: usize,
+    k: usize,
+) {
     let seed = (m * 1000 + n * 10 + k) as u64;
     let mut a = random(m * k, seed, 1.0);
     let mut b = random(n * k, seed + 1, 1.0 / (k as f32).sqrt());
@@ -51,21 +59,55 @@ fn run_matmul(gpu: &Gpu, kernel: MatmulKernel, elem: Elem, epi: Epilogue, m: usi
     }
     let off = 2;
     let c0 = random((m + off) * n, seed + 4, 1.0);
-    let out_elem = if epi == Epilogue::Residual { Elem::F32 } else { elem };
-    let mut want = if out_elem == Elem::F16 { f16_round(&c0) } else { c0.clone() };
+    let out_elem = if epi == Epilogue::Residual {
+        Elem::F32
+    } else {
+        elem
+    };
+    let mut want = if out_elem == Elem::F16 {
+        f16_round(&c0)
+    } else {
+        c0.clone()
+    };
     cpu::matmul(&a, &b, &bias, &gamma, &mut want, m, n, k, off, epi);
 
     let up = |v: &[f32]| gpu.upload_elems("t", v, elem);
     let (ga, gb, gbias, ggamma) = (up(&a), up(&b), up(&bias), up(&gamma));
     let gc = gpu.upload_elems("c", &c0, out_elem);
-    let step = ops::matmul(gpu, kernel, elem, out_elem, epi, MatmulShape { m, n, k, c_row_offset: off }, &ga, &gb, &gbias, &ggamma, &gc).unwrap();
+    let step = ops::matmul(
+        gpu,
+        kernel,
+        elem,
+        out_elem,
+        epi,
+        MatmulShape {
+            m,
+            n,
+            k,
+            c_row_offset: off,
+        },
+        &ga,
+        &gb,
+        &gbias,
+        &ggamma,
+        &gc,
+    )
+    .unwrap();
     gpu.run("matmul test", &[step]).unwrap();
     let got = gpu.read_elems(&gc, (m + off) * n, out_elem).unwrap();
     let what = format!("matmul {kernel:?} {elem:?} {epi:?} {m}x{n}x{k}");
     check(&what, elem, &got, &want, n);
     // Rows before the offset are untouched.
-    let untouched = if out_elem == Elem::F16 { f16_round(&c0[..off * n]) } else { c0[..off * n].to_vec() };
-    assert_eq!(&got[..off * n], &untouched[..], "{what}: wrote outside its rows");
+    let untouched = if out_elem == Elem::F16 {
+        f16_round(&c0[..off * n])
+    } else {
+        c0[..off * n].to_vec()
+    };
+    assert_eq!(
+        &got[..off * n],
+        &untouched[..],
+        "{what}: wrote outside its rows"
+    );
 }
 
 #[test]
@@ -73,7 +115,10 @@ fn layernorm_matches_cpu() {
     let Some(gpu) = gpu() else { return };
     for elem in [Elem::F32, Elem::F16] {
         for (rows, dim, skip) in [(1, 64, 0), (19, 384, 3), (5, 100, 1)] {
-            let x: Vec<f32> = random(rows * dim, rows as u64, 3.0).iter().map(|v| v + 1.5).collect();
+            let x: Vec<f32> = random(rows * dim, rows as u64, 3.0)
+                .iter()
+                .map(|v| v + 1.5)
+                .collect();
             let mut w: Vec<f32> = random(dim, 9, 0.3).iter().map(|v| v + 1.0).collect();
             let mut b = random(dim, 10, 0.2);
             if elem == Elem::F16 {
@@ -82,12 +127,34 @@ fn layernorm_matches_cpu() {
             }
             let want = cpu::layernorm(&x[skip * dim..], &w, &b, rows - skip, dim, 1e-6);
             let gx = gpu.upload("x", &x);
-            let (gw, gb) = (gpu.upload_elems("w", &w, elem), gpu.upload_elems("b", &b, elem));
+            let (gw, gb) = (
+                gpu.upload_elems("w", &w, elem),
+                gpu.upload_elems("b", &b, elem),
+            );
             let gy = gpu.storage_buffer("y", ((rows - skip) * dim * 4) as u64);
-            let step = ops::layernorm(&gpu, elem, elem, rows - skip, dim, skip, 1e-6, &gx, &gw, &gb, &gy).unwrap();
+            let step = ops::layernorm(
+                &gpu,
+                elem,
+                elem,
+                rows - skip,
+                dim,
+                skip,
+                1e-6,
+                &gx,
+                &gw,
+                &gb,
+                &gy,
+            )
+            .unwrap();
             gpu.run("layernorm test", &[step]).unwrap();
             let got = gpu.read_elems(&gy, (rows - skip) * dim, elem).unwrap();
-            check(&format!("layernorm {elem:?} {rows}x{dim}"), elem, &got, &want, dim);
+            check(
+                &format!("layernorm {elem:?} {rows}x{dim}"),
+                elem,
+                &got,
+                &want,
+                dim,
+            );
         }
     }
 }
@@ -110,7 +177,13 @@ fn attention_matches_cpu() {
             let step = ops::attention(&gpu, elem, tokens, dim, &gq, &go).unwrap();
             gpu.run("attention test", &[step]).unwrap();
             let got = gpu.read_elems(&go, tokens * dim, elem).unwrap();
-            check(&format!("attention {elem:?} T={tokens} H={heads}"), elem, &got, &want, 64);
+            check(
+                &format!("attention {elem:?} T={tokens} H={heads}"),
+                elem,
+                &got,
+                &want,
+                64,
+            );
         }
     }
 }
@@ -127,7 +200,11 @@ fn patch_columns_match_cpu() {
             let step = ops::patch_columns(&gpu, elem, h, w, &gi, &gc).unwrap();
             gpu.run("im2col test", &[step]).unwrap();
             let got = gpu.read_elems(&gc, want.len(), elem).unwrap();
-            let want = if elem == Elem::F16 { f16_round(&want) } else { want };
+            let want = if elem == Elem::F16 {
+                f16_round(&want)
+            } else {
+                want
+            };
             assert_eq!(got, want, "patch columns {elem:?} {h}x{w}");
         }
     }
@@ -152,7 +229,16 @@ fn pos_embed_resize_matches_cpu() {
 #[test]
 fn gelu_twin_is_exact_erf_gelu() {
     // x * Phi(x) from Python's math.erf; the tanh form differs by up to 4e-4 here.
-    for (x, want) in [(-3.0f32, -0.0040496941), (-1.0, -0.15865525), (0.5, 0.34573123), (2.0, 1.95449974)] {
-        assert!((cpu::gelu(x) - want).abs() < 3e-7, "gelu({x}) = {} want {want}", cpu::gelu(x));
+    for (x, want) in [
+        (-3.0f32, -0.0040496941),
+        (-1.0, -0.15865525),
+        (0.5, 0.34573123),
+        (2.0, 1.95449974),
+    ] {
+        assert!(
+            (cpu::gelu(x) - want).abs() < 3e-7,
+            "gelu({x}) = {} want {want}",
+            cpu::gelu(x)
+        );
     }
 }

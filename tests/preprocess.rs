@@ -4,7 +4,9 @@
 mod common;
 
 use common::fixture;
-use stepp::features::preprocess::{normalize, resize_linear, RgbImage, IMAGENET_MEAN, IMAGENET_STD};
+use stepp::features::preprocess::{
+    IMAGENET_MEAN, IMAGENET_STD, RgbImage, normalize, resize_linear,
+};
 
 #[test]
 fn resize_matches_opencv_within_one_level() {
@@ -21,13 +23,20 @@ fn resize_matches_opencv_within_one_level() {
             off += (d > 0) as usize;
         }
         assert!(worst <= 1, "{w}x{h}: max difference {worst}/255 from cv2");
-        eprintln!("{w}x{h}: {:.3}% of values off by 1", 100.0 * off as f64 / got.data.len() as f64);
+        eprintln!(
+            "{w}x{h}: {:.3}% of values off by 1",
+            100.0 * off as f64 / got.data.len() as f64
+        );
     }
 }
 
 #[test]
 fn normalisation_is_imagenet() {
-    let img = RgbImage { width: 2, height: 1, data: vec![0, 128, 255, 10, 20, 30] };
+    let img = RgbImage {
+        width: 2,
+        height: 1,
+        data: vec![0, 128, 255, 10, 20, 30],
+    };
     let x = normalize(&img);
     assert_eq!(x.len(), 6);
     assert!((x[0] - (0.0 - IMAGENET_MEAN[0]) / IMAGENET_STD[0]).abs() < 1e-6);
@@ -42,5 +51,8 @@ fn a_file_that_is_not_an_image_is_named_in_the_error() {
     let p = dir.join("notes.png");
     std::fs::write(&p, b"this is text, not a PNG").unwrap();
     let err = RgbImage::open(&p).unwrap_err().to_string();
-    assert!(err.contains("notes.png") && err.contains("not a readable"), "{err}");
+    assert!(
+        err.contains("notes.png") && err.contains("not a readable"),
+        "{err}"
+    );
 }

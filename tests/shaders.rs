@@ -1,11 +1,15 @@
 //! Every WGSL kernel parses and validates with naga, in both element-type preludes.
 
-use stepp::gpu::shaders::{assemble, validate, SHADERS};
 use stepp::gpu::Elem;
+use stepp::gpu::shaders::{SHADERS, assemble, validate};
 
 #[test]
 fn every_shader_validates_in_f32_and_f16() {
-    let combos = [(Elem::F32, Elem::F32), (Elem::F16, Elem::F16), (Elem::F16, Elem::F32)];
+    let combos = [
+        (Elem::F32, Elem::F32),
+        (Elem::F16, Elem::F16),
+        (Elem::F16, Elem::F32),
+    ];
     for (name, _) in SHADERS {
         for (s, o) in combos {
             let src = assemble(name, s, o).unwrap();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use common::fixture;
 use stepp::features::vit::VitWeights;
-use stepp::weights::{seeded, TensorMap};
+use stepp::weights::{TensorMap, seeded};
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stepp-weights-{}", std::process::id()));
@@ -19,7 +19,8 @@ fn scratch(name: &str) -> PathBuf {
 fn zip_with(path: &Path, entries: &[(&str, &[u8])]) {
     let f = std::fs::File::create(path).unwrap();
     let mut z = zip::ZipWriter::new(f);
-    let opts = zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     for (name, data) in entries {
         z.start_file(*name, opts).unwrap();
         z.write_all(data).unwrap();
@@ -69,7 +70,10 @@ fn forbidden_global_is_refused_by_name() {
     let pkl = b"\x80\x02cposix\nsystem\nq\x00X\x02\x00\x00\x00lsq\x01\x85q\x02Rq\x03.";
     zip_with(&p, &[("evil/data.pkl", pkl), ("evil/byteorder", b"little")]);
     let err = TensorMap::load(&p).unwrap_err().to_string();
-    assert!(err.contains("posix.system") && err.contains("evil.pth"), "{err}");
+    assert!(
+        err.contains("posix.system") && err.contains("evil.pth"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -93,7 +97,12 @@ fn truncated_and_corrupt_pth_are_errors() {
 
     let p = scratch("tiny.pth");
     std::fs::write(&p, b"PK").unwrap();
-    assert!(TensorMap::load(&p).unwrap_err().to_string().contains("too short"));
+    assert!(
+        TensorMap::load(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("too short")
+    );
 }
 
 #[test]
@@ -102,7 +111,10 @@ fn truncated_safetensors_is_an_error() {
     let p = scratch("cut.safetensors");
     std::fs::write(&p, &good[..good.len() - 1000]).unwrap();
     let err = TensorMap::load(&p).unwrap_err().to_string();
-    assert!(err.contains("cut.safetensors") && err.contains("truncated"), "{err}");
+    assert!(
+        err.contains("cut.safetensors") && err.contains("truncated"),
+        "{err}"
+    );
     std::fs::write(&p, b"\xff\xff\xff\xff\xff\xff\xff\x00garbage").unwrap();
     let err = TensorMap::load(&p).unwrap_err().to_string();
     assert!(err.contains("not a safetensors file"), "{err}");
@@ -113,17 +125,26 @@ fn wrong_shapes_name_the_tensor_and_the_expected_shape() {
     let mut m = seeded::dinov2_state_dict(64, 2, 0, 8, 3);
     m.tensors.get_mut("blocks.1.mlp.fc2.weight").unwrap().shape = vec![64, 255];
     let err = VitWeights::from_tensors(&m, None).unwrap_err().to_string();
-    assert!(err.contains("blocks.1.mlp.fc2.weight") && err.contains("[64, 256]"), "{err}");
+    assert!(
+        err.contains("blocks.1.mlp.fc2.weight") && err.contains("[64, 256]"),
+        "{err}"
+    );
 
     let mut m = seeded::dinov2_state_dict(64, 2, 0, 8, 3);
     m.tensors.remove("blocks.0.ls2.gamma");
     let err = VitWeights::from_tensors(&m, None).unwrap_err().to_string();
-    assert!(err.contains("blocks.0.ls2.gamma") && err.contains("missing"), "{err}");
+    assert!(
+        err.contains("blocks.0.ls2.gamma") && err.contains("missing"),
+        "{err}"
+    );
 
     let mut m = seeded::dinov2_state_dict(64, 1, 0, 8, 3);
     m.tensors.get_mut("norm.bias").unwrap().data[3] = f32::NAN;
     let err = VitWeights::from_tensors(&m, None).unwrap_err().to_string();
-    assert!(err.contains("norm.bias") && err.contains("non-finite"), "{err}");
+    assert!(
+        err.contains("norm.bias") && err.contains("non-finite"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -134,5 +155,8 @@ fn a_checkpoint_of_something_else_is_not_taken_for_dinov2() {
         return;
     }
     let err = VitWeights::load(&p).unwrap_err().to_string();
-    assert!(err.contains("not a DINOv2 checkpoint") && err.contains("model.0"), "{err}");
+    assert!(
+        err.contains("not a DINOv2 checkpoint") && err.contains("model.0"),
+        "{err}"
+    );
 }

@@ -64,7 +64,12 @@ impl Backbone {
         Self::with_kernel(gpu, weights, precision, matmul)
     }
 
-    pub fn with_kernel(gpu: Arc<Gpu>, weights: &VitWeights, precision: Precision, matmul: MatmulKernel) -> Result<Backbone> {
+    pub fn with_kernel(
+        gpu: Arc<Gpu>,
+        weights: &VitWeights,
+        precision: Precision,
+        matmul: MatmulKernel,
+    ) -> Result<Backbone> {
         let s = precision.elem();
         let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
         let lin = |label: &str, l: &super::vit::Linear| GpuLinear {
@@ -94,7 +99,10 @@ impl Backbone {
             pos_embed: gpu.upload("pos_embed", &weights.pos_embed),
             patch: lin("patch_embed", &weights.patch_embed),
             blocks,
-            norm: (up("norm", &weights.norm.weight), up("norm", &weights.norm.bias)),
+            norm: (
+                up("norm", &weights.norm.weight),
+                up("norm", &weights.norm.bias),
+            ),
             dummy: gpu.upload_elems("unused", &[0.0, 0.0], s),
             plans: Mutex::new(HashMap::new()),
             gpu,
@@ -153,14 +161,32 @@ impl Backbone {
         };
         let pos_ref = pos.as_ref().unwrap_or(&self.pos_embed);
 
-        let mm = |epi: Epilogue, o: Elem, m_: usize, n_: usize, k_: usize, off: usize, a: &wgpu::Buffer, lw: &GpuLinear, gamma: Option<&wgpu::Buffer>, c: &wgpu::Buffer| {
+        let labelled = |mut step: Step, label: &'static str| {
+            step.label = label;
+            step
+        };
+        let mm = |epi: Epilogue,
+                  o: Elem,
+                  m_: usize,
+                  n_: usize,
+                  k_: usize,
+                  off: usize,
+                  a: &wgpu::Buffer,
+                  lw: &GpuLinear,
+                  gamma: Option<&wgpu::Buffer>,
+                  c: &wgpu::Buffer| {
             ops::matmul(
                 gpu,
                 self.matmul,
                 s,
                 o,
                 epi,
-                MatmulShape { m: m_, n: n_, k: k_, c_row_offset: off },
+                MatmulShape {
+                    m: m_,
+                    n: n_,
+                    k: k_,
+                    c_row_offset: off,
+                },
                 a,
                 &lw.weight,
                 &lw.bias,
@@ -171,20 +197,104 @@ impl Backbone {
         let prefix = 1 + cfg.registers;
         let mut steps = vec![
             ops::patch_columns(gpu, s, h, w, &input, &cols)?,
-            mm(Epilogue::Bias, Elem::F32, n, d, k_patch, prefix, &cols, &self.patch, None, &x)?,
-            ops::embed_tokens(gpu, t, d, cfg.registers, &self.cls, &self.registers, pos_ref, &x)?,
+            labelled(
+                mm(
+                    Epilogue::Bias,
+                    Elem::F32,
+                    n,
+                    d,
+                    k_patch,
+                    prefix,
+                    &cols,
+                    &self.patch,
+                    None,
+                    &x,
+                )?,
+                "patch matmul",
+            ),
+            ops::embed_tokens(
+                gpu,
+                t,
+                d,
+                cfg.registers,
+                &self.cls,
+                &self.registers,
+                pos_ref,
+                &x,
+            )?,
         ];
         for b in &self.blocks {
-            steps.push(ops::layernorm(gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm1.0, &b.norm1.1, &xn)?);
-            steps.push(mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?);
+            steps.push(ops::layernorm(
+                gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm1.0, &b.norm1.1, &xn,
+            )?);
+            steps.push(labelled(
+                mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?,
+                "qkv",
+            ));
             steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?);
-            steps.push(mm(Epilogue::Residual, Elem::F32, t, d, d, 0, &att, &b.proj, Some(&b.ls1), &x)?);
-            steps.push(ops::layernorm(gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm2.0, &b.norm2.1, &xn)?);
-            steps.push(mm(Epilogue::BiasGelu, s, t, hid, d, 0, &xn, &b.fc1, None, &hidden)?);
-            steps.push(mm(Epilogue::Residual, Elem::F32, t, d, hid, 0, &hidden, &b.fc2, Some(&b.ls2), &x)?);
+            steps.push(labelled(
+                mm(
+                    Epilogue::Residual,
+                    Elem::F32,
+                    t,
+                    d,
+                    d,
+                    0,
+                    &att,
+                    &b.proj,
+                    Some(&b.ls1),
+                    &x,
+                )?,
+                "proj",
+            ));
+            steps.push(ops::layernorm(
+                gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm2.0, &b.norm2.1, &xn,
+            )?);
+            steps.push(labelled(
+                mm(
+                    Epilogue::BiasGelu,
+                    s,
+                    t,
+                    hid,
+                    d,
+                    0,
+                    &xn,
+                    &b.fc1,
+                    None,
+                    &hidden,
+                )?,
+                "fc1 + gelu",
+            ));
+            steps.push(labelled(
+                mm(
+                    Epilogue::Residual,
+                    Elem::F32,
+                    t,
+                    d,
+                    hid,
+                    0,
+                    &hidden,
+                    &b.fc2,
+                    Some(&b.ls2),
+                    &x,
+                )?,
+                "fc2",
+            ));
         }
         // Final norm straight into f32 features, skipping the class and register tokens.
-        steps.push(ops::layernorm(gpu, s, Elem::F32, n, d, prefix, LN_EPS, &x, &self.norm.0, &self.norm.1, &features)?);
+        steps.push(ops::layernorm(
+            gpu,
+            s,
+            Elem::F32,
+            n,
+            d,
+            prefix,
+            LN_EPS,
+            &x,
+            &self.norm.0,
+            &self.norm.1,
+            &features,
+        )?);
         let mut keep = vec![cols, x, xn, qkv, att, hidden];
         keep.extend(pos);
         gpu.check("building the backbone plan")?;
@@ -212,9 +322,13 @@ impl Backbone {
             )));
         }
         if let Some(i) = image.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!("backbone input holds a non-finite value at index {i}")));
+            return Err(Error::Input(format!(
+                "backbone input holds a non-finite value at index {i}"
+            )));
         }
-        self.gpu.queue.write_buffer(&plan.input, 0, bytemuck::cast_slice(image));
+        self.gpu
+            .queue
+            .write_buffer(&plan.input, 0, bytemuck::cast_slice(image));
         Ok(())
     }
 
@@ -223,12 +337,19 @@ impl Backbone {
         let plan = self.plan(h, w)?;
         self.write_input(&plan, image)?;
         self.gpu.run("backbone forward", &plan.steps)?;
-        self.gpu
-            .read::<f32>(&plan.features, (plan.grid_h * plan.grid_w * self.config.embed_dim) as u64 * 4)
+        self.gpu.read::<f32>(
+            &plan.features,
+            (plan.grid_h * plan.grid_w * self.config.embed_dim) as u64 * 4,
+        )
     }
 
     /// Per-kernel GPU times of one forward (None without timestamp queries).
-    pub fn profile(&self, image: &[f32], h: usize, w: usize) -> Result<Option<Vec<(&'static str, f64)>>> {
+    pub fn profile(
+        &self,
+        image: &[f32],
+        h: usize,
+        w: usize,
+    ) -> Result<Option<Vec<(&'static str, f64)>>> {
         let plan = self.plan(h, w)?;
         self.write_input(&plan, image)?;
         self.gpu.run_timed("backbone forward", &plan.steps)

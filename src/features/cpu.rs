@@ -8,7 +8,9 @@ use super::vit::{HEAD_DIM, LN_EPS, PATCH, VitWeights};
 pub fn erf(x: f64) -> f64 {
     let ax = x.abs();
     let t = 1.0 / (1.0 + 0.3275911 * ax);
-    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    let poly = t
+        * (0.254829592
+            + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
     let y = 1.0 - poly * (-ax * ax).exp();
     if x >= 0.0 { y } else { -y }
 }
@@ -80,7 +82,14 @@ pub fn matmul(
     }
 }
 
-pub fn layernorm(x: &[f32], weight: &[f32], bias: &[f32], rows: usize, dim: usize, eps: f32) -> Vec<f32> {
+pub fn layernorm(
+    x: &[f32],
+    weight: &[f32],
+    bias: &[f32],
+    rows: usize,
+    dim: usize,
+    eps: f32,
+) -> Vec<f32> {
     let mut y = vec![0.0; rows * dim];
     for r in 0..rows {
         let xr = &x[r * dim..(r + 1) * dim];
@@ -231,20 +240,75 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
     let cols = patch_columns(image, h, wd);
     let mut patches = vec![0.0; n * d];
     let pe = &w.patch_embed;
-    matmul(&cols, &pe.weight, &pe.bias, &[], &mut patches, n, d, pe.in_features, 0, Epilogue::Bias);
+    matmul(
+        &cols,
+        &pe.weight,
+        &pe.bias,
+        &[],
+        &mut patches,
+        n,
+        d,
+        pe.in_features,
+        0,
+        Epilogue::Bias,
+    );
     let pos = resize_pos_embed(&w.pos_embed, cfg.pos_grid, d, gh, gw);
     let mut x = embed_tokens(w, &patches, &pos);
     for b in &w.blocks {
         let xn = layernorm(&x, &b.norm1.weight, &b.norm1.bias, t, d, LN_EPS);
         let mut qkv = vec![0.0; t * 3 * d];
-        matmul(&xn, &b.qkv.weight, &b.qkv.bias, &[], &mut qkv, t, 3 * d, d, 0, Epilogue::Bias);
+        matmul(
+            &xn,
+            &b.qkv.weight,
+            &b.qkv.bias,
+            &[],
+            &mut qkv,
+            t,
+            3 * d,
+            d,
+            0,
+            Epilogue::Bias,
+        );
         let att = attention(&qkv, t, d);
-        matmul(&att, &b.proj.weight, &b.proj.bias, &b.ls1, &mut x, t, d, d, 0, Epilogue::Residual);
+        matmul(
+            &att,
+            &b.proj.weight,
+            &b.proj.bias,
+            &b.ls1,
+            &mut x,
+            t,
+            d,
+            d,
+            0,
+            Epilogue::Residual,
+        );
         let xn = layernorm(&x, &b.norm2.weight, &b.norm2.bias, t, d, LN_EPS);
         let hid = cfg.mlp_hidden;
         let mut hidden = vec![0.0; t * hid];
-        matmul(&xn, &b.fc1.weight, &b.fc1.bias, &[], &mut hidden, t, hid, d, 0, Epilogue::BiasGelu);
-        matmul(&hidden, &b.fc2.weight, &b.fc2.bias, &b.ls2, &mut x, t, d, hid, 0, Epilogue::Residual);
+        matmul(
+            &xn,
+            &b.fc1.weight,
+            &b.fc1.bias,
+            &[],
+            &mut hidden,
+            t,
+            hid,
+            d,
+            0,
+            Epilogue::BiasGelu,
+        );
+        matmul(
+            &hidden,
+            &b.fc2.weight,
+            &b.fc2.bias,
+            &b.ls2,
+            &mut x,
+            t,
+            d,
+            hid,
+            0,
+            Epilogue::Residual,
+        );
     }
     let prefix = 1 + cfg.registers;
     layernorm(&x[prefix * d..], &w.norm.weight, &w.norm.bias, n, d, LN_EPS)

@@ -66,9 +66,22 @@ pub fn matmul(
     gamma: &wgpu::Buffer,
     c: &wgpu::Buffer,
 ) -> Result<Step> {
+    // The register kernel reads K as vec4; other K fall back to the tiled kernel.
+    let kernel = if shape.k % 4 != 0 {
+        MatmulKernel::Tiled
+    } else {
+        kernel
+    };
     let (shader, groups) = match kernel {
-        MatmulKernel::Register => ("matmul_reg", [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1]),
-        MatmulKernel::Tiled => ("matmul_tiled", [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1]),
+        // 16x4 invocations of 16 rows x 4 columns each: 64 x 256 per workgroup
+        MatmulKernel::Register => (
+            "matmul_reg",
+            [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1],
+        ),
+        MatmulKernel::Tiled => (
+            "matmul_tiled",
+            [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1],
+        ),
     };
     let key = PipelineKey::new(shader, storage, output).with("EPILOGUE", epilogue.code());
     let pipeline = gpu.pipeline(&key)?;
@@ -126,7 +139,12 @@ pub fn layernorm(
     } else {
         [65535, rows.div_ceil(65535) as u32, 1]
     };
-    Ok(gpu.step("layernorm", pipeline, &[&params, x, weight, bias, y], groups))
+    Ok(gpu.step(
+        "layernorm",
+        pipeline,
+        &[&params, x, weight, bias, y],
+        groups,
+    ))
 }
 
 #[repr(C)]
@@ -138,7 +156,14 @@ struct AttentionParams {
     _pad: u32,
 }
 
-pub fn attention(gpu: &Gpu, storage: Elem, tokens: usize, dim: usize, qkv: &wgpu::Buffer, out: &wgpu::Buffer) -> Result<Step> {
+pub fn attention(
+    gpu: &Gpu,
+    storage: Elem,
+    tokens: usize,
+    dim: usize,
+    qkv: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
     let pipeline = gpu.pipeline(&PipelineKey::new("attention", storage, storage))?;
     let params = gpu.uniform(
         "attention params",
@@ -150,7 +175,12 @@ pub fn attention(gpu: &Gpu, storage: Elem, tokens: usize, dim: usize, qkv: &wgpu
         },
     );
     let heads = (dim / super::vit::HEAD_DIM) as u32;
-    Ok(gpu.step("attention", pipeline, &[&params, qkv, out], [tokens.div_ceil(64) as u32, heads, 1]))
+    Ok(gpu.step(
+        "attention",
+        pipeline,
+        &[&params, qkv, out],
+        [tokens.div_ceil(64) as u32, heads, 1],
+    ))
 }
 
 #[repr(C)]
@@ -164,7 +194,14 @@ struct PatchParams {
     _pad: [u32; 3],
 }
 
-pub fn patch_columns(gpu: &Gpu, storage: Elem, h: usize, w: usize, image: &wgpu::Buffer, cols: &wgpu::Buffer) -> Result<Step> {
+pub fn patch_columns(
+    gpu: &Gpu,
+    storage: Elem,
+    h: usize,
+    w: usize,
+    image: &wgpu::Buffer,
+    cols: &wgpu::Buffer,
+) -> Result<Step> {
     let p = super::vit::PATCH;
     let pipeline = gpu.pipeline(&PipelineKey::new("patch_embed", storage, storage))?;
     let patches = (h / p) * (w / p);
@@ -214,7 +251,12 @@ pub fn embed_tokens(
         },
     );
     let groups = gpu.groups_1d((tokens * dim) as u64, 64);
-    Ok(gpu.step("embed tokens", pipeline, &[&params, cls, reg, pos, x], groups))
+    Ok(gpu.step(
+        "embed tokens",
+        pipeline,
+        &[&params, cls, reg, pos, x],
+        groups,
+    ))
 }
 
 #[repr(C)]

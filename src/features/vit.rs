@@ -117,8 +117,8 @@ impl Names {
             "attn.proj.bias" => "attention.output.dense.bias",
             "ls1.gamma" => "layer_scale1.lambda1",
             "ls2.gamma" => "layer_scale2.lambda1",
-            "mlp.fc1.weight" | "mlp.fc1.bias" | "mlp.fc2.weight" | "mlp.fc2.bias" | "norm1.weight"
-            | "norm1.bias" | "norm2.weight" | "norm2.bias" => meta,
+            "mlp.fc1.weight" | "mlp.fc1.bias" | "mlp.fc2.weight" | "mlp.fc2.bias"
+            | "norm1.weight" | "norm1.bias" | "norm2.weight" | "norm2.bias" => meta,
             other => other,
         };
         format!("{}encoder.layer.{i}.{n}", self.prefix)
@@ -144,17 +144,29 @@ impl VitWeights {
             path.to_path_buf()
         };
         let map = TensorMap::load(&file)?;
-        let config_json = file.parent().map(|p| p.join("config.json")).filter(|p| p.exists());
+        let config_json = file
+            .parent()
+            .map(|p| p.join("config.json"))
+            .filter(|p| p.exists());
         Self::from_tensors(&map, config_json.as_deref())
     }
 
     pub fn from_tensors(map: &TensorMap, hf_config: Option<&Path>) -> Result<VitWeights> {
         let names = if map.tensors.contains_key("cls_token") {
-            Names { prefix: String::new(), hf: false }
+            Names {
+                prefix: String::new(),
+                hf: false,
+            }
         } else if map.tensors.contains_key("embeddings.cls_token") {
-            Names { prefix: String::new(), hf: true }
+            Names {
+                prefix: String::new(),
+                hf: true,
+            }
         } else if map.tensors.contains_key("dinov2.embeddings.cls_token") {
-            Names { prefix: "dinov2.".into(), hf: true }
+            Names {
+                prefix: "dinov2.".into(),
+                hf: true,
+            }
         } else {
             let some: Vec<&String> = map.tensors.keys().take(5).collect();
             return Err(Error::format(
@@ -191,7 +203,10 @@ impl VitWeights {
                 ));
             }
             if v.get("use_swiglu_ffn").and_then(|x| x.as_bool()) == Some(true) {
-                return Err(Error::format(cfg, "SwiGLU feed-forward (ViT-g) is not supported"));
+                return Err(Error::format(
+                    cfg,
+                    "SwiGLU feed-forward (ViT-g) is not supported",
+                ));
             }
         }
         if heads * HEAD_DIM != d {
@@ -208,7 +223,10 @@ impl VitWeights {
             return Err(Error::tensor(
                 &map.path,
                 &pos_name,
-                format!("has shape {:?}, expected (1, 1 + M*M, {d}) for a square grid", pos.shape),
+                format!(
+                    "has shape {:?}, expected (1, 1 + M*M, {d}) for a square grid",
+                    pos.shape
+                ),
             ));
         }
         let pos = map.expect(&pos_name, &[1, n_pos, d])?;
@@ -222,7 +240,11 @@ impl VitWeights {
         };
         let depth = depth_of(map, &names);
         if depth == 0 {
-            return Err(Error::tensor(&map.path, &names.block(0, "norm1.weight"), "is missing: no transformer blocks"));
+            return Err(Error::tensor(
+                &map.path,
+                &names.block(0, "norm1.weight"),
+                "is missing: no transformer blocks",
+            ));
         }
         let fc1 = map.get(&names.block(0, "mlp.fc1.weight"))?;
         let hidden = fc1.shape.first().copied().unwrap_or(0);
@@ -234,7 +256,9 @@ impl VitWeights {
             mlp_hidden: hidden,
             pos_grid: m,
         };
-        let vec = |name: String, n: usize| -> Result<Vec<f32>> { Ok(map.expect(&name, &[n])?.data.clone()) };
+        let vec = |name: String, n: usize| -> Result<Vec<f32>> {
+            Ok(map.expect(&name, &[n])?.data.clone())
+        };
         let linear = |w: String, b: String, out: usize, inp: usize| -> Result<Linear> {
             Ok(Linear {
                 weight: map.expect(&w, &[out, inp])?.data.clone(),
@@ -244,7 +268,10 @@ impl VitWeights {
             })
         };
         let ln = |w: String, b: String| -> Result<LayerNorm> {
-            Ok(LayerNorm { weight: vec(w, d)?, bias: vec(b, d)? })
+            Ok(LayerNorm {
+                weight: vec(w, d)?,
+                bias: vec(b, d)?,
+            })
         };
         let pw = names.top("patch_embed.proj.weight");
         let patch_embed = Linear {
@@ -261,11 +288,19 @@ impl VitWeights {
                 let mut weight = Vec::with_capacity(3 * d * d);
                 let mut bias = Vec::with_capacity(3 * d);
                 for part in ["query", "key", "value"] {
-                    let base = format!("{}encoder.layer.{i}.attention.attention.{part}", names.prefix);
+                    let base = format!(
+                        "{}encoder.layer.{i}.attention.attention.{part}",
+                        names.prefix
+                    );
                     weight.extend_from_slice(&map.expect(&format!("{base}.weight"), &[d, d])?.data);
                     bias.extend_from_slice(&map.expect(&format!("{base}.bias"), &[d])?.data);
                 }
-                Linear { weight, bias, out_features: 3 * d, in_features: d }
+                Linear {
+                    weight,
+                    bias,
+                    out_features: 3 * d,
+                    in_features: d,
+                }
             } else {
                 linear(b("attn.qkv.weight"), b("attn.qkv.bias"), 3 * d, d)?
             };
@@ -303,7 +338,9 @@ pub fn check_input_size(h: usize, w: usize) -> Result<()> {
         )));
     }
     if h > 1022 * 2 || w > 1022 * 2 {
-        return Err(Error::Input(format!("input size {h}x{w} is larger than the supported 2044x2044")));
+        return Err(Error::Input(format!(
+            "input size {h}x{w} is larger than the supported 2044x2044"
+        )));
     }
     Ok(())
 }

@@ -439,9 +439,13 @@ impl Gpu {
 
     /// Run steps with a timestamp around each dispatch; returns (label, milliseconds).
     /// None when the adapter has no timestamp queries.
-    pub fn run_timed(&self, stage: &str, steps: &[Step]) -> Result<Option<Vec<(&'static str, f64)>>> {
-        let needed = wgpu::Features::TIMESTAMP_QUERY | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
-        if !self.features.contains(needed) || steps.is_empty() {
+    pub fn run_timed(
+        &self,
+        stage: &str,
+        steps: &[Step],
+    ) -> Result<Option<Vec<(&'static str, f64)>>> {
+        // Pass-boundary timestamps need only TIMESTAMP_QUERY.
+        if !self.features.contains(wgpu::Features::TIMESTAMP_QUERY) || steps.is_empty() {
             self.run(stage, steps)?;
             return Ok(None);
         }
@@ -508,7 +512,9 @@ impl Gpu {
         });
         let mut encoder = self
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("readback") });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("readback"),
+            });
         encoder.copy_buffer_to_buffer(src, 0, &staging, 0, size);
         let idx = self.queue.submit([encoder.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();

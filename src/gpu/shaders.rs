@@ -31,11 +31,20 @@ const COMMON: &str = include_str!("../../shaders/common.wgsl");
 /// Every kernel of the engine, by name.
 pub const SHADERS: &[(&str, &str)] = &[
     ("matmul_reg", include_str!("../../shaders/matmul_reg.wgsl")),
-    ("matmul_tiled", include_str!("../../shaders/matmul_tiled.wgsl")),
+    (
+        "matmul_tiled",
+        include_str!("../../shaders/matmul_tiled.wgsl"),
+    ),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),
-    ("patch_embed", include_str!("../../shaders/patch_embed.wgsl")),
-    ("embed_tokens", include_str!("../../shaders/embed_tokens.wgsl")),
+    (
+        "patch_embed",
+        include_str!("../../shaders/patch_embed.wgsl"),
+    ),
+    (
+        "embed_tokens",
+        include_str!("../../shaders/embed_tokens.wgsl"),
+    ),
     ("pos_embed", include_str!("../../shaders/pos_embed.wgsl")),
 ];
 

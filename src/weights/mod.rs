@@ -2,6 +2,7 @@
 //! read without executing anything) and safetensors. Both give a `TensorMap` of f32 data
 //! that remembers each tensor's stored dtype and the file it came from.
 
+pub mod manifest;
 pub mod pth;
 pub mod safetensors;
 pub mod seeded;
@@ -120,7 +121,10 @@ impl TensorMap {
             return Err(Error::tensor(
                 &self.path,
                 name,
-                format!("holds a non-finite value ({}) at flat index {bad}", t.data[bad]),
+                format!(
+                    "holds a non-finite value ({}) at flat index {bad}",
+                    t.data[bad]
+                ),
             ));
         }
         Ok(t)

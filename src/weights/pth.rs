@@ -27,7 +27,10 @@ enum Value {
     List(Vec<Value>),
     Dict(Vec<(Value, Value)>),
     Global(Global),
-    Storage { dtype: DType, key: String },
+    Storage {
+        dtype: DType,
+        key: String,
+    },
     Tensor(TensorRef),
     Mark,
 }
@@ -263,7 +266,11 @@ impl<'a> Machine<'a> {
                     self.pop()?;
                 }
                 b'2' => {
-                    let v = self.stack.last().cloned().ok_or_else(|| self.err("DUP on empty stack"))?;
+                    let v = self
+                        .stack
+                        .last()
+                        .cloned()
+                        .ok_or_else(|| self.err("DUP on empty stack"))?;
                     self.stack.push(v)
                 }
                 b'c' => {
@@ -345,7 +352,11 @@ impl<'a> Machine<'a> {
     }
 
     fn put(&mut self, i: u32) -> Result<()> {
-        let v = self.stack.last().cloned().ok_or_else(|| self.err("PUT on empty stack"))?;
+        let v = self
+            .stack
+            .last()
+            .cloned()
+            .ok_or_else(|| self.err("PUT on empty stack"))?;
         self.memo.insert(i, v);
         Ok(())
     }
@@ -468,7 +479,12 @@ pub fn load(path: &Path) -> Result<TensorMap> {
     let pkl = names
         .iter()
         .find(|n| n.ends_with("data.pkl") && n.matches('/').count() == 1)
-        .ok_or_else(|| Error::format(path, "zip has no <archive>/data.pkl: not a torch checkpoint"))?
+        .ok_or_else(|| {
+            Error::format(
+                path,
+                "zip has no <archive>/data.pkl: not a torch checkpoint",
+            )
+        })?
         .clone();
     let prefix = pkl.trim_end_matches("data.pkl").to_string();
     let read_entry = |zip: &mut zip::ZipArchive<std::fs::File>, name: &str| -> Result<Vec<u8>> {
@@ -483,7 +499,10 @@ pub fn load(path: &Path) -> Result<TensorMap> {
     if names.contains(&format!("{prefix}byteorder")) {
         let bo = read_entry(&mut zip, &format!("{prefix}byteorder"))?;
         if bo != b"little" {
-            return Err(Error::format(path, "big-endian tensor data is not supported"));
+            return Err(Error::format(
+                path,
+                "big-endian tensor data is not supported",
+            ));
         }
     }
     let data = read_entry(&mut zip, &pkl)?;
@@ -514,11 +533,24 @@ pub fn load(path: &Path) -> Result<TensorMap> {
             contiguous_stride[d] = contiguous_stride[d + 1] * r.shape[d + 1];
         }
         if r.stride == contiguous_stride || numel <= 1 {
-            let b = bytes.get(r.offset * es..(r.offset + numel) * es).ok_or_else(|| {
-                Error::tensor(path, &name, "points past the end of its storage (truncated file?)")
-            })?;
+            let b = bytes
+                .get(r.offset * es..(r.offset + numel) * es)
+                .ok_or_else(|| {
+                    Error::tensor(
+                        path,
+                        &name,
+                        "points past the end of its storage (truncated file?)",
+                    )
+                })?;
             let data = r.dtype.decode(b);
-            tensors.insert(name, Tensor { shape: r.shape, dtype: r.dtype, data });
+            tensors.insert(
+                name,
+                Tensor {
+                    shape: r.shape,
+                    dtype: r.dtype,
+                    data,
+                },
+            );
             continue;
         }
         // Gather by strides (state dicts are nearly always contiguous, but need not be).
@@ -527,7 +559,11 @@ pub fn load(path: &Path) -> Result<TensorMap> {
         for _ in 0..numel {
             let off = r.offset + idx.iter().zip(&r.stride).map(|(i, s)| i * s).sum::<usize>();
             let b = bytes.get(off * es..(off + 1) * es).ok_or_else(|| {
-                Error::tensor(path, &name, "points past the end of its storage (truncated file?)")
+                Error::tensor(
+                    path,
+                    &name,
+                    "points past the end of its storage (truncated file?)",
+                )
             })?;
             data.push(r.dtype.decode(b)[0]);
             for d in (0..idx.len()).rev() {

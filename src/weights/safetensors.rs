@@ -17,7 +17,13 @@ fn dtype(path: &Path, name: &str, s: &str) -> Result<DType> {
         "I32" => DType::I32,
         "U8" => DType::U8,
         "BOOL" => DType::Bool,
-        other => return Err(Error::tensor(path, name, format!("has unsupported dtype {other}"))),
+        other => {
+            return Err(Error::tensor(
+                path,
+                name,
+                format!("has unsupported dtype {other}"),
+            ));
+        }
     })
 }
 
@@ -35,9 +41,11 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
     if n > bytes.len() - 8 || n > 100 << 20 {
         return Err(bad("header length points past the end of the file"));
     }
-    let header: serde_json::Value =
-        serde_json::from_slice(&bytes[8..8 + n]).map_err(|e| bad(&format!("header is not JSON ({e})")))?;
-    let obj = header.as_object().ok_or_else(|| bad("header is not a JSON object"))?;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])
+        .map_err(|e| bad(&format!("header is not JSON ({e})")))?;
+    let obj = header
+        .as_object()
+        .ok_or_else(|| bad("header is not a JSON object"))?;
     let data = &bytes[8 + n..];
     let mut tensors = BTreeMap::new();
     for (name, info) in obj {
@@ -68,11 +76,18 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
             return Err(Error::tensor(
                 path,
                 name,
-                format!("byte range {:?} does not hold {numel} {:?} values", offs, dt),
+                format!(
+                    "byte range {:?} does not hold {numel} {:?} values",
+                    offs, dt
+                ),
             ));
         }
         let raw = data.get(offs.0..offs.1).ok_or_else(|| {
-            Error::tensor(path, name, "data lies past the end of the file (truncated?)")
+            Error::tensor(
+                path,
+                name,
+                "data lies past the end of the file (truncated?)",
+            )
         })?;
         tensors.insert(
             name.clone(),
@@ -90,7 +105,11 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
 }
 
 /// Write tensors (f32) with optional string metadata, atomically (temporary file + rename).
-pub fn save(path: &Path, tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, String)]) -> Result<()> {
+pub fn save(
+    path: &Path,
+    tensors: &[(&str, &[usize], &[f32])],
+    metadata: &[(&str, String)],
+) -> Result<()> {
     let mut header = serde_json::Map::new();
     if !metadata.is_empty() {
         let m: serde_json::Map<String, serde_json::Value> = metadata

@@ -37,7 +37,11 @@ pub fn uniform(name: &str, seed: u64, n: usize) -> Vec<f32> {
 /// (scale, offset) per tensor kind, in Meta's naming; mirrors `seeded.rule`.
 fn rule(name: &str, shape: &[usize]) -> (f32, f32) {
     let parts: Vec<&str> = name.split('.').collect();
-    let parent = if parts.len() >= 2 { parts[parts.len() - 2] } else { "" };
+    let parent = if parts.len() >= 2 {
+        parts[parts.len() - 2]
+    } else {
+        ""
+    };
     if name.ends_with("mask_token") {
         (0.0, 0.0)
     } else if ["cls_token", "register_tokens", "pos_embed"].contains(&name) {
@@ -63,7 +67,10 @@ pub fn tensor(name: &str, shape: &[usize], seed: u64) -> Tensor {
     Tensor {
         shape: shape.to_vec(),
         dtype: DType::F32,
-        data: uniform(name, seed, n).into_iter().map(|u| u * scale + offset).collect(),
+        data: uniform(name, seed, n)
+            .into_iter()
+            .map(|u| u * scale + offset)
+            .collect(),
     }
 }
 
@@ -117,7 +124,9 @@ pub fn dinov2_state_dict(
         })
         .collect();
     TensorMap {
-        path: PathBuf::from(format!("<seeded DINOv2 ViT/14, dim {d}, depth {depth}, seed {seed}>")),
+        path: PathBuf::from(format!(
+            "<seeded DINOv2 ViT/14, dim {d}, depth {depth}, seed {seed}>"
+        )),
         tensors,
     }
 }

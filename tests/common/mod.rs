@@ -27,7 +27,9 @@ pub fn gpu() -> Option<Arc<Gpu>> {
 }
 
 pub fn fixture(rel: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(rel)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(rel)
 }
 
 /// Max |got - want| / max |want|, with the worst index, after checking shapes and finiteness.
@@ -66,7 +68,11 @@ pub fn row_cosines(got: &[f32], want: &[f32], dim: usize) -> (f64, f64, usize) {
         let dot: f64 = g.iter().zip(w).map(|(a, b)| *a as f64 * *b as f64).sum();
         let ng: f64 = g.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
         let nw: f64 = w.iter().map(|a| (*a as f64).powi(2)).sum::<f64>().sqrt();
-        let c = if ng == 0.0 && nw == 0.0 { 1.0 } else { dot / (ng * nw).max(1e-30) };
+        let c = if ng == 0.0 && nw == 0.0 {
+            1.0
+        } else {
+            dot / (ng * nw).max(1e-30)
+        };
         sum += c;
         if c < min.0 {
             min = (c, r);
@@ -75,7 +81,14 @@ pub fn row_cosines(got: &[f32], want: &[f32], dim: usize) -> (f64, f64, usize) {
     (sum / rows as f64, min.0, min.1)
 }
 
-pub fn assert_cosine(what: &str, got: &[f32], want: &[f32], dim: usize, mean_min: f64, min_min: f64) {
+pub fn assert_cosine(
+    what: &str,
+    got: &[f32],
+    want: &[f32],
+    dim: usize,
+    mean_min: f64,
+    min_min: f64,
+) {
     let (mean, min, at) = row_cosines(got, want, dim);
     assert!(
         mean >= mean_min && min >= min_min,
