@@ -8,6 +8,7 @@ pub mod error;
 pub mod features;
 pub mod gpu;
 pub mod npy;
+pub mod segments;
 pub mod weights;
 
 pub use error::{Error, Result};

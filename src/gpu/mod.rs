@@ -49,6 +49,7 @@ impl std::str::FromStr for Precision {
 #[derive(Clone, Debug, PartialEq, Eq, Hash)]
 pub struct PipelineKey {
     pub shader: &'static str,
+    pub entry: &'static str,
     pub storage: Elem,
     pub output: Elem,
     pub constants: Vec<(&'static str, u32)>,
@@ -58,10 +59,16 @@ impl PipelineKey {
     pub fn new(shader: &'static str, storage: Elem, output: Elem) -> Self {
         PipelineKey {
             shader,
+            entry: "main",
             storage,
             output,
             constants: Vec::new(),
         }
+    }
+    /// A shader file with several kernels: pick one by its entry point.
+    pub fn entry(mut self, entry: &'static str) -> Self {
+        self.entry = entry;
+        self
     }
     pub fn with(mut self, name: &'static str, value: u32) -> Self {
         self.constants.push((name, value));
@@ -284,14 +291,14 @@ impl Gpu {
                 label: Some(key.shader),
                 layout: None,
                 module: &module,
-                entry_point: Some("main"),
+                entry_point: Some(key.entry),
                 compilation_options: wgpu::PipelineCompilationOptions {
                     constants: &constants,
                     zero_initialize_workgroup_memory: false,
                 },
                 cache: None,
             });
-        self.check(&format!("creating pipeline '{}'", key.shader))?;
+        self.check(&format!("creating pipeline '{}::{}'", key.shader, key.entry))?;
         let pipeline = Arc::new(pipeline);
         self.pipelines
             .lock()
@@ -360,12 +367,25 @@ impl Gpu {
         buffers: &[&wgpu::Buffer],
         groups: [u32; 3],
     ) -> Step {
+        let bindings: Vec<(u32, &wgpu::Buffer)> =
+            buffers.iter().enumerate().map(|(i, b)| (i as u32, *b)).collect();
+        self.step_with(label, pipeline, &bindings, groups)
+    }
+
+    /// A step binding buffers to the given binding numbers: for shader files with several
+    /// entry points, each of which uses only some of the bindings.
+    pub fn step_with(
+        &self,
+        label: &'static str,
+        pipeline: Arc<wgpu::ComputePipeline>,
+        bindings: &[(u32, &wgpu::Buffer)],
+        groups: [u32; 3],
+    ) -> Step {
         let layout = pipeline.get_bind_group_layout(0);
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
+        let entries: Vec<wgpu::BindGroupEntry> = bindings
             .iter()
-            .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
+                binding: *i,
                 resource: b.as_entire_binding(),
             })
             .collect();

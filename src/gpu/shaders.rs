@@ -46,6 +46,9 @@ pub const SHADERS: &[(&str, &str)] = &[
         include_str!("../../shaders/embed_tokens.wgsl"),
     ),
     ("pos_embed", include_str!("../../shaders/pos_embed.wgsl")),
+    ("slic", include_str!("../../shaders/slic.wgsl")),
+    ("connectivity", include_str!("../../shaders/connectivity.wgsl")),
+    ("scan", include_str!("../../shaders/scan.wgsl")),
 ];
 
 pub fn assemble(name: &str, storage: Elem, output: Elem) -> Result<String> {

@@ -1,0 +1,37 @@
+//! `cargo bench`: the same measurement as `stepp bench`, at small sizes so it finishes
+//! quickly on a software adapter. Sizes/precisions can be overridden with
+//! STEPP_BENCH_SIZES=224,448 and STEPP_BENCH_PRECISION=f16,f32.
+
+use std::sync::Arc;
+
+use stepp::bench::{BenchOptions, run, seeded_vits14};
+use stepp::gpu::{Gpu, GpuOptions, Precision};
+
+fn list<T: std::str::FromStr>(var: &str, default: &str) -> Vec<T> {
+    std::env::var(var)
+        .unwrap_or_else(|_| default.to_string())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect()
+}
+
+fn main() {
+    let gpu = match Gpu::new(GpuOptions::default()) {
+        Ok(g) => Arc::new(g),
+        Err(e) => {
+            eprintln!("bench skipped: {e}");
+            return;
+        }
+    };
+    let opts = BenchOptions {
+        sizes: list("STEPP_BENCH_SIZES", "112,224"),
+        precisions: list::<Precision>("STEPP_BENCH_PRECISION", "f16,f32"),
+        frames: 2,
+        profile: true,
+    };
+    let w = seeded_vits14();
+    if let Err(e) = run(gpu, &w, "seeded random ViT-S/14 (same cost as the real one)", &opts) {
+        eprintln!("bench failed: {e}");
+        std::process::exit(1);
+    }
+}
