@@ -14,7 +14,8 @@ struct Params {
     c_row_offset: u32,
 }
 
-// 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual)
+// 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual),
+// 3: bias + ReLU (the autoencoder)
 override EPILOGUE: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -23,6 +24,8 @@ override EPILOGUE: u32 = 0u;
 @group(0) @binding(3) var<storage, read> bias: array<S>;
 @group(0) @binding(4) var<storage, read> gamma: array<S>;
 @group(0) @binding(5) var<storage, read_write> c: array<O>;
+// rows[0] caps M at run time: the number of superpixels is only known on the GPU.
+@group(0) @binding(6) var<storage, read> rows: array<u32>;
 
 const TM: u32 = 16u;
 const TN: u32 = 4u;
@@ -32,6 +35,8 @@ fn epilogue(row: u32, col: u32, acc: f32) {
     let idx = (row + p.c_row_offset) * p.n + col;
     if EPILOGUE == 1u {
         c[idx] = O(gelu_erf(v));
+    } else if EPILOGUE == 3u {
+        c[idx] = O(max(v, 0.0));
     } else if EPILOGUE == 2u {
         c[idx] = O(f32(c[idx]) + f32(gamma[col]) * v);
     } else {
@@ -41,14 +46,15 @@ fn epilogue(row: u32, col: u32, acc: f32) {
 
 @compute @workgroup_size(16, 4, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let m = min(p.m, rows[0]);
     let col0 = gid.x * TN;
     let row0 = gid.y * TM;
-    if row0 >= p.m || col0 >= p.n {
+    if row0 >= m || col0 >= p.n {
         return;
     }
     let k4 = p.k / 4u;
     // Rows/cols past the edge are clamped for loading and never stored.
-    let last_row = p.m - 1u;
+    let last_row = m - 1u;
     let last_col = p.n - 1u;
     var acc: array<vec4<f32>, TM>; // acc[i][j]: row row0 + i, column col0 + j
     for (var kk = 0u; kk < k4; kk++) {
@@ -63,7 +69,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     for (var i = 0u; i < TM; i++) {
         let row = row0 + i;
-        if row >= p.m {
+        if row >= m {
             break;
         }
         for (var j = 0u; j < TN; j++) {

@@ -11,7 +11,8 @@ struct Params {
     c_row_offset: u32,
 }
 
-// 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual)
+// 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual),
+// 3: bias + ReLU (the autoencoder)
 override EPILOGUE: u32 = 0u;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -20,6 +21,8 @@ override EPILOGUE: u32 = 0u;
 @group(0) @binding(3) var<storage, read> bias: array<S>;
 @group(0) @binding(4) var<storage, read> gamma: array<S>;
 @group(0) @binding(5) var<storage, read_write> c: array<O>;
+// rows[0] caps M at run time: the number of superpixels is only known on the GPU.
+@group(0) @binding(6) var<storage, read> rows: array<u32>;
 
 const BM: u32 = 64u;
 const BN: u32 = 64u;
@@ -48,6 +51,8 @@ fn epilogue(row: u32, col: u32, acc: f32) {
     let idx = (row + p.c_row_offset) * p.n + col;
     if EPILOGUE == 1u {
         c[idx] = O(gelu_erf(v));
+    } else if EPILOGUE == 3u {
+        c[idx] = O(max(v, 0.0));
     } else if EPILOGUE == 2u {
         c[idx] = O(f32(c[idx]) + f32(gamma[col]) * v);
     } else {
@@ -57,6 +62,7 @@ fn epilogue(row: u32, col: u32, acc: f32) {
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {
+    let m = min(p.m, rows[0]);
     let tile_row = wid.y * BM;
     let tile_col = wid.x * BN;
     let t = lid.y * 16u + lid.x;
@@ -86,7 +92,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     }
     for (var i = 0u; i < 4u; i++) {
         let row = tile_row + lid.y * 4u + i;
-        if row < p.m {
+        if row < m {
             for (var j = 0u; j < 4u; j++) {
                 let col = tile_col + lid.x * 4u + j;
                 if col < p.n {

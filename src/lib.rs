@@ -3,11 +3,15 @@
 //! `features` (DINOv2 ViT-S/14 backbone and its preprocessing) on the shared `gpu`
 //! machinery, with `weights` readers for the checkpoints it needs.
 
+pub mod autoencoder;
 pub mod bench;
+pub mod cost;
+pub mod engine;
 pub mod error;
 pub mod features;
 pub mod gpu;
 pub mod npy;
+pub mod pictures;
 pub mod segments;
 pub mod weights;
 

@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
-use stepp::features::preprocess::{RgbImage, preprocess};
+use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
+use stepp::segments::SlicParams;
+use stepp::segments::slic::GpuSlic;
 use stepp::features::{Backbone, VitWeights};
 use stepp::gpu::{Gpu, GpuOptions, Precision};
 use stepp::{Error, Result, bench, npy, weights};
@@ -78,6 +80,27 @@ enum Command {
         precision: Precision,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// SLIC superpixels of one image: int32 (S, S) labels 0..n-1 as .npy.
+    Slic {
+        #[arg(long)]
+        image: PathBuf,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        #[arg(long, default_value_t = 400)]
+        segments: usize,
+        #[arg(long, default_value_t = 15.0)]
+        compactness: f32,
+        #[arg(long, default_value_t = 10)]
+        iterations: usize,
+        #[arg(long)]
+        out: PathBuf,
+        /// Also draw the segment boundaries on the resized image.
+        #[arg(long)]
+        png: Option<PathBuf>,
+        /// Run this many times more and print the median GPU SLIC time.
+        #[arg(long, default_value_t = 0)]
+        repeat: usize,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
@@ -175,6 +198,32 @@ fn run(cli: Cli) -> Result<()> {
                 wd / 14,
                 w.config.embed_dim
             );
+            Ok(())
+        }
+        Command::Slic { image, size, segments, compactness, iterations, out, png, repeat } => {
+            if size == 0 {
+                return Err(Error::Input("--size must be positive".into()));
+            }
+            let img = resize_linear(&RgbImage::open(&image)?, size, size);
+            let params = SlicParams { segments, compactness, iterations, ..Default::default() };
+            let slic = GpuSlic::new(gpu(&cli.adapter)?, params)?;
+            let (labels, n) = slic.segment(&img.data, size, size)?;
+            if repeat > 0 {
+                let mut times = vec![];
+                for _ in 0..repeat {
+                    let t = std::time::Instant::now();
+                    slic.segment(&img.data, size, size)?;
+                    times.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+                times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                println!("slic_ms_median {:.2}", times[times.len() / 2]);
+            }
+            let as_i32: Vec<i32> = labels.iter().map(|&l| l as i32).collect();
+            npy::write_i32(&out, &[size, size], &as_i32)?;
+            if let Some(p) = png {
+                stepp::pictures::save_png(&p, &stepp::pictures::boundaries(&img, &labels))?;
+            }
+            println!("segments {n}");
             Ok(())
         }
         Command::Bench {

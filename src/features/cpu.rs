@@ -42,6 +42,8 @@ pub enum Epilogue {
     BiasGelu,
     /// c = c + gamma * (a.b + bias): LayerScale and the residual connection.
     Residual,
+    /// max(a.b + bias, 0): the autoencoder's hidden layers.
+    BiasRelu,
 }
 
 impl Epilogue {
@@ -50,6 +52,7 @@ impl Epilogue {
             Epilogue::Bias => 0,
             Epilogue::BiasGelu => 1,
             Epilogue::Residual => 2,
+            Epilogue::BiasRelu => 3,
         }
     }
 }
@@ -77,6 +80,7 @@ pub fn matmul(
                 Epilogue::Bias => v,
                 Epilogue::BiasGelu => gelu(v),
                 Epilogue::Residual => c[idx] + gamma[col] * v,
+                Epilogue::BiasRelu => v.max(0.0),
             };
         }
     }

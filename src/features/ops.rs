@@ -51,6 +51,12 @@ pub struct MatmulShape {
     pub c_row_offset: usize,
 }
 
+impl MatmulShape {
+    pub fn new(m: usize, n: usize, k: usize) -> MatmulShape {
+        MatmulShape { m, n, k, c_row_offset: 0 }
+    }
+}
+
 /// c = epilogue(a . b^T + bias); a, b, bias, gamma in `storage`, c in `output`.
 #[allow(clippy::too_many_arguments)]
 pub fn matmul(
@@ -65,6 +71,25 @@ pub fn matmul(
     bias: &wgpu::Buffer,
     gamma: &wgpu::Buffer,
     c: &wgpu::Buffer,
+) -> Result<Step> {
+    matmul_capped(gpu, kernel, storage, output, epilogue, shape, a, b, bias, gamma, c, gpu.no_row_limit())
+}
+
+/// `matmul` whose M is further capped at run time by `rows[0]`, a GPU-side count.
+#[allow(clippy::too_many_arguments)]
+pub fn matmul_capped(
+    gpu: &Gpu,
+    kernel: MatmulKernel,
+    storage: Elem,
+    output: Elem,
+    epilogue: Epilogue,
+    shape: MatmulShape,
+    a: &wgpu::Buffer,
+    b: &wgpu::Buffer,
+    bias: &wgpu::Buffer,
+    gamma: &wgpu::Buffer,
+    c: &wgpu::Buffer,
+    rows: &wgpu::Buffer,
 ) -> Result<Step> {
     // The register kernel reads K as vec4; other K fall back to the tiled kernel.
     let kernel = if shape.k % 4 != 0 {
@@ -94,7 +119,7 @@ pub fn matmul(
             c_row_offset: shape.c_row_offset as u32,
         },
     );
-    Ok(gpu.step("matmul", pipeline, &[&params, a, b, bias, gamma, c], groups))
+    Ok(gpu.step("matmul", pipeline, &[&params, a, b, bias, gamma, c, rows], groups))
 }
 
 #[repr(C)]

@@ -116,6 +116,7 @@ pub struct Gpu {
     pipelines: Mutex<HashMap<PipelineKey, Arc<wgpu::ComputePipeline>>>,
     readback: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
     buffers_created: AtomicU64,
+    no_row_limit: std::sync::OnceLock<wgpu::Buffer>,
 }
 
 impl Gpu {
@@ -214,7 +215,13 @@ impl Gpu {
             pipelines: Mutex::new(HashMap::new()),
             readback: Mutex::new(HashMap::new()),
             buffers_created: AtomicU64::new(0),
+            no_row_limit: std::sync::OnceLock::new(),
         })
+    }
+
+    /// A one-element buffer holding u32::MAX: "no run-time cap" for kernels that take one.
+    pub fn no_row_limit(&self) -> &wgpu::Buffer {
+        self.no_row_limit.get_or_init(|| self.upload("no row limit", &[u32::MAX]))
     }
 
     pub fn has_f16(&self) -> bool {
@@ -412,6 +419,11 @@ impl Gpu {
         } else {
             [max as u32, total.div_ceil(max) as u32, 1]
         }
+    }
+
+    /// Record steps into an encoder (one compute pass), to chain stages in one submission.
+    pub fn encode_into(&self, encoder: &mut wgpu::CommandEncoder, steps: &[Step]) {
+        self.encode(encoder, steps)
     }
 
     fn encode(&self, encoder: &mut wgpu::CommandEncoder, steps: &[Step]) {

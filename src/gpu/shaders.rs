@@ -49,6 +49,15 @@ pub const SHADERS: &[(&str, &str)] = &[
     ("slic", include_str!("../../shaders/slic.wgsl")),
     ("connectivity", include_str!("../../shaders/connectivity.wgsl")),
     ("scan", include_str!("../../shaders/scan.wgsl")),
+    (
+        "pooling",
+        concat!(include_str!("../../shaders/pooling_cas.wgsl"), include_str!("../../shaders/pooling.wgsl")),
+    ),
+    (
+        "pooling_native",
+        concat!(include_str!("../../shaders/pooling_native.wgsl"), include_str!("../../shaders/pooling.wgsl")),
+    ),
+    ("cost", include_str!("../../shaders/cost.wgsl")),
 ];
 
 pub fn assemble(name: &str, storage: Elem, output: Elem) -> Result<String> {

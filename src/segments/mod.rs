@@ -2,6 +2,7 @@
 //! connectivity enforced, then segment pooling of the backbone features.
 
 pub mod cpu;
+pub mod pooling;
 pub mod slic;
 
 /// SLIC settings. The defaults are the paper's (400 superpixels, compactness 15) with

@@ -1,0 +1,136 @@
+//! The autoencoder on the GPU: its Linear layers as matmuls with a ReLU epilogue (the
+//! backbone's kernels), and the per-row reconstruction error.
+
+use std::sync::Arc;
+
+use bytemuck::{Pod, Zeroable};
+
+use super::Autoencoder;
+use crate::error::{Error, Result};
+use crate::features::cpu::Epilogue;
+use crate::features::ops::{self, MatmulKernel, MatmulShape};
+use crate::gpu::{Elem, Gpu, PipelineKey, Step};
+
+struct Layer {
+    weight: wgpu::Buffer,
+    bias: wgpu::Buffer,
+    in_features: usize,
+    out_features: usize,
+}
+
+pub struct GpuAutoencoder {
+    pub gpu: Arc<Gpu>,
+    pub dim: usize,
+    layers: Vec<Layer>,
+    kernel: MatmulKernel,
+}
+
+/// The uniform block of `shaders/cost.wgsl` (shared by the error, cost and paint kernels).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default)]
+pub struct CostUniform {
+    pub dim: u32,
+    pub capacity: u32,
+    pub count_index: u32,
+    pub mode: u32,
+    pub cap: f32,
+    pub cutoff: f32,
+    pub clamp_max: f32,
+    pub absent_cost: f32,
+    pub mean: f32,
+    pub spread: f32,
+    pub width: u32,
+    pub height: u32,
+    pub out_w: u32,
+    pub out_h: u32,
+    pub bilinear: u32,
+    pub _pad: u32,
+}
+
+/// Buffers and steps of one autoencoder pass over up to `capacity` rows.
+pub struct AutoencoderPass {
+    pub steps: Vec<Step>,
+    pub reconstruction: wgpu::Buffer,
+    pub keep: Vec<wgpu::Buffer>,
+}
+
+impl GpuAutoencoder {
+    pub fn new(gpu: Arc<Gpu>, ae: &Autoencoder) -> Result<GpuAutoencoder> {
+        let layers = ae
+            .layers
+            .iter()
+            .map(|l| Layer {
+                weight: gpu.upload("autoencoder weight", &l.weight),
+                bias: gpu.upload("autoencoder bias", &l.bias),
+                in_features: l.in_features,
+                out_features: l.out_features,
+            })
+            .collect();
+        Ok(GpuAutoencoder { kernel: MatmulKernel::for_adapter(&gpu), dim: ae.input_dim(), layers, gpu })
+    }
+
+    /// Reconstruct `input` (capacity x dim, f32); rows past `rows[0]` are skipped.
+    pub fn pass(&self, input: &wgpu::Buffer, capacity: usize, rows: &wgpu::Buffer) -> Result<AutoencoderPass> {
+        let gpu = &*self.gpu;
+        let mut steps = vec![];
+        let mut keep = vec![];
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            let out = gpu.storage_buffer("autoencoder activations", (capacity * l.out_features * 4) as u64);
+            let epi = if i == last { Epilogue::Bias } else { Epilogue::BiasRelu };
+            let src = if i == 0 { input } else { keep.last().unwrap() };
+            let mut step = ops::matmul_capped(
+                gpu,
+                self.kernel,
+                Elem::F32,
+                Elem::F32,
+                epi,
+                MatmulShape::new(capacity, l.out_features, l.in_features),
+                src,
+                &l.weight,
+                &l.bias,
+                &l.bias,
+                &out,
+                rows,
+            )?;
+            step.label = "autoencoder";
+            steps.push(step);
+            keep.push(out);
+        }
+        let reconstruction = keep.pop().unwrap();
+        Ok(AutoencoderPass { steps, reconstruction, keep })
+    }
+
+    /// Mean squared reconstruction error of each of `rows` feature vectors (rows x dim).
+    pub fn reconstruction_errors(&self, features: &[f32], rows: usize) -> Result<Vec<f32>> {
+        if features.len() != rows * self.dim {
+            return Err(Error::Input(format!(
+                "features hold {} values, expected {rows} x {} (the autoencoder's input width)",
+                features.len(),
+                self.dim
+            )));
+        }
+        if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Input(format!("feature row {} holds a non-finite value", i / self.dim)));
+        }
+        if rows == 0 {
+            return Ok(vec![]);
+        }
+        let gpu = &*self.gpu;
+        let input = gpu.upload("features", features);
+        let pass = self.pass(&input, rows, gpu.no_row_limit())?;
+        let errors = gpu.storage_buffer("errors", (rows * 4) as u64);
+        let uniform = gpu.uniform("cost params", &CostUniform { dim: self.dim as u32, capacity: rows as u32, ..Default::default() });
+        let pipeline = gpu.pipeline(&PipelineKey::new("cost", Elem::F32, Elem::F32).entry("reconstruction_error"))?;
+        let groups = if rows <= 65535 { [rows as u32, 1, 1] } else { [65535, rows.div_ceil(65535) as u32, 1] };
+        let mut steps = pass.steps;
+        steps.push(gpu.step_with(
+            "reconstruction error",
+            pipeline,
+            &[(0, &uniform), (1, &input), (2, &pass.reconstruction), (5, &errors)],
+            groups,
+        ));
+        gpu.run("autoencoder", &steps)?;
+        gpu.read::<f32>(&errors, (rows * 4) as u64)
+    }
+}

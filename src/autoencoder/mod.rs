@@ -1,0 +1,232 @@
+//! The STEPP autoencoder (the paper's Sec. III-C): a stack of Linear layers with ReLU
+//! between them, trained to reconstruct the features of walked-on segments, so that its
+//! reconstruction error measures how unlike walked terrain a segment is.
+//!
+//! Checkpoints: the authors' PyTorch state dicts (`model.{0,2,..,14}.{weight,bias}`, checked
+//! against the sha256 in weights/manifest.json when the file name is a known one) and the
+//! project's own safetensors, which also records the architecture, the feature extractor
+//! it was trained with and the training-error statistics.
+
+pub mod gpu;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use sha2::Digest;
+
+use crate::error::{Error, Result};
+use crate::features::vit::Linear;
+use crate::weights::{TensorMap, manifest, safetensors};
+
+pub const FORMAT: &str = "stepp-autoencoder-v1";
+
+/// Reconstruction-error statistics over the training set, for the `calibrated` cost.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ErrorStats {
+    pub mean: f32,
+    pub std: f32,
+    pub p50: f32,
+    pub p95: f32,
+    pub count: usize,
+}
+
+impl ErrorStats {
+    pub fn from_errors(errors: &[f32]) -> ErrorStats {
+        let n = errors.len().max(1) as f64;
+        let mean = errors.iter().map(|&e| e as f64).sum::<f64>() / n;
+        let var = errors.iter().map(|&e| (e as f64 - mean).powi(2)).sum::<f64>() / n;
+        let mut s = errors.to_vec();
+        s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let q = |f: f64| s.get(((s.len() as f64 - 1.0) * f).round() as usize).copied().unwrap_or(0.0);
+        ErrorStats { mean: mean as f32, std: var.sqrt() as f32, p50: q(0.5), p95: q(0.95), count: errors.len() }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Autoencoder {
+    pub layers: Vec<Linear>,
+    pub source: PathBuf,
+    pub stats: Option<ErrorStats>,
+    /// How the training features were made (backbone, input size, precision), as JSON.
+    pub extractor: Option<serde_json::Value>,
+}
+
+fn sha256_hex(path: &Path) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    Ok(sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+}
+
+impl Autoencoder {
+    /// The paper's architecture with given weights: 384-256-128-64-32-64-128-256-384.
+    pub const PAPER_WIDTHS: [usize; 9] = [384, 256, 128, 64, 32, 64, 128, 256, 384];
+
+    pub fn input_dim(&self) -> usize {
+        self.layers[0].in_features
+    }
+
+    pub fn widths(&self) -> Vec<usize> {
+        let mut w = vec![self.input_dim()];
+        w.extend(self.layers.iter().map(|l| l.out_features));
+        w
+    }
+
+    pub fn architecture(&self) -> String {
+        self.widths().iter().map(|w| w.to_string()).collect::<Vec<_>>().join("-")
+    }
+
+    pub fn load(path: &Path) -> Result<Autoencoder> {
+        // A known file name must have its published checksum, before anything is parsed.
+        if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
+            if let Some(want) = manifest::known_sha256(name) {
+                let got = sha256_hex(path)?;
+                if got != want {
+                    return Err(Error::format(
+                        path,
+                        format!("sha256 {got} differs from the published {want}: corrupt or altered download"),
+                    ));
+                }
+            }
+        }
+        let map = TensorMap::load(path)?;
+        let mut ae = if map.tensors.contains_key("layers.0.weight") {
+            Self::from_prefix(&map, "layers.")?
+        } else if map.tensors.contains_key("model.0.weight") {
+            Self::from_prefix(&map, "model.")?
+        } else {
+            return Err(Error::format(
+                path,
+                "not a STEPP autoencoder: no 'model.0.weight' (authors' layout) or 'layers.0.weight' (stepp's)",
+            ));
+        };
+        if path.extension().is_some_and(|e| e == "safetensors") {
+            let meta = read_metadata(path)?;
+            let num = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0);
+            if let Some(s) = meta.get("error_stats") {
+                let v: serde_json::Value = serde_json::from_str(s)
+                    .map_err(|e| Error::format(path, format!("error_stats metadata is not JSON: {e}")))?;
+                ae.stats = Some(ErrorStats {
+                    mean: num(&v, "mean") as f32,
+                    std: num(&v, "std") as f32,
+                    p50: num(&v, "p50") as f32,
+                    p95: num(&v, "p95") as f32,
+                    count: num(&v, "count") as usize,
+                });
+            }
+            if let Some(s) = meta.get("extractor") {
+                ae.extractor = serde_json::from_str(s).ok();
+            }
+        }
+        Ok(ae)
+    }
+
+    /// Linear layers `<prefix><i>.weight` in index order; consecutive widths must chain and
+    /// the output must be as wide as the input.
+    fn from_prefix(map: &TensorMap, prefix: &str) -> Result<Autoencoder> {
+        let mut idx: Vec<usize> = map
+            .tensors
+            .keys()
+            .filter_map(|k| k.strip_prefix(prefix)?.strip_suffix(".weight")?.parse().ok())
+            .collect();
+        idx.sort();
+        let mut layers: Vec<Linear> = vec![];
+        for i in idx {
+            let wname = format!("{prefix}{i}.weight");
+            let w = map.get(&wname)?;
+            if w.shape.len() != 2 {
+                return Err(Error::tensor(&map.path, &wname, format!("has shape {:?}, expected (out, in)", w.shape)));
+            }
+            let (out, inp) = (w.shape[0], w.shape[1]);
+            if let Some(prev) = layers.last() {
+                if prev.out_features != inp {
+                    return Err(Error::tensor(
+                        &map.path,
+                        &wname,
+                        format!("has shape {:?}, expected ({out}, {}) to follow the previous layer", w.shape, prev.out_features),
+                    ));
+                }
+            }
+            let w = map.expect(&wname, &[out, inp])?;
+            let b = map.expect(&format!("{prefix}{i}.bias"), &[out])?;
+            layers.push(Linear { weight: w.data.clone(), bias: b.data.clone(), out_features: out, in_features: inp });
+        }
+        let first = layers.first().map(|l| l.in_features).unwrap_or(0);
+        let last = layers.last().map(|l| l.out_features).unwrap_or(0);
+        if layers.is_empty() || first != last {
+            return Err(Error::format(
+                &map.path,
+                format!("autoencoder layers map {first} features to {last}; a reconstruction must map them to the same width"),
+            ));
+        }
+        Ok(Autoencoder { layers, source: map.path.clone(), stats: None, extractor: None })
+    }
+
+    /// Write the project's checkpoint (safetensors + metadata), atomically.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let names: Vec<(String, String)> =
+            (0..self.layers.len()).map(|i| (format!("layers.{i}.weight"), format!("layers.{i}.bias"))).collect();
+        let shapes: Vec<([usize; 2], [usize; 1])> =
+            self.layers.iter().map(|l| ([l.out_features, l.in_features], [l.out_features])).collect();
+        let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![];
+        for ((l, (wn, bn)), (ws, bs)) in self.layers.iter().zip(&names).zip(&shapes) {
+            tensors.push((wn, ws, &l.weight));
+            tensors.push((bn, bs, &l.bias));
+        }
+        let mut meta = vec![
+            ("format", FORMAT.to_string()),
+            ("architecture", self.architecture()),
+            ("activation", "relu".to_string()),
+        ];
+        if let Some(s) = &self.stats {
+            meta.push((
+                "error_stats",
+                serde_json::json!({"mean": s.mean, "std": s.std, "p50": s.p50, "p95": s.p95, "count": s.count}).to_string(),
+            ));
+        }
+        if let Some(e) = &self.extractor {
+            meta.push(("extractor", e.to_string()));
+        }
+        safetensors::save(path, &tensors, &meta)
+    }
+
+    /// CPU twin: reconstructions of `rows` feature vectors.
+    pub fn forward_cpu(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let mut h = x.to_vec();
+        let last = self.layers.len() - 1;
+        for (i, l) in self.layers.iter().enumerate() {
+            let mut out = vec![0.0; rows * l.out_features];
+            let epi = if i == last { crate::features::cpu::Epilogue::Bias } else { crate::features::cpu::Epilogue::BiasRelu };
+            crate::features::cpu::matmul(&h, &l.weight, &l.bias, &[], &mut out, rows, l.out_features, l.in_features, 0, epi);
+            h = out;
+        }
+        h
+    }
+
+    /// Mean squared reconstruction error per row (the paper's traversability cost, before
+    /// normalisation).
+    pub fn reconstruction_error_cpu(&self, x: &[f32], rows: usize) -> Vec<f32> {
+        let d = self.input_dim();
+        let y = self.forward_cpu(x, rows);
+        (0..rows)
+            .map(|r| {
+                let s: f64 = (0..d).map(|i| ((x[r * d + i] - y[r * d + i]) as f64).powi(2)).sum();
+                (s / d as f64) as f32
+            })
+            .collect()
+    }
+}
+
+/// safetensors `__metadata__` as a map.
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    if bytes.len() < 8 {
+        return Err(Error::format(path, "not a safetensors file"));
+    }
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n).unwrap_or_default())
+        .map_err(|e| Error::format(path, format!("safetensors header is not JSON: {e}")))?;
+    Ok(header
+        .get("__metadata__")
+        .and_then(|m| m.as_object())
+        .map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string()))).collect())
+        .unwrap_or_default())
+}

@@ -1,0 +1,82 @@
+//! The cost kernels on the GPU: reconstruction error per segment, normalisation, painting.
+
+use super::{CostSettings, Normalize};
+use crate::autoencoder::gpu::CostUniform;
+use crate::error::Result;
+use crate::gpu::{Elem, Gpu, PipelineKey, Step};
+
+pub struct CostPass {
+    pub steps: Vec<Step>,
+    pub errors: wgpu::Buffer,
+    pub seg_cost: wgpu::Buffer,
+    pub cost_image: wgpu::Buffer,
+    pub keep: Vec<wgpu::Buffer>,
+}
+
+pub struct CostInputs<'a> {
+    pub means: &'a wgpu::Buffer,
+    pub reconstruction: &'a wgpu::Buffer,
+    pub counts: &'a wgpu::Buffer,
+    /// The segment count lives at `count_index` of this buffer.
+    pub seg_count: &'a wgpu::Buffer,
+    pub count_index: usize,
+    pub segments: &'a wgpu::Buffer,
+    pub label_size: (usize, usize),
+    pub dim: usize,
+    pub capacity: usize,
+}
+
+pub fn cost_pass(gpu: &Gpu, s: &CostSettings, inp: &CostInputs, (out_w, out_h): (usize, usize)) -> Result<CostPass> {
+    let key = |e: &'static str| PipelineKey::new("cost", Elem::F32, Elem::F32).entry(e);
+    let uniform = gpu.uniform(
+        "cost params",
+        &CostUniform {
+            dim: inp.dim as u32,
+            capacity: inp.capacity as u32,
+            count_index: inp.count_index as u32,
+            mode: match s.normalize {
+                Normalize::Paper => 0,
+                Normalize::Upstream => 1,
+                Normalize::Calibrated => 2,
+            },
+            cap: s.cap,
+            cutoff: s.cutoff,
+            clamp_max: s.clamp_max,
+            absent_cost: s.absent_cost,
+            mean: s.stats.as_ref().map(|st| st.mean).unwrap_or(0.0),
+            spread: s.spread(),
+            width: inp.label_size.0 as u32,
+            height: inp.label_size.1 as u32,
+            out_w: out_w as u32,
+            out_h: out_h as u32,
+            bilinear: s.bilinear as u32,
+            _pad: 0,
+        },
+    );
+    let errors = gpu.storage_buffer("segment errors", (inp.capacity * 4) as u64);
+    let seg_cost = gpu.storage_buffer("segment costs", (inp.capacity * 4) as u64);
+    let cost_image = gpu.storage_buffer("cost image", (out_w * out_h * 4) as u64);
+    let cap = inp.capacity;
+    let seg_groups = if cap <= 65535 { [cap as u32, 1, 1] } else { [65535, cap.div_ceil(65535) as u32, 1] };
+    let steps = vec![
+        gpu.step_with(
+            "reconstruction error",
+            gpu.pipeline(&key("reconstruction_error"))?,
+            &[(0, &uniform), (1, inp.means), (2, inp.reconstruction), (5, &errors)],
+            seg_groups,
+        ),
+        gpu.step_with(
+            "segment cost",
+            gpu.pipeline(&key("segment_cost"))?,
+            &[(0, &uniform), (3, inp.counts), (4, inp.seg_count), (5, &errors), (6, &seg_cost)],
+            [1, 1, 1],
+        ),
+        gpu.step_with(
+            "paint",
+            gpu.pipeline(&key("paint"))?,
+            &[(0, &uniform), (6, &seg_cost), (7, inp.segments), (8, &cost_image)],
+            gpu.groups_1d((out_w * out_h) as u64, 64),
+        ),
+    ];
+    Ok(CostPass { steps, errors, seg_cost, cost_image, keep: vec![uniform] })
+}

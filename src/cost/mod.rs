@@ -1,0 +1,131 @@
+//! Traversability cost (the paper's Sec. III-D): the per-segment reconstruction error
+//! normalised into [0, 1] and painted back onto the camera image. CPU twins of
+//! `shaders/cost.wgsl` live here.
+//!
+//! Normalisation modes:
+//! - `paper`: error capped at 10 and divided by 10; traversable below 0.35 (the paper's
+//!   threshold, tuned on 500 labelled forest images).
+//! - `upstream`: what the authors' ROS node publishes: cap 10, min-max over the frame's
+//!   segments, times `cutoff` (their launch file: 0.45), then clamped at 0.2. Values lie in
+//!   [0, 0.2] and a frame of only safe terrain still has a maximum-cost segment.
+//! - `calibrated`: 0 at the training-error mean, 1 at mean + k standard deviations (k = 3),
+//!   from the statistics stored in a stepp checkpoint: familiar terrain stays cheap.
+
+use crate::autoencoder::ErrorStats;
+pub mod gpu;
+
+use crate::error::{Error, Result};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Normalize {
+    Paper,
+    Upstream,
+    Calibrated,
+}
+
+impl std::str::FromStr for Normalize {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "paper" => Ok(Normalize::Paper),
+            "upstream" => Ok(Normalize::Upstream),
+            "calibrated" => Ok(Normalize::Calibrated),
+            o => Err(format!("unknown normalisation '{o}' (expected paper, upstream or calibrated)")),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct CostSettings {
+    pub normalize: Normalize,
+    pub cap: f32,
+    pub cutoff: f32,
+    pub clamp_max: f32,
+    /// Calibrated: cost 1 at mean + k std.
+    pub k_std: f32,
+    /// Cost of segments that have no cell on the feature grid.
+    pub absent_cost: f32,
+    pub bilinear: bool,
+    /// Training-error statistics (calibrated mode).
+    pub stats: Option<ErrorStats>,
+}
+
+impl CostSettings {
+    /// Defaults for a checkpoint: `calibrated` when it carries statistics, else `paper`.
+    pub fn for_model(stats: Option<ErrorStats>, normalize: Option<Normalize>) -> Result<CostSettings> {
+        let normalize = normalize.unwrap_or(if stats.is_some() { Normalize::Calibrated } else { Normalize::Paper });
+        if normalize == Normalize::Calibrated && stats.is_none() {
+            return Err(Error::Input(
+                "--normalize calibrated needs a stepp checkpoint with training-error statistics; \
+                 the authors' .pth files have none (use paper or upstream)"
+                    .into(),
+            ));
+        }
+        Ok(CostSettings {
+            normalize,
+            cap: 10.0,
+            cutoff: 0.45,
+            clamp_max: 0.2,
+            k_std: 3.0,
+            absent_cost: 1.0,
+            bilinear: false,
+            stats,
+        })
+    }
+
+    /// The traversability threshold in this mode's units (for overlays and evaluation).
+    pub fn threshold(&self) -> f32 {
+        match self.normalize {
+            Normalize::Paper | Normalize::Calibrated => 0.35,
+            Normalize::Upstream => self.clamp_max,
+        }
+    }
+
+    pub fn spread(&self) -> f32 {
+        self.stats.as_ref().map(|s| (self.k_std * s.std).max(1e-12)).unwrap_or(1.0)
+    }
+}
+
+/// Segment costs from reconstruction errors and pooled-cell counts (0 = absent).
+pub fn segment_costs(errors: &[f32], counts: &[u32], s: &CostSettings) -> Vec<f32> {
+    let n = errors.len();
+    let loss = |i: usize| if counts[i] > 0 { errors[i] } else { 1.0 }.min(s.cap);
+    let (mn, mx) = (0..n).fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), i| (a.min(loss(i)), b.max(loss(i))));
+    (0..n)
+        .map(|i| match s.normalize {
+            Normalize::Upstream => {
+                let v = if mx - mn > 0.0 { (loss(i) - mn) / (mx - mn) } else { 0.0 };
+                (v * s.cutoff).min(s.clamp_max)
+            }
+            _ if counts[i] == 0 => s.absent_cost,
+            Normalize::Calibrated => {
+                let mean = s.stats.as_ref().map(|st| st.mean).unwrap_or(0.0);
+                ((errors[i] - mean) / s.spread()).clamp(0.0, 1.0)
+            }
+            Normalize::Paper => errors[i].min(s.cap) / s.cap,
+        })
+        .collect()
+}
+
+/// Paint segment costs onto an out_w x out_h image from a w x h label image.
+pub fn paint(segments: &[u32], w: usize, h: usize, seg_cost: &[f32], out_w: usize, out_h: usize, bilinear: bool) -> Vec<f32> {
+    let at = |x: usize, y: usize| seg_cost[segments[y.min(h - 1) * w + x.min(w - 1)] as usize];
+    let mut out = vec![0.0; out_w * out_h];
+    for oy in 0..out_h {
+        for ox in 0..out_w {
+            out[oy * out_w + ox] = if !bilinear {
+                at(ox * w / out_w, oy * h / out_h)
+            } else {
+                let fx = ((ox as f32 + 0.5) * w as f32 / out_w as f32 - 0.5).clamp(0.0, (w - 1) as f32);
+                let fy = ((oy as f32 + 0.5) * h as f32 / out_h as f32 - 0.5).clamp(0.0, (h - 1) as f32);
+                let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+                let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
+                let mix = |a: f32, b: f32, t: f32| a * (1.0 - t) + b * t;
+                let top = mix(at(x0, y0), at(x0 + 1, y0), tx);
+                let bottom = mix(at(x0, y0 + 1), at(x0 + 1, y0 + 1), tx);
+                mix(top, bottom, ty)
+            };
+        }
+    }
+    out
+}

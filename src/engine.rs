@@ -1,0 +1,253 @@
+//! One call per frame: camera image in, cost image out. Preprocessing, DINOv2, SLIC,
+//! pooling, the autoencoder and the cost painting are recorded once per camera size and
+//! replayed in one GPU submission; only the cost image comes back.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use crate::autoencoder::Autoencoder;
+use crate::autoencoder::gpu::GpuAutoencoder;
+use crate::cost::CostSettings;
+use crate::cost::gpu::{CostInputs, cost_pass};
+use crate::error::{Error, Result};
+use crate::features::backbone::{Backbone, Plan};
+use crate::features::preprocess::{RgbImage, normalize, resize_linear};
+use crate::features::vit::{PATCH, VitWeights, check_input_size};
+use crate::gpu::{Gpu, Precision, Step};
+use crate::segments::SlicParams;
+use crate::segments::pooling::{pooling_pass, pooling_shader};
+use crate::segments::slic::{GpuSlic, SlicPlan};
+
+#[derive(Clone, Debug)]
+pub struct EngineConfig {
+    /// Side of the square backbone/SLIC input (the paper: 700).
+    pub size: usize,
+    pub precision: Precision,
+    pub slic: SlicParams,
+    pub cost: CostSettings,
+}
+
+struct FramePlan {
+    backbone: Arc<Plan>,
+    slic: Arc<SlicPlan>,
+    head: Vec<Step>,
+    cost_image: wgpu::Buffer,
+    errors: wgpu::Buffer,
+    counts: wgpu::Buffer,
+    /// rows[0] caps the autoencoder's rows at the frame's segment count.
+    rows: wgpu::Buffer,
+    capacity: usize,
+    _keep: Vec<wgpu::Buffer>,
+}
+
+/// A frame's results.
+pub struct CostFrame {
+    pub width: usize,
+    pub height: usize,
+    /// (height, width) costs, row-major.
+    pub cost: Vec<f32>,
+}
+
+/// Per-segment details, for `--segments-out` and tests.
+pub struct SegmentDetails {
+    /// Labels at the SLIC resolution (size x size).
+    pub labels: Vec<u32>,
+    pub count: usize,
+    pub errors: Vec<f32>,
+    /// Feature-grid cells per segment (0 = absent from the grid).
+    pub cells: Vec<u32>,
+}
+
+pub struct Stepp {
+    pub gpu: Arc<Gpu>,
+    pub backbone: Backbone,
+    pub slic: GpuSlic,
+    pub autoencoder: GpuAutoencoder,
+    pub config: EngineConfig,
+    plans: Mutex<HashMap<(usize, usize), Arc<FramePlan>>>,
+}
+
+/// Stage timings of one frame, in ms (wall clock around each GPU submission).
+#[derive(Clone, Debug, Default)]
+pub struct StageTimes {
+    pub preprocess: f64,
+    pub backbone: f64,
+    pub slic: f64,
+    pub head: f64,
+    pub readback: f64,
+}
+
+impl Stepp {
+    pub fn new(gpu: Arc<Gpu>, weights: &VitWeights, autoencoder: &Autoencoder, config: EngineConfig) -> Result<Stepp> {
+        check_input_size(config.size, config.size)?;
+        if autoencoder.input_dim() != weights.config.embed_dim {
+            return Err(Error::Input(format!(
+                "autoencoder {} takes {}-dim features but the backbone {} makes {}-dim ones",
+                autoencoder.source.display(),
+                autoencoder.input_dim(),
+                weights.source.display(),
+                weights.config.embed_dim
+            )));
+        }
+        Ok(Stepp {
+            backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
+            slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
+            autoencoder: GpuAutoencoder::new(gpu.clone(), autoencoder)?,
+            gpu,
+            config,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
+    fn plan(&self, cam_w: usize, cam_h: usize) -> Result<Arc<FramePlan>> {
+        if let Some(p) = self.plans.lock().unwrap().get(&(cam_w, cam_h)) {
+            return Ok(p.clone());
+        }
+        let gpu = &*self.gpu;
+        let s = self.config.size;
+        let backbone = self.backbone.plan(s, s)?;
+        let slic = self.slic.plan(s, s)?;
+        let dim = self.backbone.config.embed_dim;
+        let min_size = self.config.slic.min_size(s, s).max(1) as usize;
+        let capacity = (s * s / min_size + 1).min(s * s);
+        let pool = pooling_pass(
+            gpu,
+            pooling_shader(gpu),
+            &slic.segments,
+            (s, s),
+            &backbone.features,
+            (s / PATCH, s / PATCH),
+            dim,
+            capacity,
+        )?;
+        // The segment count sits at `count_index` of the SLIC prefix-sum buffer; the matmul
+        // kernels read their cap at index 0, so each frame copies it there on the GPU.
+        let rows = gpu.storage_buffer("segment count", 4);
+        let ae = self.autoencoder.pass(&pool.means, capacity, &rows)?;
+        let cost = cost_pass(
+            gpu,
+            &self.config.cost,
+            &CostInputs {
+                means: &pool.means,
+                reconstruction: &ae.reconstruction,
+                counts: &pool.counts,
+                seg_count: &slic.count,
+                count_index: slic.count_index,
+                segments: &slic.segments,
+                label_size: (s, s),
+                dim,
+                capacity,
+            },
+            (cam_w, cam_h),
+        )?;
+        let mut head = pool.steps;
+        head.extend(ae.steps);
+        head.extend(cost.steps);
+        let mut keep = pool.keep;
+        keep.extend(ae.keep);
+        keep.extend(cost.keep);
+        keep.extend([ae.reconstruction, pool.means, cost.seg_cost]);
+        let plan = Arc::new(FramePlan {
+            backbone,
+            slic,
+            head,
+            cost_image: cost.cost_image,
+            errors: cost.errors,
+            counts: pool.counts,
+            rows,
+            capacity,
+            _keep: keep,
+        });
+        self.plans.lock().unwrap().insert((cam_w, cam_h), plan.clone());
+        Ok(plan)
+    }
+
+    fn submit(&self, plan: &FramePlan, img: &RgbImage, times: Option<&mut StageTimes>) -> Result<()> {
+        let s = self.config.size;
+        let t0 = Instant::now();
+        let small = resize_linear(img, s, s);
+        let input = normalize(&small);
+        self.backbone.write_input(&plan.backbone, &input)?;
+        self.slic.write_frame(&plan.slic, &small.data)?;
+        let t1 = Instant::now();
+        let count_copy = |enc: &mut wgpu::CommandEncoder| {
+            enc.copy_buffer_to_buffer(&plan.slic.count, (plan.slic.count_index * 4) as u64, &plan.rows, 0, 4);
+        };
+        match times {
+            None => {
+                let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+                self.gpu.encode_into(&mut enc, &plan.backbone.steps);
+                self.gpu.encode_into(&mut enc, &plan.slic.steps);
+                count_copy(&mut enc);
+                self.gpu.encode_into(&mut enc, &plan.head);
+                let idx = self.gpu.queue.submit([enc.finish()]);
+                self.gpu.wait("processing a frame", Some(idx))?;
+            }
+            Some(t) => {
+                t.preprocess = (t1 - t0).as_secs_f64() * 1e3;
+                let a = Instant::now();
+                self.gpu.run("backbone", &plan.backbone.steps)?;
+                let b = Instant::now();
+                self.gpu.run("SLIC", &plan.slic.steps)?;
+                let c = Instant::now();
+                let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+                count_copy(&mut enc);
+                self.gpu.encode_into(&mut enc, &plan.head);
+                let idx = self.gpu.queue.submit([enc.finish()]);
+                self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
+                let d = Instant::now();
+                t.backbone = (b - a).as_secs_f64() * 1e3;
+                t.slic = (c - b).as_secs_f64() * 1e3;
+                t.head = (d - c).as_secs_f64() * 1e3;
+            }
+        }
+        Ok(())
+    }
+
+    fn check_image(img: &RgbImage) -> Result<()> {
+        if img.width == 0 || img.height == 0 || img.data.len() != img.width * img.height * 3 {
+            return Err(Error::Input(format!(
+                "camera image is {}x{} with {} bytes; expected width*height*3",
+                img.width,
+                img.height,
+                img.data.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The cost image of one camera frame, at the camera's resolution.
+    pub fn process(&self, img: &RgbImage) -> Result<CostFrame> {
+        Self::check_image(img)?;
+        let plan = self.plan(img.width, img.height)?;
+        self.submit(&plan, img, None)?;
+        let cost = self.gpu.read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
+        Ok(CostFrame { width: img.width, height: img.height, cost })
+    }
+
+    /// `process` with stage timings.
+    pub fn process_timed(&self, img: &RgbImage) -> Result<(CostFrame, StageTimes)> {
+        Self::check_image(img)?;
+        let plan = self.plan(img.width, img.height)?;
+        let mut t = StageTimes::default();
+        self.submit(&plan, img, Some(&mut t))?;
+        let r = Instant::now();
+        let cost = self.gpu.read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
+        t.readback = r.elapsed().as_secs_f64() * 1e3;
+        Ok((CostFrame { width: img.width, height: img.height, cost }, t))
+    }
+
+    /// Segments, per-segment errors and cell counts of the last processed frame of this size.
+    pub fn last_segments(&self, cam_w: usize, cam_h: usize) -> Result<SegmentDetails> {
+        let plan = self.plan(cam_w, cam_h)?;
+        let s = self.config.size;
+        let gpu = &*self.gpu;
+        let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
+        let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?[plan.slic.count_index] as usize;
+        let count = count.min(plan.capacity);
+        let errors = gpu.read::<f32>(&plan.errors, (plan.capacity * 4) as u64)?[..count].to_vec();
+        let cells = gpu.read::<u32>(&plan.counts, (plan.capacity * 4) as u64)?[..count].to_vec();
+        Ok(SegmentDetails { labels, count, errors, cells })
+    }
+}

@@ -1,0 +1,258 @@
+//! The STEPP head: the authors' autoencoders against PyTorch, the project checkpoint
+//! format, pooling / cost / painting kernels against their CPU twins, and the whole
+//! per-frame engine against a CPU pipeline.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use common::*;
+use stepp::autoencoder::gpu::GpuAutoencoder;
+use stepp::autoencoder::{Autoencoder, ErrorStats};
+use stepp::cost::gpu::{CostInputs, cost_pass};
+use stepp::cost::{self, CostSettings, Normalize};
+use stepp::engine::{EngineConfig, Stepp};
+use stepp::features::preprocess::{RgbImage, normalize, resize_linear};
+use stepp::features::vit::{Linear, VitWeights};
+use stepp::features::cpu as vit_cpu;
+use stepp::gpu::Precision;
+use stepp::npy;
+use stepp::segments::pooling::{self, pooling_pass};
+use stepp::segments::{SlicParams, cpu as slic_cpu};
+use stepp::weights::seeded;
+
+fn upstream_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream")
+}
+
+fn upstream_checkpoints() -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(upstream_dir())
+        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "pth")).collect())
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stepp-head-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+/// A small seeded autoencoder of the given widths.
+fn seeded_autoencoder(widths: &[usize]) -> Autoencoder {
+    let layers = widths
+        .windows(2)
+        .enumerate()
+        .map(|(i, w)| Linear {
+            weight: seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
+            bias: seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
+            out_features: w[1],
+            in_features: w[0],
+        })
+        .collect();
+    Autoencoder { layers, source: "<seeded>".into(), stats: None, extractor: None }
+}
+
+#[test]
+fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
+    let ckpts = upstream_checkpoints();
+    if ckpts.is_empty() {
+        eprintln!("skipping: {} is absent", upstream_dir().display());
+        return;
+    }
+    let (_, x) = npy::read_f32(&fixture("autoencoder/features.npy")).unwrap();
+    let gpu = gpu();
+    for p in ckpts {
+        let ae = Autoencoder::load(&p).unwrap();
+        assert_eq!(ae.architecture(), "384-256-128-64-32-64-128-256-384");
+        let stem = p.file_stem().unwrap().to_string_lossy();
+        let (_, want) = npy::read_f32(&fixture(&format!("autoencoder/errors_{stem}.npy"))).unwrap();
+        let cpu = ae.reconstruction_error_cpu(&x, 64);
+        for (i, (c, w)) in cpu.iter().zip(&want).enumerate() {
+            assert!((c - w).abs() <= 1e-5 * w.abs(), "{stem} row {i}: cpu {c} torch {w}");
+        }
+        if let Some(gpu) = &gpu {
+            let g = GpuAutoencoder::new(gpu.clone(), &ae).unwrap().reconstruction_errors(&x, 64).unwrap();
+            for (i, (c, w)) in g.iter().zip(&want).enumerate() {
+                assert!((c - w).abs() <= 1e-5 * w.abs(), "{stem} row {i}: gpu {c} torch {w}");
+            }
+        }
+    }
+}
+
+#[test]
+fn project_checkpoint_round_trips_with_its_metadata() {
+    let mut ae = seeded_autoencoder(&[64, 32, 16, 32, 64]);
+    ae.stats = Some(ErrorStats { mean: 0.5, std: 0.1, p50: 0.45, p95: 0.7, count: 1234 });
+    ae.extractor = Some(serde_json::json!({"backbone": "dinov2_vits14", "size": 700, "precision": "f16"}));
+    let p = scratch("model.safetensors");
+    ae.save(&p).unwrap();
+    let back = Autoencoder::load(&p).unwrap();
+    assert_eq!(back.architecture(), "64-32-16-32-64");
+    assert_eq!(back.stats, ae.stats);
+    assert_eq!(back.extractor, ae.extractor);
+    assert_eq!(back.layers[2].weight, ae.layers[2].weight);
+}
+
+#[test]
+fn altered_known_checkpoint_fails_its_checksum() {
+    let Some(src) = upstream_checkpoints().into_iter().next() else { return };
+    let mut bytes = std::fs::read(&src).unwrap();
+    let n = bytes.len();
+    bytes[n / 2] ^= 1;
+    let p = scratch(src.file_name().unwrap().to_str().unwrap());
+    std::fs::write(&p, &bytes).unwrap();
+    let err = Autoencoder::load(&p).unwrap_err().to_string();
+    assert!(err.contains("sha256") && err.contains("corrupt"), "{err}");
+}
+
+#[test]
+fn autoencoder_of_the_wrong_width_is_refused() {
+    let Some(gpu) = gpu() else { return };
+    let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let ae = seeded_autoencoder(&[384, 32, 384]);
+    let config = EngineConfig {
+        size: 112,
+        precision: Precision::F32,
+        slic: SlicParams::default(),
+        cost: CostSettings::for_model(None, None).unwrap(),
+    };
+    let err = Stepp::new(gpu, &vit, &ae, config).err().unwrap().to_string();
+    assert!(err.contains("384-dim") && err.contains("64-dim"), "{err}");
+    let err = CostSettings::for_model(None, Some(Normalize::Calibrated)).unwrap_err().to_string();
+    assert!(err.contains("statistics"), "{err}");
+}
+
+#[test]
+fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
+    let Some(gpu) = gpu() else { return };
+    // 70x56 labels over a 5x4 grid: stripes 3 px wide vanish between sampled rows.
+    let (w, h, gw, gh, dim) = (70, 56, 5, 4, 48);
+    let labels: Vec<u32> = (0..w * h).map(|i| ((i / w) / 3) as u32).collect();
+    let capacity = 20;
+    let feats = random(gw * gh * dim, 3, 2.0);
+    let (want_means, want_counts) = pooling::segment_means(&labels, w, h, &feats, gw, gh, dim, capacity);
+    assert!(want_counts.iter().any(|&c| c == 0), "the test needs absent segments");
+    let gl = gpu.upload("labels", &labels);
+    let gf = gpu.upload("features", &feats);
+    let mut shaders = vec!["pooling"];
+    if gpu.features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC) {
+        shaders.push("pooling_native");
+    }
+    for shader in shaders {
+        let pass = pooling_pass(&gpu, shader, &gl, (w, h), &gf, (gw, gh), dim, capacity).unwrap();
+        gpu.run("pooling test", &pass.steps).unwrap();
+        let means = gpu.read_elems(&pass.means, capacity * dim, stepp::gpu::Elem::F32).unwrap();
+        let counts = gpu.read::<u32>(&pass.counts, (capacity * 4) as u64).unwrap();
+        assert_eq!(counts, want_counts, "{shader}: cell counts");
+        assert!(means.iter().all(|v| v.is_finite()), "{shader}: NaN in means");
+        assert_close_f32(shader, &means, &want_means, 1e-5);
+    }
+}
+
+#[test]
+fn cost_normalisation_and_painting_match_cpu() {
+    let Some(gpu) = gpu() else { return };
+    let (w, h, dim, capacity) = (40, 30, 16, 12);
+    let labels: Vec<u32> = (0..w * h).map(|i| (((i % w) / 10) + 4 * ((i / w) / 10)) as u32).collect();
+    let n = 12u32;
+    let means = random(capacity * dim, 5, 1.0);
+    let recon = random(capacity * dim, 6, 3.0);
+    let mut counts: Vec<u32> = (0..capacity as u32).map(|i| i % 4).collect();
+    counts[1] = 0;
+    let errors: Vec<f32> = (0..capacity)
+        .map(|s| (0..dim).map(|d| (means[s * dim + d] - recon[s * dim + d]).powi(2)).sum::<f32>() / dim as f32)
+        .collect();
+    let stats = ErrorStats { mean: 2.0, std: 0.5, p50: 2.0, p95: 3.0, count: 10 };
+    let (gm, gr, gc, gs) = (gpu.upload("m", &means), gpu.upload("r", &recon), gpu.upload("c", &counts), gpu.upload("s", &labels));
+    let gn = gpu.upload("n", &[7u32, n]);
+    for mode in [Normalize::Paper, Normalize::Upstream, Normalize::Calibrated] {
+        for bilinear in [false, true] {
+            let mut settings = CostSettings::for_model(Some(stats.clone()), Some(mode)).unwrap();
+            settings.bilinear = bilinear;
+            let want_seg = cost::segment_costs(&errors, &counts, &settings);
+            let want_img = cost::paint(&labels, w, h, &want_seg, 57, 23, bilinear);
+            let inputs = CostInputs {
+                means: &gm,
+                reconstruction: &gr,
+                counts: &gc,
+                seg_count: &gn,
+                count_index: 1,
+                segments: &gs,
+                label_size: (w, h),
+                dim,
+                capacity,
+            };
+            let pass = cost_pass(&gpu, &settings, &inputs, (57, 23)).unwrap();
+            gpu.run("cost test", &pass.steps).unwrap();
+            let got_err = gpu.read::<f32>(&pass.errors, (capacity * 4) as u64).unwrap();
+            assert_close_f32("errors", &got_err, &errors, 1e-5);
+            let got_seg = gpu.read::<f32>(&pass.seg_cost, (capacity * 4) as u64).unwrap();
+            let got_img = gpu.read::<f32>(&pass.cost_image, (57 * 23 * 4) as u64).unwrap();
+            for (i, (g, w)) in got_seg.iter().zip(&want_seg).enumerate() {
+                assert!((g - w).abs() < 1e-5, "{mode:?} segment {i}: {g} vs {w}");
+            }
+            for (i, (g, w)) in got_img.iter().zip(&want_img).enumerate() {
+                assert!((g - w).abs() < 1e-5, "{mode:?} bilinear={bilinear} pixel {i}: {g} vs {w}");
+            }
+            if mode == Normalize::Upstream {
+                assert!(got_seg.iter().all(|&c| (0.0..=0.2).contains(&c)));
+            } else {
+                assert_eq!(got_seg[1], 1.0, "absent segment costs the absent cost");
+            }
+        }
+    }
+}
+
+/// The whole frame on the CPU, twin by twin.
+fn cpu_frame(vit: &VitWeights, ae: &Autoencoder, cfg: &EngineConfig, img: &RgbImage) -> Vec<f32> {
+    let s = cfg.size;
+    let small = resize_linear(img, s, s);
+    let feats = vit_cpu::forward(vit, &normalize(&small), s, s);
+    let (labels, n) = slic_cpu::slic(&small.data, s, s, &cfg.slic);
+    let dim = vit.config.embed_dim;
+    let (means, counts) = pooling::segment_means(&labels, s, s, &feats, s / 14, s / 14, dim, n as usize);
+    let errors = ae.reconstruction_error_cpu(&means, n as usize);
+    let seg = cost::segment_costs(&errors, &counts, &cfg.cost);
+    cost::paint(&labels, s, s, &seg, img.width, img.height, cfg.cost.bilinear)
+}
+
+#[test]
+fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
+    if gpu().is_none() {
+        return;
+    }
+    let gpu = Arc::new(stepp::gpu::Gpu::new(Default::default()).unwrap());
+    let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let ae = seeded_autoencoder(&[64, 32, 8, 32, 64]);
+    let cfg = EngineConfig {
+        size: 112,
+        precision: Precision::F32,
+        slic: SlicParams { segments: 30, ..Default::default() },
+        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
+    };
+    let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg.clone()).unwrap();
+    let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
+    let cam = resize_linear(&src, 150, 90); // non-square camera
+    let frame = engine.process(&cam).unwrap();
+    assert_eq!((frame.width, frame.height), (150, 90));
+    let want = cpu_frame(&vit, &ae, &cfg, &cam);
+    let bad = frame.cost.iter().zip(&want).filter(|(g, w)| (*g - *w).abs() > 1e-3).count();
+    assert!(bad == 0, "{bad} of {} cost pixels differ from the CPU pipeline by > 1e-3", want.len());
+    let details = engine.last_segments(150, 90).unwrap();
+    assert!(details.count > 10 && details.errors.iter().all(|e| e.is_finite()));
+    let before = gpu.buffers_created();
+    for _ in 0..2 {
+        engine.process(&cam).unwrap();
+    }
+    assert_eq!(gpu.buffers_created(), before, "steady-state frames allocated GPU buffers");
+    // A uniform image still has position-dependent features (position embeddings), so
+    // costs vary; they must stay finite and in range, and match the CPU pipeline.
+    let grey = RgbImage { width: 64, height: 48, data: vec![90; 64 * 48 * 3] };
+    let f = engine.process(&grey).unwrap();
+    assert!(f.cost.iter().all(|c| (0.0..=1.0).contains(c)));
+    let want = cpu_frame(&vit, &ae, &cfg, &grey);
+    assert!(f.cost.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-3));
+}
