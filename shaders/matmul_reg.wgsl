@@ -12,6 +12,15 @@ struct Params {
     k: u32,
     // first row of C written (lets the patch embedding land after the class/register tokens)
     c_row_offset: u32,
+    // row strides and element offsets: attention multiplies per-head slices of qkv
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    alpha: f32,
+    has_bias: u32,
 }
 
 // 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual),
@@ -31,8 +40,11 @@ const TM: u32 = 16u;
 const TN: u32 = 4u;
 
 fn epilogue(row: u32, col: u32, acc: f32) {
-    let v = acc + f32(bias[col]);
-    let idx = (row + p.c_row_offset) * p.n + col;
+    var v = p.alpha * acc;
+    if p.has_bias != 0u {
+        v += f32(bias[col]);
+    }
+    let idx = p.c_off + (row + p.c_row_offset) * p.ldc + col;
     if EPILOGUE == 1u {
         c[idx] = O(gelu_erf(v));
     } else if EPILOGUE == 3u {
@@ -56,14 +68,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     // Rows/cols past the edge are clamped for loading and never stored.
     let last_row = m - 1u;
     let last_col = p.n - 1u;
+    // vec4 indices (the host guarantees lda, ldb, a_off, b_off are multiples of 4)
+    let la = p.lda / 4u;
+    let lb = p.ldb / 4u;
+    let a0 = p.a_off / 4u;
+    let b0i = p.b_off / 4u + min(col0, last_col) * lb;
+    let b1i = p.b_off / 4u + min(col0 + 1u, last_col) * lb;
+    let b2i = p.b_off / 4u + min(col0 + 2u, last_col) * lb;
+    let b3i = p.b_off / 4u + min(col0 + 3u, last_col) * lb;
     var acc: array<vec4<f32>, TM>; // acc[i][j]: row row0 + i, column col0 + j
     for (var kk = 0u; kk < k4; kk++) {
-        let b0 = vec4<f32>(b[min(col0, last_col) * k4 + kk]);
-        let b1 = vec4<f32>(b[min(col0 + 1u, last_col) * k4 + kk]);
-        let b2 = vec4<f32>(b[min(col0 + 2u, last_col) * k4 + kk]);
-        let b3 = vec4<f32>(b[min(col0 + 3u, last_col) * k4 + kk]);
+        let b0 = vec4<f32>(b[b0i + kk]);
+        let b1 = vec4<f32>(b[b1i + kk]);
+        let b2 = vec4<f32>(b[b2i + kk]);
+        let b3 = vec4<f32>(b[b3i + kk]);
         for (var i = 0u; i < TM; i++) {
-            let av = vec4<f32>(a[min(row0 + i, last_row) * k4 + kk]);
+            let av = vec4<f32>(a[a0 + min(row0 + i, last_row) * la + kk]);
             acc[i] += vec4<f32>(dot(av, b0), dot(av, b1), dot(av, b2), dot(av, b3));
         }
     }

@@ -9,6 +9,15 @@ struct Params {
     n: u32,
     k: u32,
     c_row_offset: u32,
+    // row strides and element offsets: attention multiplies per-head slices of qkv
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    alpha: f32,
+    has_bias: u32,
 }
 
 // 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual),
@@ -34,21 +43,24 @@ var<workgroup> b_tile: array<vec4<f32>, 256>; // [BK][BN/4]
 
 fn load_a(row: u32, kk: u32) -> f32 {
     if row < p.m && kk < p.k {
-        return f32(a[row * p.k + kk]);
+        return f32(a[p.a_off + row * p.lda + kk]);
     }
     return 0.0;
 }
 
 fn load_b(col: u32, kk: u32) -> f32 {
     if col < p.n && kk < p.k {
-        return f32(b[col * p.k + kk]);
+        return f32(b[p.b_off + col * p.ldb + kk]);
     }
     return 0.0;
 }
 
 fn epilogue(row: u32, col: u32, acc: f32) {
-    let v = acc + f32(bias[col]);
-    let idx = (row + p.c_row_offset) * p.n + col;
+    var v = p.alpha * acc;
+    if p.has_bias != 0u {
+        v += f32(bias[col]);
+    }
+    let idx = p.c_off + (row + p.c_row_offset) * p.ldc + col;
     if EPILOGUE == 1u {
         c[idx] = O(gelu_erf(v));
     } else if EPILOGUE == 3u {

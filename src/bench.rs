@@ -45,12 +45,7 @@ pub fn matmul_gflops(
         e,
         e,
         Epilogue::Bias,
-        MatmulShape {
-            m,
-            n,
-            k,
-            c_row_offset: 0,
-        },
+        MatmulShape::new(m, n, k),
         &a,
         &b,
         &bias,

@@ -6,6 +6,10 @@ use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
+use stepp::autoencoder::Autoencoder;
+use stepp::autoencoder::gpu::GpuAutoencoder;
+use stepp::cost::{CostSettings, Normalize};
+use stepp::engine::{EngineConfig, Stepp};
 use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
 use stepp::features::{Backbone, VitWeights};
@@ -101,6 +105,50 @@ enum Command {
         /// Run this many times more and print the median GPU SLIC time.
         #[arg(long, default_value_t = 0)]
         repeat: usize,
+    },
+    /// Reconstruction errors of (N, D) float32 features under an autoencoder checkpoint.
+    Score {
+        /// The authors' .pth or a stepp .safetensors checkpoint.
+        #[arg(long)]
+        model: PathBuf,
+        #[arg(long)]
+        features: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// The traversability cost image of one camera image.
+    Infer {
+        #[arg(long)]
+        image: PathBuf,
+        #[command(flatten)]
+        weights: WeightsArgs,
+        #[arg(long)]
+        model: PathBuf,
+        /// paper, upstream or calibrated (default: calibrated if the checkpoint has statistics).
+        #[arg(long)]
+        normalize: Option<Normalize>,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        #[arg(long, default_value = "f16")]
+        precision: Precision,
+        #[arg(long, default_value_t = 400)]
+        segments: usize,
+        #[arg(long, default_value_t = 15.0)]
+        compactness: f32,
+        /// Cost of superpixels that miss every feature-grid cell.
+        #[arg(long, default_value_t = 1.0)]
+        absent_cost: f32,
+        /// Bilinear instead of nearest upsampling of the cost (blurs segment edges).
+        #[arg(long)]
+        bilinear: bool,
+        /// float32 (H, W) costs at the camera resolution.
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        overlay: Option<PathBuf>,
+        /// int32 (S, S) superpixel labels.
+        #[arg(long)]
+        segments_out: Option<PathBuf>,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
@@ -224,6 +272,67 @@ fn run(cli: Cli) -> Result<()> {
                 stepp::pictures::save_png(&p, &stepp::pictures::boundaries(&img, &labels))?;
             }
             println!("segments {n}");
+            Ok(())
+        }
+        Command::Score { model, features, out } => {
+            let ae = Autoencoder::load(&model)?;
+            let (shape, x) = npy::read_f32(&features)?;
+            let rows = match shape.as_slice() {
+                [n, d] if *d == ae.input_dim() => *n,
+                other => {
+                    return Err(Error::format(
+                        &features,
+                        format!("features have shape {other:?}, expected (N, {}) for {}", ae.input_dim(), model.display()),
+                    ));
+                }
+            };
+            let errors = GpuAutoencoder::new(gpu(&cli.adapter)?, &ae)?.reconstruction_errors(&x, rows)?;
+            npy::write_f32(&out, &[rows], &errors)?;
+            eprintln!("wrote {} reconstruction errors to {}", rows, out.display());
+            Ok(())
+        }
+        Command::Infer {
+            image,
+            weights,
+            model,
+            normalize,
+            size,
+            precision,
+            segments,
+            compactness,
+            absent_cost,
+            bilinear,
+            out,
+            overlay,
+            segments_out,
+        } => {
+            let img = RgbImage::open(&image)?;
+            let (w, label) = weights.load()?;
+            let ae = Autoencoder::load(&model)?;
+            let mut cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
+            cost.absent_cost = absent_cost;
+            cost.bilinear = bilinear;
+            let threshold = cost.threshold();
+            let config = EngineConfig {
+                size,
+                precision,
+                slic: SlicParams { segments, compactness, ..Default::default() },
+                cost,
+            };
+            let engine = Stepp::new(gpu(&cli.adapter)?, &w, &ae, config)?;
+            eprintln!("weights: {label}; model: {} ({})", model.display(), ae.architecture());
+            let t = std::time::Instant::now();
+            let frame = engine.process(&img)?;
+            eprintln!("{}x{} -> cost image in {:.0} ms", img.width, img.height, t.elapsed().as_secs_f64() * 1e3);
+            npy::write_f32(&out, &[frame.height, frame.width], &frame.cost)?;
+            if let Some(p) = overlay {
+                stepp::pictures::save_png(&p, &stepp::pictures::cost_overlay(&img, &frame.cost, threshold))?;
+            }
+            if let Some(p) = segments_out {
+                let d = engine.last_segments(img.width, img.height)?;
+                let labels: Vec<i32> = d.labels.iter().map(|&l| l as i32).collect();
+                npy::write_i32(&p, &[size, size], &labels)?;
+            }
             Ok(())
         }
         Command::Bench {

@@ -81,12 +81,7 @@ fn run_matmul(
         elem,
         out_elem,
         epi,
-        MatmulShape {
-            m,
-            n,
-            k,
-            c_row_offset: off,
-        },
+        MatmulShape::new(m, n, k).row_offset(off),
         &ga,
         &gb,
         &gbias,

@@ -7,7 +7,7 @@ use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
 use super::cpu::Epilogue;
-use super::ops::{self, MatmulKernel, MatmulShape};
+use super::ops::{self, AttentionKernel, MatmulKernel, MatmulShape, SplitScratch};
 use super::vit::{LN_EPS, PATCH, VitConfig, VitWeights, check_input_size};
 use crate::error::{Error, Result};
 use crate::gpu::{Elem, Gpu, Precision, Step};
@@ -47,6 +47,7 @@ pub struct Backbone {
     pub config: VitConfig,
     pub precision: Precision,
     pub matmul: MatmulKernel,
+    pub attention: AttentionKernel,
     cls: wgpu::Buffer,
     registers: wgpu::Buffer,
     pos_embed: wgpu::Buffer,
@@ -64,12 +65,25 @@ impl Backbone {
         Self::with_kernel(gpu, weights, precision, matmul)
     }
 
-    pub fn with_kernel(
+    /// A backbone with chosen kernels (tests and benches run every variant).
+    pub fn with_kernels(
         gpu: Arc<Gpu>,
         weights: &VitWeights,
         precision: Precision,
         matmul: MatmulKernel,
+        attention: AttentionKernel,
     ) -> Result<Backbone> {
+        let mut b = Self::with_kernel(gpu, weights, precision, matmul)?;
+        b.attention = attention;
+        Ok(b)
+    }
+
+    fn with_kernel(
+        gpu: Arc<Gpu>,
+        weights: &VitWeights,
+        precision: Precision,
+        matmul: MatmulKernel,
+) -> Result<Backbone> {
         let s = precision.elem();
         let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
         let lin = |label: &str, l: &super::vit::Linear| GpuLinear {
@@ -94,6 +108,7 @@ impl Backbone {
             config: weights.config.clone(),
             precision,
             matmul,
+            attention: AttentionKernel::for_adapter(&gpu),
             cls: gpu.upload("cls_token", &weights.cls_token),
             registers: gpu.upload("register_tokens", &weights.register_tokens),
             pos_embed: gpu.upload("pos_embed", &weights.pos_embed),
@@ -181,12 +196,7 @@ impl Backbone {
                 s,
                 o,
                 epi,
-                MatmulShape {
-                    m: m_,
-                    n: n_,
-                    k: k_,
-                    c_row_offset: off,
-                },
+                MatmulShape::new(m_, n_, k_).row_offset(off),
                 a,
                 &lw.weight,
                 &lw.bias,
@@ -195,6 +205,10 @@ impl Backbone {
             )
         };
         let prefix = 1 + cfg.registers;
+        // Split attention needs one head's T x T scores in one binding; else flash.
+        let split = (self.attention == AttentionKernel::Split
+            && SplitScratch::score_bytes(t) <= binding_limit)
+            .then(|| SplitScratch::new(gpu, s, t));
         let mut steps = vec![
             ops::patch_columns(gpu, s, h, w, &input, &cols)?,
             labelled(
@@ -231,7 +245,10 @@ impl Backbone {
                 mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?,
                 "qkv",
             ));
-            steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?);
+            match &split {
+                Some(scratch) => steps.extend(ops::attention_split(gpu, self.matmul, s, t, d, &qkv, &att, scratch)?),
+                None => steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?),
+            }
             steps.push(labelled(
                 mm(
                     Epilogue::Residual,
@@ -297,6 +314,7 @@ impl Backbone {
         )?);
         let mut keep = vec![cols, x, xn, qkv, att, hidden];
         keep.extend(pos);
+        keep.extend(split.into_iter().flat_map(|sc| [sc.scores, sc.probs, sc.v_t]));
         gpu.check("building the backbone plan")?;
         Ok(Plan {
             height: h,

@@ -42,18 +42,45 @@ struct MatmulParams {
     n: u32,
     k: u32,
     c_row_offset: u32,
+    lda: u32,
+    ldb: u32,
+    ldc: u32,
+    a_off: u32,
+    b_off: u32,
+    c_off: u32,
+    alpha: f32,
+    has_bias: u32,
 }
 
+/// C[c_off + (row + c_row_offset) * ldc + col] = epilogue(alpha * sum_k A[a_off + row*lda + k]
+/// * B[b_off + col*ldb + k] (+ bias[col])). Dense products use `new`; attention slices heads.
+#[derive(Clone, Debug)]
 pub struct MatmulShape {
     pub m: usize,
     pub n: usize,
     pub k: usize,
     pub c_row_offset: usize,
+    pub lda: usize,
+    pub ldb: usize,
+    pub ldc: usize,
+    pub a_off: usize,
+    pub b_off: usize,
+    pub c_off: usize,
+    pub alpha: f32,
+    pub has_bias: bool,
 }
 
 impl MatmulShape {
     pub fn new(m: usize, n: usize, k: usize) -> MatmulShape {
-        MatmulShape { m, n, k, c_row_offset: 0 }
+        MatmulShape { m, n, k, c_row_offset: 0, lda: k, ldb: k, ldc: n, a_off: 0, b_off: 0, c_off: 0, alpha: 1.0, has_bias: true }
+    }
+    pub fn row_offset(mut self, rows: usize) -> MatmulShape {
+        self.c_row_offset = rows;
+        self
+    }
+    /// Whether the vec4 register kernel can read it: K, strides and offsets multiples of 4.
+    fn vec4_aligned(&self) -> bool {
+        [self.k, self.lda, self.ldb, self.a_off, self.b_off].iter().all(|v| v % 4 == 0)
     }
 }
 
@@ -91,14 +118,10 @@ pub fn matmul_capped(
     c: &wgpu::Buffer,
     rows: &wgpu::Buffer,
 ) -> Result<Step> {
-    // The register kernel reads K as vec4; other K fall back to the tiled kernel.
-    let kernel = if shape.k % 4 != 0 {
-        MatmulKernel::Tiled
-    } else {
-        kernel
-    };
+    // The register kernel reads K as vec4; other shapes fall back to the tiled kernel.
+    let kernel = if shape.vec4_aligned() { kernel } else { MatmulKernel::Tiled };
     let (shader, groups) = match kernel {
-        // 16x4 invocations of 16 rows x 4 columns each: 64 x 256 per workgroup
+        // 16x4 invocations of 16 rows x 4 columns each: a 64 x 64 tile per workgroup
         MatmulKernel::Register => (
             "matmul_reg",
             [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1],
@@ -117,6 +140,14 @@ pub fn matmul_capped(
             n: shape.n as u32,
             k: shape.k as u32,
             c_row_offset: shape.c_row_offset as u32,
+            lda: shape.lda as u32,
+            ldb: shape.ldb as u32,
+            ldc: shape.ldc as u32,
+            a_off: shape.a_off as u32,
+            b_off: shape.b_off as u32,
+            c_off: shape.c_off as u32,
+            alpha: shape.alpha,
+            has_bias: shape.has_bias as u32,
         },
     );
     Ok(gpu.step("matmul", pipeline, &[&params, a, b, bias, gamma, c, rows], groups))
@@ -206,6 +237,126 @@ pub fn attention(
         &[&params, qkv, out],
         [tokens.div_ceil(64) as u32, heads, 1],
     ))
+}
+
+/// Which attention kernel to use; both are kept tested, picked per adapter.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum AttentionKernel {
+    /// One pass, online softmax, no score matrix: for real GPUs.
+    Flash,
+    /// Per head: matmul, softmax, matmul through a T x T score buffer: for CPU adapters,
+    /// where the matmul kernel is several times faster than the flash kernel.
+    Split,
+}
+
+impl AttentionKernel {
+    /// `STEPP_ATTENTION=flash|split` overrides; otherwise split on CPU adapters.
+    pub fn for_adapter(gpu: &Gpu) -> AttentionKernel {
+        match std::env::var("STEPP_ATTENTION").as_deref() {
+            Ok("flash") => AttentionKernel::Flash,
+            Ok("split") => AttentionKernel::Split,
+            _ if gpu.is_cpu_adapter() => AttentionKernel::Split,
+            _ => AttentionKernel::Flash,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            AttentionKernel::Flash => "flash",
+            AttentionKernel::Split => "split",
+        }
+    }
+}
+
+/// Scratch buffers of split attention: one head's scores (T x stride, f32), its
+/// probabilities (storage type) and v^T.
+pub struct SplitScratch {
+    pub scores: wgpu::Buffer,
+    pub probs: wgpu::Buffer,
+    pub v_t: wgpu::Buffer,
+    pub stride: usize,
+}
+
+impl SplitScratch {
+    pub fn new(gpu: &Gpu, storage: Elem, tokens: usize) -> SplitScratch {
+        let stride = tokens.next_multiple_of(4);
+        SplitScratch {
+            scores: gpu.storage_buffer("attention scores", (tokens * stride * 4) as u64),
+            probs: gpu.storage_buffer("attention probabilities", (tokens * stride) as u64 * storage.bytes()),
+            v_t: gpu.storage_buffer("attention v^T", (64 * stride) as u64 * storage.bytes()),
+            stride,
+        }
+    }
+    /// Bytes of the score buffer, to check against the adapter's binding limit.
+    pub fn score_bytes(tokens: usize) -> u64 {
+        (tokens * tokens.next_multiple_of(4) * 4) as u64
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct SplitParams {
+    tokens: u32,
+    dim: u32,
+    head: u32,
+    stride: u32,
+}
+
+/// Split attention: the steps for every head, writing heads side by side into `out`.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_split(
+    gpu: &Gpu,
+    kernel: MatmulKernel,
+    storage: Elem,
+    tokens: usize,
+    dim: usize,
+    qkv: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+    scratch: &SplitScratch,
+) -> Result<Vec<Step>> {
+    let hd = super::vit::HEAD_DIM;
+    let key = |e: &'static str| PipelineKey::new("attention_split", storage, storage).entry(e);
+    let (softmax, transpose) = (gpu.pipeline(&key("softmax_rows"))?, gpu.pipeline(&key("transpose_v"))?);
+    let stride = scratch.stride;
+    let rows = if tokens <= 65535 { [tokens as u32, 1, 1] } else { [65535, tokens.div_ceil(65535) as u32, 1] };
+    let mut steps = vec![];
+    for head in 0..dim / hd {
+        let params = gpu.uniform(
+            "split attention params",
+            &SplitParams { tokens: tokens as u32, dim: dim as u32, head: head as u32, stride: stride as u32 },
+        );
+        // scores = q_h k_h^T / sqrt(64), in f32
+        let qk = MatmulShape {
+            lda: 3 * dim,
+            ldb: 3 * dim,
+            ldc: stride,
+            a_off: head * hd,
+            b_off: dim + head * hd,
+            alpha: 1.0 / (hd as f32).sqrt(),
+            has_bias: false,
+            ..MatmulShape::new(tokens, tokens, hd)
+        };
+        let mut s = matmul(gpu, kernel, storage, Elem::F32, Epilogue::Bias, qk, qkv, qkv, qkv, qkv, &scratch.scores)?;
+        s.label = "attention";
+        steps.push(s);
+        let mut s = gpu.step_with("attention", softmax.clone(), &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)], rows);
+        s.label = "attention";
+        steps.push(s);
+        let groups = gpu.groups_1d((hd * stride) as u64, 64);
+        steps.push(gpu.step_with("attention", transpose.clone(), &[(0, &params), (2, qkv), (3, &scratch.v_t)], groups));
+        // out[:, h*64..] = p v_h
+        let pv = MatmulShape {
+            lda: stride,
+            ldb: stride,
+            ldc: dim,
+            c_off: head * hd,
+            has_bias: false,
+            ..MatmulShape::new(tokens, hd, stride)
+        };
+        let mut s = matmul(gpu, kernel, storage, storage, Epilogue::Bias, pv, &scratch.probs, &scratch.v_t, qkv, qkv, out)?;
+        s.label = "attention";
+        steps.push(s);
+    }
+    Ok(steps)
 }
 
 #[repr(C)]

@@ -37,6 +37,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),
+    ("attention_split", include_str!("../../shaders/attention_split.wgsl")),
     (
         "patch_embed",
         include_str!("../../shaders/patch_embed.wgsl"),

@@ -1,0 +1,91 @@
+// Attention split into matmuls, one head at a time (scores in f32, probabilities stored as S), for adapters where the matmul kernel
+// runs far faster than the flash kernel (CPU adapters such as lavapipe): scores = q k^T
+// (matmul), row softmax (here), out = p v (matmul against v transposed, here). The T x T
+// score matrix of one head in f32 (25 MB at 700x700) fits any binding; all heads at once
+// would not. Rows are padded to a multiple of 4 with zeros so the vec4 matmul can read them.
+
+struct Params {
+    tokens: u32,
+    dim: u32,
+    head: u32,
+    stride: u32, // padded row length of the score matrix and of v^T
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read_write> scores: array<f32>;
+@group(0) @binding(2) var<storage, read> qkv: array<S>;
+@group(0) @binding(3) var<storage, read_write> v_t: array<S>;
+@group(0) @binding(4) var<storage, read_write> probs: array<S>;
+
+const WG: u32 = 64u;
+var<workgroup> red: array<f32, 64>;
+
+fn reduce_max(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            red[lid] = max(red[lid], red[lid + s]);
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+fn reduce_sum(v: f32, lid: u32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if lid < s {
+            red[lid] += red[lid + s];
+        }
+        workgroupBarrier();
+    }
+    let r = red[0];
+    workgroupBarrier();
+    return r;
+}
+
+// One workgroup per row of scores (already scaled by 1/sqrt(d)).
+@compute @workgroup_size(64, 1, 1)
+fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
+    let row = wid.x + wid.y * 65535u;
+    if row >= p.tokens {
+        return;
+    }
+    let lid = lid3.x;
+    let base = row * p.stride;
+    var m = -3.0e38;
+    for (var j = lid; j < p.tokens; j += WG) {
+        m = max(m, scores[base + j]);
+    }
+    m = reduce_max(m, lid);
+    var s = 0.0;
+    for (var j = lid; j < p.tokens; j += WG) {
+        let e = exp(scores[base + j] - m);
+        scores[base + j] = e;
+        s += e;
+    }
+    let inv = 1.0 / reduce_sum(s, lid);
+    for (var j = lid; j < p.stride; j += WG) {
+        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
+    }
+}
+
+// v^T of one head: (64, stride), zero past the last token.
+@compute @workgroup_size(64, 1, 1)
+fn transpose_v(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = gid.x + gid.y * nwg.x * 64u;
+    if i >= 64u * p.stride {
+        return;
+    }
+    let d = i / p.stride;
+    let j = i % p.stride;
+    var v = S(0.0);
+    if j < p.tokens {
+        v = qkv[j * 3u * p.dim + 2u * p.dim + p.head * 64u + d];
+    }
+    v_t[i] = v;
+}
