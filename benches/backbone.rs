@@ -28,9 +28,15 @@ fn main() {
         precisions: list::<Precision>("STEPP_BENCH_PRECISION", "f16,f32"),
         frames: 2,
         profile: true,
+        pipeline: true,
     };
     let w = seeded_vits14();
-    if let Err(e) = run(gpu, &w, "seeded random ViT-S/14 (same cost as the real one)", &opts) {
+    if let Err(e) = run(
+        gpu,
+        &w,
+        "seeded random ViT-S/14 (same cost as the real one)",
+        &opts,
+    ) {
         eprintln!("bench failed: {e}");
         std::process::exit(1);
     }

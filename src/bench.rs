@@ -5,11 +5,17 @@
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::autoencoder::Autoencoder;
+use crate::cost::CostSettings;
+use crate::engine::{EngineConfig, StageTimes, Stepp};
 use crate::error::Result;
 use crate::features::cpu::Epilogue;
 use crate::features::ops::{self, MatmulKernel, MatmulShape};
+use crate::features::preprocess::RgbImage;
+use crate::features::vit::Linear;
 use crate::features::{Backbone, VitWeights};
 use crate::gpu::{Gpu, Precision};
+use crate::segments::SlicParams;
 use crate::weights::seeded;
 
 pub struct BenchOptions {
@@ -17,6 +23,8 @@ pub struct BenchOptions {
     pub precisions: Vec<Precision>,
     pub frames: usize,
     pub profile: bool,
+    /// Also time the whole per-frame pipeline (SLIC, pooling, autoencoder, cost) per stage.
+    pub pipeline: bool,
 }
 
 fn min_median(mut v: Vec<f64>) -> (f64, f64) {
@@ -107,17 +115,19 @@ pub fn run(
             let gflop = weights.config.flops(size, size) / 1e9;
             let rate = gflop / min;
             println!(
-                "backbone {size}x{size} {}: min {:8.1} ms, median {:8.1} ms, {gflop:6.1} GFLOP, {rate:7.1} GFLOP/s = {:5.1}% of the best matmul (matmul kernel: {})",
+                "backbone {size}x{size} {}: min {:8.1} ms, median {:8.1} ms, {gflop:6.1} GFLOP, {rate:7.1} GFLOP/s = {:5.1}% of the best matmul (kernels: matmul {}, attention {})",
                 backbone.precision.name(),
                 min * 1e3,
                 median * 1e3,
                 100.0 * rate / best,
-                backbone.matmul.name()
+                backbone.matmul.name(),
+                backbone.attention.name()
             );
             let mut row = serde_json::json!({
                 "size": size, "precision": backbone.precision.name(), "min_ms": min * 1e3,
                 "median_ms": median * 1e3, "gflop": gflop, "gflops": rate,
                 "fraction_of_best_matmul": rate / best, "matmul_kernel": backbone.matmul.name(),
+                "attention_kernel": backbone.attention.name(),
             });
             if opts.profile {
                 if let Some(times) = backbone.profile(&img, size, size)? {
@@ -143,6 +153,27 @@ pub fn run(
                     println!("  (adapter has no timestamp queries: no per-kernel times)");
                 }
             }
+            if opts.pipeline {
+                let stages = pipeline_stages(&gpu, weights, backbone.precision, size, opts.frames)?;
+                let total = stages.preprocess
+                    + stages.backbone
+                    + stages.slic
+                    + stages.head
+                    + stages.readback;
+                println!(
+                    "  frame {size}x{size} from 1280x720: preprocess {:.1} ms, backbone {:.1} ms, SLIC {:.1} ms, pooling+autoencoder+cost {:.1} ms, readback {:.1} ms; after the backbone: {:.1}% of the frame",
+                    stages.preprocess,
+                    stages.backbone,
+                    stages.slic,
+                    stages.head,
+                    stages.readback,
+                    100.0 * (stages.slic + stages.head + stages.readback) / total
+                );
+                row["stages_ms"] = serde_json::json!({
+                    "preprocess": stages.preprocess, "backbone": stages.backbone, "slic": stages.slic,
+                    "pooling_autoencoder_cost": stages.head, "readback": stages.readback,
+                });
+            }
             rows.push(row);
         }
     }
@@ -151,6 +182,65 @@ pub fn run(
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),
         "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "backbone": rows,
     }))
+}
+
+/// Median stage times of the whole frame (a synthetic 1280x720 camera image, a seeded
+/// paper-architecture autoencoder, 400 superpixels).
+fn pipeline_stages(
+    gpu: &Arc<Gpu>,
+    weights: &VitWeights,
+    precision: Precision,
+    size: usize,
+    frames: usize,
+) -> Result<StageTimes> {
+    let ae = seeded_autoencoder(&Autoencoder::PAPER_WIDTHS);
+    let config = EngineConfig {
+        size,
+        precision,
+        slic: SlicParams::default(),
+        cost: CostSettings::for_model(None, None)?,
+    };
+    let engine = Stepp::new(gpu.clone(), weights, &ae, config)?;
+    let (w, h) = (1280, 720);
+    let data = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
+    let cam = RgbImage {
+        width: w,
+        height: h,
+        data,
+    };
+    engine.process_timed(&cam)?;
+    let mut all = vec![];
+    for _ in 0..frames.max(1) {
+        all.push(engine.process_timed(&cam)?.1);
+    }
+    let med = |f: fn(&StageTimes) -> f64| min_median(all.iter().map(f).collect()).1;
+    Ok(StageTimes {
+        preprocess: med(|t| t.preprocess),
+        backbone: med(|t| t.backbone),
+        slic: med(|t| t.slic),
+        head: med(|t| t.head),
+        readback: med(|t| t.readback),
+    })
+}
+
+/// An autoencoder of the given widths with seeded weights (benchmarks and the demo).
+pub fn seeded_autoencoder(widths: &[usize]) -> Autoencoder {
+    let layers = widths
+        .windows(2)
+        .enumerate()
+        .map(|(i, w)| Linear {
+            weight: seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
+            bias: seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
+            out_features: w[1],
+            in_features: w[0],
+        })
+        .collect();
+    Autoencoder {
+        layers,
+        source: "<seeded autoencoder>".into(),
+        stats: None,
+        extractor: None,
+    }
 }
 
 /// Seeded ViT-S/14 weights: same shapes and cost as the real ones.

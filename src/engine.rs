@@ -79,7 +79,12 @@ pub struct StageTimes {
 }
 
 impl Stepp {
-    pub fn new(gpu: Arc<Gpu>, weights: &VitWeights, autoencoder: &Autoencoder, config: EngineConfig) -> Result<Stepp> {
+    pub fn new(
+        gpu: Arc<Gpu>,
+        weights: &VitWeights,
+        autoencoder: &Autoencoder,
+        config: EngineConfig,
+    ) -> Result<Stepp> {
         check_input_size(config.size, config.size)?;
         if autoencoder.input_dim() != weights.config.embed_dim {
             return Err(Error::Input(format!(
@@ -159,11 +164,19 @@ impl Stepp {
             capacity,
             _keep: keep,
         });
-        self.plans.lock().unwrap().insert((cam_w, cam_h), plan.clone());
+        self.plans
+            .lock()
+            .unwrap()
+            .insert((cam_w, cam_h), plan.clone());
         Ok(plan)
     }
 
-    fn submit(&self, plan: &FramePlan, img: &RgbImage, times: Option<&mut StageTimes>) -> Result<()> {
+    fn submit(
+        &self,
+        plan: &FramePlan,
+        img: &RgbImage,
+        times: Option<&mut StageTimes>,
+    ) -> Result<()> {
         let s = self.config.size;
         let t0 = Instant::now();
         let small = resize_linear(img, s, s);
@@ -172,7 +185,13 @@ impl Stepp {
         self.slic.write_frame(&plan.slic, &small.data)?;
         let t1 = Instant::now();
         let count_copy = |enc: &mut wgpu::CommandEncoder| {
-            enc.copy_buffer_to_buffer(&plan.slic.count, (plan.slic.count_index * 4) as u64, &plan.rows, 0, 4);
+            enc.copy_buffer_to_buffer(
+                &plan.slic.count,
+                (plan.slic.count_index * 4) as u64,
+                &plan.rows,
+                0,
+                4,
+            );
         };
         match times {
             None => {
@@ -222,8 +241,14 @@ impl Stepp {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
         self.submit(&plan, img, None)?;
-        let cost = self.gpu.read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
-        Ok(CostFrame { width: img.width, height: img.height, cost })
+        let cost = self
+            .gpu
+            .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
+        Ok(CostFrame {
+            width: img.width,
+            height: img.height,
+            cost,
+        })
     }
 
     /// `process` with stage timings.
@@ -233,9 +258,18 @@ impl Stepp {
         let mut t = StageTimes::default();
         self.submit(&plan, img, Some(&mut t))?;
         let r = Instant::now();
-        let cost = self.gpu.read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
+        let cost = self
+            .gpu
+            .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
         t.readback = r.elapsed().as_secs_f64() * 1e3;
-        Ok((CostFrame { width: img.width, height: img.height, cost }, t))
+        Ok((
+            CostFrame {
+                width: img.width,
+                height: img.height,
+                cost,
+            },
+            t,
+        ))
     }
 
     /// Segments, per-segment errors and cell counts of the last processed frame of this size.
@@ -244,10 +278,16 @@ impl Stepp {
         let s = self.config.size;
         let gpu = &*self.gpu;
         let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
-        let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?[plan.slic.count_index] as usize;
+        let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?
+            [plan.slic.count_index] as usize;
         let count = count.min(plan.capacity);
         let errors = gpu.read::<f32>(&plan.errors, (plan.capacity * 4) as u64)?[..count].to_vec();
         let cells = gpu.read::<u32>(&plan.counts, (plan.capacity * 4) as u64)?[..count].to_vec();
-        Ok(SegmentDetails { labels, count, errors, cells })
+        Ok(SegmentDetails {
+            labels,
+            count,
+            errors,
+            cells,
+        })
     }
 }

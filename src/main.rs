@@ -5,15 +5,15 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
-use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
 use stepp::cost::{CostSettings, Normalize};
 use stepp::engine::{EngineConfig, Stepp};
-use stepp::segments::SlicParams;
-use stepp::segments::slic::GpuSlic;
+use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::features::{Backbone, VitWeights};
 use stepp::gpu::{Gpu, GpuOptions, Precision};
+use stepp::segments::SlicParams;
+use stepp::segments::slic::GpuSlic;
 use stepp::{Error, Result, bench, npy, weights};
 
 #[derive(Parser)]
@@ -163,6 +163,9 @@ enum Command {
         /// Per-kernel GPU times (timestamp queries) for each size.
         #[arg(long)]
         profile: bool,
+        /// Backbone only: skip timing the whole frame's stages.
+        #[arg(long)]
+        backbone_only: bool,
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -248,12 +251,26 @@ fn run(cli: Cli) -> Result<()> {
             );
             Ok(())
         }
-        Command::Slic { image, size, segments, compactness, iterations, out, png, repeat } => {
+        Command::Slic {
+            image,
+            size,
+            segments,
+            compactness,
+            iterations,
+            out,
+            png,
+            repeat,
+        } => {
             if size == 0 {
                 return Err(Error::Input("--size must be positive".into()));
             }
             let img = resize_linear(&RgbImage::open(&image)?, size, size);
-            let params = SlicParams { segments, compactness, iterations, ..Default::default() };
+            let params = SlicParams {
+                segments,
+                compactness,
+                iterations,
+                ..Default::default()
+            };
             let slic = GpuSlic::new(gpu(&cli.adapter)?, params)?;
             let (labels, n) = slic.segment(&img.data, size, size)?;
             if repeat > 0 {
@@ -274,7 +291,11 @@ fn run(cli: Cli) -> Result<()> {
             println!("segments {n}");
             Ok(())
         }
-        Command::Score { model, features, out } => {
+        Command::Score {
+            model,
+            features,
+            out,
+        } => {
             let ae = Autoencoder::load(&model)?;
             let (shape, x) = npy::read_f32(&features)?;
             let rows = match shape.as_slice() {
@@ -282,11 +303,16 @@ fn run(cli: Cli) -> Result<()> {
                 other => {
                     return Err(Error::format(
                         &features,
-                        format!("features have shape {other:?}, expected (N, {}) for {}", ae.input_dim(), model.display()),
+                        format!(
+                            "features have shape {other:?}, expected (N, {}) for {}",
+                            ae.input_dim(),
+                            model.display()
+                        ),
                     ));
                 }
             };
-            let errors = GpuAutoencoder::new(gpu(&cli.adapter)?, &ae)?.reconstruction_errors(&x, rows)?;
+            let errors =
+                GpuAutoencoder::new(gpu(&cli.adapter)?, &ae)?.reconstruction_errors(&x, rows)?;
             npy::write_f32(&out, &[rows], &errors)?;
             eprintln!("wrote {} reconstruction errors to {}", rows, out.display());
             Ok(())
@@ -316,17 +342,33 @@ fn run(cli: Cli) -> Result<()> {
             let config = EngineConfig {
                 size,
                 precision,
-                slic: SlicParams { segments, compactness, ..Default::default() },
+                slic: SlicParams {
+                    segments,
+                    compactness,
+                    ..Default::default()
+                },
                 cost,
             };
             let engine = Stepp::new(gpu(&cli.adapter)?, &w, &ae, config)?;
-            eprintln!("weights: {label}; model: {} ({})", model.display(), ae.architecture());
+            eprintln!(
+                "weights: {label}; model: {} ({})",
+                model.display(),
+                ae.architecture()
+            );
             let t = std::time::Instant::now();
             let frame = engine.process(&img)?;
-            eprintln!("{}x{} -> cost image in {:.0} ms", img.width, img.height, t.elapsed().as_secs_f64() * 1e3);
+            eprintln!(
+                "{}x{} -> cost image in {:.0} ms",
+                img.width,
+                img.height,
+                t.elapsed().as_secs_f64() * 1e3
+            );
             npy::write_f32(&out, &[frame.height, frame.width], &frame.cost)?;
             if let Some(p) = overlay {
-                stepp::pictures::save_png(&p, &stepp::pictures::cost_overlay(&img, &frame.cost, threshold))?;
+                stepp::pictures::save_png(
+                    &p,
+                    &stepp::pictures::cost_overlay(&img, &frame.cost, threshold),
+                )?;
             }
             if let Some(p) = segments_out {
                 let d = engine.last_segments(img.width, img.height)?;
@@ -341,6 +383,7 @@ fn run(cli: Cli) -> Result<()> {
             precision,
             frames,
             profile,
+            backbone_only,
             json,
         } => {
             let (w, label) = weights.load()?;
@@ -356,6 +399,7 @@ fn run(cli: Cli) -> Result<()> {
                     precisions: precision,
                     frames,
                     profile,
+                    pipeline: !backbone_only,
                 },
             )?;
             if let Some(p) = json {

@@ -27,7 +27,8 @@ pub fn boundaries(img: &RgbImage, labels: &[u32]) -> RgbImage {
     for y in 0..h {
         for x in 0..w {
             let l = labels[y * w + x];
-            let edge = (x + 1 < w && labels[y * w + x + 1] != l) || (y + 1 < h && labels[(y + 1) * w + x] != l);
+            let edge = (x + 1 < w && labels[y * w + x + 1] != l)
+                || (y + 1 < h && labels[(y + 1) * w + x] != l);
             if edge {
                 out.data[(y * w + x) * 3..][..3].copy_from_slice(&[255, 220, 0]);
             }
@@ -39,8 +40,16 @@ pub fn boundaries(img: &RgbImage, labels: &[u32]) -> RgbImage {
 /// Blue (0) -> white (0.5) -> red (1), a diverging map like the paper's figures.
 pub fn cost_colour(c: f32) -> [u8; 3] {
     let c = c.clamp(0.0, 1.0);
-    let (lo, mid, hi) = ([49.0, 54.0, 149.0], [255.0, 255.0, 191.0], [165.0, 0.0, 38.0]);
-    let (a, b, t) = if c < 0.5 { (lo, mid, c * 2.0) } else { (mid, hi, (c - 0.5) * 2.0) };
+    let (lo, mid, hi) = (
+        [49.0, 54.0, 149.0],
+        [255.0, 255.0, 191.0],
+        [165.0, 0.0, 38.0],
+    );
+    let (a, b, t) = if c < 0.5 {
+        (lo, mid, c * 2.0)
+    } else {
+        (mid, hi, (c - 0.5) * 2.0)
+    };
     [0, 1, 2].map(|i| (a[i] + (b[i] - a[i]) * t) as u8)
 }
 
@@ -58,7 +67,8 @@ pub fn cost_overlay(img: &RgbImage, cost: &[f32], threshold: f32) -> RgbImage {
                 px[k] = ((px[k] as u16 + c[k] as u16) / 2) as u8;
             }
             let above = cost[i] >= threshold;
-            let edge = (x + 1 < w && (cost[i + 1] >= threshold) != above) || (y + 1 < h && (cost[i + w] >= threshold) != above);
+            let edge = (x + 1 < w && (cost[i + 1] >= threshold) != above)
+                || (y + 1 < h && (cost[i + w] >= threshold) != above);
             if edge {
                 px.copy_from_slice(&[0, 0, 0]);
             }

@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use common::*;
 use stepp::features::Backbone;
-use stepp::features::ops::{AttentionKernel, MatmulKernel};
 use stepp::features::cpu;
+use stepp::features::ops::{AttentionKernel, MatmulKernel};
 use stepp::features::vit::VitWeights;
 use stepp::gpu::Precision;
 use stepp::npy;
@@ -70,14 +70,29 @@ fn gpu_backbone_matches_meta_f32_and_f16_with_every_kernel_variant() {
     let w = vits14();
     for matmul in [MatmulKernel::Register, MatmulKernel::Tiled] {
         for attention in [AttentionKernel::Flash, AttentionKernel::Split] {
-            let f32_bb = Backbone::with_kernels(gpu.clone(), &w, Precision::F32, matmul, attention).unwrap();
-            let f16_bb = Backbone::with_kernels(gpu.clone(), &w, gpu.resolve_precision(Precision::F16), matmul, attention).unwrap();
+            let f32_bb =
+                Backbone::with_kernels(gpu.clone(), &w, Precision::F32, matmul, attention).unwrap();
+            let f16_bb = Backbone::with_kernels(
+                gpu.clone(),
+                &w,
+                gpu.resolve_precision(Precision::F16),
+                matmul,
+                attention,
+            )
+            .unwrap();
             for (h, wd) in [(56, 56), (70, 42), (224, 224)] {
                 let what = format!("{matmul:?}/{attention:?} {h}x{wd}");
                 let img = seeded::image_input(h, wd, 1);
                 let want = reference(&format!("vits14_seed1_{h}x{wd}.npy"));
                 let got = f32_bb.features(&img, h, wd).unwrap();
-                assert_cosine(&format!("gpu f32 {what}"), &got, &want, 384, 0.99999, 0.99999);
+                assert_cosine(
+                    &format!("gpu f32 {what}"),
+                    &got,
+                    &want,
+                    384,
+                    0.99999,
+                    0.99999,
+                );
                 assert_close_f32(&format!("gpu f32 {what}"), &got, &want, 1e-3);
                 if f16_bb.precision == Precision::F16 {
                     let got = f16_bb.features(&img, h, wd).unwrap();

@@ -13,14 +13,13 @@ use stepp::autoencoder::{Autoencoder, ErrorStats};
 use stepp::cost::gpu::{CostInputs, cost_pass};
 use stepp::cost::{self, CostSettings, Normalize};
 use stepp::engine::{EngineConfig, Stepp};
-use stepp::features::preprocess::{RgbImage, normalize, resize_linear};
-use stepp::features::vit::{Linear, VitWeights};
 use stepp::features::cpu as vit_cpu;
+use stepp::features::preprocess::{RgbImage, normalize, resize_linear};
+use stepp::features::vit::VitWeights;
 use stepp::gpu::Precision;
 use stepp::npy;
 use stepp::segments::pooling::{self, pooling_pass};
 use stepp::segments::{SlicParams, cpu as slic_cpu};
-use stepp::weights::seeded;
 
 fn upstream_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream")
@@ -28,7 +27,11 @@ fn upstream_dir() -> PathBuf {
 
 fn upstream_checkpoints() -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(upstream_dir())
-        .map(|d| d.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "pth")).collect())
+        .map(|d| {
+            d.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "pth"))
+                .collect()
+        })
         .unwrap_or_default();
     v.sort();
     v
@@ -40,20 +43,7 @@ fn scratch(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-/// A small seeded autoencoder of the given widths.
-fn seeded_autoencoder(widths: &[usize]) -> Autoencoder {
-    let layers = widths
-        .windows(2)
-        .enumerate()
-        .map(|(i, w)| Linear {
-            weight: seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
-            bias: seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
-            out_features: w[1],
-            in_features: w[0],
-        })
-        .collect();
-    Autoencoder { layers, source: "<seeded>".into(), stats: None, extractor: None }
-}
+use stepp::bench::seeded_autoencoder;
 
 #[test]
 fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
@@ -71,12 +61,21 @@ fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
         let (_, want) = npy::read_f32(&fixture(&format!("autoencoder/errors_{stem}.npy"))).unwrap();
         let cpu = ae.reconstruction_error_cpu(&x, 64);
         for (i, (c, w)) in cpu.iter().zip(&want).enumerate() {
-            assert!((c - w).abs() <= 1e-5 * w.abs(), "{stem} row {i}: cpu {c} torch {w}");
+            assert!(
+                (c - w).abs() <= 1e-5 * w.abs(),
+                "{stem} row {i}: cpu {c} torch {w}"
+            );
         }
         if let Some(gpu) = &gpu {
-            let g = GpuAutoencoder::new(gpu.clone(), &ae).unwrap().reconstruction_errors(&x, 64).unwrap();
+            let g = GpuAutoencoder::new(gpu.clone(), &ae)
+                .unwrap()
+                .reconstruction_errors(&x, 64)
+                .unwrap();
             for (i, (c, w)) in g.iter().zip(&want).enumerate() {
-                assert!((c - w).abs() <= 1e-5 * w.abs(), "{stem} row {i}: gpu {c} torch {w}");
+                assert!(
+                    (c - w).abs() <= 1e-5 * w.abs(),
+                    "{stem} row {i}: gpu {c} torch {w}"
+                );
             }
         }
     }
@@ -85,8 +84,15 @@ fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
 #[test]
 fn project_checkpoint_round_trips_with_its_metadata() {
     let mut ae = seeded_autoencoder(&[64, 32, 16, 32, 64]);
-    ae.stats = Some(ErrorStats { mean: 0.5, std: 0.1, p50: 0.45, p95: 0.7, count: 1234 });
-    ae.extractor = Some(serde_json::json!({"backbone": "dinov2_vits14", "size": 700, "precision": "f16"}));
+    ae.stats = Some(ErrorStats {
+        mean: 0.5,
+        std: 0.1,
+        p50: 0.45,
+        p95: 0.7,
+        count: 1234,
+    });
+    ae.extractor =
+        Some(serde_json::json!({"backbone": "dinov2_vits14", "size": 700, "precision": "f16"}));
     let p = scratch("model.safetensors");
     ae.save(&p).unwrap();
     let back = Autoencoder::load(&p).unwrap();
@@ -98,7 +104,9 @@ fn project_checkpoint_round_trips_with_its_metadata() {
 
 #[test]
 fn altered_known_checkpoint_fails_its_checksum() {
-    let Some(src) = upstream_checkpoints().into_iter().next() else { return };
+    let Some(src) = upstream_checkpoints().into_iter().next() else {
+        return;
+    };
     let mut bytes = std::fs::read(&src).unwrap();
     let n = bytes.len();
     bytes[n / 2] ^= 1;
@@ -119,9 +127,14 @@ fn autoencoder_of_the_wrong_width_is_refused() {
         slic: SlicParams::default(),
         cost: CostSettings::for_model(None, None).unwrap(),
     };
-    let err = Stepp::new(gpu, &vit, &ae, config).err().unwrap().to_string();
+    let err = Stepp::new(gpu, &vit, &ae, config)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("384-dim") && err.contains("64-dim"), "{err}");
-    let err = CostSettings::for_model(None, Some(Normalize::Calibrated)).unwrap_err().to_string();
+    let err = CostSettings::for_model(None, Some(Normalize::Calibrated))
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("statistics"), "{err}");
 }
 
@@ -133,8 +146,12 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
     let labels: Vec<u32> = (0..w * h).map(|i| ((i / w) / 3) as u32).collect();
     let capacity = 20;
     let feats = random(gw * gh * dim, 3, 2.0);
-    let (want_means, want_counts) = pooling::segment_means(&labels, w, h, &feats, gw, gh, dim, capacity);
-    assert!(want_counts.iter().any(|&c| c == 0), "the test needs absent segments");
+    let (want_means, want_counts) =
+        pooling::segment_means(&labels, w, h, &feats, gw, gh, dim, capacity);
+    assert!(
+        want_counts.iter().any(|&c| c == 0),
+        "the test needs absent segments"
+    );
     let gl = gpu.upload("labels", &labels);
     let gf = gpu.upload("features", &feats);
     let mut shaders = vec!["pooling"];
@@ -144,10 +161,17 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
     for shader in shaders {
         let pass = pooling_pass(&gpu, shader, &gl, (w, h), &gf, (gw, gh), dim, capacity).unwrap();
         gpu.run("pooling test", &pass.steps).unwrap();
-        let means = gpu.read_elems(&pass.means, capacity * dim, stepp::gpu::Elem::F32).unwrap();
-        let counts = gpu.read::<u32>(&pass.counts, (capacity * 4) as u64).unwrap();
+        let means = gpu
+            .read_elems(&pass.means, capacity * dim, stepp::gpu::Elem::F32)
+            .unwrap();
+        let counts = gpu
+            .read::<u32>(&pass.counts, (capacity * 4) as u64)
+            .unwrap();
         assert_eq!(counts, want_counts, "{shader}: cell counts");
-        assert!(means.iter().all(|v| v.is_finite()), "{shader}: NaN in means");
+        assert!(
+            means.iter().all(|v| v.is_finite()),
+            "{shader}: NaN in means"
+        );
         assert_close_f32(shader, &means, &want_means, 1e-5);
     }
 }
@@ -156,17 +180,35 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
 fn cost_normalisation_and_painting_match_cpu() {
     let Some(gpu) = gpu() else { return };
     let (w, h, dim, capacity) = (40, 30, 16, 12);
-    let labels: Vec<u32> = (0..w * h).map(|i| (((i % w) / 10) + 4 * ((i / w) / 10)) as u32).collect();
+    let labels: Vec<u32> = (0..w * h)
+        .map(|i| (((i % w) / 10) + 4 * ((i / w) / 10)) as u32)
+        .collect();
     let n = 12u32;
     let means = random(capacity * dim, 5, 1.0);
     let recon = random(capacity * dim, 6, 3.0);
     let mut counts: Vec<u32> = (0..capacity as u32).map(|i| i % 4).collect();
     counts[1] = 0;
     let errors: Vec<f32> = (0..capacity)
-        .map(|s| (0..dim).map(|d| (means[s * dim + d] - recon[s * dim + d]).powi(2)).sum::<f32>() / dim as f32)
+        .map(|s| {
+            (0..dim)
+                .map(|d| (means[s * dim + d] - recon[s * dim + d]).powi(2))
+                .sum::<f32>()
+                / dim as f32
+        })
         .collect();
-    let stats = ErrorStats { mean: 2.0, std: 0.5, p50: 2.0, p95: 3.0, count: 10 };
-    let (gm, gr, gc, gs) = (gpu.upload("m", &means), gpu.upload("r", &recon), gpu.upload("c", &counts), gpu.upload("s", &labels));
+    let stats = ErrorStats {
+        mean: 2.0,
+        std: 0.5,
+        p50: 2.0,
+        p95: 3.0,
+        count: 10,
+    };
+    let (gm, gr, gc, gs) = (
+        gpu.upload("m", &means),
+        gpu.upload("r", &recon),
+        gpu.upload("c", &counts),
+        gpu.upload("s", &labels),
+    );
     let gn = gpu.upload("n", &[7u32, n]);
     for mode in [Normalize::Paper, Normalize::Upstream, Normalize::Calibrated] {
         for bilinear in [false, true] {
@@ -187,15 +229,24 @@ fn cost_normalisation_and_painting_match_cpu() {
             };
             let pass = cost_pass(&gpu, &settings, &inputs, (57, 23)).unwrap();
             gpu.run("cost test", &pass.steps).unwrap();
-            let got_err = gpu.read::<f32>(&pass.errors, (capacity * 4) as u64).unwrap();
+            let got_err = gpu
+                .read::<f32>(&pass.errors, (capacity * 4) as u64)
+                .unwrap();
             assert_close_f32("errors", &got_err, &errors, 1e-5);
-            let got_seg = gpu.read::<f32>(&pass.seg_cost, (capacity * 4) as u64).unwrap();
-            let got_img = gpu.read::<f32>(&pass.cost_image, (57 * 23 * 4) as u64).unwrap();
+            let got_seg = gpu
+                .read::<f32>(&pass.seg_cost, (capacity * 4) as u64)
+                .unwrap();
+            let got_img = gpu
+                .read::<f32>(&pass.cost_image, (57 * 23 * 4) as u64)
+                .unwrap();
             for (i, (g, w)) in got_seg.iter().zip(&want_seg).enumerate() {
                 assert!((g - w).abs() < 1e-5, "{mode:?} segment {i}: {g} vs {w}");
             }
             for (i, (g, w)) in got_img.iter().zip(&want_img).enumerate() {
-                assert!((g - w).abs() < 1e-5, "{mode:?} bilinear={bilinear} pixel {i}: {g} vs {w}");
+                assert!(
+                    (g - w).abs() < 1e-5,
+                    "{mode:?} bilinear={bilinear} pixel {i}: {g} vs {w}"
+                );
             }
             if mode == Normalize::Upstream {
                 assert!(got_seg.iter().all(|&c| (0.0..=0.2).contains(&c)));
@@ -213,10 +264,19 @@ fn cpu_frame(vit: &VitWeights, ae: &Autoencoder, cfg: &EngineConfig, img: &RgbIm
     let feats = vit_cpu::forward(vit, &normalize(&small), s, s);
     let (labels, n) = slic_cpu::slic(&small.data, s, s, &cfg.slic);
     let dim = vit.config.embed_dim;
-    let (means, counts) = pooling::segment_means(&labels, s, s, &feats, s / 14, s / 14, dim, n as usize);
+    let (means, counts) =
+        pooling::segment_means(&labels, s, s, &feats, s / 14, s / 14, dim, n as usize);
     let errors = ae.reconstruction_error_cpu(&means, n as usize);
     let seg = cost::segment_costs(&errors, &counts, &cfg.cost);
-    cost::paint(&labels, s, s, &seg, img.width, img.height, cfg.cost.bilinear)
+    cost::paint(
+        &labels,
+        s,
+        s,
+        &seg,
+        img.width,
+        img.height,
+        cfg.cost.bilinear,
+    )
 }
 
 #[test]
@@ -230,7 +290,10 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     let cfg = EngineConfig {
         size: 112,
         precision: Precision::F32,
-        slic: SlicParams { segments: 30, ..Default::default() },
+        slic: SlicParams {
+            segments: 30,
+            ..Default::default()
+        },
         cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
     };
     let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg.clone()).unwrap();
@@ -239,18 +302,35 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     let frame = engine.process(&cam).unwrap();
     assert_eq!((frame.width, frame.height), (150, 90));
     let want = cpu_frame(&vit, &ae, &cfg, &cam);
-    let bad = frame.cost.iter().zip(&want).filter(|(g, w)| (*g - *w).abs() > 1e-3).count();
-    assert!(bad == 0, "{bad} of {} cost pixels differ from the CPU pipeline by > 1e-3", want.len());
+    let bad = frame
+        .cost
+        .iter()
+        .zip(&want)
+        .filter(|(g, w)| (*g - *w).abs() > 1e-3)
+        .count();
+    assert!(
+        bad == 0,
+        "{bad} of {} cost pixels differ from the CPU pipeline by > 1e-3",
+        want.len()
+    );
     let details = engine.last_segments(150, 90).unwrap();
     assert!(details.count > 10 && details.errors.iter().all(|e| e.is_finite()));
     let before = gpu.buffers_created();
     for _ in 0..2 {
         engine.process(&cam).unwrap();
     }
-    assert_eq!(gpu.buffers_created(), before, "steady-state frames allocated GPU buffers");
+    assert_eq!(
+        gpu.buffers_created(),
+        before,
+        "steady-state frames allocated GPU buffers"
+    );
     // A uniform image still has position-dependent features (position embeddings), so
     // costs vary; they must stay finite and in range, and match the CPU pipeline.
-    let grey = RgbImage { width: 64, height: 48, data: vec![90; 64 * 48 * 3] };
+    let grey = RgbImage {
+        width: 64,
+        height: 48,
+        data: vec![90; 64 * 48 * 3],
+    };
     let f = engine.process(&grey).unwrap();
     assert!(f.cost.iter().all(|c| (0.0..=1.0).contains(c)));
     let want = cpu_frame(&vit, &ae, &cfg, &grey);

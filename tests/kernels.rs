@@ -29,8 +29,19 @@ fn matmul_kernels_match_cpu() {
     for kernel in [MatmulKernel::Register, MatmulKernel::Tiled] {
         for elem in [Elem::F32, Elem::F16] {
             // K = 1, 13: the register kernel falls back to tiled; 68, 588, 384: vec4 path
-            for (m, n, k) in [(1, 1, 1), (37, 70, 13), (65, 130, 68), (130, 64, 588), (33, 37, 384)] {
-                for epi in [Epilogue::Bias, Epilogue::BiasGelu, Epilogue::Residual, Epilogue::BiasRelu] {
+            for (m, n, k) in [
+                (1, 1, 1),
+                (37, 70, 13),
+                (65, 130, 68),
+                (130, 64, 588),
+                (33, 37, 384),
+            ] {
+                for epi in [
+                    Epilogue::Bias,
+                    Epilogue::BiasGelu,
+                    Epilogue::Residual,
+                    Epilogue::BiasRelu,
+                ] {
                     run_matmul(&gpu, kernel, elem, epi, m, n, k);
                 }
             }

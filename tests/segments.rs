@@ -5,12 +5,16 @@ mod common;
 
 use common::*;
 use stepp::features::preprocess::{RgbImage, resize_linear};
+use stepp::segments::SlicParams;
 use stepp::segments::cpu;
 use stepp::segments::slic::GpuSlic;
-use stepp::segments::SlicParams;
 
 fn photo(w: usize, h: usize) -> RgbImage {
-    resize_linear(&RgbImage::open(&fixture("preprocess/src.png")).unwrap(), w, h)
+    resize_linear(
+        &RgbImage::open(&fixture("preprocess/src.png")).unwrap(),
+        w,
+        h,
+    )
 }
 
 /// Every label in 0..n is present, 4-connected, and (but for the first pixel's) >= min_size.
@@ -41,14 +45,25 @@ fn check_segmentation(labels: &[u32], n: u32, h: usize, w: usize, min_size: u32)
                     stack.push(q);
                 }
             };
-            if x > 0 { push(p - 1) }
-            if x + 1 < w { push(p + 1) }
-            if y > 0 { push(p - w) }
-            if y + 1 < h { push(p + w) }
+            if x > 0 {
+                push(p - 1)
+            }
+            if x + 1 < w {
+                push(p + 1)
+            }
+            if y > 0 {
+                push(p - w)
+            }
+            if y + 1 < h {
+                push(p + w)
+            }
         }
         assert_eq!(region, size[l as usize]);
         if l != labels[0] {
-            assert!(region >= min_size, "label {l} has {region} pixels < {min_size}");
+            assert!(
+                region >= min_size,
+                "label {l} has {region} pixels < {min_size}"
+            );
         }
     }
 }
@@ -58,7 +73,10 @@ fn gpu_slic_matches_cpu_twin() {
     let Some(gpu) = gpu() else { return };
     for (w, h, k) in [(700, 700, 400), (333, 250, 150), (64, 48, 12)] {
         let img = photo(w, h);
-        let params = SlicParams { segments: k, ..Default::default() };
+        let params = SlicParams {
+            segments: k,
+            ..Default::default()
+        };
         let slic = GpuSlic::new(gpu.clone(), params.clone()).unwrap();
         let (labels, n) = slic.segment(&img.data, h, w).unwrap();
         let plan = slic.plan(h, w).unwrap();
@@ -66,12 +84,22 @@ fn gpu_slic_matches_cpu_twin() {
         let cpu_raw = cpu::slic_raw(&img.data, h, w, &params);
         let same = gpu_raw.iter().zip(&cpu_raw).filter(|(a, b)| a == b).count();
         let agree = same as f64 / (h * w) as f64;
-        eprintln!("{w}x{h} K={k}: raw labels agree on {:.4}% of pixels, {n} segments", agree * 100.0);
-        assert!(agree >= 0.99, "{w}x{h}: GPU and CPU SLIC agree on only {:.3}%", agree * 100.0);
+        eprintln!(
+            "{w}x{h} K={k}: raw labels agree on {:.4}% of pixels, {n} segments",
+            agree * 100.0
+        );
+        assert!(
+            agree >= 0.99,
+            "{w}x{h}: GPU and CPU SLIC agree on only {:.3}%",
+            agree * 100.0
+        );
         // Connectivity on the GPU's own raw labels must equal the twin's exactly.
         let (cpu_labels, cpu_n) = cpu::connectivity(&gpu_raw, h, w, params.min_size(h, w));
         assert_eq!(n, cpu_n, "{w}x{h}: segment count");
-        assert!(labels == cpu_labels, "{w}x{h}: connectivity labels differ from the twin");
+        assert!(
+            labels == cpu_labels,
+            "{w}x{h}: connectivity labels differ from the twin"
+        );
         check_segmentation(&labels, n, h, w, params.min_size(h, w));
     }
 }
@@ -82,7 +110,10 @@ fn the_papers_setting_gives_about_400_segments() {
     let img = photo(700, 700);
     let slic = GpuSlic::new(gpu, SlicParams::default()).unwrap();
     let (_, n) = slic.segment(&img.data, 700, 700).unwrap();
-    assert!((340..=460).contains(&n), "{n} segments, expected 400 +/- 15%");
+    assert!(
+        (340..=460).contains(&n),
+        "{n} segments, expected 400 +/- 15%"
+    );
 }
 
 #[test]
@@ -91,14 +122,20 @@ fn uniform_and_tiny_and_non_square_images() {
     // One colour: colour distance is zero everywhere, so SLIC falls back to a compact grid.
     let (w, h) = (140, 98);
     let grey = vec![128u8; w * h * 3];
-    let params = SlicParams { segments: 40, ..Default::default() };
+    let params = SlicParams {
+        segments: 40,
+        ..Default::default()
+    };
     let slic = GpuSlic::new(gpu.clone(), params.clone()).unwrap();
     let (labels, n) = slic.segment(&grey, h, w).unwrap();
     check_segmentation(&labels, n, h, w, params.min_size(h, w));
     assert_eq!((labels.clone(), n), cpu::slic(&grey, h, w, &params));
     // Tiny: 5x4 pixels, 4 superpixels.
     let tiny = photo(5, 4);
-    let params = SlicParams { segments: 4, ..Default::default() };
+    let params = SlicParams {
+        segments: 4,
+        ..Default::default()
+    };
     let slic = GpuSlic::new(gpu.clone(), params.clone()).unwrap();
     let (labels, n) = slic.segment(&tiny.data, 4, 5).unwrap();
     assert_eq!((labels, n), cpu::slic(&tiny.data, 4, 5, &params));

@@ -66,18 +66,35 @@ impl GpuAutoencoder {
                 out_features: l.out_features,
             })
             .collect();
-        Ok(GpuAutoencoder { kernel: MatmulKernel::for_adapter(&gpu), dim: ae.input_dim(), layers, gpu })
+        Ok(GpuAutoencoder {
+            kernel: MatmulKernel::for_adapter(&gpu),
+            dim: ae.input_dim(),
+            layers,
+            gpu,
+        })
     }
 
     /// Reconstruct `input` (capacity x dim, f32); rows past `rows[0]` are skipped.
-    pub fn pass(&self, input: &wgpu::Buffer, capacity: usize, rows: &wgpu::Buffer) -> Result<AutoencoderPass> {
+    pub fn pass(
+        &self,
+        input: &wgpu::Buffer,
+        capacity: usize,
+        rows: &wgpu::Buffer,
+    ) -> Result<AutoencoderPass> {
         let gpu = &*self.gpu;
         let mut steps = vec![];
         let mut keep = vec![];
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            let out = gpu.storage_buffer("autoencoder activations", (capacity * l.out_features * 4) as u64);
-            let epi = if i == last { Epilogue::Bias } else { Epilogue::BiasRelu };
+            let out = gpu.storage_buffer(
+                "autoencoder activations",
+                (capacity * l.out_features * 4) as u64,
+            );
+            let epi = if i == last {
+                Epilogue::Bias
+            } else {
+                Epilogue::BiasRelu
+            };
             let src = if i == 0 { input } else { keep.last().unwrap() };
             let mut step = ops::matmul_capped(
                 gpu,
@@ -98,7 +115,11 @@ impl GpuAutoencoder {
             keep.push(out);
         }
         let reconstruction = keep.pop().unwrap();
-        Ok(AutoencoderPass { steps, reconstruction, keep })
+        Ok(AutoencoderPass {
+            steps,
+            reconstruction,
+            keep,
+        })
     }
 
     /// Mean squared reconstruction error of each of `rows` feature vectors (rows x dim).
@@ -111,7 +132,10 @@ impl GpuAutoencoder {
             )));
         }
         if let Some(i) = features.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Input(format!("feature row {} holds a non-finite value", i / self.dim)));
+            return Err(Error::Input(format!(
+                "feature row {} holds a non-finite value",
+                i / self.dim
+            )));
         }
         if rows == 0 {
             return Ok(vec![]);
@@ -120,14 +144,32 @@ impl GpuAutoencoder {
         let input = gpu.upload("features", features);
         let pass = self.pass(&input, rows, gpu.no_row_limit())?;
         let errors = gpu.storage_buffer("errors", (rows * 4) as u64);
-        let uniform = gpu.uniform("cost params", &CostUniform { dim: self.dim as u32, capacity: rows as u32, ..Default::default() });
-        let pipeline = gpu.pipeline(&PipelineKey::new("cost", Elem::F32, Elem::F32).entry("reconstruction_error"))?;
-        let groups = if rows <= 65535 { [rows as u32, 1, 1] } else { [65535, rows.div_ceil(65535) as u32, 1] };
+        let uniform = gpu.uniform(
+            "cost params",
+            &CostUniform {
+                dim: self.dim as u32,
+                capacity: rows as u32,
+                ..Default::default()
+            },
+        );
+        let pipeline = gpu.pipeline(
+            &PipelineKey::new("cost", Elem::F32, Elem::F32).entry("reconstruction_error"),
+        )?;
+        let groups = if rows <= 65535 {
+            [rows as u32, 1, 1]
+        } else {
+            [65535, rows.div_ceil(65535) as u32, 1]
+        };
         let mut steps = pass.steps;
         steps.push(gpu.step_with(
             "reconstruction error",
             pipeline,
-            &[(0, &uniform), (1, &input), (2, &pass.reconstruction), (5, &errors)],
+            &[
+                (0, &uniform),
+                (1, &input),
+                (2, &pass.reconstruction),
+                (5, &errors),
+            ],
             groups,
         ));
         gpu.run("autoencoder", &steps)?;

@@ -34,11 +34,25 @@ impl ErrorStats {
     pub fn from_errors(errors: &[f32]) -> ErrorStats {
         let n = errors.len().max(1) as f64;
         let mean = errors.iter().map(|&e| e as f64).sum::<f64>() / n;
-        let var = errors.iter().map(|&e| (e as f64 - mean).powi(2)).sum::<f64>() / n;
+        let var = errors
+            .iter()
+            .map(|&e| (e as f64 - mean).powi(2))
+            .sum::<f64>()
+            / n;
         let mut s = errors.to_vec();
         s.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let q = |f: f64| s.get(((s.len() as f64 - 1.0) * f).round() as usize).copied().unwrap_or(0.0);
-        ErrorStats { mean: mean as f32, std: var.sqrt() as f32, p50: q(0.5), p95: q(0.95), count: errors.len() }
+        let q = |f: f64| {
+            s.get(((s.len() as f64 - 1.0) * f).round() as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        ErrorStats {
+            mean: mean as f32,
+            std: var.sqrt() as f32,
+            p50: q(0.5),
+            p95: q(0.95),
+            count: errors.len(),
+        }
     }
 }
 
@@ -53,7 +67,10 @@ pub struct Autoencoder {
 
 fn sha256_hex(path: &Path) -> Result<String> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok(sha2::Sha256::digest(&bytes).iter().map(|b| format!("{b:02x}")).collect())
+    Ok(sha2::Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
 }
 
 impl Autoencoder {
@@ -71,7 +88,11 @@ impl Autoencoder {
     }
 
     pub fn architecture(&self) -> String {
-        self.widths().iter().map(|w| w.to_string()).collect::<Vec<_>>().join("-")
+        self.widths()
+            .iter()
+            .map(|w| w.to_string())
+            .collect::<Vec<_>>()
+            .join("-")
     }
 
     pub fn load(path: &Path) -> Result<Autoencoder> {
@@ -82,7 +103,9 @@ impl Autoencoder {
                 if got != want {
                     return Err(Error::format(
                         path,
-                        format!("sha256 {got} differs from the published {want}: corrupt or altered download"),
+                        format!(
+                            "sha256 {got} differs from the published {want}: corrupt or altered download"
+                        ),
                     ));
                 }
             }
@@ -100,10 +123,12 @@ impl Autoencoder {
         };
         if path.extension().is_some_and(|e| e == "safetensors") {
             let meta = read_metadata(path)?;
-            let num = |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0);
+            let num =
+                |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0);
             if let Some(s) = meta.get("error_stats") {
-                let v: serde_json::Value = serde_json::from_str(s)
-                    .map_err(|e| Error::format(path, format!("error_stats metadata is not JSON: {e}")))?;
+                let v: serde_json::Value = serde_json::from_str(s).map_err(|e| {
+                    Error::format(path, format!("error_stats metadata is not JSON: {e}"))
+                })?;
                 ae.stats = Some(ErrorStats {
                     mean: num(&v, "mean") as f32,
                     std: num(&v, "std") as f32,
@@ -125,7 +150,12 @@ impl Autoencoder {
         let mut idx: Vec<usize> = map
             .tensors
             .keys()
-            .filter_map(|k| k.strip_prefix(prefix)?.strip_suffix(".weight")?.parse().ok())
+            .filter_map(|k| {
+                k.strip_prefix(prefix)?
+                    .strip_suffix(".weight")?
+                    .parse()
+                    .ok()
+            })
             .collect();
         idx.sort();
         let mut layers: Vec<Linear> = vec![];
@@ -133,7 +163,11 @@ impl Autoencoder {
             let wname = format!("{prefix}{i}.weight");
             let w = map.get(&wname)?;
             if w.shape.len() != 2 {
-                return Err(Error::tensor(&map.path, &wname, format!("has shape {:?}, expected (out, in)", w.shape)));
+                return Err(Error::tensor(
+                    &map.path,
+                    &wname,
+                    format!("has shape {:?}, expected (out, in)", w.shape),
+                ));
             }
             let (out, inp) = (w.shape[0], w.shape[1]);
             if let Some(prev) = layers.last() {
@@ -141,31 +175,50 @@ impl Autoencoder {
                     return Err(Error::tensor(
                         &map.path,
                         &wname,
-                        format!("has shape {:?}, expected ({out}, {}) to follow the previous layer", w.shape, prev.out_features),
+                        format!(
+                            "has shape {:?}, expected ({out}, {}) to follow the previous layer",
+                            w.shape, prev.out_features
+                        ),
                     ));
                 }
             }
             let w = map.expect(&wname, &[out, inp])?;
             let b = map.expect(&format!("{prefix}{i}.bias"), &[out])?;
-            layers.push(Linear { weight: w.data.clone(), bias: b.data.clone(), out_features: out, in_features: inp });
+            layers.push(Linear {
+                weight: w.data.clone(),
+                bias: b.data.clone(),
+                out_features: out,
+                in_features: inp,
+            });
         }
         let first = layers.first().map(|l| l.in_features).unwrap_or(0);
         let last = layers.last().map(|l| l.out_features).unwrap_or(0);
         if layers.is_empty() || first != last {
             return Err(Error::format(
                 &map.path,
-                format!("autoencoder layers map {first} features to {last}; a reconstruction must map them to the same width"),
+                format!(
+                    "autoencoder layers map {first} features to {last}; a reconstruction must map them to the same width"
+                ),
             ));
         }
-        Ok(Autoencoder { layers, source: map.path.clone(), stats: None, extractor: None })
+        Ok(Autoencoder {
+            layers,
+            source: map.path.clone(),
+            stats: None,
+            extractor: None,
+        })
     }
 
     /// Write the project's checkpoint (safetensors + metadata), atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let names: Vec<(String, String)> =
-            (0..self.layers.len()).map(|i| (format!("layers.{i}.weight"), format!("layers.{i}.bias"))).collect();
-        let shapes: Vec<([usize; 2], [usize; 1])> =
-            self.layers.iter().map(|l| ([l.out_features, l.in_features], [l.out_features])).collect();
+        let names: Vec<(String, String)> = (0..self.layers.len())
+            .map(|i| (format!("layers.{i}.weight"), format!("layers.{i}.bias")))
+            .collect();
+        let shapes: Vec<([usize; 2], [usize; 1])> = self
+            .layers
+            .iter()
+            .map(|l| ([l.out_features, l.in_features], [l.out_features]))
+            .collect();
         let mut tensors: Vec<(&str, &[usize], &[f32])> = vec![];
         for ((l, (wn, bn)), (ws, bs)) in self.layers.iter().zip(&names).zip(&shapes) {
             tensors.push((wn, ws, &l.weight));
@@ -194,8 +247,23 @@ impl Autoencoder {
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
             let mut out = vec![0.0; rows * l.out_features];
-            let epi = if i == last { crate::features::cpu::Epilogue::Bias } else { crate::features::cpu::Epilogue::BiasRelu };
-            crate::features::cpu::matmul(&h, &l.weight, &l.bias, &[], &mut out, rows, l.out_features, l.in_features, 0, epi);
+            let epi = if i == last {
+                crate::features::cpu::Epilogue::Bias
+            } else {
+                crate::features::cpu::Epilogue::BiasRelu
+            };
+            crate::features::cpu::matmul(
+                &h,
+                &l.weight,
+                &l.bias,
+                &[],
+                &mut out,
+                rows,
+                l.out_features,
+                l.in_features,
+                0,
+                epi,
+            );
             h = out;
         }
         h
@@ -208,7 +276,9 @@ impl Autoencoder {
         let y = self.forward_cpu(x, rows);
         (0..rows)
             .map(|r| {
-                let s: f64 = (0..d).map(|i| ((x[r * d + i] - y[r * d + i]) as f64).powi(2)).sum();
+                let s: f64 = (0..d)
+                    .map(|i| ((x[r * d + i] - y[r * d + i]) as f64).powi(2))
+                    .sum();
                 (s / d as f64) as f32
             })
             .collect()
@@ -227,6 +297,10 @@ pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
     Ok(header
         .get("__metadata__")
         .and_then(|m| m.as_object())
-        .map(|m| m.iter().filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string()))).collect())
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
+                .collect()
+        })
         .unwrap_or_default())
 }

@@ -26,7 +26,12 @@ pub struct CostInputs<'a> {
     pub capacity: usize,
 }
 
-pub fn cost_pass(gpu: &Gpu, s: &CostSettings, inp: &CostInputs, (out_w, out_h): (usize, usize)) -> Result<CostPass> {
+pub fn cost_pass(
+    gpu: &Gpu,
+    s: &CostSettings,
+    inp: &CostInputs,
+    (out_w, out_h): (usize, usize),
+) -> Result<CostPass> {
     let key = |e: &'static str| PipelineKey::new("cost", Elem::F32, Elem::F32).entry(e);
     let uniform = gpu.uniform(
         "cost params",
@@ -57,26 +62,52 @@ pub fn cost_pass(gpu: &Gpu, s: &CostSettings, inp: &CostInputs, (out_w, out_h): 
     let seg_cost = gpu.storage_buffer("segment costs", (inp.capacity * 4) as u64);
     let cost_image = gpu.storage_buffer("cost image", (out_w * out_h * 4) as u64);
     let cap = inp.capacity;
-    let seg_groups = if cap <= 65535 { [cap as u32, 1, 1] } else { [65535, cap.div_ceil(65535) as u32, 1] };
+    let seg_groups = if cap <= 65535 {
+        [cap as u32, 1, 1]
+    } else {
+        [65535, cap.div_ceil(65535) as u32, 1]
+    };
     let steps = vec![
         gpu.step_with(
             "reconstruction error",
             gpu.pipeline(&key("reconstruction_error"))?,
-            &[(0, &uniform), (1, inp.means), (2, inp.reconstruction), (5, &errors)],
+            &[
+                (0, &uniform),
+                (1, inp.means),
+                (2, inp.reconstruction),
+                (5, &errors),
+            ],
             seg_groups,
         ),
         gpu.step_with(
             "segment cost",
             gpu.pipeline(&key("segment_cost"))?,
-            &[(0, &uniform), (3, inp.counts), (4, inp.seg_count), (5, &errors), (6, &seg_cost)],
+            &[
+                (0, &uniform),
+                (3, inp.counts),
+                (4, inp.seg_count),
+                (5, &errors),
+                (6, &seg_cost),
+            ],
             [1, 1, 1],
         ),
         gpu.step_with(
             "paint",
             gpu.pipeline(&key("paint"))?,
-            &[(0, &uniform), (6, &seg_cost), (7, inp.segments), (8, &cost_image)],
+            &[
+                (0, &uniform),
+                (6, &seg_cost),
+                (7, inp.segments),
+                (8, &cost_image),
+            ],
             gpu.groups_1d((out_w * out_h) as u64, 64),
         ),
     ];
-    Ok(CostPass { steps, errors, seg_cost, cost_image, keep: vec![uniform] })
+    Ok(CostPass {
+        steps,
+        errors,
+        seg_cost,
+        cost_image,
+        keep: vec![uniform],
+    })
 }

@@ -30,7 +30,9 @@ impl std::str::FromStr for Normalize {
             "paper" => Ok(Normalize::Paper),
             "upstream" => Ok(Normalize::Upstream),
             "calibrated" => Ok(Normalize::Calibrated),
-            o => Err(format!("unknown normalisation '{o}' (expected paper, upstream or calibrated)")),
+            o => Err(format!(
+                "unknown normalisation '{o}' (expected paper, upstream or calibrated)"
+            )),
         }
     }
 }
@@ -52,8 +54,15 @@ pub struct CostSettings {
 
 impl CostSettings {
     /// Defaults for a checkpoint: `calibrated` when it carries statistics, else `paper`.
-    pub fn for_model(stats: Option<ErrorStats>, normalize: Option<Normalize>) -> Result<CostSettings> {
-        let normalize = normalize.unwrap_or(if stats.is_some() { Normalize::Calibrated } else { Normalize::Paper });
+    pub fn for_model(
+        stats: Option<ErrorStats>,
+        normalize: Option<Normalize>,
+    ) -> Result<CostSettings> {
+        let normalize = normalize.unwrap_or(if stats.is_some() {
+            Normalize::Calibrated
+        } else {
+            Normalize::Paper
+        });
         if normalize == Normalize::Calibrated && stats.is_none() {
             return Err(Error::Input(
                 "--normalize calibrated needs a stepp checkpoint with training-error statistics; \
@@ -82,7 +91,10 @@ impl CostSettings {
     }
 
     pub fn spread(&self) -> f32 {
-        self.stats.as_ref().map(|s| (self.k_std * s.std).max(1e-12)).unwrap_or(1.0)
+        self.stats
+            .as_ref()
+            .map(|s| (self.k_std * s.std).max(1e-12))
+            .unwrap_or(1.0)
     }
 }
 
@@ -90,11 +102,17 @@ impl CostSettings {
 pub fn segment_costs(errors: &[f32], counts: &[u32], s: &CostSettings) -> Vec<f32> {
     let n = errors.len();
     let loss = |i: usize| if counts[i] > 0 { errors[i] } else { 1.0 }.min(s.cap);
-    let (mn, mx) = (0..n).fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), i| (a.min(loss(i)), b.max(loss(i))));
+    let (mn, mx) = (0..n).fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), i| {
+        (a.min(loss(i)), b.max(loss(i)))
+    });
     (0..n)
         .map(|i| match s.normalize {
             Normalize::Upstream => {
-                let v = if mx - mn > 0.0 { (loss(i) - mn) / (mx - mn) } else { 0.0 };
+                let v = if mx - mn > 0.0 {
+                    (loss(i) - mn) / (mx - mn)
+                } else {
+                    0.0
+                };
                 (v * s.cutoff).min(s.clamp_max)
             }
             _ if counts[i] == 0 => s.absent_cost,
@@ -108,7 +126,15 @@ pub fn segment_costs(errors: &[f32], counts: &[u32], s: &CostSettings) -> Vec<f3
 }
 
 /// Paint segment costs onto an out_w x out_h image from a w x h label image.
-pub fn paint(segments: &[u32], w: usize, h: usize, seg_cost: &[f32], out_w: usize, out_h: usize, bilinear: bool) -> Vec<f32> {
+pub fn paint(
+    segments: &[u32],
+    w: usize,
+    h: usize,
+    seg_cost: &[f32],
+    out_w: usize,
+    out_h: usize,
+    bilinear: bool,
+) -> Vec<f32> {
     let at = |x: usize, y: usize| seg_cost[segments[y.min(h - 1) * w + x.min(w - 1)] as usize];
     let mut out = vec![0.0; out_w * out_h];
     for oy in 0..out_h {
@@ -116,8 +142,10 @@ pub fn paint(segments: &[u32], w: usize, h: usize, seg_cost: &[f32], out_w: usiz
             out[oy * out_w + ox] = if !bilinear {
                 at(ox * w / out_w, oy * h / out_h)
             } else {
-                let fx = ((ox as f32 + 0.5) * w as f32 / out_w as f32 - 0.5).clamp(0.0, (w - 1) as f32);
-                let fy = ((oy as f32 + 0.5) * h as f32 / out_h as f32 - 0.5).clamp(0.0, (h - 1) as f32);
+                let fx =
+                    ((ox as f32 + 0.5) * w as f32 / out_w as f32 - 0.5).clamp(0.0, (w - 1) as f32);
+                let fy =
+                    ((oy as f32 + 0.5) * h as f32 / out_h as f32 - 0.5).clamp(0.0, (h - 1) as f32);
                 let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
                 let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
                 let mix = |a: f32, b: f32, t: f32| a * (1.0 - t) + b * t;

@@ -83,7 +83,7 @@ impl Backbone {
         weights: &VitWeights,
         precision: Precision,
         matmul: MatmulKernel,
-) -> Result<Backbone> {
+    ) -> Result<Backbone> {
         let s = precision.elem();
         let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
         let lin = |label: &str, l: &super::vit::Linear| GpuLinear {
@@ -246,7 +246,16 @@ impl Backbone {
                 "qkv",
             ));
             match &split {
-                Some(scratch) => steps.extend(ops::attention_split(gpu, self.matmul, s, t, d, &qkv, &att, scratch)?),
+                Some(scratch) => steps.extend(ops::attention_split(
+                    gpu,
+                    self.matmul,
+                    s,
+                    t,
+                    d,
+                    &qkv,
+                    &att,
+                    scratch,
+                )?),
                 None => steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?),
             }
             steps.push(labelled(
@@ -314,7 +323,11 @@ impl Backbone {
         )?);
         let mut keep = vec![cols, x, xn, qkv, att, hidden];
         keep.extend(pos);
-        keep.extend(split.into_iter().flat_map(|sc| [sc.scores, sc.probs, sc.v_t]));
+        keep.extend(
+            split
+                .into_iter()
+                .flat_map(|sc| [sc.scores, sc.probs, sc.v_t]),
+        );
         gpu.check("building the backbone plan")?;
         Ok(Plan {
             height: h,

@@ -72,7 +72,20 @@ pub struct MatmulShape {
 
 impl MatmulShape {
     pub fn new(m: usize, n: usize, k: usize) -> MatmulShape {
-        MatmulShape { m, n, k, c_row_offset: 0, lda: k, ldb: k, ldc: n, a_off: 0, b_off: 0, c_off: 0, alpha: 1.0, has_bias: true }
+        MatmulShape {
+            m,
+            n,
+            k,
+            c_row_offset: 0,
+            lda: k,
+            ldb: k,
+            ldc: n,
+            a_off: 0,
+            b_off: 0,
+            c_off: 0,
+            alpha: 1.0,
+            has_bias: true,
+        }
     }
     pub fn row_offset(mut self, rows: usize) -> MatmulShape {
         self.c_row_offset = rows;
@@ -80,7 +93,9 @@ impl MatmulShape {
     }
     /// Whether the vec4 register kernel can read it: K, strides and offsets multiples of 4.
     fn vec4_aligned(&self) -> bool {
-        [self.k, self.lda, self.ldb, self.a_off, self.b_off].iter().all(|v| v % 4 == 0)
+        [self.k, self.lda, self.ldb, self.a_off, self.b_off]
+            .iter()
+            .all(|v| v % 4 == 0)
     }
 }
 
@@ -99,7 +114,20 @@ pub fn matmul(
     gamma: &wgpu::Buffer,
     c: &wgpu::Buffer,
 ) -> Result<Step> {
-    matmul_capped(gpu, kernel, storage, output, epilogue, shape, a, b, bias, gamma, c, gpu.no_row_limit())
+    matmul_capped(
+        gpu,
+        kernel,
+        storage,
+        output,
+        epilogue,
+        shape,
+        a,
+        b,
+        bias,
+        gamma,
+        c,
+        gpu.no_row_limit(),
+    )
 }
 
 /// `matmul` whose M is further capped at run time by `rows[0]`, a GPU-side count.
@@ -119,7 +147,11 @@ pub fn matmul_capped(
     rows: &wgpu::Buffer,
 ) -> Result<Step> {
     // The register kernel reads K as vec4; other shapes fall back to the tiled kernel.
-    let kernel = if shape.vec4_aligned() { kernel } else { MatmulKernel::Tiled };
+    let kernel = if shape.vec4_aligned() {
+        kernel
+    } else {
+        MatmulKernel::Tiled
+    };
     let (shader, groups) = match kernel {
         // 16x4 invocations of 16 rows x 4 columns each: a 64 x 64 tile per workgroup
         MatmulKernel::Register => (
@@ -150,7 +182,12 @@ pub fn matmul_capped(
             has_bias: shape.has_bias as u32,
         },
     );
-    Ok(gpu.step("matmul", pipeline, &[&params, a, b, bias, gamma, c, rows], groups))
+    Ok(gpu.step(
+        "matmul",
+        pipeline,
+        &[&params, a, b, bias, gamma, c, rows],
+        groups,
+    ))
 }
 
 #[repr(C)]
@@ -281,7 +318,10 @@ impl SplitScratch {
         let stride = tokens.next_multiple_of(4);
         SplitScratch {
             scores: gpu.storage_buffer("attention scores", (tokens * stride * 4) as u64),
-            probs: gpu.storage_buffer("attention probabilities", (tokens * stride) as u64 * storage.bytes()),
+            probs: gpu.storage_buffer(
+                "attention probabilities",
+                (tokens * stride) as u64 * storage.bytes(),
+            ),
             v_t: gpu.storage_buffer("attention v^T", (64 * stride) as u64 * storage.bytes()),
             stride,
         }
@@ -315,14 +355,26 @@ pub fn attention_split(
 ) -> Result<Vec<Step>> {
     let hd = super::vit::HEAD_DIM;
     let key = |e: &'static str| PipelineKey::new("attention_split", storage, storage).entry(e);
-    let (softmax, transpose) = (gpu.pipeline(&key("softmax_rows"))?, gpu.pipeline(&key("transpose_v"))?);
+    let (softmax, transpose) = (
+        gpu.pipeline(&key("softmax_rows"))?,
+        gpu.pipeline(&key("transpose_v"))?,
+    );
     let stride = scratch.stride;
-    let rows = if tokens <= 65535 { [tokens as u32, 1, 1] } else { [65535, tokens.div_ceil(65535) as u32, 1] };
+    let rows = if tokens <= 65535 {
+        [tokens as u32, 1, 1]
+    } else {
+        [65535, tokens.div_ceil(65535) as u32, 1]
+    };
     let mut steps = vec![];
     for head in 0..dim / hd {
         let params = gpu.uniform(
             "split attention params",
-            &SplitParams { tokens: tokens as u32, dim: dim as u32, head: head as u32, stride: stride as u32 },
+            &SplitParams {
+                tokens: tokens as u32,
+                dim: dim as u32,
+                head: head as u32,
+                stride: stride as u32,
+            },
         );
         // scores = q_h k_h^T / sqrt(64), in f32
         let qk = MatmulShape {
@@ -335,14 +387,36 @@ pub fn attention_split(
             has_bias: false,
             ..MatmulShape::new(tokens, tokens, hd)
         };
-        let mut s = matmul(gpu, kernel, storage, Elem::F32, Epilogue::Bias, qk, qkv, qkv, qkv, qkv, &scratch.scores)?;
+        let mut s = matmul(
+            gpu,
+            kernel,
+            storage,
+            Elem::F32,
+            Epilogue::Bias,
+            qk,
+            qkv,
+            qkv,
+            qkv,
+            qkv,
+            &scratch.scores,
+        )?;
         s.label = "attention";
         steps.push(s);
-        let mut s = gpu.step_with("attention", softmax.clone(), &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)], rows);
+        let mut s = gpu.step_with(
+            "attention",
+            softmax.clone(),
+            &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)],
+            rows,
+        );
         s.label = "attention";
         steps.push(s);
         let groups = gpu.groups_1d((hd * stride) as u64, 64);
-        steps.push(gpu.step_with("attention", transpose.clone(), &[(0, &params), (2, qkv), (3, &scratch.v_t)], groups));
+        steps.push(gpu.step_with(
+            "attention",
+            transpose.clone(),
+            &[(0, &params), (2, qkv), (3, &scratch.v_t)],
+            groups,
+        ));
         // out[:, h*64..] = p v_h
         let pv = MatmulShape {
             lda: stride,
@@ -352,7 +426,19 @@ pub fn attention_split(
             has_bias: false,
             ..MatmulShape::new(tokens, hd, stride)
         };
-        let mut s = matmul(gpu, kernel, storage, storage, Epilogue::Bias, pv, &scratch.probs, &scratch.v_t, qkv, qkv, out)?;
+        let mut s = matmul(
+            gpu,
+            kernel,
+            storage,
+            storage,
+            Epilogue::Bias,
+            pv,
+            &scratch.probs,
+            &scratch.v_t,
+            qkv,
+            qkv,
+            out,
+        )?;
         s.label = "attention";
         steps.push(s);
     }

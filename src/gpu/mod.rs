@@ -221,7 +221,8 @@ impl Gpu {
 
     /// A one-element buffer holding u32::MAX: "no run-time cap" for kernels that take one.
     pub fn no_row_limit(&self) -> &wgpu::Buffer {
-        self.no_row_limit.get_or_init(|| self.upload("no row limit", &[u32::MAX]))
+        self.no_row_limit
+            .get_or_init(|| self.upload("no row limit", &[u32::MAX]))
     }
 
     pub fn has_f16(&self) -> bool {
@@ -305,7 +306,10 @@ impl Gpu {
                 },
                 cache: None,
             });
-        self.check(&format!("creating pipeline '{}::{}'", key.shader, key.entry))?;
+        self.check(&format!(
+            "creating pipeline '{}::{}'",
+            key.shader, key.entry
+        ))?;
         let pipeline = Arc::new(pipeline);
         self.pipelines
             .lock()
@@ -374,8 +378,11 @@ impl Gpu {
         buffers: &[&wgpu::Buffer],
         groups: [u32; 3],
     ) -> Step {
-        let bindings: Vec<(u32, &wgpu::Buffer)> =
-            buffers.iter().enumerate().map(|(i, b)| (i as u32, *b)).collect();
+        let bindings: Vec<(u32, &wgpu::Buffer)> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| (i as u32, *b))
+            .collect();
         self.step_with(label, pipeline, &bindings, groups)
     }
 

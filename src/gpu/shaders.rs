@@ -37,7 +37,10 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),
-    ("attention_split", include_str!("../../shaders/attention_split.wgsl")),
+    (
+        "attention_split",
+        include_str!("../../shaders/attention_split.wgsl"),
+    ),
     (
         "patch_embed",
         include_str!("../../shaders/patch_embed.wgsl"),
@@ -48,15 +51,24 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("pos_embed", include_str!("../../shaders/pos_embed.wgsl")),
     ("slic", include_str!("../../shaders/slic.wgsl")),
-    ("connectivity", include_str!("../../shaders/connectivity.wgsl")),
+    (
+        "connectivity",
+        include_str!("../../shaders/connectivity.wgsl"),
+    ),
     ("scan", include_str!("../../shaders/scan.wgsl")),
     (
         "pooling",
-        concat!(include_str!("../../shaders/pooling_cas.wgsl"), include_str!("../../shaders/pooling.wgsl")),
+        concat!(
+            include_str!("../../shaders/pooling_cas.wgsl"),
+            include_str!("../../shaders/pooling.wgsl")
+        ),
     ),
     (
         "pooling_native",
-        concat!(include_str!("../../shaders/pooling_native.wgsl"), include_str!("../../shaders/pooling.wgsl")),
+        concat!(
+            include_str!("../../shaders/pooling_native.wgsl"),
+            include_str!("../../shaders/pooling.wgsl")
+        ),
     ),
     ("cost", include_str!("../../shaders/cost.wgsl")),
 ];

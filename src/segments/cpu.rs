@@ -21,13 +21,18 @@ impl LabTables {
         let gamma = (0..256)
             .map(|i| {
                 let v = i as f64 / 255.0;
-                let lin = if v <= 0.04045 { v / 12.92 } else { ((v + 0.055) / 1.055).powf(2.4) };
+                let lin = if v <= 0.04045 {
+                    v / 12.92
+                } else {
+                    ((v + 0.055) / 1.055).powf(2.4)
+                };
                 // fast_slic stores the table as float, then truncates after scaling
                 ((lin as f32) * srgb_max as f32) as i32
             })
             .collect();
         let c: [f32; 9] = [
-            0.43395633, 0.37621531, 0.18984309, 0.2126729, 0.7151522, 0.072175, 0.01775782, 0.1094756, 0.87283638,
+            0.43395633, 0.37621531, 0.18984309, 0.2126729, 0.7151522, 0.072175, 0.01775782,
+            0.1094756, 0.87283638,
         ];
         let mut matrix = [0i32; 9];
         for i in 0..9 {
@@ -36,7 +41,11 @@ impl LabTables {
         let lab = (0..=srgb_max)
             .map(|i| {
                 let v = i as f32 / srgb_max as f32;
-                let f = if v > 0.008856 { v.powf(0.333333) } else { 7.787 * v + 0.137931 };
+                let f = if v > 0.008856 {
+                    v.powf(0.333333)
+                } else {
+                    7.787 * v + 0.137931
+                };
                 (f * srgb_max as f32).round() as i32
             })
             .collect();
@@ -45,12 +54,20 @@ impl LabTables {
 
     /// (L, a, b) in fast_slic's units: CIELAB x 8, a and b offset by 128.
     pub fn convert(&self, r: u8, g: u8, b: u8) -> [u32; 3] {
-        let (sr, sg, sb) = (self.gamma[r as usize], self.gamma[g as usize], self.gamma[b as usize]);
+        let (sr, sg, sb) = (
+            self.gamma[r as usize],
+            self.gamma[g as usize],
+            self.gamma[b as usize],
+        );
         let m = &self.matrix;
         let x = (m[0] * sr + m[1] * sg + m[2] * sb) >> LAB_SHIFT;
         let y = (m[3] * sr + m[4] * sg + m[5] * sb) >> LAB_SHIFT;
         let z = (m[6] * sr + m[7] * sg + m[8] * sb) >> LAB_SHIFT;
-        let (fx, fy, fz) = (self.lab[x as usize], self.lab[y as usize], self.lab[z as usize]);
+        let (fx, fy, fz) = (
+            self.lab[x as usize],
+            self.lab[y as usize],
+            self.lab[z as usize],
+        );
         let l = 116 * fy - (16 << SRGB_SHIFT);
         let a = 500 * (fx - fy) + (128 << SRGB_SHIFT);
         let bb = 200 * (fy - fz) + (128 << SRGB_SHIFT);
@@ -76,7 +93,11 @@ pub fn lab_image(rgb: &[u8], tables: &LabTables) -> Vec<u32> {
 }
 
 pub fn unpack_lab(v: u32) -> [i32; 3] {
-    [(v & 0x3ff) as i32, ((v >> 10) & 0x7ff) as i32, (v >> 21) as i32]
+    [
+        (v & 0x3ff) as i32,
+        ((v >> 10) & 0x7ff) as i32,
+        (v >> 21) as i32,
+    ]
 }
 
 /// A cluster centre: position and colour, all integers (fast_slic quantises centroids).
@@ -133,7 +154,11 @@ pub fn initial_centers(h: usize, w: usize, k: usize, lab: &[u32]) -> Vec<Center>
         i += hh;
     }
     while (centers.len() as i32) < k_ {
-        centers.push(Center { y: h_ / 2, x: w_ / 2, ..Default::default() });
+        centers.push(Center {
+            y: h_ / 2,
+            x: w_ / 2,
+            ..Default::default()
+        });
     }
     for c in &mut centers {
         let [l, a, b] = unpack_lab(lab[c.y as usize * w + c.x as usize]);
@@ -154,7 +179,14 @@ pub const UNASSIGNED: u32 = 0xFFFF;
 /// Each centre claims the pixels of its (2S+1)^2 window at distance
 /// |dL| + |da| + |db| + spatial[|dy| + |dx|]; the minimum (distance, cluster) wins.
 /// Returns the packed winner (distance << 16 | cluster) per pixel, u32::MAX if none.
-pub fn assign(lab: &[u32], h: usize, w: usize, centers: &[Center], s: i32, spatial: &[u32]) -> Vec<u32> {
+pub fn assign(
+    lab: &[u32],
+    h: usize,
+    w: usize,
+    centers: &[Center],
+    s: i32,
+    spatial: &[u32],
+) -> Vec<u32> {
     let mut best = vec![u32::MAX; h * w];
     for (k, c) in centers.iter().enumerate() {
         for dy in -s..=s {
@@ -169,7 +201,9 @@ pub fn assign(lab: &[u32], h: usize, w: usize, centers: &[Center], s: i32, spati
                 }
                 let p = y as usize * w + x as usize;
                 let [l, a, b] = unpack_lab(lab[p]);
-                let dist = (l - c.l).unsigned_abs() + (a - c.a).unsigned_abs() + (b - c.b).unsigned_abs()
+                let dist = (l - c.l).unsigned_abs()
+                    + (a - c.a).unsigned_abs()
+                    + (b - c.b).unsigned_abs()
                     + spatial[(dy.abs() + dx.abs()) as usize];
                 best[p] = best[p].min((dist << 16) | k as u32);
             }
@@ -179,7 +213,11 @@ pub fn assign(lab: &[u32], h: usize, w: usize, centers: &[Center], s: i32, spati
 }
 
 pub fn best_to_label(b: u32) -> u32 {
-    if b == u32::MAX { UNASSIGNED } else { b & 0xFFFF }
+    if b == u32::MAX {
+        UNASSIGNED
+    } else {
+        b & 0xFFFF
+    }
 }
 
 /// New centres: the rounded mean position and colour of each cluster's pixels
@@ -221,7 +259,10 @@ pub fn slic_raw(rgb: &[u8], h: usize, w: usize, params: &SlicParams) -> Vec<u32>
         let best = assign(&lab, h, w, &centers, s, &spatial);
         update(&lab, w, &best, &mut centers);
     }
-    assign(&lab, h, w, &centers, s, &spatial).into_iter().map(best_to_label).collect()
+    assign(&lab, h, w, &centers, s, &spatial)
+        .into_iter()
+        .map(best_to_label)
+        .collect()
 }
 
 /// Connectivity as fast_slic enforces it: 4-connected components of equal raw labels;
@@ -242,7 +283,10 @@ pub fn connectivity(raw: &[u32], h: usize, w: usize, min_size: u32) -> (Vec<u32>
     }
     for p in 0..n {
         let (y, x) = (p / w, p % w);
-        for q in [(x > 0).then(|| p - 1), (y > 0).then(|| p - w)].into_iter().flatten() {
+        for q in [(x > 0).then(|| p - 1), (y > 0).then(|| p - w)]
+            .into_iter()
+            .flatten()
+        {
             if raw[q] == raw[p] {
                 let (a, b) = (find(&mut parent, p as u32), find(&mut parent, q as u32));
                 let (lo, hi) = (a.min(b), a.max(b));
@@ -258,7 +302,11 @@ pub fn connectivity(raw: &[u32], h: usize, w: usize, min_size: u32) -> (Vec<u32>
     let resolve = |mut r: u32| -> u32 {
         while r != 0 && size[r as usize] < min_size {
             let leader = r as usize;
-            let nb = if leader % w > 0 { leader - 1 } else { leader - w };
+            let nb = if leader % w > 0 {
+                leader - 1
+            } else {
+                leader - w
+            };
             r = root[nb];
         }
         r

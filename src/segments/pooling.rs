@@ -3,7 +3,14 @@
 
 /// Label of the feature-grid cell (gx, gy): the label image sampled with nearest
 /// sampling, source = floor(dst * in / out), as the authors' `F.interpolate(mode='nearest')`.
-pub fn cell_segment(segments: &[u32], w: usize, h: usize, gw: usize, gh: usize, cell: usize) -> u32 {
+pub fn cell_segment(
+    segments: &[u32],
+    w: usize,
+    h: usize,
+    gw: usize,
+    gh: usize,
+    cell: usize,
+) -> u32 {
     let (gy, gx) = (cell / gw, cell % gw);
     let sy = (gy * h / gh).min(h - 1);
     let sx = (gx * w / gw).min(w - 1);
@@ -74,7 +81,11 @@ pub struct PoolingPass {
 /// (`STEPP_POOLING=cas` forces it, so both stay testable on one adapter).
 pub fn pooling_shader(gpu: &Gpu) -> &'static str {
     let native = gpu.features.contains(wgpu::Features::SHADER_FLOAT32_ATOMIC);
-    if native && std::env::var("STEPP_POOLING").as_deref() != Ok("cas") { "pooling_native" } else { "pooling" }
+    if native && std::env::var("STEPP_POOLING").as_deref() != Ok("cas") {
+        "pooling_native"
+    } else {
+        "pooling"
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -107,11 +118,22 @@ pub fn pooling_pass(
     let means = gpu.storage_buffer("segment means", (capacity * dim * 4) as u64);
     let all = gpu.groups_1d((capacity * dim).max(gw * gh * dim) as u64, 64);
     let steps = vec![
-        gpu.step_with("pooling", gpu.pipeline(&key("clear"))?, &[(0, &uniform), (3, &sums), (4, &counts)], all),
+        gpu.step_with(
+            "pooling",
+            gpu.pipeline(&key("clear"))?,
+            &[(0, &uniform), (3, &sums), (4, &counts)],
+            all,
+        ),
         gpu.step_with(
             "pooling",
             gpu.pipeline(&key("accumulate"))?,
-            &[(0, &uniform), (1, segments), (2, features), (3, &sums), (4, &counts)],
+            &[
+                (0, &uniform),
+                (1, segments),
+                (2, features),
+                (3, &sums),
+                (4, &counts),
+            ],
             gpu.groups_1d((gw * gh * dim) as u64, 64),
         ),
         gpu.step_with(
@@ -121,5 +143,10 @@ pub fn pooling_pass(
             gpu.groups_1d((capacity * dim) as u64, 64),
         ),
     ];
-    Ok(PoolingPass { steps, means, counts, keep: vec![uniform, sums] })
+    Ok(PoolingPass {
+        steps,
+        means,
+        counts,
+        keep: vec![uniform, sums],
+    })
 }

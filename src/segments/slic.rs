@@ -79,7 +79,10 @@ impl GpuSlic {
             )));
         }
         if !(params.compactness.is_finite() && params.compactness > 0.0) {
-            return Err(Error::Input(format!("SLIC compactness must be positive, got {}", params.compactness)));
+            return Err(Error::Input(format!(
+                "SLIC compactness must be positive, got {}",
+                params.compactness
+            )));
         }
         let t = LabTables::new();
         let mut tables = t.gamma.clone();
@@ -114,37 +117,83 @@ impl GpuSlic {
         let k = self.params.segments;
         let s = self.params.step(h, w);
         let key = |entry: &'static str| PipelineKey::new("slic", Elem::F32, Elem::F32).entry(entry);
-        let cc_key = |entry: &'static str| PipelineKey::new("connectivity", Elem::F32, Elem::F32).entry(entry);
-        let scan_key = |entry: &'static str| PipelineKey::new("scan", Elem::F32, Elem::F32).entry(entry);
+        let cc_key = |entry: &'static str| {
+            PipelineKey::new("connectivity", Elem::F32, Elem::F32).entry(entry)
+        };
+        let scan_key =
+            |entry: &'static str| PipelineKey::new("scan", Elem::F32, Elem::F32).entry(entry);
         let bytes = |count: usize| (count * 4) as u64;
 
         let uniform = gpu.uniform(
             "slic params",
-            &SlicUniform { width: w as u32, height: h as u32, clusters: k as u32, step: s },
+            &SlicUniform {
+                width: w as u32,
+                height: h as u32,
+                clusters: k as u32,
+                step: s,
+            },
         );
         let rgb = gpu.storage_buffer("slic rgb", bytes(n));
         let lab = gpu.storage_buffer("slic lab", bytes(n));
-        let centers = gpu.storage_buffer("slic centers", (k * std::mem::size_of::<Center>()) as u64);
-        let spatial = gpu.upload("slic spatial", &cpu::spatial_table(s, self.params.compactness));
+        let centers =
+            gpu.storage_buffer("slic centers", (k * std::mem::size_of::<Center>()) as u64);
+        let spatial = gpu.upload(
+            "slic spatial",
+            &cpu::spatial_table(s, self.params.compactness),
+        );
         let best = gpu.storage_buffer("slic best", bytes(n));
         let sums = gpu.storage_buffer("slic sums", bytes(k * 6));
         let raw = gpu.storage_buffer("slic raw labels", bytes(n));
         let pixels = gpu.groups_1d(n as u64, 64);
         let clear_groups = gpu.groups_1d(n.max(k * 6) as u64, 64);
         let cluster_groups = [k.div_ceil(64) as u32, 1, 1];
-        let assign_groups = if k <= 65535 { [k as u32, 1, 1] } else { [65535, k.div_ceil(65535) as u32, 1] };
+        let assign_groups = if k <= 65535 {
+            [k as u32, 1, 1]
+        } else {
+            [65535, k.div_ceil(65535) as u32, 1]
+        };
 
         let st = |entry: &'static str, b: &[(u32, &wgpu::Buffer)], g: [u32; 3]| -> Result<Step> {
             Ok(gpu.step_with(entry, gpu.pipeline(&key(entry))?, b, g))
         };
         let mut steps = vec![
-            st("to_lab", &[(0, &uniform), (1, &rgb), (2, &self.tables), (3, &lab)], pixels)?,
-            st("seed_colors", &[(0, &uniform), (3, &lab), (4, &centers)], cluster_groups)?,
+            st(
+                "to_lab",
+                &[(0, &uniform), (1, &rgb), (2, &self.tables), (3, &lab)],
+                pixels,
+            )?,
+            st(
+                "seed_colors",
+                &[(0, &uniform), (3, &lab), (4, &centers)],
+                cluster_groups,
+            )?,
         ];
-        let clear = st("clear_best", &[(0, &uniform), (6, &best), (7, &sums)], clear_groups)?;
-        let assign = st("assign", &[(0, &uniform), (3, &lab), (4, &centers), (5, &spatial), (6, &best)], assign_groups)?;
-        let accumulate = st("accumulate", &[(0, &uniform), (3, &lab), (6, &best), (7, &sums)], pixels)?;
-        let update = st("update_centers", &[(0, &uniform), (4, &centers), (7, &sums)], cluster_groups)?;
+        let clear = st(
+            "clear_best",
+            &[(0, &uniform), (6, &best), (7, &sums)],
+            clear_groups,
+        )?;
+        let assign = st(
+            "assign",
+            &[
+                (0, &uniform),
+                (3, &lab),
+                (4, &centers),
+                (5, &spatial),
+                (6, &best),
+            ],
+            assign_groups,
+        )?;
+        let accumulate = st(
+            "accumulate",
+            &[(0, &uniform), (3, &lab), (6, &best), (7, &sums)],
+            pixels,
+        )?;
+        let update = st(
+            "update_centers",
+            &[(0, &uniform), (4, &centers), (7, &sums)],
+            cluster_groups,
+        )?;
         // Steps are records of bind groups and pipelines; repeating one re-runs it.
         let again = |s: &Step| Step {
             label: s.label,
@@ -153,15 +202,29 @@ impl GpuSlic {
             groups: s.groups,
         };
         for _ in 0..self.params.iterations {
-            steps.extend([again(&clear), again(&assign), again(&accumulate), again(&update)]);
+            steps.extend([
+                again(&clear),
+                again(&assign),
+                again(&accumulate),
+                again(&update),
+            ]);
         }
         steps.extend([again(&clear), again(&assign)]);
-        steps.push(st("write_labels", &[(0, &uniform), (6, &best), (8, &raw)], pixels)?);
+        steps.push(st(
+            "write_labels",
+            &[(0, &uniform), (6, &best), (8, &raw)],
+            pixels,
+        )?);
 
         // Connectivity.
         let ccu = gpu.uniform(
             "connectivity params",
-            &CcUniform { width: w as u32, height: h as u32, min_size: self.params.min_size(h, w), _pad: 0 },
+            &CcUniform {
+                width: w as u32,
+                height: h as u32,
+                min_size: self.params.min_size(h, w),
+                _pad: 0,
+            },
         );
         let parent = gpu.storage_buffer("cc parent", bytes(n));
         let size = gpu.storage_buffer("cc size", bytes(n));
@@ -175,18 +238,53 @@ impl GpuSlic {
         steps.push(cc("init", &[(0, &ccu), (2, &parent), (3, &size)])?);
         steps.push(cc("merge", &[(0, &ccu), (1, &raw), (2, &parent)])?);
         steps.push(cc("flatten", &[(0, &ccu), (2, &parent), (3, &size)])?);
-        steps.push(cc("resolve", &[(0, &ccu), (2, &parent), (3, &size), (4, &kept_root), (5, &kept_flag)])?);
+        steps.push(cc(
+            "resolve",
+            &[
+                (0, &ccu),
+                (2, &parent),
+                (3, &size),
+                (4, &kept_root),
+                (5, &kept_flag),
+            ],
+        )?);
         let blocks = n.div_ceil(1024);
-        let scu = gpu.uniform("scan params", &ScanUniform { n: n as u32, blocks: blocks as u32, _pad: [0; 2] });
+        let scu = gpu.uniform(
+            "scan params",
+            &ScanUniform {
+                n: n as u32,
+                blocks: blocks as u32,
+                _pad: [0; 2],
+            },
+        );
         let block_sums = gpu.storage_buffer("scan blocks", bytes(blocks + 1));
-        let block_groups = if blocks <= 65535 { [blocks as u32, 1, 1] } else { [65535, blocks.div_ceil(65535) as u32, 1] };
+        let block_groups = if blocks <= 65535 {
+            [blocks as u32, 1, 1]
+        } else {
+            [65535, blocks.div_ceil(65535) as u32, 1]
+        };
         let sc = |entry: &'static str, b: &[(u32, &wgpu::Buffer)], g: [u32; 3]| -> Result<Step> {
             Ok(gpu.step_with(entry, gpu.pipeline(&scan_key(entry))?, b, g))
         };
-        steps.push(sc("scan_blocks", &[(0, &scu), (1, &kept_flag), (2, &rank), (3, &block_sums)], block_groups)?);
-        steps.push(sc("scan_totals", &[(0, &scu), (3, &block_sums)], [1, 1, 1])?);
-        steps.push(sc("add_offsets", &[(0, &scu), (2, &rank), (3, &block_sums)], block_groups)?);
-        steps.push(cc("relabel", &[(0, &ccu), (4, &kept_root), (6, &rank), (7, &segments)])?);
+        steps.push(sc(
+            "scan_blocks",
+            &[(0, &scu), (1, &kept_flag), (2, &rank), (3, &block_sums)],
+            block_groups,
+        )?);
+        steps.push(sc(
+            "scan_totals",
+            &[(0, &scu), (3, &block_sums)],
+            [1, 1, 1],
+        )?);
+        steps.push(sc(
+            "add_offsets",
+            &[(0, &scu), (2, &rank), (3, &block_sums)],
+            block_groups,
+        )?);
+        steps.push(cc(
+            "relabel",
+            &[(0, &ccu), (4, &kept_root), (6, &rank), (7, &segments)],
+        )?);
         gpu.check("building the SLIC plan")?;
 
         let lab_dummy = vec![0u32; n];
@@ -201,7 +299,10 @@ impl GpuSlic {
             seeds: cpu::initial_centers(h, w, k, &lab_dummy),
             centers,
             steps,
-            _keep: vec![uniform, lab, spatial, best, sums, ccu, parent, size, kept_root, kept_flag, rank, scu],
+            _keep: vec![
+                uniform, lab, spatial, best, sums, ccu, parent, size, kept_root, kept_flag, rank,
+                scu,
+            ],
         })
     }
 
@@ -227,12 +328,15 @@ impl GpuSlic {
         self.write_frame(&plan, rgb)?;
         self.gpu.run("SLIC", &plan.steps)?;
         let labels = self.gpu.read::<u32>(&plan.segments, (h * w * 4) as u64)?;
-        let count = self.gpu.read::<u32>(&plan.count, ((plan.count_index + 1) * 4) as u64)?[plan.count_index];
+        let count = self
+            .gpu
+            .read::<u32>(&plan.count, ((plan.count_index + 1) * 4) as u64)?[plan.count_index];
         Ok((labels, count))
     }
 
     /// Raw SLIC labels of the last run of `plan`, before connectivity.
     pub fn raw_labels(&self, plan: &SlicPlan) -> Result<Vec<u32>> {
-        self.gpu.read::<u32>(&plan.raw, (plan.width * plan.height * 4) as u64)
+        self.gpu
+            .read::<u32>(&plan.raw, (plan.width * plan.height * 4) as u64)
     }
 }
