@@ -200,6 +200,8 @@ fn sizes_not_divisible_by_14_are_refused() {
     );
     let err = bb.features(&vec![0.0; 10], 56, 56).unwrap_err().to_string();
     assert!(err.contains("expected 3x56x56"), "{err}");
+    // The largest input the issue names builds within the adapter's limits.
+    assert!(bb.plan(1022, 1022).is_ok());
     let mut nan = vec![0.0; 3 * 56 * 56];
     nan[5] = f32::NAN;
     let err = bb.features(&nan, 56, 56).unwrap_err().to_string();
