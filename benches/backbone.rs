@@ -1,6 +1,6 @@
 //! `cargo bench`: the same measurement as `stepp bench`, at small sizes so it finishes
 //! quickly on a software adapter. Sizes/precisions can be overridden with
-//! STEPP_BENCH_SIZES=224,448 and STEPP_BENCH_PRECISION=f16,f32.
+//! STEPP_BENCH_SIZES=224,448, STEPP_BENCH_PRECISION=f16,f32 and STEPP_BENCH_BACKENDS=wgpu,onnx.
 
 use std::sync::Arc;
 
@@ -28,7 +28,7 @@ fn main() {
         precisions: list::<Precision>("STEPP_BENCH_PRECISION", "f16,f32"),
         frames: 2,
         profile: true,
-        pipeline: true,
+        backends: list("STEPP_BENCH_BACKENDS", "wgpu"),
     };
     let w = seeded_vits14();
     if let Err(e) = run(

@@ -6,25 +6,26 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use crate::autoencoder::Autoencoder;
+use crate::backend::BackendKind;
 use crate::cost::CostSettings;
 use crate::engine::{EngineConfig, StageTimes, Stepp};
 use crate::error::Result;
+use crate::features::VitWeights;
 use crate::features::cpu::Epilogue;
 use crate::features::ops::{self, MatmulKernel, MatmulShape};
 use crate::features::preprocess::RgbImage;
 use crate::features::vit::Linear;
-use crate::features::{Backbone, VitWeights};
 use crate::gpu::{Gpu, Precision};
 use crate::segments::SlicParams;
 use crate::weights::seeded;
 
 pub struct BenchOptions {
+    pub backends: Vec<BackendKind>,
     pub sizes: Vec<usize>,
     pub precisions: Vec<Precision>,
     pub frames: usize,
+    /// Per-kernel GPU timestamps of the wgpu backbone.
     pub profile: bool,
-    /// Also time the whole per-frame pipeline (SLIC, pooling, autoencoder, cost) per stage.
-    pub pipeline: bool,
 }
 
 fn min_median(mut v: Vec<f64>) -> (f64, f64) {
@@ -72,15 +73,29 @@ pub fn matmul_gflops(
     Ok(2.0 * (m * n * k) as f64 / min / 1e9)
 }
 
-/// Run the benchmark, printing as it goes; returns the JSON report.
+/// Run the benchmark, printing as it goes; returns the JSON report. Backends are timed
+/// interleaved, frame by frame, so drift in the machine's speed affects them alike.
 pub fn run(
     gpu: Arc<Gpu>,
     weights: &VitWeights,
     weights_label: &str,
     opts: &BenchOptions,
 ) -> Result<serde_json::Value> {
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     println!("adapter: {}", gpu.describe());
     println!("weights: {weights_label}");
+    let ort_version = if opts.backends.contains(&BackendKind::Onnx) {
+        let v = crate::onnx::runtime::version()?;
+        println!(
+            "onnx: ONNX Runtime {v} ({}), {threads} threads",
+            crate::onnx::runtime::library_path()?.display()
+        );
+        Some(v)
+    } else {
+        None
+    };
     let (m, n, k) = (2500, 1536, 384);
     let mut matmuls = vec![];
     let mut best = 0.0f64;
@@ -99,128 +114,128 @@ pub fn run(
             );
         }
     }
+    let ae = seeded_autoencoder(&Autoencoder::PAPER_WIDTHS);
+    let (cw, ch) = (1280, 720);
+    let cam = RgbImage {
+        width: cw,
+        height: ch,
+        data: (0..cw * ch * 3).map(|i| ((i * 7919) % 251) as u8).collect(),
+    };
     let mut rows = vec![];
-    for &p in &opts.precisions {
-        let backbone = Backbone::new(gpu.clone(), weights, p)?;
-        for &size in &opts.sizes {
-            let img = seeded::image_input(size, size, 1);
-            backbone.features(&img, size, size)?; // warm-up: plan, pipelines, first upload
-            let mut times = vec![];
-            for _ in 0..opts.frames.max(1) {
-                let t = Instant::now();
-                backbone.features(&img, size, size)?;
-                times.push(t.elapsed().as_secs_f64());
+    for &size in &opts.sizes {
+        for &precision in &opts.precisions {
+            let config = EngineConfig {
+                size,
+                precision,
+                slic: SlicParams::default(),
+                cost: CostSettings::for_model(None, None)?,
+            };
+            let mut engines = vec![];
+            for &b in &opts.backends {
+                let e = Stepp::with_backend(gpu.clone(), weights, &ae, config.clone(), b)?;
+                e.process_timed(&cam)?; // warm-up: plans, pipelines, sessions
+                engines.push((b, e, Vec::<StageTimes>::new()));
             }
-            let (min, median) = min_median(times);
-            let gflop = weights.config.flops(size, size) / 1e9;
-            let rate = gflop / min;
-            println!(
-                "backbone {size}x{size} {}: min {:8.1} ms, median {:8.1} ms, {gflop:6.1} GFLOP, {rate:7.1} GFLOP/s = {:5.1}% of the best matmul (kernels: matmul {}, attention {})",
-                backbone.precision.name(),
-                min * 1e3,
-                median * 1e3,
-                100.0 * rate / best,
-                backbone.matmul.name(),
-                backbone.attention.name()
-            );
-            let mut row = serde_json::json!({
-                "size": size, "precision": backbone.precision.name(), "min_ms": min * 1e3,
-                "median_ms": median * 1e3, "gflop": gflop, "gflops": rate,
-                "fraction_of_best_matmul": rate / best, "matmul_kernel": backbone.matmul.name(),
-                "attention_kernel": backbone.attention.name(),
-            });
-            if opts.profile {
-                if let Some(times) = backbone.profile(&img, size, size)? {
-                    let mut by: Vec<(&str, f64)> = vec![];
-                    for (label, ms) in times {
-                        match by.iter_mut().find(|(l, _)| *l == label) {
-                            Some(e) => e.1 += ms,
-                            None => by.push((label, ms)),
-                        }
-                    }
-                    let total: f64 = by.iter().map(|(_, t)| t).sum();
-                    let parts: Vec<String> = by
-                        .iter()
-                        .map(|(l, t)| format!("{l} {:.0}%", 100.0 * t / total))
-                        .collect();
-                    println!("  GPU time by kernel ({total:.1} ms): {}", parts.join(", "));
-                    row["kernels_ms"] = serde_json::json!(
-                        by.iter()
-                            .map(|(l, t)| (l.to_string(), *t))
-                            .collect::<std::collections::BTreeMap<_, _>>()
-                    );
-                } else {
-                    println!("  (adapter has no timestamp queries: no per-kernel times)");
+            for _ in 0..opts.frames.max(1) {
+                for (_, e, times) in engines.iter_mut() {
+                    times.push(e.process_timed(&cam)?.1);
                 }
             }
-            if opts.pipeline {
-                let stages = pipeline_stages(&gpu, weights, backbone.precision, size, opts.frames)?;
-                let total = stages.preprocess
-                    + stages.backbone
-                    + stages.slic
-                    + stages.head
-                    + stages.readback;
+            let gflop = weights.config.flops(size, size) / 1e9;
+            let stat = |times: &[StageTimes], f: fn(&StageTimes) -> f64| {
+                min_median(times.iter().map(f).collect())
+            };
+            let onnx_ms = engines
+                .iter()
+                .find(|(b, _, _)| *b == BackendKind::Onnx)
+                .map(|(_, _, t)| stat(t, |t| t.backbone).0);
+            for (b, e, times) in &engines {
+                let (bb_min, bb_med) = stat(times, |t| t.backbone);
+                let frame =
+                    |t: &StageTimes| t.preprocess + t.backbone + t.slic + t.head + t.readback;
+                let (fr_min, fr_med) = min_median(times.iter().map(frame).collect());
+                let rate = gflop / (bb_min / 1e3);
+                let prec = match b {
+                    BackendKind::Wgpu => e.backbone.precision.name(),
+                    _ => precision.name(),
+                };
+                let vs_onnx = onnx_ms.map(|o| o / bb_min);
                 println!(
-                    "  frame {size}x{size} from 1280x720: preprocess {:.1} ms, backbone {:.1} ms, SLIC {:.1} ms, pooling+autoencoder+cost {:.1} ms, readback {:.1} ms; after the backbone: {:.1}% of the frame",
-                    stages.preprocess,
-                    stages.backbone,
-                    stages.slic,
-                    stages.head,
-                    stages.readback,
-                    100.0 * (stages.slic + stages.head + stages.readback) / total
+                    "{:<4} {size}x{size} {prec}: backbone min {bb_min:8.1} ms (median {bb_med:8.1}), {rate:6.1} GFLOP/s; frame min {fr_min:8.1} ms (median {fr_med:8.1}){}{}",
+                    b.name(),
+                    vs_onnx
+                        .map(|r| format!("; {r:.2}x the speed of onnx"))
+                        .unwrap_or_default(),
+                    if b == &BackendKind::Wgpu {
+                        format!(
+                            "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
+                            100.0 * rate / best,
+                            e.backbone.matmul.name(),
+                            e.backbone.attention.name()
+                        )
+                    } else {
+                        String::new()
+                    }
                 );
-                row["stages_ms"] = serde_json::json!({
-                    "preprocess": stages.preprocess, "backbone": stages.backbone, "slic": stages.slic,
-                    "pooling_autoencoder_cost": stages.head, "readback": stages.readback,
+                let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
+                let rest = med(|t| t.slic) + med(|t| t.head) + med(|t| t.readback);
+                println!(
+                    "     stages (median ms): preprocess {:.1}, backbone {:.1}, SLIC {:.1}, pooling+autoencoder+cost {:.1}, readback {:.1}; after the backbone: {:.1}% of the frame",
+                    med(|t| t.preprocess),
+                    bb_med,
+                    med(|t| t.slic),
+                    med(|t| t.head),
+                    med(|t| t.readback),
+                    100.0 * rest / fr_med
+                );
+                let mut row = serde_json::json!({
+                    "backend": b.name(), "size": size, "precision": prec, "gflop": gflop,
+                    "backbone_min_ms": bb_min, "backbone_median_ms": bb_med, "backbone_gflops": rate,
+                    "frame_min_ms": fr_min, "frame_median_ms": fr_med, "speed_vs_onnx": vs_onnx,
+                    "stages_median_ms": {"preprocess": med(|t| t.preprocess), "backbone": bb_med, "slic": med(|t| t.slic),
+                        "pooling_autoencoder_cost": med(|t| t.head), "readback": med(|t| t.readback)},
                 });
+                if b == &BackendKind::Wgpu {
+                    row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
+                    row["matmul_kernel"] = serde_json::json!(e.backbone.matmul.name());
+                    row["attention_kernel"] = serde_json::json!(e.backbone.attention.name());
+                    if opts.profile {
+                        let img = seeded::image_input(size, size, 1);
+                        if let Some(times) = e.backbone.profile(&img, size, size)? {
+                            let mut by: Vec<(&str, f64)> = vec![];
+                            for (label, ms) in times {
+                                match by.iter_mut().find(|(l, _)| *l == label) {
+                                    Some(x) => x.1 += ms,
+                                    None => by.push((label, ms)),
+                                }
+                            }
+                            let total: f64 = by.iter().map(|(_, t)| t).sum();
+                            let parts: Vec<String> = by
+                                .iter()
+                                .map(|(l, t)| format!("{l} {:.0}%", 100.0 * t / total))
+                                .collect();
+                            println!(
+                                "     GPU time by kernel ({total:.1} ms): {}",
+                                parts.join(", ")
+                            );
+                            row["kernels_ms"] = serde_json::json!(
+                                by.iter()
+                                    .map(|(l, t)| (l.to_string(), *t))
+                                    .collect::<std::collections::BTreeMap<_, _>>()
+                            );
+                        }
+                    }
+                }
+                rows.push(row);
             }
-            rows.push(row);
         }
     }
     Ok(serde_json::json!({
         "adapter": gpu.info.name, "backend": format!("{:?}", gpu.info.backend),
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),
-        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "backbone": rows,
+        "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
+        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "results": rows,
     }))
-}
-
-/// Median stage times of the whole frame (a synthetic 1280x720 camera image, a seeded
-/// paper-architecture autoencoder, 400 superpixels).
-fn pipeline_stages(
-    gpu: &Arc<Gpu>,
-    weights: &VitWeights,
-    precision: Precision,
-    size: usize,
-    frames: usize,
-) -> Result<StageTimes> {
-    let ae = seeded_autoencoder(&Autoencoder::PAPER_WIDTHS);
-    let config = EngineConfig {
-        size,
-        precision,
-        slic: SlicParams::default(),
-        cost: CostSettings::for_model(None, None)?,
-    };
-    let engine = Stepp::new(gpu.clone(), weights, &ae, config)?;
-    let (w, h) = (1280, 720);
-    let data = (0..w * h * 3).map(|i| ((i * 7919) % 251) as u8).collect();
-    let cam = RgbImage {
-        width: w,
-        height: h,
-        data,
-    };
-    engine.process_timed(&cam)?;
-    let mut all = vec![];
-    for _ in 0..frames.max(1) {
-        all.push(engine.process_timed(&cam)?.1);
-    }
-    let med = |f: fn(&StageTimes) -> f64| min_median(all.iter().map(f).collect()).1;
-    Ok(StageTimes {
-        preprocess: med(|t| t.preprocess),
-        backbone: med(|t| t.backbone),
-        slic: med(|t| t.slic),
-        head: med(|t| t.head),
-        readback: med(|t| t.readback),
-    })
 }
 
 /// An autoencoder of the given widths with seeded weights (benchmarks and the demo).

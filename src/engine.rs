@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use crate::autoencoder::Autoencoder;
 use crate::autoencoder::gpu::GpuAutoencoder;
+use crate::backend::{BackendKind, HostBackbone};
 use crate::cost::CostSettings;
 use crate::cost::gpu::{CostInputs, cost_pass};
 use crate::error::{Error, Result};
@@ -62,6 +63,8 @@ pub struct SegmentDetails {
 pub struct Stepp {
     pub gpu: Arc<Gpu>,
     pub backbone: Backbone,
+    /// When set, this computes the features instead of the WGSL backbone (onnx, cpu).
+    pub host_backbone: Option<HostBackbone>,
     pub slic: GpuSlic,
     pub autoencoder: GpuAutoencoder,
     pub config: EngineConfig,
@@ -85,6 +88,17 @@ impl Stepp {
         autoencoder: &Autoencoder,
         config: EngineConfig,
     ) -> Result<Stepp> {
+        Self::with_backend(gpu, weights, autoencoder, config, BackendKind::Wgpu)
+    }
+
+    /// An engine whose backbone features come from `backend`.
+    pub fn with_backend(
+        gpu: Arc<Gpu>,
+        weights: &VitWeights,
+        autoencoder: &Autoencoder,
+        config: EngineConfig,
+        backend: BackendKind,
+    ) -> Result<Stepp> {
         check_input_size(config.size, config.size)?;
         if autoencoder.input_dim() != weights.config.embed_dim {
             return Err(Error::Input(format!(
@@ -95,7 +109,16 @@ impl Stepp {
                 weights.config.embed_dim
             )));
         }
+        let host_backbone = match backend {
+            BackendKind::Wgpu => None,
+            other => Some(HostBackbone::new(
+                other,
+                Arc::new(weights.clone()),
+                config.precision,
+            )?),
+        };
         Ok(Stepp {
+            host_backbone,
             backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
             slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
             autoencoder: GpuAutoencoder::new(gpu.clone(), autoencoder)?,
@@ -181,9 +204,23 @@ impl Stepp {
         let t0 = Instant::now();
         let small = resize_linear(img, s, s);
         let input = normalize(&small);
-        self.backbone.write_input(&plan.backbone, &input)?;
         self.slic.write_frame(&plan.slic, &small.data)?;
         let t1 = Instant::now();
+        // A host backbone fills the features buffer itself; the WGSL backbone's steps are skipped.
+        let backbone_steps: &[Step] = match &self.host_backbone {
+            Some(host) => {
+                let f = host.features(&input, s, s)?;
+                self.gpu
+                    .queue
+                    .write_buffer(&plan.backbone.features, 0, bytemuck::cast_slice(&f));
+                &[]
+            }
+            None => {
+                self.backbone.write_input(&plan.backbone, &input)?;
+                &plan.backbone.steps
+            }
+        };
+        let t_features = Instant::now();
         let count_copy = |enc: &mut wgpu::CommandEncoder| {
             enc.copy_buffer_to_buffer(
                 &plan.slic.count,
@@ -196,7 +233,7 @@ impl Stepp {
         match times {
             None => {
                 let mut enc = self.gpu.device.create_command_encoder(&Default::default());
-                self.gpu.encode_into(&mut enc, &plan.backbone.steps);
+                self.gpu.encode_into(&mut enc, backbone_steps);
                 self.gpu.encode_into(&mut enc, &plan.slic.steps);
                 count_copy(&mut enc);
                 self.gpu.encode_into(&mut enc, &plan.head);
@@ -206,7 +243,7 @@ impl Stepp {
             Some(t) => {
                 t.preprocess = (t1 - t0).as_secs_f64() * 1e3;
                 let a = Instant::now();
-                self.gpu.run("backbone", &plan.backbone.steps)?;
+                self.gpu.run("backbone", backbone_steps)?;
                 let b = Instant::now();
                 self.gpu.run("SLIC", &plan.slic.steps)?;
                 let c = Instant::now();
@@ -216,7 +253,8 @@ impl Stepp {
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
                 let d = Instant::now();
-                t.backbone = (b - a).as_secs_f64() * 1e3;
+                // a host backbone ran between t1 and t_features
+                t.backbone = (b - a + (t_features - t1)).as_secs_f64() * 1e3;
                 t.slic = (c - b).as_secs_f64() * 1e3;
                 t.head = (d - c).as_secs_f64() * 1e3;
             }

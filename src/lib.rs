@@ -4,6 +4,7 @@
 //! machinery, with `weights` readers for the checkpoints it needs.
 
 pub mod autoencoder;
+pub mod backend;
 pub mod bench;
 pub mod cost;
 pub mod engine;
@@ -11,6 +12,7 @@ pub mod error;
 pub mod features;
 pub mod gpu;
 pub mod npy;
+pub mod onnx;
 pub mod pictures;
 pub mod segments;
 pub mod weights;

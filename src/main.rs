@@ -7,10 +7,11 @@ use std::sync::Arc;
 use clap::{Parser, Subcommand};
 use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
+use stepp::backend::BackendKind;
 use stepp::cost::{CostSettings, Normalize};
 use stepp::engine::{EngineConfig, Stepp};
+use stepp::features::VitWeights;
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
-use stepp::features::{Backbone, VitWeights};
 use stepp::gpu::{Gpu, GpuOptions, Precision};
 use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
@@ -82,6 +83,21 @@ enum Command {
         size: usize,
         #[arg(long, default_value = "f16")]
         precision: Precision,
+        /// Who runs the backbone: wgpu (the engine), onnx (ONNX Runtime) or cpu (reference).
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendKind,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the backbone as an ONNX graph for one input size (position embeddings baked in).
+    ExportOnnx {
+        #[command(flatten)]
+        weights: WeightsArgs,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        /// f16 stores the weights as float16 (widened to f32 inside the graph).
+        #[arg(long, default_value = "f32")]
+        precision: Precision,
         #[arg(long)]
         out: PathBuf,
     },
@@ -149,11 +165,15 @@ enum Command {
         /// int32 (S, S) superpixel labels.
         #[arg(long)]
         segments_out: Option<PathBuf>,
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendKind,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
         #[command(flatten)]
         weights: WeightsArgs,
+        #[arg(long, value_delimiter = ',', default_value = "wgpu,onnx")]
+        backends: Vec<BackendKind>,
         #[arg(long, value_delimiter = ',', default_value = "224,448,700")]
         sizes: Vec<usize>,
         #[arg(long, value_delimiter = ',', default_value = "f16,f32")]
@@ -163,9 +183,6 @@ enum Command {
         /// Per-kernel GPU times (timestamp queries) for each size.
         #[arg(long)]
         profile: bool,
-        /// Backbone only: skip timing the whole frame's stages.
-        #[arg(long)]
-        backbone_only: bool,
         #[arg(long)]
         json: Option<PathBuf>,
     },
@@ -221,6 +238,7 @@ fn run(cli: Cli) -> Result<()> {
             weights,
             size,
             precision,
+            backend,
             out,
         } => {
             let (w, label) = weights.load()?;
@@ -232,15 +250,21 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 (None, None) => unreachable!("clap requires one"),
             };
-            let gpu = gpu(&cli.adapter)?;
-            let backbone = Backbone::new(gpu.clone(), &w, precision)?;
             eprintln!(
-                "weights: {label}; adapter: {}; {} {}x{wd}",
-                gpu.info.name,
-                backbone.precision.name(),
-                h
+                "weights: {label}; backend {}; {} {h}x{wd}",
+                backend.name(),
+                precision.name()
             );
-            let f = backbone.features(&input, h, wd)?;
+            let w = Arc::new(w);
+            let f = stepp::backend::features(
+                backend,
+                &w,
+                precision,
+                || gpu(&cli.adapter),
+                &input,
+                h,
+                wd,
+            )?;
             npy::write_f32(&out, &[h / 14, wd / 14, w.config.embed_dim], &f)?;
             eprintln!(
                 "wrote {} ({}x{}x{})",
@@ -248,6 +272,21 @@ fn run(cli: Cli) -> Result<()> {
                 h / 14,
                 wd / 14,
                 w.config.embed_dim
+            );
+            Ok(())
+        }
+        Command::ExportOnnx {
+            weights,
+            size,
+            precision,
+            out,
+        } => {
+            let (w, label) = weights.load()?;
+            stepp::onnx::export::write(&out, &w, size, size, precision)?;
+            eprintln!(
+                "wrote {} ({label}, input 1x3x{size}x{size}, weights {})",
+                out.display(),
+                precision.name()
             );
             Ok(())
         }
@@ -331,6 +370,7 @@ fn run(cli: Cli) -> Result<()> {
             out,
             overlay,
             segments_out,
+            backend,
         } => {
             let img = RgbImage::open(&image)?;
             let (w, label) = weights.load()?;
@@ -349,7 +389,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
                 cost,
             };
-            let engine = Stepp::new(gpu(&cli.adapter)?, &w, &ae, config)?;
+            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, config, backend)?;
             eprintln!(
                 "weights: {label}; model: {} ({})",
                 model.display(),
@@ -383,7 +423,7 @@ fn run(cli: Cli) -> Result<()> {
             precision,
             frames,
             profile,
-            backbone_only,
+            backends,
             json,
         } => {
             let (w, label) = weights.load()?;
@@ -399,7 +439,7 @@ fn run(cli: Cli) -> Result<()> {
                     precisions: precision,
                     frames,
                     profile,
-                    pipeline: !backbone_only,
+                    backends,
                 },
             )?;
             if let Some(p) = json {

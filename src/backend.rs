@@ -1,0 +1,130 @@
+//! Who computes the backbone features: the engine's own WGSL kernels (`wgpu`, default),
+//! ONNX Runtime on the exported graph (`onnx`), or the CPU reference kernels (`cpu`:
+//! slow and exact, for tests and machines without an adapter). Everything after the
+//! backbone does not care which produced the features.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use crate::error::{Error, Result};
+use crate::features::Backbone;
+use crate::features::cpu;
+use crate::features::vit::{VitWeights, check_input_size};
+use crate::gpu::{Gpu, Precision};
+use crate::onnx::runtime::OrtBackbone;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum BackendKind {
+    Wgpu,
+    Onnx,
+    Cpu,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "wgpu" => Ok(BackendKind::Wgpu),
+            "onnx" => Ok(BackendKind::Onnx),
+            "cpu" => Ok(BackendKind::Cpu),
+            o => Err(format!(
+                "unknown backend '{o}' (expected wgpu, onnx or cpu)"
+            )),
+        }
+    }
+}
+
+impl BackendKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendKind::Wgpu => "wgpu",
+            BackendKind::Onnx => "onnx",
+            BackendKind::Cpu => "cpu",
+        }
+    }
+}
+
+/// A backbone that runs off the engine's GPU pipeline and hands features back to the host.
+pub enum HostBackbone {
+    Onnx {
+        weights: Arc<VitWeights>,
+        precision: Precision,
+        threads: usize,
+        sessions: Mutex<HashMap<(usize, usize), Arc<OrtBackbone>>>,
+    },
+    Cpu(Arc<VitWeights>),
+}
+
+impl HostBackbone {
+    pub fn new(
+        kind: BackendKind,
+        weights: Arc<VitWeights>,
+        precision: Precision,
+    ) -> Result<HostBackbone> {
+        match kind {
+            BackendKind::Onnx => Ok(HostBackbone::Onnx {
+                weights,
+                precision,
+                threads: std::thread::available_parallelism()
+                    .map(|n| n.get())
+                    .unwrap_or(1),
+                sessions: Mutex::new(HashMap::new()),
+            }),
+            BackendKind::Cpu => Ok(HostBackbone::Cpu(weights)),
+            BackendKind::Wgpu => Err(Error::Input(
+                "the wgpu backbone runs inside the GPU pipeline".into(),
+            )),
+        }
+    }
+
+    pub fn session(&self, h: usize, w: usize) -> Result<Option<Arc<OrtBackbone>>> {
+        let HostBackbone::Onnx {
+            weights,
+            precision,
+            threads,
+            sessions,
+        } = self
+        else {
+            return Ok(None);
+        };
+        if let Some(s) = sessions.lock().unwrap().get(&(h, w)) {
+            return Ok(Some(s.clone()));
+        }
+        let s = Arc::new(OrtBackbone::new(weights, h, w, *precision, *threads)?);
+        sessions.lock().unwrap().insert((h, w), s.clone());
+        Ok(Some(s))
+    }
+
+    /// (grid_h * grid_w, D) features of a normalised (3, h, w) input.
+    pub fn features(&self, image: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
+        check_input_size(h, w)?;
+        match self {
+            HostBackbone::Onnx { .. } => self.session(h, w)?.unwrap().features(image),
+            HostBackbone::Cpu(weights) => {
+                if image.len() != 3 * h * w {
+                    return Err(Error::Input(format!(
+                        "backbone input has {} values, expected 3x{h}x{w}",
+                        image.len()
+                    )));
+                }
+                Ok(cpu::forward(weights, image, h, w))
+            }
+        }
+    }
+}
+
+/// Features of one input with the chosen backend (the `stepp features` path).
+pub fn features(
+    kind: BackendKind,
+    weights: &Arc<VitWeights>,
+    precision: Precision,
+    gpu: impl FnOnce() -> Result<Arc<Gpu>>,
+    image: &[f32],
+    h: usize,
+    w: usize,
+) -> Result<Vec<f32>> {
+    match kind {
+        BackendKind::Wgpu => Backbone::new(gpu()?, weights, precision)?.features(image, h, w),
+        other => HostBackbone::new(other, weights.clone(), precision)?.features(image, h, w),
+    }
+}
