@@ -23,12 +23,17 @@ fn main() {
             return;
         }
     };
+    let mut backends: Vec<stepp::backend::BackendKind> = list("STEPP_BENCH_BACKENDS", "wgpu,onnx");
+    if let Err(e) = stepp::onnx::runtime::find_library() {
+        eprintln!("onnx backend left out: {e}");
+        backends.retain(|b| *b != stepp::backend::BackendKind::Onnx);
+    }
     let opts = BenchOptions {
         sizes: list("STEPP_BENCH_SIZES", "112,224"),
         precisions: list::<Precision>("STEPP_BENCH_PRECISION", "f16,f32"),
         frames: 2,
         profile: true,
-        backends: list("STEPP_BENCH_BACKENDS", "wgpu"),
+        backends,
     };
     let w = seeded_vits14();
     if let Err(e) = run(

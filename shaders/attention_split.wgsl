@@ -77,7 +77,7 @@ fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
 // v^T of one head: (64, stride), zero past the last token.
 @compute @workgroup_size(64, 1, 1)
 fn transpose_v(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * 64u;
+    let i = flat_id(gid, nwg);
     if i >= 64u * p.stride {
         return;
     }

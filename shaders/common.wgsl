@@ -13,3 +13,9 @@ fn erf_approx(x: f32) -> f32 {
 fn gelu_erf(x: f32) -> f32 {
     return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
 }
+
+// Flat index of a 1-D dispatch of 64-wide workgroups that the host split over x and y
+// (Gpu::groups_1d) to stay under the per-dimension workgroup limit.
+fn flat_id(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return gid.x + gid.y * nwg.x * 64u;
+}

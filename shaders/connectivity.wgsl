@@ -18,10 +18,6 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> kept_root: array<u32>;
 @group(0) @binding(5) var<storage, read_write> kept_flag: array<u32>;
 
-fn index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return gid.x + gid.y * nwg.x * 64u;
-}
-
 fn find(start: u32) -> u32 {
     var r = start;
     var up = atomicLoad(&parent[r]);
@@ -56,7 +52,7 @@ fn unite(pa: u32, pb: u32) {
 
 @compute @workgroup_size(64, 1, 1)
 fn init(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i < p.width * p.height {
         atomicStore(&parent[i], i);
         atomicStore(&size[i], 0u);
@@ -65,7 +61,7 @@ fn init(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
 
 @compute @workgroup_size(64, 1, 1)
 fn merge(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }
@@ -80,7 +76,7 @@ fn merge(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups)
 
 @compute @workgroup_size(64, 1, 1)
 fn flatten(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }
@@ -91,7 +87,7 @@ fn flatten(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
 
 @compute @workgroup_size(64, 1, 1)
 fn resolve(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }
@@ -113,7 +109,7 @@ fn resolve(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroup
 
 @compute @workgroup_size(64, 1, 1)
 fn relabel(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i < p.width * p.height {
         segments[i] = rank[kept_root[i]];
     }

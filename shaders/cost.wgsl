@@ -115,7 +115,7 @@ fn cost_at(x: u32, y: u32) -> f32 {
 
 @compute @workgroup_size(64, 1, 1)
 fn paint(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * 64u;
+    let i = flat_id(gid, nwg);
     if i >= p.out_w * p.out_h {
         return;
     }

@@ -1,37 +1,10 @@
-// C[M,N] = epilogue(A[M,K] . B[N,K]^T + bias[N]) tiled through workgroup memory:
+// Matmul (see matmul_common.wgsl) tiled through workgroup memory:
 // a 64x64 output tile per workgroup of 16x16 invocations, 4x4 outputs each, K in steps of 16.
 // This is the variant for real GPUs, where every loaded element is reused 64 times from
 // workgroup memory instead of being fetched again from global memory.
-// The host prepends the element aliases: S (activations/weights) and O (output).
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    c_row_offset: u32,
-    // row strides and element offsets: attention multiplies per-head slices of qkv
-    lda: u32,
-    ldb: u32,
-    ldc: u32,
-    a_off: u32,
-    b_off: u32,
-    c_off: u32,
-    alpha: f32,
-    has_bias: u32,
-}
-
-// 0: bias, 1: bias + exact GELU, 2: C = C + gamma * (acc + bias) (LayerScale + residual),
-// 3: bias + ReLU (the autoencoder)
-override EPILOGUE: u32 = 0u;
-
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<S>;
 @group(0) @binding(2) var<storage, read> b: array<S>;
-@group(0) @binding(3) var<storage, read> bias: array<S>;
-@group(0) @binding(4) var<storage, read> gamma: array<S>;
-@group(0) @binding(5) var<storage, read_write> c: array<O>;
-// rows[0] caps M at run time: the number of superpixels is only known on the GPU.
-@group(0) @binding(6) var<storage, read> rows: array<u32>;
 
 const BM: u32 = 64u;
 const BN: u32 = 64u;
@@ -55,22 +28,6 @@ fn load_b(col: u32, kk: u32) -> f32 {
     return 0.0;
 }
 
-fn epilogue(row: u32, col: u32, acc: f32) {
-    var v = p.alpha * acc;
-    if p.has_bias != 0u {
-        v += f32(bias[col]);
-    }
-    let idx = p.c_off + (row + p.c_row_offset) * p.ldc + col;
-    if EPILOGUE == 1u {
-        c[idx] = O(gelu_erf(v));
-    } else if EPILOGUE == 3u {
-        c[idx] = O(max(v, 0.0));
-    } else if EPILOGUE == 2u {
-        c[idx] = O(f32(c[idx]) + f32(gamma[col]) * v);
-    } else {
-        c[idx] = O(v);
-    }
-}
 
 @compute @workgroup_size(16, 16, 1)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid: vec3<u32>) {

@@ -18,7 +18,7 @@ struct Params {
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let pp = p.patch_size * p.patch_size;
     let row_len = 3u * pp;
-    let i = gid.x + gid.y * nwg.x * 64u;
+    let i = flat_id(gid, nwg);
     if i >= p.patches * row_len {
         return;
     }

@@ -21,13 +21,9 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> counts: array<atomic<u32>>;
 @group(0) @binding(5) var<storage, read_write> means: array<f32>;
 
-fn flat(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return gid.x + gid.y * nwg.x * 64u;
-}
-
 @compute @workgroup_size(64, 1, 1)
 fn clear(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = flat(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i < p.capacity * p.dim {
         clear_sum(i);
     }
@@ -46,7 +42,7 @@ fn cell_segment(cell: u32) -> u32 {
 
 @compute @workgroup_size(64, 1, 1)
 fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = flat(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.grid_w * p.grid_h * p.dim {
         return;
     }
@@ -64,7 +60,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 
 @compute @workgroup_size(64, 1, 1)
 fn finalize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = flat(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.capacity * p.dim {
         return;
     }

@@ -41,7 +41,7 @@ fn source_index(inv_scale: f32, out_index: u32, size: u32, t: ptr<function, f32>
 
 @compute @workgroup_size(64, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = gid.x + gid.y * nwg.x * 64u;
+    let i = flat_id(gid, nwg);
     let rows = 1u + p.grid_h * p.grid_w;
     if i >= rows * p.dim {
         return;

@@ -34,17 +34,13 @@ struct Center {
 const LAB_OFFSET: u32 = 256u;
 const MATRIX_OFFSET: u32 = 8449u; // 256 + 8193
 
-fn pixel_index(gid: vec3<u32>, nwg: vec3<u32>) -> u32 {
-    return gid.x + gid.y * nwg.x * 64u;
-}
-
 fn unpack(v: u32) -> vec3<i32> {
     return vec3<i32>(i32(v & 0x3ffu), i32((v >> 10u) & 0x7ffu), i32(v >> 21u));
 }
 
 @compute @workgroup_size(64, 1, 1)
 fn to_lab(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = pixel_index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }
@@ -67,7 +63,7 @@ fn to_lab(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups
 
 @compute @workgroup_size(64, 1, 1)
 fn clear_best(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = pixel_index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i < p.width * p.height {
         atomicStore(&best[i], 0xffffffffu);
     }
@@ -102,7 +98,7 @@ fn assign(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) l
 
 @compute @workgroup_size(64, 1, 1)
 fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = pixel_index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }
@@ -145,7 +141,7 @@ fn update_centers(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 @compute @workgroup_size(64, 1, 1)
 fn write_labels(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = pixel_index(gid, nwg);
+    let i = flat_id(gid, nwg);
     if i >= p.width * p.height {
         return;
     }

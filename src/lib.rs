@@ -7,6 +7,7 @@ pub mod autoencoder;
 pub mod backend;
 pub mod bench;
 pub mod cost;
+pub mod data;
 pub mod engine;
 pub mod error;
 pub mod features;

@@ -30,10 +30,13 @@ const COMMON: &str = include_str!("../../shaders/common.wgsl");
 
 /// Every kernel of the engine, by name.
 pub const SHADERS: &[(&str, &str)] = &[
-    ("matmul_reg", include_str!("../../shaders/matmul_reg.wgsl")),
+    (
+        "matmul_reg",
+        concat!(include_str!("../../shaders/matmul_common.wgsl"), include_str!("../../shaders/matmul_reg.wgsl")),
+    ),
     (
         "matmul_tiled",
-        include_str!("../../shaders/matmul_tiled.wgsl"),
+        concat!(include_str!("../../shaders/matmul_common.wgsl"), include_str!("../../shaders/matmul_tiled.wgsl")),
     ),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),

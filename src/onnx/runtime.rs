@@ -102,8 +102,7 @@ pub struct OrtBackbone {
 }
 
 impl OrtBackbone {
-    /// Export the backbone for h x w and open it in ONNX Runtime: the CUDA provider when
-    /// the library has it (and STEPP_ORT_PROVIDER is not `cpu`), else the CPU provider.
+    /// Export the backbone for h x w and open it in ONNX Runtime.
     pub fn new(
         weights: &VitWeights,
         h: usize,
@@ -123,16 +122,21 @@ impl OrtBackbone {
         threads: usize,
     ) -> Result<OrtBackbone> {
         let rt = runtime()?;
-        let want_cpu = std::env::var("STEPP_ORT_PROVIDER").as_deref() == Ok("cpu");
-        let cuda = ort::ep::CUDA::default();
+        // TensorRT, then CUDA, when the library has them; STEPP_ORT_PROVIDER=cpu|cuda limits it.
         use ort::ep::ExecutionProvider;
-        let use_cuda = !want_cpu && ort::ep::CUDA::is_available().unwrap_or(false);
-        let mut builder =
-            ort::session::Session::builder(&rt.env).map_err(|e| ort_err("session", e))?;
-        if use_cuda {
-            builder = builder
-                .with_execution_providers([cuda.build()])
-                .map_err(|e| ort_err("CUDA provider", e))?;
+        let limit = std::env::var("STEPP_ORT_PROVIDER").unwrap_or_default();
+        let trt = limit.is_empty() && ort::ep::TensorRT::is_available().unwrap_or(false);
+        let cuda = limit != "cpu" && ort::ep::CUDA::is_available().unwrap_or(false);
+        let mut providers = vec![];
+        if trt {
+            providers.push(ort::ep::TensorRT::default().build());
+        }
+        if cuda {
+            providers.push(ort::ep::CUDA::default().build());
+        }
+        let mut builder = ort::session::Session::builder(&rt.env).map_err(|e| ort_err("session", e))?;
+        if !providers.is_empty() {
+            builder = builder.with_execution_providers(providers).map_err(|e| ort_err("GPU provider", e))?;
         }
         let session = builder
             .with_intra_threads(threads)
@@ -145,10 +149,10 @@ impl OrtBackbone {
             width: w,
             dim,
             threads,
-            provider: if use_cuda {
-                "CUDA".into()
-            } else {
-                "CPU".into()
+            provider: match (trt, cuda) {
+                (true, _) => "TensorRT".into(),
+                (false, true) => "CUDA".into(),
+                _ => "CPU".into(),
             },
         })
     }

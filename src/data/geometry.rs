@@ -1,0 +1,221 @@
+//! Poses over time, the TF tree, and the pinhole camera with its distortion models.
+
+use glam::{DMat3, DQuat, DVec3};
+
+use super::messages::Pose;
+use crate::error::{Error, Result};
+
+/// A rigid transform (rotation then translation), f64.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Rigid {
+    pub rotation: DQuat,
+    pub translation: DVec3,
+}
+
+impl Rigid {
+    pub const IDENTITY: Rigid = Rigid { rotation: DQuat::IDENTITY, translation: DVec3::ZERO };
+
+    pub fn from_pose(p: &Pose) -> Result<Rigid> {
+        let [x, y, z] = p.position;
+        let [qx, qy, qz, qw] = p.orientation;
+        let q = DQuat::from_xyzw(qx, qy, qz, qw);
+        let vals = [x, y, z, qx, qy, qz, qw];
+        if vals.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input(format!("pose {vals:?} holds NaN or infinity")));
+        }
+        let n = q.length();
+        if !(0.5..2.0).contains(&n) {
+            return Err(Error::Input(format!("pose orientation {:?} is not a unit quaternion (norm {n:.3})", p.orientation)));
+        }
+        Ok(Rigid { rotation: q / n, translation: DVec3::new(x, y, z) })
+    }
+
+    pub fn apply(&self, p: DVec3) -> DVec3 {
+        self.rotation * p + self.translation
+    }
+    pub fn inverse(&self) -> Rigid {
+        let r = self.rotation.inverse();
+        Rigid { rotation: r, translation: -(r * self.translation) }
+    }
+    /// self * other: first `other`, then `self`.
+    pub fn then_after(&self, other: &Rigid) -> Rigid {
+        Rigid { rotation: self.rotation * other.rotation, translation: self.apply(other.translation) }
+    }
+    /// Linear position, spherical rotation.
+    pub fn lerp(&self, other: &Rigid, t: f64) -> Rigid {
+        Rigid { rotation: self.rotation.slerp(other.rotation, t), translation: self.translation.lerp(other.translation, t) }
+    }
+}
+
+/// Poses by time stamp (ns), sorted; interpolated between samples.
+#[derive(Clone, Debug, Default)]
+pub struct Trajectory {
+    pub samples: Vec<(u64, Rigid)>,
+}
+
+impl Trajectory {
+    pub fn push(&mut self, stamp: u64, pose: Rigid) {
+        self.samples.push((stamp, pose));
+    }
+    pub fn finish(&mut self) {
+        self.samples.sort_by_key(|s| s.0);
+        self.samples.dedup_by_key(|s| s.0);
+    }
+    pub fn range(&self) -> Option<(u64, u64)> {
+        Some((self.samples.first()?.0, self.samples.last()?.0))
+    }
+    /// The pose at `t`, or None outside the recorded range.
+    pub fn at(&self, t: u64) -> Option<Rigid> {
+        let (first, last) = self.range()?;
+        if t < first || t > last {
+            return None;
+        }
+        let i = self.samples.partition_point(|s| s.0 <= t);
+        if i == 0 {
+            return Some(self.samples[0].1);
+        }
+        let (t0, p0) = self.samples[i - 1];
+        if t0 == t || i == self.samples.len() {
+            return Some(p0);
+        }
+        let (t1, p1) = self.samples[i];
+        Some(p0.lerp(&p1, (t - t0) as f64 / (t1 - t0) as f64))
+    }
+}
+
+/// A TF tree: static transforms and time-varying ones, parent -> child.
+#[derive(Clone, Debug, Default)]
+pub struct TfTree {
+    /// child -> (parent, transform parent_T_child)
+    statics: std::collections::HashMap<String, (String, Rigid)>,
+    dynamics: std::collections::HashMap<String, (String, Trajectory)>,
+}
+
+impl TfTree {
+    pub fn add(&mut self, parent: &str, child: &str, stamp: u64, t: Rigid, is_static: bool) {
+        let (parent, child) = (parent.trim_start_matches('/'), child.trim_start_matches('/'));
+        if is_static {
+            self.statics.insert(child.to_string(), (parent.to_string(), t));
+        } else {
+            self.dynamics.entry(child.to_string()).or_insert_with(|| (parent.to_string(), Trajectory::default())).1.push(stamp, t);
+        }
+    }
+    pub fn finish(&mut self) {
+        for (_, tr) in self.dynamics.values_mut() {
+            tr.finish();
+        }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.statics.is_empty() && self.dynamics.is_empty()
+    }
+    /// root_T_frame and the root's name, walking up the tree at time `t`.
+    fn to_root(&self, frame: &str, t: u64) -> Option<(String, Rigid)> {
+        let mut acc = Rigid::IDENTITY;
+        let mut cur = frame.trim_start_matches('/').to_string();
+        for _ in 0..64 {
+            let step = if let Some((p, tr)) = self.statics.get(&cur) {
+                Some((p.clone(), *tr))
+            } else if let Some((p, traj)) = self.dynamics.get(&cur) {
+                Some((p.clone(), traj.at(t)?))
+            } else {
+                None
+            };
+            match step {
+                Some((p, tr)) => {
+                    acc = tr.then_after(&acc);
+                    cur = p;
+                }
+                None => return Some((cur, acc)),
+            }
+        }
+        None
+    }
+    /// target_T_source at time t (maps points in `source` to `target`), if connected.
+    pub fn lookup(&self, target: &str, source: &str, t: u64) -> Option<Rigid> {
+        let (ra, a) = self.to_root(target, t)?;
+        let (rb, b) = self.to_root(source, t)?;
+        (ra == rb).then(|| a.inverse().then_after(&b))
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Distortion {
+    None,
+    /// k1, k2, p1, p2, k3
+    PlumbBob,
+    /// k1, k2, p1, p2, k3, k4, k5, k6
+    RationalPolynomial,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Camera {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub model: Distortion,
+    pub d: Vec<f64>,
+}
+
+impl Camera {
+    pub fn from_info(info: &super::messages::CameraInfo) -> Result<Camera> {
+        let model = match info.distortion_model.as_str() {
+            "" if info.d.iter().all(|&v| v == 0.0) => Distortion::None,
+            "plumb_bob" => Distortion::PlumbBob,
+            "rational_polynomial" => Distortion::RationalPolynomial,
+            other => {
+                return Err(Error::Input(format!(
+                    "camera distortion model '{other}' is not supported (plumb_bob, rational_polynomial)"
+                )));
+            }
+        };
+        let k = info.k;
+        if !(k[0] > 0.0 && k[4] > 0.0) || k.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input(format!("camera matrix K {k:?} has no positive focal lengths")));
+        }
+        Ok(Camera { width: info.width, height: info.height, fx: k[0], fy: k[4], cx: k[2], cy: k[5], model, d: info.d.clone() })
+    }
+
+    fn coef(&self, i: usize) -> f64 {
+        self.d.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// Pixel (u, v) of a point in the optical frame (z forward), None behind z_min.
+    pub fn project(&self, p: DVec3, z_min: f64) -> Option<(f64, f64)> {
+        if p.z <= z_min {
+            return None;
+        }
+        let (x, y) = (p.x / p.z, p.y / p.z);
+        let (xd, yd) = match self.model {
+            Distortion::None => (x, y),
+            Distortion::PlumbBob | Distortion::RationalPolynomial => {
+                let r2 = x * x + y * y;
+                let (k1, k2, p1, p2, k3) = (self.coef(0), self.coef(1), self.coef(2), self.coef(3), self.coef(4));
+                let num = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2;
+                let den = if self.model == Distortion::RationalPolynomial {
+                    1.0 + self.coef(5) * r2 + self.coef(6) * r2 * r2 + self.coef(7) * r2 * r2 * r2
+                } else {
+                    1.0
+                };
+                let radial = num / den;
+                (
+                    x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                    y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
+                )
+            }
+        };
+        Some((self.fx * xd + self.cx, self.fy * yd + self.cy))
+    }
+
+    pub fn inside(&self, u: f64, v: f64) -> bool {
+        u >= 0.0 && v >= 0.0 && u < self.width as f64 && v < self.height as f64
+    }
+}
+
+/// Rotation of the camera optical frame (x right, y down, z forward) in a body frame
+/// (x forward, y left, z up): for extrinsics given as "camera looks along body x".
+pub fn optical_in_body() -> DQuat {
+    DQuat::from_mat3(&DMat3::from_cols(DVec3::new(0.0, -1.0, 0.0), DVec3::new(0.0, 0.0, -1.0), DVec3::new(1.0, 0.0, 0.0)))
+}

@@ -1,0 +1,206 @@
+//! The ROS 2 messages the pipeline reads and writes, decoded from / encoded to CDR by
+//! hand after their message definitions (`ros2msg` text, kept here for the MCAP schemas).
+
+use super::cdr::{CdrReader, CdrWriter};
+use crate::error::{Error, Result};
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Header {
+    /// Stamp in nanoseconds since the epoch.
+    pub stamp_ns: u64,
+    pub frame_id: String,
+}
+
+fn header(r: &mut CdrReader) -> Result<Header> {
+    let sec = r.i32()?;
+    let nsec = r.u32()?;
+    let frame_id = r.string()?;
+    if sec < 0 || nsec >= 1_000_000_000 {
+        return Err(Error::Input(format!("header stamp {sec}.{nsec:09} is not a valid time")));
+    }
+    Ok(Header { stamp_ns: sec as u64 * 1_000_000_000 + nsec as u64, frame_id })
+}
+
+fn write_header(w: &mut CdrWriter, h: &Header) {
+    w.i32((h.stamp_ns / 1_000_000_000) as i32).u32((h.stamp_ns % 1_000_000_000) as u32).string(&h.frame_id);
+}
+
+#[derive(Clone, Debug)]
+pub struct Image {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub is_bigendian: bool,
+    pub step: u32,
+    pub data: Vec<u8>,
+}
+
+impl Image {
+    pub const SCHEMA: &'static str = "sensor_msgs/msg/Image";
+    pub fn decode(r: &mut CdrReader) -> Result<Image> {
+        Ok(Image {
+            header: header(r)?,
+            height: r.u32()?,
+            width: r.u32()?,
+            encoding: r.string()?,
+            is_bigendian: r.u8()? != 0,
+            step: r.u32()?,
+            data: r.bytes()?.to_vec(),
+        })
+    }
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::default();
+        write_header(&mut w, &self.header);
+        w.u32(self.height).u32(self.width).string(&self.encoding).u8(self.is_bigendian as u8).u32(self.step).bytes(&self.data);
+        w.buf
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct CompressedImage {
+    pub header: Header,
+    pub format: String,
+    pub data: Vec<u8>,
+}
+
+impl CompressedImage {
+    pub const SCHEMA: &'static str = "sensor_msgs/msg/CompressedImage";
+    pub fn decode(r: &mut CdrReader) -> Result<CompressedImage> {
+        Ok(CompressedImage { header: header(r)?, format: r.string()?, data: r.bytes()?.to_vec() })
+    }
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::default();
+        write_header(&mut w, &self.header);
+        w.string(&self.format).bytes(&self.data);
+        w.buf
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct CameraInfo {
+    pub header: Header,
+    pub height: u32,
+    pub width: u32,
+    pub distortion_model: String,
+    pub d: Vec<f64>,
+    pub k: [f64; 9],
+    pub r: [f64; 9],
+    pub p: [f64; 12],
+}
+
+impl CameraInfo {
+    pub const SCHEMA: &'static str = "sensor_msgs/msg/CameraInfo";
+    pub fn decode(r: &mut CdrReader) -> Result<CameraInfo> {
+        let info = CameraInfo {
+            header: header(r)?,
+            height: r.u32()?,
+            width: r.u32()?,
+            distortion_model: r.string()?,
+            d: r.f64_seq()?,
+            k: r.f64_array::<9>()?,
+            r: r.f64_array::<9>()?,
+            p: r.f64_array::<12>()?,
+        };
+        // binning and region of interest follow; not needed
+        Ok(info)
+    }
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::default();
+        write_header(&mut w, &self.header);
+        w.u32(self.height).u32(self.width).string(&self.distortion_model).f64_seq(&self.d);
+        w.f64_array(&self.k).f64_array(&self.r).f64_array(&self.p);
+        w.u32(0).u32(0); // binning
+        w.u32(0).u32(0).u32(0).u32(0).u8(0); // roi
+        w.buf
+    }
+}
+
+/// A rigid transform: translation and unit quaternion (x, y, z, w).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Pose {
+    pub position: [f64; 3],
+    pub orientation: [f64; 4],
+}
+
+fn pose(r: &mut CdrReader) -> Result<Pose> {
+    Ok(Pose { position: r.f64_array::<3>()?, orientation: r.f64_array::<4>()? })
+}
+
+fn write_pose(w: &mut CdrWriter, p: &Pose) {
+    w.f64_array(&p.position).f64_array(&p.orientation);
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Odometry {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub pose: Pose,
+}
+
+impl Odometry {
+    pub const SCHEMA: &'static str = "nav_msgs/msg/Odometry";
+    pub fn decode(r: &mut CdrReader) -> Result<Odometry> {
+        let header = header(r)?;
+        let child_frame_id = r.string()?;
+        let pose = pose(r)?;
+        // covariance, twist: not needed
+        Ok(Odometry { header, child_frame_id, pose })
+    }
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::default();
+        write_header(&mut w, &self.header);
+        w.string(&self.child_frame_id);
+        write_pose(&mut w, &self.pose);
+        w.f64_array(&[0.0; 36]); // pose covariance
+        w.f64_array(&[0.0; 6]).f64_array(&[0.0; 36]); // twist and its covariance
+        w.buf
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PoseStamped {
+    pub header: Header,
+    pub pose: Pose,
+}
+
+impl PoseStamped {
+    pub const SCHEMA: &'static str = "geometry_msgs/msg/PoseStamped";
+    pub fn decode(r: &mut CdrReader) -> Result<PoseStamped> {
+        Ok(PoseStamped { header: header(r)?, pose: pose(r)? })
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct TransformStamped {
+    pub header: Header,
+    pub child_frame_id: String,
+    pub transform: Pose,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct TfMessage {
+    pub transforms: Vec<TransformStamped>,
+}
+
+impl TfMessage {
+    pub const SCHEMA: &'static str = "tf2_msgs/msg/TFMessage";
+    pub fn decode(r: &mut CdrReader) -> Result<TfMessage> {
+        let n = r.seq_len()?;
+        let mut transforms = Vec::with_capacity(n);
+        for _ in 0..n {
+            transforms.push(TransformStamped { header: header(r)?, child_frame_id: r.string()?, transform: pose(r)? });
+        }
+        Ok(TfMessage { transforms })
+    }
+    pub fn encode(&self) -> Vec<u8> {
+        let mut w = CdrWriter::default();
+        w.u32(self.transforms.len() as u32);
+        for t in &self.transforms {
+            write_header(&mut w, &t.header);
+            w.string(&t.child_frame_id);
+            write_pose(&mut w, &t.transform);
+        }
+        w.buf
+    }
+}

@@ -1,0 +1,140 @@
+//! Future-path projection (the paper's Sec. III-B, Fig. 3): where the walker went next,
+//! drawn into the image it saw. For image i, the walker's future positions are moved down
+//! to the ground by the camera height, expressed in the camera's optical frame at image
+//! i's stamp, projected with the camera model, and kept if in front and inside the image;
+//! optionally widened to a footprint and rasterised.
+
+use glam::DVec3;
+
+use super::geometry::{Camera, Rigid};
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Horizon {
+    /// The walker's positions at the next n image stamps (the paper: 40).
+    Frames(usize),
+    /// Positions along the future trajectory up to this many metres walked.
+    Metres(f64),
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct PathConfig {
+    pub horizon: Horizon,
+    /// Camera height above the ground, m.
+    pub camera_height: f64,
+    /// Footprint width in metres, 0 = points only.
+    pub footprint: f64,
+    /// Points closer than this in front of the camera are dropped, m.
+    pub z_min: f64,
+}
+
+impl Default for PathConfig {
+    fn default() -> Self {
+        PathConfig { horizon: Horizon::Frames(40), camera_height: 1.6, footprint: 0.3, z_min: 0.1 }
+    }
+}
+
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FramePath {
+    pub stamp_ns: u64,
+    /// Projected future ground points, in order, sub-pixel.
+    pub points: Vec<[f64; 2]>,
+    /// Rasterised footprint pixels [u, v].
+    pub pixels: Vec<[u32; 2]>,
+}
+
+/// Ground points under the camera's future positions (world frame, z up).
+pub fn future_ground_points(
+    camera_pose: &dyn Fn(u64) -> Option<Rigid>,
+    now: u64,
+    future_stamps: &[u64],
+    horizon: Horizon,
+    height: f64,
+) -> Vec<DVec3> {
+    let ground = |p: Rigid| p.translation - DVec3::Z * height;
+    match horizon {
+        Horizon::Frames(n) => future_stamps
+            .iter()
+            .filter(|&&t| t > now)
+            .take(n)
+            .filter_map(|&t| camera_pose(t).map(ground))
+            .collect(),
+        Horizon::Metres(m) => {
+            let mut out = vec![];
+            let mut walked = 0.0;
+            let mut last: Option<DVec3> = camera_pose(now).map(ground);
+            for &t in future_stamps.iter().filter(|&&t| t > now) {
+                let Some(g) = camera_pose(t).map(ground) else { break };
+                if let Some(l) = last {
+                    walked += (g - l).truncate().length();
+                }
+                if walked > m {
+                    break;
+                }
+                out.push(g);
+                last = Some(g);
+            }
+            out
+        }
+    }
+}
+
+/// Fill a convex polygon (pixel centres inside) into `mask`.
+fn fill_convex(poly: &[(f64, f64)], w: u32, h: u32, mask: &mut [bool]) {
+    let (ymin, ymax) = poly.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let y0 = (ymin - 0.5).ceil().max(0.0) as i64;
+    let y1 = (ymax - 0.5).floor().min(h as f64 - 1.0) as i64;
+    for y in y0..=y1 {
+        let yc = y as f64 + 0.5;
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        for i in 0..poly.len() {
+            let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
+            if (a.1 <= yc && b.1 > yc) || (b.1 <= yc && a.1 > yc) {
+                let x = a.0 + (yc - a.1) / (b.1 - a.1) * (b.0 - a.0);
+                lo = lo.min(x);
+                hi = hi.max(x);
+            }
+        }
+        if lo > hi {
+            continue;
+        }
+        let x0 = (lo - 0.5).ceil().max(0.0) as i64;
+        let x1 = (hi - 0.5).floor().min(w as f64 - 1.0) as i64;
+        for x in x0..=x1 {
+            mask[y as usize * w as usize + x as usize] = true;
+        }
+    }
+}
+
+/// Project the ground points into the camera at `camera_now` (world_T_camera).
+pub fn project(cam: &Camera, camera_now: &Rigid, ground: &[DVec3], cfg: &PathConfig, stamp_ns: u64) -> FramePath {
+    let to_cam = camera_now.inverse();
+    let proj = |g: DVec3| cam.project(to_cam.apply(g), cfg.z_min);
+    let points: Vec<[f64; 2]> = ground
+        .iter()
+        .filter_map(|&g| proj(g))
+        .filter(|&(u, v)| cam.inside(u, v))
+        .map(|(u, v)| [u, v])
+        .collect();
+    let mut pixels = vec![];
+    if cfg.footprint > 0.0 && ground.len() >= 2 {
+        let mut mask = vec![false; (cam.width * cam.height) as usize];
+        for seg in ground.windows(2) {
+            let dir = (seg[1] - seg[0]).truncate();
+            if dir.length() < 1e-6 {
+                continue;
+            }
+            let lateral = DVec3::new(-dir.y, dir.x, 0.0).normalize() * (cfg.footprint / 2.0);
+            let corners = [seg[0] + lateral, seg[1] + lateral, seg[1] - lateral, seg[0] - lateral];
+            let quad: Option<Vec<(f64, f64)>> = corners.iter().map(|&c| proj(c)).collect();
+            if let Some(quad) = quad {
+                fill_convex(&quad, cam.width, cam.height, &mut mask);
+            }
+        }
+        for (i, &m) in mask.iter().enumerate() {
+            if m {
+                pixels.push([(i % cam.width as usize) as u32, (i / cam.width as usize) as u32]);
+            }
+        }
+    }
+    FramePath { stamp_ns, points, pixels }
+}

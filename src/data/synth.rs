@@ -1,0 +1,347 @@
+//! `stepp synth`: synthetic walks, the project's answer to the paper's Unreal plugin. A
+//! procedural outdoor scene (a trail through grass, boxes, posts, trees and water) is ray
+//! cast on the CPU from a camera carried at human height along the trail, and written as a
+//! ROS 2 MCAP with RGB, aligned depth (16UC1), CameraInfo, Odometry, TF and a ground-truth
+//! traversability mask per frame. Deterministic for a seed.
+
+use std::io::{Seek, Write};
+use std::path::Path;
+
+use glam::{DQuat, DVec3};
+
+use super::geometry::{Rigid, optical_in_body};
+use super::messages::{CameraInfo, Header, Image, Odometry, Pose, TfMessage, TransformStamped};
+use super::schemas;
+use crate::error::{Error, Result};
+
+#[derive(Clone, Debug)]
+pub struct SynthConfig {
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub seed: u64,
+    /// Image rate, Hz; odometry runs at three times this.
+    pub rate: f64,
+    pub speed: f64,
+    pub camera_height: f64,
+    /// Downward pitch of the camera, degrees.
+    pub pitch_deg: f64,
+}
+
+impl Default for SynthConfig {
+    fn default() -> Self {
+        SynthConfig { frames: 64, width: 320, height: 240, seed: 1, rate: 10.0, speed: 1.2, camera_height: 1.6, pitch_deg: 18.0 }
+    }
+}
+
+pub const IMAGE_TOPIC: &str = "/camera/image_raw";
+pub const DEPTH_TOPIC: &str = "/camera/depth/image_raw";
+pub const INFO_TOPIC: &str = "/camera/camera_info";
+pub const ODOM_TOPIC: &str = "/odom";
+pub const MASK_TOPIC: &str = "/ground_truth/traversable";
+
+const TRAIL_HALF_WIDTH: f64 = 0.6;
+
+/// The trail's centre line y(x) and its slope.
+fn trail(x: f64) -> (f64, f64) {
+    (1.2 * (x / 6.0).sin() + 0.4 * (x / 2.3).sin(), 0.2 * (x / 6.0).cos() + 0.4 / 2.3 * (x / 2.3).cos())
+}
+
+fn hash(seed: u64, a: i64, b: i64) -> f64 {
+    let mut z = seed ^ (a as u64).wrapping_mul(0x9E3779B97F4A7C15) ^ (b as u64).wrapping_mul(0xC2B2AE3D27D4EB4F);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+    ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Smooth value noise in [0, 1).
+fn noise(seed: u64, x: f64, y: f64) -> f64 {
+    let (xi, yi) = (x.floor(), y.floor());
+    let (fx, fy) = (x - xi, y - yi);
+    let s = |t: f64| t * t * (3.0 - 2.0 * t);
+    let (a, b) = (xi as i64, yi as i64);
+    let v00 = hash(seed, a, b);
+    let v10 = hash(seed, a + 1, b);
+    let v01 = hash(seed, a, b + 1);
+    let v11 = hash(seed, a + 1, b + 1);
+    let top = v00 + (v10 - v00) * s(fx);
+    let bot = v01 + (v11 - v01) * s(fx);
+    top + (bot - top) * s(fy)
+}
+
+#[derive(Clone, Copy)]
+enum Shape {
+    Box { min: DVec3, max: DVec3 },
+    /// vertical cylinder on the ground
+    Cylinder { x: f64, y: f64, r: f64, h: f64 },
+    Sphere { c: DVec3, r: f64 },
+}
+
+#[derive(Clone, Copy)]
+struct Object {
+    shape: Shape,
+    colour: [f64; 3],
+}
+
+struct Scene {
+    objects: Vec<Object>,
+    /// water pools: (x, y, radius)
+    pools: Vec<(f64, f64, f64)>,
+    seed: u64,
+}
+
+impl Scene {
+    fn new(seed: u64, length: f64) -> Scene {
+        let mut objects = vec![];
+        let mut pools = vec![];
+        let mut i = 0;
+        let mut x = 2.0;
+        while x < length + 20.0 {
+            let r = |k: i64| hash(seed, i, k);
+            let side = if r(0) < 0.5 { -1.0 } else { 1.0 };
+            let off = 1.6 + 3.0 * r(1);
+            let (ty, _) = trail(x);
+            let y = ty + side * off;
+            match (r(2) * 4.0) as u32 {
+                0 => {
+                    let s = 0.3 + 0.5 * r(3);
+                    objects.push(Object {
+                        shape: Shape::Box { min: DVec3::new(x - s, y - s, 0.0), max: DVec3::new(x + s, y + s, 0.4 + 0.8 * r(4)) },
+                        colour: [0.45, 0.45, 0.5],
+                    });
+                }
+                1 => objects.push(Object { shape: Shape::Cylinder { x, y, r: 0.06, h: 1.2 }, colour: [0.25, 0.18, 0.12] }),
+                2 => {
+                    let h = 1.5 + 1.5 * r(5);
+                    objects.push(Object { shape: Shape::Cylinder { x, y, r: 0.15, h }, colour: [0.35, 0.22, 0.1] });
+                    objects.push(Object { shape: Shape::Sphere { c: DVec3::new(x, y, h + 0.6), r: 1.0 }, colour: [0.1, 0.4, 0.12] });
+                }
+                _ => pools.push((x, ty + side * (1.4 + 1.5 * r(6)), 0.5 + 0.6 * r(7))),
+            }
+            x += 1.0 + 1.5 * r(8);
+            i += 1;
+        }
+        Scene { objects, pools, seed }
+    }
+
+    /// (colour, hit distance along the ray, traversable)
+    fn trace(&self, o: DVec3, d: DVec3) -> ([f64; 3], f64, bool) {
+        let mut best = (f64::INFINITY, [0.0; 3], false);
+        if d.z < -1e-9 {
+            let t = -o.z / d.z;
+            let p = o + d * t;
+            let (ty, _) = trail(p.x);
+            let on_trail = (p.y - ty).abs() < TRAIL_HALF_WIDTH;
+            let pool = self.pools.iter().any(|&(x, y, r)| (p.x - x).powi(2) + (p.y - y).powi(2) < r * r);
+            let n = noise(self.seed, p.x * 4.0, p.y * 4.0);
+            let fine = noise(self.seed ^ 7, p.x * 20.0, p.y * 20.0);
+            let c = if pool {
+                [0.12, 0.25 + 0.1 * n, 0.55 + 0.1 * n]
+            } else if on_trail {
+                [0.55 + 0.15 * n + 0.1 * fine, 0.42 + 0.1 * n, 0.28 + 0.08 * fine]
+            } else {
+                [0.2 + 0.1 * fine, 0.45 + 0.2 * n + 0.1 * fine, 0.12 + 0.05 * n]
+            };
+            best = (t, c, on_trail && !pool);
+        }
+        for ob in &self.objects {
+            let t = match ob.shape {
+                Shape::Box { min, max } => {
+                    let inv = DVec3::ONE / d;
+                    let (t0, t1) = ((min - o) * inv, (max - o) * inv);
+                    let (tn, tf) = (t0.min(t1).max_element(), t0.max(t1).min_element());
+                    (tn <= tf && tn > 0.0).then_some(tn)
+                }
+                Shape::Cylinder { x, y, r, h } => {
+                    let (ox, oy) = (o.x - x, o.y - y);
+                    let a = d.x * d.x + d.y * d.y;
+                    let b = 2.0 * (ox * d.x + oy * d.y);
+                    let c = ox * ox + oy * oy - r * r;
+                    let disc = b * b - 4.0 * a * c;
+                    (a > 1e-12 && disc >= 0.0)
+                        .then(|| (-b - disc.sqrt()) / (2.0 * a))
+                        .filter(|&t| t > 0.0 && (0.0..=h).contains(&(o.z + d.z * t)))
+                }
+                Shape::Sphere { c, r } => {
+                    let oc = o - c;
+                    let b = oc.dot(d);
+                    let disc = b * b - (oc.length_squared() - r * r);
+                    (disc >= 0.0).then(|| -b - disc.sqrt()).filter(|&t| t > 0.0)
+                }
+            };
+            if let Some(t) = t.filter(|&t| t < best.0) {
+                let shade = 0.8 + 0.2 * noise(self.seed ^ 3, (o.x + d.x * t) * 8.0, (o.z + d.z * t) * 8.0);
+                best = (t, ob.colour.map(|v| v * shade), false);
+            }
+        }
+        if best.0.is_infinite() {
+            let s = d.z.max(0.0);
+            return ([0.6 + 0.2 * s, 0.75 + 0.15 * s, 0.95], f64::INFINITY, false);
+        }
+        (best.1, best.0, best.2)
+    }
+}
+
+/// Pose of the walker's base (on the ground, facing along the trail) at time t.
+fn base_pose(cfg: &SynthConfig, t: f64) -> Rigid {
+    let x = cfg.speed * t;
+    let (y, slope) = trail(x);
+    Rigid { rotation: DQuat::from_rotation_z(slope.atan()), translation: DVec3::new(x, y, 0.0) }
+}
+
+/// base_T_camera-optical: up by the camera height, pitched down.
+pub fn camera_in_base(cfg: &SynthConfig) -> Rigid {
+    Rigid {
+        rotation: DQuat::from_rotation_y(cfg.pitch_deg.to_radians()) * optical_in_body(),
+        translation: DVec3::new(0.0, 0.0, cfg.camera_height),
+    }
+}
+
+pub fn intrinsics(cfg: &SynthConfig) -> (f64, f64, f64, f64) {
+    let f = cfg.width as f64 * 0.78;
+    (f, f, cfg.width as f64 / 2.0, cfg.height as f64 / 2.0)
+}
+
+fn pose_msg(r: &Rigid) -> Pose {
+    let q = r.rotation;
+    Pose { position: r.translation.to_array(), orientation: [q.x, q.y, q.z, q.w] }
+}
+
+/// One rendered frame: RGB, depth in mm, ground-truth mask (255 = traversable).
+pub struct Rendered {
+    pub rgb: Vec<u8>,
+    pub depth_mm: Vec<u16>,
+    pub mask: Vec<u8>,
+}
+
+pub fn render(cfg: &SynthConfig, scene_len: f64, t: f64) -> Rendered {
+    let scene = Scene::new(cfg.seed, scene_len);
+    render_in(&scene, cfg, t)
+}
+
+fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
+    let cam = base_pose(cfg, t).then_after(&camera_in_base(cfg));
+    let (fx, fy, cx, cy) = intrinsics(cfg);
+    let (w, h) = (cfg.width as usize, cfg.height as usize);
+    let mut out = Rendered { rgb: vec![0; w * h * 3], depth_mm: vec![0; w * h], mask: vec![0; w * h] };
+    for v in 0..h {
+        for u in 0..w {
+            let dir_cam = DVec3::new((u as f64 + 0.5 - cx) / fx, (v as f64 + 0.5 - cy) / fy, 1.0);
+            let d = (cam.rotation * dir_cam).normalize();
+            let (c, dist, trav) = scene.trace(cam.translation, d);
+            let i = v * w + u;
+            for k in 0..3 {
+                out.rgb[i * 3 + k] = (c[k].clamp(0.0, 1.0) * 255.0) as u8;
+            }
+            // z-depth in the optical frame: distance times the cosine to the optical axis
+            let z = dist / dir_cam.length();
+            out.depth_mm[i] = if z.is_finite() && z < 65.0 { (z * 1000.0).round() as u16 } else { 0 };
+            out.mask[i] = if trav { 255 } else { 0 };
+        }
+    }
+    out
+}
+
+/// Render a walk and write it as a ROS 2 MCAP, atomically.
+pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize)) -> Result<()> {
+    if cfg.frames == 0 || cfg.width < 16 || cfg.height < 16 {
+        return Err(Error::Input("synth needs at least 1 frame of at least 16x16 pixels".into()));
+    }
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let tmp = dir.join(format!(".{}.tmp-{}", path.file_name().and_then(|n| n.to_str()).unwrap_or("walk"), std::process::id()));
+    let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    let res = write_to(std::io::BufWriter::new(file), cfg, &mut progress);
+    match res {
+        Ok(()) => std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)),
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+fn write_to<W: Write + Seek>(w: W, cfg: &SynthConfig, progress: &mut dyn FnMut(usize)) -> Result<()> {
+    let mcap_err = |e: mcap::McapError| Error::Input(format!("writing MCAP: {e}"));
+    let mut out = mcap::Writer::new(w).map_err(mcap_err)?;
+    let schema = |out: &mut mcap::Writer<W>, name: &str, text: String| out.add_schema(name, "ros2msg", text.as_bytes());
+    let image_s = schema(&mut out, Image::SCHEMA, schemas::image()).map_err(mcap_err)?;
+    let info_s = schema(&mut out, CameraInfo::SCHEMA, schemas::camera_info()).map_err(mcap_err)?;
+    let odom_s = schema(&mut out, Odometry::SCHEMA, schemas::odometry()).map_err(mcap_err)?;
+    let tf_s = schema(&mut out, TfMessage::SCHEMA, schemas::tf_message()).map_err(mcap_err)?;
+    let meta = std::collections::BTreeMap::new();
+    let ch = |out: &mut mcap::Writer<W>, topic: &str, s: u16| out.add_channel(s, topic, "cdr", &meta);
+    let image_c = ch(&mut out, IMAGE_TOPIC, image_s).map_err(mcap_err)?;
+    let depth_c = ch(&mut out, DEPTH_TOPIC, image_s).map_err(mcap_err)?;
+    let mask_c = ch(&mut out, MASK_TOPIC, image_s).map_err(mcap_err)?;
+    let info_c = ch(&mut out, INFO_TOPIC, info_s).map_err(mcap_err)?;
+    let odom_c = ch(&mut out, ODOM_TOPIC, odom_s).map_err(mcap_err)?;
+    let tf_c = ch(&mut out, "/tf", tf_s).map_err(mcap_err)?;
+    let tf_static_c = ch(&mut out, "/tf_static", tf_s).map_err(mcap_err)?;
+    let mut seq = 0u32;
+    let mut put = |out: &mut mcap::Writer<W>, c: u16, t: u64, data: &[u8]| -> Result<()> {
+        seq += 1;
+        out.write_to_known_channel(&mcap::records::MessageHeader { channel_id: c, sequence: seq, log_time: t, publish_time: t }, data)
+            .map_err(mcap_err)
+    };
+    let t0: u64 = 1_700_000_000_000_000_000;
+    let hdr = |t: u64, f: &str| Header { stamp_ns: t, frame_id: f.into() };
+    let cam = camera_in_base(cfg);
+    put(
+        &mut out,
+        tf_static_c,
+        t0,
+        &TfMessage { transforms: vec![TransformStamped { header: hdr(t0, "base_link"), child_frame_id: "camera_optical".into(), transform: pose_msg(&cam) }] }.encode(),
+    )?;
+    let (fx, fy, cx, cy) = intrinsics(cfg);
+    let length = cfg.speed * (cfg.frames as f64 + 45.0) / cfg.rate;
+    let scene = Scene::new(cfg.seed, length);
+    let odom_dt = 1.0 / (3.0 * cfg.rate);
+    // odometry covers the frames and the 40 future frames of the last one
+    let odom_n = ((cfg.frames + 41) as f64 / cfg.rate / odom_dt) as usize;
+    let mut next_odom = 0usize;
+    for f in 0..cfg.frames {
+        let t = f as f64 / cfg.rate;
+        while next_odom <= odom_n && next_odom as f64 * odom_dt <= t + 1e-9 {
+            let to = next_odom as f64 * odom_dt;
+            let stamp = t0 + (to * 1e9).round() as u64;
+            let b = base_pose(cfg, to);
+            put(&mut out, odom_c, stamp, &Odometry { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), pose: pose_msg(&b) }.encode())?;
+            put(
+                &mut out,
+                tf_c,
+                stamp,
+                &TfMessage { transforms: vec![TransformStamped { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), transform: pose_msg(&b) }] }.encode(),
+            )?;
+            next_odom += 1;
+        }
+        let stamp = t0 + (t * 1e9).round() as u64;
+        let r = render_in(&scene, cfg, t);
+        let (w, h) = (cfg.width, cfg.height);
+        let img = |enc: &str, step: u32, data: Vec<u8>| Image { header: hdr(stamp, "camera_optical"), height: h, width: w, encoding: enc.into(), is_bigendian: false, step, data };
+        put(&mut out, image_c, stamp, &img("rgb8", w * 3, r.rgb).encode())?;
+        put(&mut out, depth_c, stamp, &img("16UC1", w * 2, r.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect()).encode())?;
+        put(&mut out, mask_c, stamp, &img("mono8", w, r.mask).encode())?;
+        let info = CameraInfo {
+            header: hdr(stamp, "camera_optical"),
+            height: h,
+            width: w,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        };
+        put(&mut out, info_c, stamp, &info.encode())?;
+        progress(f + 1);
+    }
+    // the rest of the odometry (future poses of the last frames)
+    while next_odom <= odom_n {
+        let to = next_odom as f64 * odom_dt;
+        let stamp = t0 + (to * 1e9).round() as u64;
+        let b = base_pose(cfg, to);
+        put(&mut out, odom_c, stamp, &Odometry { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), pose: pose_msg(&b) }.encode())?;
+        next_odom += 1;
+    }
+    out.finish().map_err(mcap_err)?;
+    Ok(())
+}

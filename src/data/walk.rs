@@ -1,0 +1,254 @@
+//! A recorded walk: the camera images, the camera model, the walker's trajectory and the
+//! TF tree, from a ROS 2 MCAP bag (or the authors' image folder + TUM trajectory).
+
+use std::path::{Path, PathBuf};
+
+use super::bag::{Bag, TopicInfo};
+use super::cdr::CdrReader;
+use super::geometry::{Camera, Rigid, TfTree, Trajectory};
+use super::messages::{CameraInfo, CompressedImage, Image, Odometry, PoseStamped, TfMessage};
+use crate::error::{Error, Result};
+use crate::features::preprocess::RgbImage;
+
+#[derive(Clone, Debug, Default)]
+pub struct WalkOptions {
+    pub image_topic: Option<String>,
+    pub camera_info_topic: Option<String>,
+    pub odom_topic: Option<String>,
+    /// Pose of the camera optical frame in the odometry child frame (child_T_camera).
+    pub extrinsic: Option<Rigid>,
+    /// Camera height above the ground, m.
+    pub camera_height: Option<f64>,
+    pub intrinsics: Option<Camera>,
+}
+
+pub struct Walk {
+    pub source: PathBuf,
+    pub image_topic: String,
+    /// Header stamps of the images that lie within the trajectory's time range.
+    pub image_stamps: Vec<u64>,
+    /// Images outside the trajectory's range, skipped.
+    pub skipped: usize,
+    pub camera: Camera,
+    /// odom_T_child over time.
+    pub trajectory: Trajectory,
+    pub extrinsic: Rigid,
+    pub camera_height: f64,
+    pub tf: TfTree,
+    bag: Option<Bag>,
+    folder_images: Vec<(u64, PathBuf)>,
+}
+
+fn header_stamp(data: &[u8], what: &str) -> Result<(u64, String)> {
+    let mut r = CdrReader::new(data, what)?;
+    let sec = r.i32()?;
+    let nsec = r.u32()?;
+    let frame = r.string()?;
+    if sec < 0 {
+        return Err(Error::Input(format!("{what}: negative header stamp")));
+    }
+    Ok((sec as u64 * 1_000_000_000 + nsec as u64, frame))
+}
+
+impl Walk {
+    pub fn camera_pose(&self, t: u64) -> Option<Rigid> {
+        self.trajectory.at(t).map(|p| p.then_after(&self.extrinsic))
+    }
+
+    pub fn open(path: &Path, opts: &WalkOptions) -> Result<Walk> {
+        if path.is_dir() {
+            return Self::open_folder(path, opts);
+        }
+        let bag = Bag::open(path)?;
+        let topics = bag.topics()?;
+        let rgb: Vec<TopicInfo> = topics
+            .iter()
+            .filter(|t| !(t.topic.contains("depth") && t.schema == Image::SCHEMA) && !t.topic.contains("mask"))
+            .cloned()
+            .collect();
+        let image = bag.find_topic(&rgb, &[Image::SCHEMA, CompressedImage::SCHEMA], opts.image_topic.as_deref(), "camera image", "--image-topic")?;
+        let info = match &opts.intrinsics {
+            Some(_) => None,
+            None => Some(bag.find_topic(&topics, &[CameraInfo::SCHEMA], opts.camera_info_topic.as_deref(), "CameraInfo", "--camera-info-topic (or give --intrinsics)")?),
+        };
+        let odom = bag.find_topic(&topics, &[Odometry::SCHEMA, PoseStamped::SCHEMA], opts.odom_topic.as_deref(), "odometry", "--odom-topic")?;
+        let mut stamps = vec![];
+        let mut image_frame = String::new();
+        let mut camera_info: Option<CameraInfo> = None;
+        let mut trajectory = Trajectory::default();
+        let mut child_frame = String::new();
+        let mut tf = TfTree::default();
+        for m in bag.messages()? {
+            let m = m?;
+            let what = format!("{}: {}", path.display(), m.describe());
+            if m.topic() == image.topic {
+                let (t, f) = header_stamp(&m.data, &what)?;
+                stamps.push(t);
+                image_frame = f;
+            } else if info.as_ref().is_some_and(|i| i.topic == m.topic()) && camera_info.is_none() {
+                camera_info = Some(CameraInfo::decode(&mut CdrReader::new(&m.data, &what)?)?);
+            } else if m.topic() == odom.topic {
+                let mut r = CdrReader::new(&m.data, &what)?;
+                let (stamp, pose, child) = if m.schema() == Odometry::SCHEMA {
+                    let o = Odometry::decode(&mut r)?;
+                    (o.header.stamp_ns, o.pose, o.child_frame_id)
+                } else {
+                    let p = PoseStamped::decode(&mut r)?;
+                    (p.header.stamp_ns, p.pose, String::new())
+                };
+                let pose = Rigid::from_pose(&pose).map_err(|e| Error::Input(format!("{what}: {e}")))?;
+                trajectory.push(stamp, pose);
+                child_frame = child;
+            } else if m.schema() == TfMessage::SCHEMA {
+                let is_static = m.topic().ends_with("tf_static");
+                for t in TfMessage::decode(&mut CdrReader::new(&m.data, &what)?)?.transforms {
+                    let tr = Rigid::from_pose(&t.transform).map_err(|e| Error::Input(format!("{what}: {e}")))?;
+                    tf.add(&t.header.frame_id, &t.child_frame_id, t.header.stamp_ns, tr, is_static);
+                }
+            }
+        }
+        trajectory.finish();
+        tf.finish();
+        let camera = match (&opts.intrinsics, camera_info) {
+            (Some(c), _) => c.clone(),
+            (None, Some(ci)) => Camera::from_info(&ci).map_err(|e| Error::format(path, e.to_string()))?,
+            (None, None) => return Err(Error::format(path, format!("CameraInfo topic {} holds no message", info.unwrap().topic))),
+        };
+        Self::assemble(path, image.topic, stamps, camera, trajectory, &child_frame, &image_frame, tf, opts, Some(bag), vec![])
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn assemble(
+        path: &Path,
+        image_topic: String,
+        mut stamps: Vec<u64>,
+        camera: Camera,
+        trajectory: Trajectory,
+        child_frame: &str,
+        image_frame: &str,
+        tf: TfTree,
+        opts: &WalkOptions,
+        bag: Option<Bag>,
+        folder_images: Vec<(u64, PathBuf)>,
+    ) -> Result<Walk> {
+        let Some((t0, t1)) = trajectory.range() else {
+            return Err(Error::format(path, "the odometry holds no poses"));
+        };
+        if stamps.is_empty() {
+            return Err(Error::format(path, format!("image topic {image_topic} holds no images")));
+        }
+        stamps.sort();
+        let total = stamps.len();
+        stamps.retain(|&t| t >= t0 && t <= t1);
+        if stamps.is_empty() {
+            return Err(Error::format(
+                path,
+                format!("no image lies within the odometry's time range ({:.3} s to {:.3} s): they never overlap", t0 as f64 * 1e-9, t1 as f64 * 1e-9),
+            ));
+        }
+        let skipped = total - stamps.len();
+        let mid = stamps[stamps.len() / 2];
+        let from_tf = (!child_frame.is_empty() && !image_frame.is_empty())
+            .then(|| if child_frame.trim_start_matches('/') == image_frame.trim_start_matches('/') { Some(Rigid::IDENTITY) } else { tf.lookup(child_frame, image_frame, mid) })
+            .flatten();
+        let extrinsic = match (opts.extrinsic, from_tf) {
+            (Some(e), _) => e,
+            (None, Some(e)) => e,
+            (None, None) => {
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "no TF from the odometry frame '{child_frame}' to the image frame '{image_frame}'; give the camera's pose with --extrinsic \"x y z qx qy qz qw\""
+                    ),
+                ));
+            }
+        };
+        // The camera's height above the odometry frame, which is taken to be on the ground.
+        let camera_height = match opts.camera_height {
+            Some(h) => h,
+            None if extrinsic.translation.z > 0.05 => extrinsic.translation.z,
+            None => {
+                return Err(Error::format(
+                    path,
+                    "the camera height above the ground is unknown (the odometry frame is the camera); give --camera-height",
+                ));
+            }
+        };
+        Ok(Walk { source: path.to_path_buf(), image_topic, image_stamps: stamps, skipped, camera, trajectory, extrinsic, camera_height, tf, bag, folder_images })
+    }
+
+    /// The authors' format: a folder of images named by their time stamp in seconds
+    /// (`1712345678.123456.png`) and `trajectory.txt` (TUM: t x y z qx qy qz qw), matched by
+    /// time stamp. Needs --intrinsics, --extrinsic (or the trajectory is the camera's) and
+    /// --camera-height.
+    fn open_folder(dir: &Path, opts: &WalkOptions) -> Result<Walk> {
+        let traj_path = dir.join("trajectory.txt");
+        let text = std::fs::read_to_string(&traj_path).map_err(|e| Error::io(&traj_path, e))?;
+        let mut trajectory = Trajectory::default();
+        for (i, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let v: Vec<f64> = line.split_whitespace().map(|x| x.parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| {
+                Error::format(&traj_path, format!("line {}: expected 't x y z qx qy qz qw' numbers", i + 1))
+            })?;
+            if v.len() != 8 || v[0] < 0.0 {
+                return Err(Error::format(&traj_path, format!("line {}: expected 8 values 't x y z qx qy qz qw'", i + 1)));
+            }
+            let pose = super::messages::Pose { position: [v[1], v[2], v[3]], orientation: [v[4], v[5], v[6], v[7]] };
+            let r = Rigid::from_pose(&pose).map_err(|e| Error::format(&traj_path, format!("line {}: {e}", i + 1)))?;
+            trajectory.push((v[0] * 1e9).round() as u64, r);
+        }
+        trajectory.finish();
+        let mut images = vec![];
+        for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+            let p = e.map_err(|e| Error::io(dir, e))?.path();
+            let ext = p.extension().and_then(|x| x.to_str()).unwrap_or("").to_lowercase();
+            if !["png", "jpg", "jpeg"].contains(&ext.as_str()) {
+                continue;
+            }
+            let stem = p.file_stem().and_then(|s| s.to_str()).unwrap_or("");
+            let t: f64 = stem.parse().map_err(|_| {
+                Error::format(&p, "image file names must be their time stamps in seconds (e.g. 1712345678.123456.png)")
+            })?;
+            images.push(((t * 1e9).round() as u64, p));
+        }
+        images.sort();
+        let camera = opts.intrinsics.clone().ok_or_else(|| Error::format(dir, "an image folder needs --intrinsics \"fx fy cx cy width height\""))?;
+        let stamps = images.iter().map(|i| i.0).collect();
+        let mut o = opts.clone();
+        o.extrinsic.get_or_insert(Rigid::IDENTITY);
+        Self::assemble(dir, "(image folder)".into(), stamps, camera, trajectory, "", "", TfTree::default(), &o, None, images)
+    }
+
+    /// Visit the in-range images in order, every `every`-th, decoded to RGB.
+    pub fn for_each_image(&self, every: usize, mut f: impl FnMut(usize, u64, RgbImage) -> Result<()>) -> Result<()> {
+        let keep: std::collections::HashSet<u64> = self.image_stamps.iter().step_by(every.max(1)).copied().collect();
+        let mut index = 0;
+        if let Some(bag) = &self.bag {
+            for m in bag.messages()? {
+                let m = m?;
+                if m.topic() != self.image_topic {
+                    continue;
+                }
+                let what = format!("{}: {}", self.source.display(), m.describe());
+                let (t, _) = header_stamp(&m.data, &what)?;
+                if !keep.contains(&t) {
+                    continue;
+                }
+                let (img, _) = super::frames::decode_rgb(m.schema(), &m.data, &what)?;
+                f(index, t, img)?;
+                index += 1;
+            }
+        } else {
+            for (t, p) in &self.folder_images {
+                if keep.contains(t) {
+                    f(index, *t, RgbImage::open(p)?)?;
+                    index += 1;
+                }
+            }
+        }
+        Ok(())
+    }
+}
