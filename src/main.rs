@@ -9,6 +9,11 @@ use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
 use stepp::backend::BackendKind;
 use stepp::cost::{CostSettings, Normalize};
+use stepp::data::bag::Bag;
+use stepp::data::geometry::{Camera, Distortion, Rigid};
+use stepp::data::path::{Horizon, PathConfig};
+use stepp::data::synth::SynthConfig;
+use stepp::data::walk::{Walk, WalkOptions};
 use stepp::engine::{EngineConfig, Stepp};
 use stepp::features::VitWeights;
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
@@ -61,6 +66,80 @@ impl WeightsArgs {
             c.registers
         );
         Ok((w, label))
+    }
+}
+
+#[derive(clap::Args, Clone)]
+struct WalkArgs {
+    #[arg(long)]
+    image_topic: Option<String>,
+    #[arg(long)]
+    camera_info_topic: Option<String>,
+    #[arg(long)]
+    odom_topic: Option<String>,
+    /// Camera height above the ground, m (default: from TF).
+    #[arg(long)]
+    camera_height: Option<f64>,
+    /// Camera optical frame in the odometry frame: "x y z qx qy qz qw" (default: from TF).
+    #[arg(long)]
+    extrinsic: Option<String>,
+    /// Pinhole intrinsics instead of CameraInfo: "fx fy cx cy width height".
+    #[arg(long)]
+    intrinsics: Option<String>,
+}
+
+fn numbers(s: &str, n: usize, flag: &str) -> Result<Vec<f64>> {
+    let v: Vec<f64> = s
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|x| !x.is_empty())
+        .map(|x| x.parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| Error::Input(format!("{flag} \"{s}\": expected {n} numbers")))?;
+    if v.len() != n || v.iter().any(|x| !x.is_finite()) {
+        return Err(Error::Input(format!(
+            "{flag} \"{s}\": expected {n} finite numbers"
+        )));
+    }
+    Ok(v)
+}
+
+impl WalkArgs {
+    fn options(&self) -> Result<WalkOptions> {
+        let extrinsic = match &self.extrinsic {
+            Some(s) => {
+                let v = numbers(s, 7, "--extrinsic")?;
+                let pose = stepp::data::messages::Pose {
+                    position: [v[0], v[1], v[2]],
+                    orientation: [v[3], v[4], v[5], v[6]],
+                };
+                Some(Rigid::from_pose(&pose)?)
+            }
+            None => None,
+        };
+        let intrinsics = match &self.intrinsics {
+            Some(s) => {
+                let v = numbers(s, 6, "--intrinsics")?;
+                Some(Camera {
+                    fx: v[0],
+                    fy: v[1],
+                    cx: v[2],
+                    cy: v[3],
+                    width: v[4] as u32,
+                    height: v[5] as u32,
+                    model: Distortion::None,
+                    d: vec![],
+                })
+            }
+            None => None,
+        };
+        Ok(WalkOptions {
+            image_topic: self.image_topic.clone(),
+            camera_info_topic: self.camera_info_topic.clone(),
+            odom_topic: self.odom_topic.clone(),
+            extrinsic,
+            camera_height: self.camera_height,
+            intrinsics,
+        })
     }
 }
 
@@ -167,6 +246,40 @@ enum Command {
         segments_out: Option<PathBuf>,
         #[arg(long, default_value = "wgpu")]
         backend: BackendKind,
+    },
+    /// Render a synthetic walk (trail, grass, obstacles, water) to a ROS 2 MCAP.
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 64)]
+        frames: usize,
+        /// WIDTHxHEIGHT
+        #[arg(long, default_value = "320x240")]
+        size: String,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Topics, types, counts, rates and time range of a bag.
+    Inspect { bag: PathBuf },
+    /// Project each image's future walked path into it (JSON; optional previews).
+    Path {
+        #[arg(long)]
+        bag: PathBuf,
+        #[command(flatten)]
+        walk: WalkArgs,
+        /// Future poses at the next N image stamps (the paper: 40)...
+        #[arg(long, default_value_t = 40)]
+        horizon_frames: usize,
+        /// ...or along the next D metres walked instead.
+        #[arg(long)]
+        horizon_m: Option<f64>,
+        /// Footprint width in metres (0: points only).
+        #[arg(long, default_value_t = 0.3)]
+        footprint: f64,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        preview_dir: Option<PathBuf>,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
@@ -415,6 +528,110 @@ fn run(cli: Cli) -> Result<()> {
                 let labels: Vec<i32> = d.labels.iter().map(|&l| l as i32).collect();
                 npy::write_i32(&p, &[size, size], &labels)?;
             }
+            Ok(())
+        }
+        Command::Synth {
+            out,
+            frames,
+            size,
+            seed,
+        } => {
+            let (w, h) = size
+                .split_once('x')
+                .and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)))
+                .ok_or_else(|| Error::Input(format!("--size {size}: expected WIDTHxHEIGHT")))?;
+            let cfg = SynthConfig {
+                frames,
+                width: w,
+                height: h,
+                seed,
+                ..Default::default()
+            };
+            let t = std::time::Instant::now();
+            stepp::data::synth::write_walk(&out, &cfg, |f| {
+                if f % 8 == 0 || f == frames {
+                    eprint!("\rrendering frame {f}/{frames}");
+                }
+            })?;
+            eprintln!(
+                "\nwrote {} ({frames} frames {w}x{h} in {:.1} s)",
+                out.display(),
+                t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Command::Inspect { bag } => {
+            let b = Bag::open(&bag)?;
+            let topics = b.topics()?;
+            if topics.is_empty() {
+                println!("{}: no messages", bag.display());
+            }
+            let (t0, t1) = topics.iter().fold((u64::MAX, 0), |(a, c), t| {
+                (a.min(t.first_ns), c.max(t.last_ns))
+            });
+            println!(
+                "{:<32} {:<34} {:>8} {:>9}",
+                "topic", "type", "count", "rate Hz"
+            );
+            for t in &topics {
+                println!(
+                    "{:<32} {:<34} {:>8} {:>9.2}",
+                    t.topic,
+                    t.schema,
+                    t.count,
+                    t.rate_hz()
+                );
+            }
+            if !topics.is_empty() {
+                println!(
+                    "time range: {:.3} s to {:.3} s ({:.2} s)",
+                    t0 as f64 * 1e-9,
+                    t1 as f64 * 1e-9,
+                    (t1 - t0) as f64 * 1e-9
+                );
+            }
+            Ok(())
+        }
+        Command::Path {
+            bag,
+            walk,
+            horizon_frames,
+            horizon_m,
+            footprint,
+            out,
+            preview_dir,
+        } => {
+            let w = Walk::open(&bag, &walk.options()?)?;
+            let cfg = PathConfig {
+                horizon: horizon_m
+                    .map(Horizon::Metres)
+                    .unwrap_or(Horizon::Frames(horizon_frames)),
+                camera_height: w.camera_height,
+                footprint,
+                ..Default::default()
+            };
+            let paths = stepp::data::path::walk_paths(&w, &cfg)?;
+            if let Some(dir) = &preview_dir {
+                std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+                w.for_each_image(1, |i, t, img| {
+                    if let Some(p) = paths.iter().find(|p| p.stamp_ns == t) {
+                        let pic = stepp::pictures::path_preview(&img, &p.points, &p.pixels);
+                        stepp::pictures::save_png(&dir.join(format!("{i:05}_{t}.png")), &pic)?;
+                    }
+                    Ok(())
+                })?;
+            }
+            let json = serde_json::json!({
+                "frames": paths.iter().map(|p| serde_json::json!({"stamp_ns": p.stamp_ns, "points": p.points, "pixels": p.pixels})).collect::<Vec<_>>()
+            });
+            npy::write_atomic(&out, json.to_string().as_bytes())?;
+            eprintln!(
+                "{} frames ({} outside the odometry's time range skipped), camera height {:.2} m -> {}",
+                paths.len(),
+                w.skipped,
+                w.camera_height,
+                out.display()
+            );
             Ok(())
         }
         Command::Bench {

@@ -76,3 +76,30 @@ pub fn cost_overlay(img: &RgbImage, cost: &[f32], threshold: f32) -> RgbImage {
     }
     out
 }
+
+/// The projected future path on its image (the paper's Fig. 3): footprint pixels tinted
+/// green, projected points as red dots.
+pub fn path_preview(img: &RgbImage, points: &[[f64; 2]], pixels: &[[u32; 2]]) -> RgbImage {
+    let mut out = img.clone();
+    let (w, h) = (img.width, img.height);
+    for p in pixels {
+        let i = (p[1] as usize * w + p[0] as usize) * 3;
+        let px = &mut out.data[i..i + 3];
+        px[0] /= 2;
+        px[1] = px[1] / 2 + 127;
+        px[2] /= 2;
+    }
+    for p in points {
+        let (cx, cy) = (p[0] as i64, p[1] as i64);
+        for dy in -1..=1 {
+            for dx in -1..=1 {
+                let (x, y) = (cx + dx, cy + dy);
+                if x >= 0 && y >= 0 && (x as usize) < w && (y as usize) < h {
+                    out.data[(y as usize * w + x as usize) * 3..][..3]
+                        .copy_from_slice(&[230, 20, 20]);
+                }
+            }
+        }
+    }
+    out
+}

@@ -43,7 +43,11 @@ impl BagMessage<'_> {
         &self.channel.topic
     }
     pub fn schema(&self) -> &str {
-        self.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+        self.channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.as_str())
+            .unwrap_or("")
     }
     /// "topic /camera (sensor_msgs/msg/Image)", for errors.
     pub fn describe(&self) -> String {
@@ -58,9 +62,15 @@ impl Bag {
         // (caught by the MCAP parser's checks), not undefined behaviour in safe code paths.
         let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|e| Error::io(path, e))?;
         if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
-            return Err(Error::format(path, "not an MCAP file (bad magic); ROS 1 .bag and ROS 2 .db3 bags need converting to MCAP"));
+            return Err(Error::format(
+                path,
+                "not an MCAP file (bad magic); ROS 1 .bag and ROS 2 .db3 bags need converting to MCAP",
+            ));
         }
-        Ok(Bag { path: path.to_path_buf(), map })
+        Ok(Bag {
+            path: path.to_path_buf(),
+            map,
+        })
     }
 
     fn err(&self, e: mcap::McapError) -> Error {
@@ -72,7 +82,11 @@ impl Bag {
         let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.err(e))?;
         Ok(stream.map(move |m| {
             let m = m.map_err(|e| Error::format(&self.path, format!("corrupt MCAP: {e}")))?;
-            Ok(BagMessage { channel: m.channel, log_time: m.log_time, data: m.data })
+            Ok(BagMessage {
+                channel: m.channel,
+                log_time: m.log_time,
+                data: m.data,
+            })
         }))
     }
 
@@ -82,14 +96,21 @@ impl Bag {
         let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.err(e))?;
         for m in stream {
             let m = m.map_err(|e| self.err(e))?;
-            let e = t.entry(m.channel.topic.clone()).or_insert_with(|| TopicInfo {
-                topic: m.channel.topic.clone(),
-                schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-                encoding: m.channel.message_encoding.clone(),
-                count: 0,
-                first_ns: u64::MAX,
-                last_ns: 0,
-            });
+            let e = t
+                .entry(m.channel.topic.clone())
+                .or_insert_with(|| TopicInfo {
+                    topic: m.channel.topic.clone(),
+                    schema: m
+                        .channel
+                        .schema
+                        .as_ref()
+                        .map(|s| s.name.clone())
+                        .unwrap_or_default(),
+                    encoding: m.channel.message_encoding.clone(),
+                    count: 0,
+                    first_ns: u64::MAX,
+                    last_ns: 0,
+                });
             e.count += 1;
             e.first_ns = e.first_ns.min(m.log_time);
             e.last_ns = e.last_ns.max(m.log_time);
@@ -97,26 +118,64 @@ impl Bag {
         Ok(t.into_values().collect())
     }
 
+    /// The first message on a topic.
+    pub fn first_message(&self, topic: &str) -> Result<Option<BagMessage<'_>>> {
+        for m in self.messages()? {
+            let m = m?;
+            if m.topic() == topic {
+                return Ok(Some(m));
+            }
+        }
+        Ok(None)
+    }
+
     /// The topic to read: `explicit` if given (it must exist), else the only topic whose
     /// schema is one of `schemas`; none or several -> an error listing the candidates.
-    pub fn find_topic(&self, topics: &[TopicInfo], schemas: &[&str], explicit: Option<&str>, what: &str, flag: &str) -> Result<TopicInfo> {
+    pub fn find_topic(
+        &self,
+        topics: &[TopicInfo],
+        schemas: &[&str],
+        explicit: Option<&str>,
+        what: &str,
+        flag: &str,
+    ) -> Result<TopicInfo> {
         if let Some(name) = explicit {
-            return topics.iter().find(|t| t.topic == name).cloned().ok_or_else(|| {
-                Error::format(&self.path, format!("has no topic '{name}' (given by {flag}); topics: {}", list(topics)))
-            });
+            return topics
+                .iter()
+                .find(|t| t.topic == name)
+                .cloned()
+                .ok_or_else(|| {
+                    Error::format(
+                        &self.path,
+                        format!(
+                            "has no topic '{name}' (given by {flag}); topics: {}",
+                            list(topics)
+                        ),
+                    )
+                });
         }
-        let found: Vec<&TopicInfo> = topics.iter().filter(|t| schemas.contains(&t.schema.as_str())).collect();
+        let found: Vec<&TopicInfo> = topics
+            .iter()
+            .filter(|t| schemas.contains(&t.schema.as_str()))
+            .collect();
         match found.as_slice() {
             [one] => Ok((*one).clone()),
             [] => Err(Error::format(
                 &self.path,
-                format!("has no {what} topic (schema {}); topics: {}; name one with {flag}", schemas.join(" or "), list(topics)),
+                format!(
+                    "has no {what} topic (schema {}); topics: {}; name one with {flag}",
+                    schemas.join(" or "),
+                    list(topics)
+                ),
             )),
             many => Err(Error::format(
                 &self.path,
                 format!(
                     "has several {what} topics ({}); choose one with {flag}",
-                    many.iter().map(|t| t.topic.as_str()).collect::<Vec<_>>().join(", ")
+                    many.iter()
+                        .map(|t| t.topic.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
                 ),
             )),
         }
@@ -127,5 +186,9 @@ fn list(topics: &[TopicInfo]) -> String {
     if topics.is_empty() {
         return "(none: the bag is empty)".into();
     }
-    topics.iter().map(|t| format!("{} ({})", t.topic, t.schema)).collect::<Vec<_>>().join(", ")
+    topics
+        .iter()
+        .map(|t| format!("{} ({})", t.topic, t.schema))
+        .collect::<Vec<_>>()
+        .join(", ")
 }

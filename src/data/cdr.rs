@@ -15,7 +15,9 @@ pub struct CdrReader<'a> {
 impl<'a> CdrReader<'a> {
     pub fn new(data: &'a [u8], what: &'a str) -> Result<CdrReader<'a>> {
         if data.len() < 4 {
-            return Err(Error::Input(format!("{what}: CDR message shorter than its 4-byte header")));
+            return Err(Error::Input(format!(
+                "{what}: CDR message shorter than its 4-byte header"
+            )));
         }
         let little = match (data[0], data[1]) {
             (0, 0) => false,
@@ -26,11 +28,21 @@ impl<'a> CdrReader<'a> {
                 )));
             }
         };
-        Ok(CdrReader { data: &data[4..], pos: 0, little, what })
+        Ok(CdrReader {
+            data: &data[4..],
+            pos: 0,
+            little,
+            what,
+        })
     }
 
     fn err(&self, msg: &str) -> Error {
-        Error::Input(format!("{}: {msg} at byte {} of {}", self.what, self.pos + 4, self.data.len() + 4))
+        Error::Input(format!(
+            "{}: {msg} at byte {} of {}",
+            self.what,
+            self.pos + 4,
+            self.data.len() + 4
+        ))
     }
 
     fn align(&mut self, n: usize) {
@@ -38,7 +50,11 @@ impl<'a> CdrReader<'a> {
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8]> {
-        let end = self.pos.checked_add(n).filter(|&e| e <= self.data.len()).ok_or_else(|| self.err("message ends early"))?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .filter(|&e| e <= self.data.len())
+            .ok_or_else(|| self.err("message ends early"))?;
         let s = &self.data[self.pos..end];
         self.pos = end;
         Ok(s)
@@ -117,7 +133,9 @@ pub struct CdrWriter {
 
 impl Default for CdrWriter {
     fn default() -> Self {
-        CdrWriter { buf: vec![0, 1, 0, 0] }
+        CdrWriter {
+            buf: vec![0, 1, 0, 0],
+        }
     }
 }
 

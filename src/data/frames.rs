@@ -7,7 +7,11 @@ use crate::error::{Error, Result};
 use crate::features::preprocess::RgbImage;
 
 /// Decode an image message (either schema) to RGB, with its header stamp and frame.
-pub fn decode_rgb(schema: &str, data: &[u8], what: &str) -> Result<(RgbImage, super::messages::Header)> {
+pub fn decode_rgb(
+    schema: &str,
+    data: &[u8],
+    what: &str,
+) -> Result<(RgbImage, super::messages::Header)> {
     let mut r = CdrReader::new(data, what)?;
     match schema {
         Image::SCHEMA => {
@@ -17,10 +21,14 @@ pub fn decode_rgb(schema: &str, data: &[u8], what: &str) -> Result<(RgbImage, su
         }
         CompressedImage::SCHEMA => {
             let m = CompressedImage::decode(&mut r)?;
-            let img = RgbImage::decode(&m.data).map_err(|e| Error::Input(format!("{what}: compressed image ({}) {e}", m.format)))?;
+            let img = RgbImage::decode(&m.data).map_err(|e| {
+                Error::Input(format!("{what}: compressed image ({}) {e}", m.format))
+            })?;
             Ok((img, m.header))
         }
-        other => Err(Error::Input(format!("{what}: schema {other} is not an image"))),
+        other => Err(Error::Input(format!(
+            "{what}: schema {other} is not an image"
+        ))),
     }
 }
 
@@ -56,7 +64,11 @@ fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
             }
         }
     }
-    Ok(RgbImage { width: w, height: h, data })
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data,
+    })
 }
 
 /// A depth image in metres; 0 where there is no return (0, NaN, inf in the message).
@@ -74,10 +86,16 @@ pub fn decode_depth(data: &[u8], what: &str) -> Result<Depth> {
     let bpp = match m.encoding.as_str() {
         "16UC1" | "mono16" => 2,
         "32FC1" => 4,
-        other => return Err(Error::Input(format!("{what}: depth encoding '{other}' is not supported (16UC1 millimetres, 32FC1 metres)"))),
+        other => {
+            return Err(Error::Input(format!(
+                "{what}: depth encoding '{other}' is not supported (16UC1 millimetres, 32FC1 metres)"
+            )));
+        }
     };
     if w == 0 || h == 0 || step < w * bpp || m.data.len() < step * (h - 1) + w * bpp {
-        return Err(Error::Input(format!("{what}: {w}x{h} depth image is truncated")));
+        return Err(Error::Input(format!(
+            "{what}: {w}x{h} depth image is truncated"
+        )));
     }
     let mut metres = Vec::with_capacity(w * h);
     for y in 0..h {
@@ -85,13 +103,27 @@ pub fn decode_depth(data: &[u8], what: &str) -> Result<Depth> {
             let o = y * step + x * bpp;
             let v = if bpp == 2 {
                 let b = [m.data[o], m.data[o + 1]];
-                (if m.is_bigendian { u16::from_be_bytes(b) } else { u16::from_le_bytes(b) }) as f32 / 1000.0
+                (if m.is_bigendian {
+                    u16::from_be_bytes(b)
+                } else {
+                    u16::from_le_bytes(b)
+                }) as f32
+                    / 1000.0
             } else {
                 let b = [m.data[o], m.data[o + 1], m.data[o + 2], m.data[o + 3]];
-                if m.is_bigendian { f32::from_be_bytes(b) } else { f32::from_le_bytes(b) }
+                if m.is_bigendian {
+                    f32::from_be_bytes(b)
+                } else {
+                    f32::from_le_bytes(b)
+                }
             };
             metres.push(if v.is_finite() && v > 0.0 { v } else { 0.0 });
         }
     }
-    Ok(Depth { width: w, height: h, metres, header: m.header })
+    Ok(Depth {
+        width: w,
+        height: h,
+        metres,
+        header: m.header,
+    })
 }

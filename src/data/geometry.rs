@@ -13,7 +13,10 @@ pub struct Rigid {
 }
 
 impl Rigid {
-    pub const IDENTITY: Rigid = Rigid { rotation: DQuat::IDENTITY, translation: DVec3::ZERO };
+    pub const IDENTITY: Rigid = Rigid {
+        rotation: DQuat::IDENTITY,
+        translation: DVec3::ZERO,
+    };
 
     pub fn from_pose(p: &Pose) -> Result<Rigid> {
         let [x, y, z] = p.position;
@@ -25,9 +28,15 @@ impl Rigid {
         }
         let n = q.length();
         if !(0.5..2.0).contains(&n) {
-            return Err(Error::Input(format!("pose orientation {:?} is not a unit quaternion (norm {n:.3})", p.orientation)));
+            return Err(Error::Input(format!(
+                "pose orientation {:?} is not a unit quaternion (norm {n:.3})",
+                p.orientation
+            )));
         }
-        Ok(Rigid { rotation: q / n, translation: DVec3::new(x, y, z) })
+        Ok(Rigid {
+            rotation: q / n,
+            translation: DVec3::new(x, y, z),
+        })
     }
 
     pub fn apply(&self, p: DVec3) -> DVec3 {
@@ -35,15 +44,24 @@ impl Rigid {
     }
     pub fn inverse(&self) -> Rigid {
         let r = self.rotation.inverse();
-        Rigid { rotation: r, translation: -(r * self.translation) }
+        Rigid {
+            rotation: r,
+            translation: -(r * self.translation),
+        }
     }
     /// self * other: first `other`, then `self`.
     pub fn then_after(&self, other: &Rigid) -> Rigid {
-        Rigid { rotation: self.rotation * other.rotation, translation: self.apply(other.translation) }
+        Rigid {
+            rotation: self.rotation * other.rotation,
+            translation: self.apply(other.translation),
+        }
     }
     /// Linear position, spherical rotation.
     pub fn lerp(&self, other: &Rigid, t: f64) -> Rigid {
-        Rigid { rotation: self.rotation.slerp(other.rotation, t), translation: self.translation.lerp(other.translation, t) }
+        Rigid {
+            rotation: self.rotation.slerp(other.rotation, t),
+            translation: self.translation.lerp(other.translation, t),
+        }
     }
 }
 
@@ -93,11 +111,19 @@ pub struct TfTree {
 
 impl TfTree {
     pub fn add(&mut self, parent: &str, child: &str, stamp: u64, t: Rigid, is_static: bool) {
-        let (parent, child) = (parent.trim_start_matches('/'), child.trim_start_matches('/'));
+        let (parent, child) = (
+            parent.trim_start_matches('/'),
+            child.trim_start_matches('/'),
+        );
         if is_static {
-            self.statics.insert(child.to_string(), (parent.to_string(), t));
+            self.statics
+                .insert(child.to_string(), (parent.to_string(), t));
         } else {
-            self.dynamics.entry(child.to_string()).or_insert_with(|| (parent.to_string(), Trajectory::default())).1.push(stamp, t);
+            self.dynamics
+                .entry(child.to_string())
+                .or_insert_with(|| (parent.to_string(), Trajectory::default()))
+                .1
+                .push(stamp, t);
         }
     }
     pub fn finish(&mut self) {
@@ -173,9 +199,20 @@ impl Camera {
         };
         let k = info.k;
         if !(k[0] > 0.0 && k[4] > 0.0) || k.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Input(format!("camera matrix K {k:?} has no positive focal lengths")));
+            return Err(Error::Input(format!(
+                "camera matrix K {k:?} has no positive focal lengths"
+            )));
         }
-        Ok(Camera { width: info.width, height: info.height, fx: k[0], fy: k[4], cx: k[2], cy: k[5], model, d: info.d.clone() })
+        Ok(Camera {
+            width: info.width,
+            height: info.height,
+            fx: k[0],
+            fy: k[4],
+            cx: k[2],
+            cy: k[5],
+            model,
+            d: info.d.clone(),
+        })
     }
 
     fn coef(&self, i: usize) -> f64 {
@@ -192,7 +229,13 @@ impl Camera {
             Distortion::None => (x, y),
             Distortion::PlumbBob | Distortion::RationalPolynomial => {
                 let r2 = x * x + y * y;
-                let (k1, k2, p1, p2, k3) = (self.coef(0), self.coef(1), self.coef(2), self.coef(3), self.coef(4));
+                let (k1, k2, p1, p2, k3) = (
+                    self.coef(0),
+                    self.coef(1),
+                    self.coef(2),
+                    self.coef(3),
+                    self.coef(4),
+                );
                 let num = 1.0 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2;
                 let den = if self.model == Distortion::RationalPolynomial {
                     1.0 + self.coef(5) * r2 + self.coef(6) * r2 * r2 + self.coef(7) * r2 * r2 * r2
@@ -217,5 +260,9 @@ impl Camera {
 /// Rotation of the camera optical frame (x right, y down, z forward) in a body frame
 /// (x forward, y left, z up): for extrinsics given as "camera looks along body x".
 pub fn optical_in_body() -> DQuat {
-    DQuat::from_mat3(&DMat3::from_cols(DVec3::new(0.0, -1.0, 0.0), DVec3::new(0.0, 0.0, -1.0), DVec3::new(1.0, 0.0, 0.0)))
+    DQuat::from_mat3(&DMat3::from_cols(
+        DVec3::new(0.0, -1.0, 0.0),
+        DVec3::new(0.0, 0.0, -1.0),
+        DVec3::new(1.0, 0.0, 0.0),
+    ))
 }

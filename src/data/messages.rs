@@ -16,13 +16,20 @@ fn header(r: &mut CdrReader) -> Result<Header> {
     let nsec = r.u32()?;
     let frame_id = r.string()?;
     if sec < 0 || nsec >= 1_000_000_000 {
-        return Err(Error::Input(format!("header stamp {sec}.{nsec:09} is not a valid time")));
+        return Err(Error::Input(format!(
+            "header stamp {sec}.{nsec:09} is not a valid time"
+        )));
     }
-    Ok(Header { stamp_ns: sec as u64 * 1_000_000_000 + nsec as u64, frame_id })
+    Ok(Header {
+        stamp_ns: sec as u64 * 1_000_000_000 + nsec as u64,
+        frame_id,
+    })
 }
 
 fn write_header(w: &mut CdrWriter, h: &Header) {
-    w.i32((h.stamp_ns / 1_000_000_000) as i32).u32((h.stamp_ns % 1_000_000_000) as u32).string(&h.frame_id);
+    w.i32((h.stamp_ns / 1_000_000_000) as i32)
+        .u32((h.stamp_ns % 1_000_000_000) as u32)
+        .string(&h.frame_id);
 }
 
 #[derive(Clone, Debug)]
@@ -52,7 +59,12 @@ impl Image {
     pub fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::default();
         write_header(&mut w, &self.header);
-        w.u32(self.height).u32(self.width).string(&self.encoding).u8(self.is_bigendian as u8).u32(self.step).bytes(&self.data);
+        w.u32(self.height)
+            .u32(self.width)
+            .string(&self.encoding)
+            .u8(self.is_bigendian as u8)
+            .u32(self.step)
+            .bytes(&self.data);
         w.buf
     }
 }
@@ -67,7 +79,11 @@ pub struct CompressedImage {
 impl CompressedImage {
     pub const SCHEMA: &'static str = "sensor_msgs/msg/CompressedImage";
     pub fn decode(r: &mut CdrReader) -> Result<CompressedImage> {
-        Ok(CompressedImage { header: header(r)?, format: r.string()?, data: r.bytes()?.to_vec() })
+        Ok(CompressedImage {
+            header: header(r)?,
+            format: r.string()?,
+            data: r.bytes()?.to_vec(),
+        })
     }
     pub fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::default();
@@ -108,7 +124,10 @@ impl CameraInfo {
     pub fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::default();
         write_header(&mut w, &self.header);
-        w.u32(self.height).u32(self.width).string(&self.distortion_model).f64_seq(&self.d);
+        w.u32(self.height)
+            .u32(self.width)
+            .string(&self.distortion_model)
+            .f64_seq(&self.d);
         w.f64_array(&self.k).f64_array(&self.r).f64_array(&self.p);
         w.u32(0).u32(0); // binning
         w.u32(0).u32(0).u32(0).u32(0).u8(0); // roi
@@ -124,7 +143,10 @@ pub struct Pose {
 }
 
 fn pose(r: &mut CdrReader) -> Result<Pose> {
-    Ok(Pose { position: r.f64_array::<3>()?, orientation: r.f64_array::<4>()? })
+    Ok(Pose {
+        position: r.f64_array::<3>()?,
+        orientation: r.f64_array::<4>()?,
+    })
 }
 
 fn write_pose(w: &mut CdrWriter, p: &Pose) {
@@ -145,7 +167,11 @@ impl Odometry {
         let child_frame_id = r.string()?;
         let pose = pose(r)?;
         // covariance, twist: not needed
-        Ok(Odometry { header, child_frame_id, pose })
+        Ok(Odometry {
+            header,
+            child_frame_id,
+            pose,
+        })
     }
     pub fn encode(&self) -> Vec<u8> {
         let mut w = CdrWriter::default();
@@ -167,7 +193,10 @@ pub struct PoseStamped {
 impl PoseStamped {
     pub const SCHEMA: &'static str = "geometry_msgs/msg/PoseStamped";
     pub fn decode(r: &mut CdrReader) -> Result<PoseStamped> {
-        Ok(PoseStamped { header: header(r)?, pose: pose(r)? })
+        Ok(PoseStamped {
+            header: header(r)?,
+            pose: pose(r)?,
+        })
     }
 }
 
@@ -189,7 +218,11 @@ impl TfMessage {
         let n = r.seq_len()?;
         let mut transforms = Vec::with_capacity(n);
         for _ in 0..n {
-            transforms.push(TransformStamped { header: header(r)?, child_frame_id: r.string()?, transform: pose(r)? });
+            transforms.push(TransformStamped {
+                header: header(r)?,
+                child_frame_id: r.string()?,
+                transform: pose(r)?,
+            });
         }
         Ok(TfMessage { transforms })
     }

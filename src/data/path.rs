@@ -29,7 +29,12 @@ pub struct PathConfig {
 
 impl Default for PathConfig {
     fn default() -> Self {
-        PathConfig { horizon: Horizon::Frames(40), camera_height: 1.6, footprint: 0.3, z_min: 0.1 }
+        PathConfig {
+            horizon: Horizon::Frames(40),
+            camera_height: 1.6,
+            footprint: 0.3,
+            z_min: 0.1,
+        }
     }
 }
 
@@ -63,7 +68,9 @@ pub fn future_ground_points(
             let mut walked = 0.0;
             let mut last: Option<DVec3> = camera_pose(now).map(ground);
             for &t in future_stamps.iter().filter(|&&t| t > now) {
-                let Some(g) = camera_pose(t).map(ground) else { break };
+                let Some(g) = camera_pose(t).map(ground) else {
+                    break;
+                };
                 if let Some(l) = last {
                     walked += (g - l).truncate().length();
                 }
@@ -80,7 +87,9 @@ pub fn future_ground_points(
 
 /// Fill a convex polygon (pixel centres inside) into `mask`.
 fn fill_convex(poly: &[(f64, f64)], w: u32, h: u32, mask: &mut [bool]) {
-    let (ymin, ymax) = poly.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+    let (ymin, ymax) = poly
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
     let y0 = (ymin - 0.5).ceil().max(0.0) as i64;
     let y1 = (ymax - 0.5).floor().min(h as f64 - 1.0) as i64;
     for y in y0..=y1 {
@@ -106,7 +115,13 @@ fn fill_convex(poly: &[(f64, f64)], w: u32, h: u32, mask: &mut [bool]) {
 }
 
 /// Project the ground points into the camera at `camera_now` (world_T_camera).
-pub fn project(cam: &Camera, camera_now: &Rigid, ground: &[DVec3], cfg: &PathConfig, stamp_ns: u64) -> FramePath {
+pub fn project(
+    cam: &Camera,
+    camera_now: &Rigid,
+    ground: &[DVec3],
+    cfg: &PathConfig,
+    stamp_ns: u64,
+) -> FramePath {
     let to_cam = camera_now.inverse();
     let proj = |g: DVec3| cam.project(to_cam.apply(g), cfg.z_min);
     let points: Vec<[f64; 2]> = ground
@@ -124,7 +139,12 @@ pub fn project(cam: &Camera, camera_now: &Rigid, ground: &[DVec3], cfg: &PathCon
                 continue;
             }
             let lateral = DVec3::new(-dir.y, dir.x, 0.0).normalize() * (cfg.footprint / 2.0);
-            let corners = [seg[0] + lateral, seg[1] + lateral, seg[1] - lateral, seg[0] - lateral];
+            let corners = [
+                seg[0] + lateral,
+                seg[1] + lateral,
+                seg[1] - lateral,
+                seg[0] - lateral,
+            ];
             let quad: Option<Vec<(f64, f64)>> = corners.iter().map(|&c| proj(c)).collect();
             if let Some(quad) = quad {
                 fill_convex(&quad, cam.width, cam.height, &mut mask);
@@ -132,9 +152,34 @@ pub fn project(cam: &Camera, camera_now: &Rigid, ground: &[DVec3], cfg: &PathCon
         }
         for (i, &m) in mask.iter().enumerate() {
             if m {
-                pixels.push([(i % cam.width as usize) as u32, (i / cam.width as usize) as u32]);
+                pixels.push([
+                    (i % cam.width as usize) as u32,
+                    (i / cam.width as usize) as u32,
+                ]);
             }
         }
     }
-    FramePath { stamp_ns, points, pixels }
+    FramePath {
+        stamp_ns,
+        points,
+        pixels,
+    }
+}
+
+/// The future path of every in-range image of a walk.
+pub fn walk_paths(
+    walk: &super::walk::Walk,
+    cfg: &PathConfig,
+) -> crate::error::Result<Vec<FramePath>> {
+    let pose = |t| walk.camera_pose(t);
+    Ok(walk
+        .image_stamps
+        .iter()
+        .filter_map(|&t| {
+            let now = walk.camera_pose(t)?;
+            let ground =
+                future_ground_points(&pose, t, &walk.image_stamps, cfg.horizon, cfg.camera_height);
+            Some(project(&walk.camera, &now, &ground, cfg, t))
+        })
+        .collect())
 }

@@ -1,7 +1,8 @@
 //! ros2msg definitions embedded in the MCAP files stepp writes, so Foxglove and ROS 2
 //! tools can decode them.
 
-const SEP: &str = "================================================================================\n";
+const SEP: &str =
+    "================================================================================\n";
 
 const HEADER: &str = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
 const TIME: &str = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
@@ -23,19 +24,27 @@ pub fn image() -> String {
 }
 
 pub fn compressed_image() -> String {
-    with("std_msgs/Header header\nstring format\nuint8[] data\n", &[HEADER, TIME])
+    with(
+        "std_msgs/Header header\nstring format\nuint8[] data\n",
+        &[HEADER, TIME],
+    )
 }
 
 pub fn camera_info() -> String {
     with(
         "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi\n",
-        &[HEADER, TIME, "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n"],
+        &[
+            HEADER,
+            TIME,
+            "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+        ],
     )
 }
 
 const POSE: &str = "MSG: geometry_msgs/Pose\nPoint position\nQuaternion orientation\n";
 const POINT: &str = "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n";
-const QUAT: &str = "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
+const QUAT: &str =
+    "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n";
 const VEC3: &str = "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n";
 
 pub fn odometry() -> String {

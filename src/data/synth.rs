@@ -30,7 +30,16 @@ pub struct SynthConfig {
 
 impl Default for SynthConfig {
     fn default() -> Self {
-        SynthConfig { frames: 64, width: 320, height: 240, seed: 1, rate: 10.0, speed: 1.2, camera_height: 1.6, pitch_deg: 18.0 }
+        SynthConfig {
+            frames: 64,
+            width: 320,
+            height: 240,
+            seed: 1,
+            rate: 10.0,
+            speed: 1.2,
+            camera_height: 1.6,
+            pitch_deg: 18.0,
+        }
     }
 }
 
@@ -44,11 +53,16 @@ const TRAIL_HALF_WIDTH: f64 = 0.6;
 
 /// The trail's centre line y(x) and its slope.
 fn trail(x: f64) -> (f64, f64) {
-    (1.2 * (x / 6.0).sin() + 0.4 * (x / 2.3).sin(), 0.2 * (x / 6.0).cos() + 0.4 / 2.3 * (x / 2.3).cos())
+    (
+        1.2 * (x / 6.0).sin() + 0.4 * (x / 2.3).sin(),
+        0.2 * (x / 6.0).cos() + 0.4 / 2.3 * (x / 2.3).cos(),
+    )
 }
 
 fn hash(seed: u64, a: i64, b: i64) -> f64 {
-    let mut z = seed ^ (a as u64).wrapping_mul(0x9E3779B97F4A7C15) ^ (b as u64).wrapping_mul(0xC2B2AE3D27D4EB4F);
+    let mut z = seed
+        ^ (a as u64).wrapping_mul(0x9E3779B97F4A7C15)
+        ^ (b as u64).wrapping_mul(0xC2B2AE3D27D4EB4F);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
     ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
@@ -71,10 +85,21 @@ fn noise(seed: u64, x: f64, y: f64) -> f64 {
 
 #[derive(Clone, Copy)]
 enum Shape {
-    Box { min: DVec3, max: DVec3 },
+    Box {
+        min: DVec3,
+        max: DVec3,
+    },
     /// vertical cylinder on the ground
-    Cylinder { x: f64, y: f64, r: f64, h: f64 },
-    Sphere { c: DVec3, r: f64 },
+    Cylinder {
+        x: f64,
+        y: f64,
+        r: f64,
+        h: f64,
+    },
+    Sphere {
+        c: DVec3,
+        r: f64,
+    },
 }
 
 #[derive(Clone, Copy)]
@@ -106,22 +131,46 @@ impl Scene {
                 0 => {
                     let s = 0.3 + 0.5 * r(3);
                     objects.push(Object {
-                        shape: Shape::Box { min: DVec3::new(x - s, y - s, 0.0), max: DVec3::new(x + s, y + s, 0.4 + 0.8 * r(4)) },
+                        shape: Shape::Box {
+                            min: DVec3::new(x - s, y - s, 0.0),
+                            max: DVec3::new(x + s, y + s, 0.4 + 0.8 * r(4)),
+                        },
                         colour: [0.45, 0.45, 0.5],
                     });
                 }
-                1 => objects.push(Object { shape: Shape::Cylinder { x, y, r: 0.06, h: 1.2 }, colour: [0.25, 0.18, 0.12] }),
+                1 => objects.push(Object {
+                    shape: Shape::Cylinder {
+                        x,
+                        y,
+                        r: 0.06,
+                        h: 1.2,
+                    },
+                    colour: [0.25, 0.18, 0.12],
+                }),
                 2 => {
                     let h = 1.5 + 1.5 * r(5);
-                    objects.push(Object { shape: Shape::Cylinder { x, y, r: 0.15, h }, colour: [0.35, 0.22, 0.1] });
-                    objects.push(Object { shape: Shape::Sphere { c: DVec3::new(x, y, h + 0.6), r: 1.0 }, colour: [0.1, 0.4, 0.12] });
+                    objects.push(Object {
+                        shape: Shape::Cylinder { x, y, r: 0.15, h },
+                        colour: [0.35, 0.22, 0.1],
+                    });
+                    objects.push(Object {
+                        shape: Shape::Sphere {
+                            c: DVec3::new(x, y, h + 0.6),
+                            r: 1.0,
+                        },
+                        colour: [0.1, 0.4, 0.12],
+                    });
                 }
                 _ => pools.push((x, ty + side * (1.4 + 1.5 * r(6)), 0.5 + 0.6 * r(7))),
             }
             x += 1.0 + 1.5 * r(8);
             i += 1;
         }
-        Scene { objects, pools, seed }
+        Scene {
+            objects,
+            pools,
+            seed,
+        }
     }
 
     /// (colour, hit distance along the ray, traversable)
@@ -132,15 +181,26 @@ impl Scene {
             let p = o + d * t;
             let (ty, _) = trail(p.x);
             let on_trail = (p.y - ty).abs() < TRAIL_HALF_WIDTH;
-            let pool = self.pools.iter().any(|&(x, y, r)| (p.x - x).powi(2) + (p.y - y).powi(2) < r * r);
+            let pool = self
+                .pools
+                .iter()
+                .any(|&(x, y, r)| (p.x - x).powi(2) + (p.y - y).powi(2) < r * r);
             let n = noise(self.seed, p.x * 4.0, p.y * 4.0);
             let fine = noise(self.seed ^ 7, p.x * 20.0, p.y * 20.0);
             let c = if pool {
                 [0.12, 0.25 + 0.1 * n, 0.55 + 0.1 * n]
             } else if on_trail {
-                [0.55 + 0.15 * n + 0.1 * fine, 0.42 + 0.1 * n, 0.28 + 0.08 * fine]
+                [
+                    0.55 + 0.15 * n + 0.1 * fine,
+                    0.42 + 0.1 * n,
+                    0.28 + 0.08 * fine,
+                ]
             } else {
-                [0.2 + 0.1 * fine, 0.45 + 0.2 * n + 0.1 * fine, 0.12 + 0.05 * n]
+                [
+                    0.2 + 0.1 * fine,
+                    0.45 + 0.2 * n + 0.1 * fine,
+                    0.12 + 0.05 * n,
+                ]
             };
             best = (t, c, on_trail && !pool);
         }
@@ -170,7 +230,8 @@ impl Scene {
                 }
             };
             if let Some(t) = t.filter(|&t| t < best.0) {
-                let shade = 0.8 + 0.2 * noise(self.seed ^ 3, (o.x + d.x * t) * 8.0, (o.z + d.z * t) * 8.0);
+                let shade =
+                    0.8 + 0.2 * noise(self.seed ^ 3, (o.x + d.x * t) * 8.0, (o.z + d.z * t) * 8.0);
                 best = (t, ob.colour.map(|v| v * shade), false);
             }
         }
@@ -186,7 +247,10 @@ impl Scene {
 fn base_pose(cfg: &SynthConfig, t: f64) -> Rigid {
     let x = cfg.speed * t;
     let (y, slope) = trail(x);
-    Rigid { rotation: DQuat::from_rotation_z(slope.atan()), translation: DVec3::new(x, y, 0.0) }
+    Rigid {
+        rotation: DQuat::from_rotation_z(slope.atan()),
+        translation: DVec3::new(x, y, 0.0),
+    }
 }
 
 /// base_T_camera-optical: up by the camera height, pitched down.
@@ -204,7 +268,10 @@ pub fn intrinsics(cfg: &SynthConfig) -> (f64, f64, f64, f64) {
 
 fn pose_msg(r: &Rigid) -> Pose {
     let q = r.rotation;
-    Pose { position: r.translation.to_array(), orientation: [q.x, q.y, q.z, q.w] }
+    Pose {
+        position: r.translation.to_array(),
+        orientation: [q.x, q.y, q.z, q.w],
+    }
 }
 
 /// One rendered frame: RGB, depth in mm, ground-truth mask (255 = traversable).
@@ -223,7 +290,11 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
     let cam = base_pose(cfg, t).then_after(&camera_in_base(cfg));
     let (fx, fy, cx, cy) = intrinsics(cfg);
     let (w, h) = (cfg.width as usize, cfg.height as usize);
-    let mut out = Rendered { rgb: vec![0; w * h * 3], depth_mm: vec![0; w * h], mask: vec![0; w * h] };
+    let mut out = Rendered {
+        rgb: vec![0; w * h * 3],
+        depth_mm: vec![0; w * h],
+        mask: vec![0; w * h],
+    };
     for v in 0..h {
         for u in 0..w {
             let dir_cam = DVec3::new((u as f64 + 0.5 - cx) / fx, (v as f64 + 0.5 - cy) / fy, 1.0);
@@ -235,7 +306,11 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
             }
             // z-depth in the optical frame: distance times the cosine to the optical axis
             let z = dist / dir_cam.length();
-            out.depth_mm[i] = if z.is_finite() && z < 65.0 { (z * 1000.0).round() as u16 } else { 0 };
+            out.depth_mm[i] = if z.is_finite() && z < 65.0 {
+                (z * 1000.0).round() as u16
+            } else {
+                0
+            };
             out.mask[i] = if trav { 255 } else { 0 };
         }
     }
@@ -245,10 +320,19 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
 /// Render a walk and write it as a ROS 2 MCAP, atomically.
 pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize)) -> Result<()> {
     if cfg.frames == 0 || cfg.width < 16 || cfg.height < 16 {
-        return Err(Error::Input("synth needs at least 1 frame of at least 16x16 pixels".into()));
+        return Err(Error::Input(
+            "synth needs at least 1 frame of at least 16x16 pixels".into(),
+        ));
     }
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(".{}.tmp-{}", path.file_name().and_then(|n| n.to_str()).unwrap_or("walk"), std::process::id()));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("walk"),
+        std::process::id()
+    ));
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let res = write_to(std::io::BufWriter::new(file), cfg, &mut progress);
     match res {
@@ -260,16 +344,23 @@ pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize
     }
 }
 
-fn write_to<W: Write + Seek>(w: W, cfg: &SynthConfig, progress: &mut dyn FnMut(usize)) -> Result<()> {
+fn write_to<W: Write + Seek>(
+    w: W,
+    cfg: &SynthConfig,
+    progress: &mut dyn FnMut(usize),
+) -> Result<()> {
     let mcap_err = |e: mcap::McapError| Error::Input(format!("writing MCAP: {e}"));
     let mut out = mcap::Writer::new(w).map_err(mcap_err)?;
-    let schema = |out: &mut mcap::Writer<W>, name: &str, text: String| out.add_schema(name, "ros2msg", text.as_bytes());
+    let schema = |out: &mut mcap::Writer<W>, name: &str, text: String| {
+        out.add_schema(name, "ros2msg", text.as_bytes())
+    };
     let image_s = schema(&mut out, Image::SCHEMA, schemas::image()).map_err(mcap_err)?;
     let info_s = schema(&mut out, CameraInfo::SCHEMA, schemas::camera_info()).map_err(mcap_err)?;
     let odom_s = schema(&mut out, Odometry::SCHEMA, schemas::odometry()).map_err(mcap_err)?;
     let tf_s = schema(&mut out, TfMessage::SCHEMA, schemas::tf_message()).map_err(mcap_err)?;
     let meta = std::collections::BTreeMap::new();
-    let ch = |out: &mut mcap::Writer<W>, topic: &str, s: u16| out.add_channel(s, topic, "cdr", &meta);
+    let ch =
+        |out: &mut mcap::Writer<W>, topic: &str, s: u16| out.add_channel(s, topic, "cdr", &meta);
     let image_c = ch(&mut out, IMAGE_TOPIC, image_s).map_err(mcap_err)?;
     let depth_c = ch(&mut out, DEPTH_TOPIC, image_s).map_err(mcap_err)?;
     let mask_c = ch(&mut out, MASK_TOPIC, image_s).map_err(mcap_err)?;
@@ -280,17 +371,35 @@ fn write_to<W: Write + Seek>(w: W, cfg: &SynthConfig, progress: &mut dyn FnMut(u
     let mut seq = 0u32;
     let mut put = |out: &mut mcap::Writer<W>, c: u16, t: u64, data: &[u8]| -> Result<()> {
         seq += 1;
-        out.write_to_known_channel(&mcap::records::MessageHeader { channel_id: c, sequence: seq, log_time: t, publish_time: t }, data)
-            .map_err(mcap_err)
+        out.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: c,
+                sequence: seq,
+                log_time: t,
+                publish_time: t,
+            },
+            data,
+        )
+        .map_err(mcap_err)
     };
     let t0: u64 = 1_700_000_000_000_000_000;
-    let hdr = |t: u64, f: &str| Header { stamp_ns: t, frame_id: f.into() };
+    let hdr = |t: u64, f: &str| Header {
+        stamp_ns: t,
+        frame_id: f.into(),
+    };
     let cam = camera_in_base(cfg);
     put(
         &mut out,
         tf_static_c,
         t0,
-        &TfMessage { transforms: vec![TransformStamped { header: hdr(t0, "base_link"), child_frame_id: "camera_optical".into(), transform: pose_msg(&cam) }] }.encode(),
+        &TfMessage {
+            transforms: vec![TransformStamped {
+                header: hdr(t0, "base_link"),
+                child_frame_id: "camera_optical".into(),
+                transform: pose_msg(&cam),
+            }],
+        }
+        .encode(),
     )?;
     let (fx, fy, cx, cy) = intrinsics(cfg);
     let length = cfg.speed * (cfg.frames as f64 + 45.0) / cfg.rate;
@@ -305,21 +414,61 @@ fn write_to<W: Write + Seek>(w: W, cfg: &SynthConfig, progress: &mut dyn FnMut(u
             let to = next_odom as f64 * odom_dt;
             let stamp = t0 + (to * 1e9).round() as u64;
             let b = base_pose(cfg, to);
-            put(&mut out, odom_c, stamp, &Odometry { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), pose: pose_msg(&b) }.encode())?;
+            put(
+                &mut out,
+                odom_c,
+                stamp,
+                &Odometry {
+                    header: hdr(stamp, "odom"),
+                    child_frame_id: "base_link".into(),
+                    pose: pose_msg(&b),
+                }
+                .encode(),
+            )?;
             put(
                 &mut out,
                 tf_c,
                 stamp,
-                &TfMessage { transforms: vec![TransformStamped { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), transform: pose_msg(&b) }] }.encode(),
+                &TfMessage {
+                    transforms: vec![TransformStamped {
+                        header: hdr(stamp, "odom"),
+                        child_frame_id: "base_link".into(),
+                        transform: pose_msg(&b),
+                    }],
+                }
+                .encode(),
             )?;
             next_odom += 1;
         }
         let stamp = t0 + (t * 1e9).round() as u64;
         let r = render_in(&scene, cfg, t);
         let (w, h) = (cfg.width, cfg.height);
-        let img = |enc: &str, step: u32, data: Vec<u8>| Image { header: hdr(stamp, "camera_optical"), height: h, width: w, encoding: enc.into(), is_bigendian: false, step, data };
-        put(&mut out, image_c, stamp, &img("rgb8", w * 3, r.rgb).encode())?;
-        put(&mut out, depth_c, stamp, &img("16UC1", w * 2, r.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect()).encode())?;
+        let img = |enc: &str, step: u32, data: Vec<u8>| Image {
+            header: hdr(stamp, "camera_optical"),
+            height: h,
+            width: w,
+            encoding: enc.into(),
+            is_bigendian: false,
+            step,
+            data,
+        };
+        put(
+            &mut out,
+            image_c,
+            stamp,
+            &img("rgb8", w * 3, r.rgb).encode(),
+        )?;
+        put(
+            &mut out,
+            depth_c,
+            stamp,
+            &img(
+                "16UC1",
+                w * 2,
+                r.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect(),
+            )
+            .encode(),
+        )?;
         put(&mut out, mask_c, stamp, &img("mono8", w, r.mask).encode())?;
         let info = CameraInfo {
             header: hdr(stamp, "camera_optical"),
@@ -339,7 +488,17 @@ fn write_to<W: Write + Seek>(w: W, cfg: &SynthConfig, progress: &mut dyn FnMut(u
         let to = next_odom as f64 * odom_dt;
         let stamp = t0 + (to * 1e9).round() as u64;
         let b = base_pose(cfg, to);
-        put(&mut out, odom_c, stamp, &Odometry { header: hdr(stamp, "odom"), child_frame_id: "base_link".into(), pose: pose_msg(&b) }.encode())?;
+        put(
+            &mut out,
+            odom_c,
+            stamp,
+            &Odometry {
+                header: hdr(stamp, "odom"),
+                child_frame_id: "base_link".into(),
+                pose: pose_msg(&b),
+            }
+            .encode(),
+        )?;
         next_odom += 1;
     }
     out.finish().map_err(mcap_err)?;

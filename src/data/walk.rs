@@ -61,17 +61,50 @@ impl Walk {
         }
         let bag = Bag::open(path)?;
         let topics = bag.topics()?;
-        let rgb: Vec<TopicInfo> = topics
-            .iter()
-            .filter(|t| !(t.topic.contains("depth") && t.schema == Image::SCHEMA) && !t.topic.contains("mask"))
-            .cloned()
-            .collect();
-        let image = bag.find_topic(&rgb, &[Image::SCHEMA, CompressedImage::SCHEMA], opts.image_topic.as_deref(), "camera image", "--image-topic")?;
+        // Camera images: compressed ones, and raw ones whose first message is in colour
+        // (depth and mask images share the Image schema).
+        let mut rgb: Vec<TopicInfo> = vec![];
+        for t in &topics {
+            let colour = match t.schema.as_str() {
+                CompressedImage::SCHEMA => true,
+                Image::SCHEMA => match bag.first_message(&t.topic)? {
+                    Some(m) => {
+                        let what = format!("{}: {}", path.display(), m.describe());
+                        let img = Image::decode(&mut CdrReader::new(&m.data, &what)?)?;
+                        ["rgb8", "bgr8", "rgba8", "bgra8"].contains(&img.encoding.as_str())
+                    }
+                    None => false,
+                },
+                _ => false,
+            };
+            if colour || opts.image_topic.as_deref() == Some(t.topic.as_str()) {
+                rgb.push(t.clone());
+            }
+        }
+        let image = bag.find_topic(
+            &rgb,
+            &[Image::SCHEMA, CompressedImage::SCHEMA],
+            opts.image_topic.as_deref(),
+            "camera image",
+            "--image-topic",
+        )?;
         let info = match &opts.intrinsics {
             Some(_) => None,
-            None => Some(bag.find_topic(&topics, &[CameraInfo::SCHEMA], opts.camera_info_topic.as_deref(), "CameraInfo", "--camera-info-topic (or give --intrinsics)")?),
+            None => Some(bag.find_topic(
+                &topics,
+                &[CameraInfo::SCHEMA],
+                opts.camera_info_topic.as_deref(),
+                "CameraInfo",
+                "--camera-info-topic (or give --intrinsics)",
+            )?),
         };
-        let odom = bag.find_topic(&topics, &[Odometry::SCHEMA, PoseStamped::SCHEMA], opts.odom_topic.as_deref(), "odometry", "--odom-topic")?;
+        let odom = bag.find_topic(
+            &topics,
+            &[Odometry::SCHEMA, PoseStamped::SCHEMA],
+            opts.odom_topic.as_deref(),
+            "odometry",
+            "--odom-topic",
+        )?;
         let mut stamps = vec![];
         let mut image_frame = String::new();
         let mut camera_info: Option<CameraInfo> = None;
@@ -96,14 +129,22 @@ impl Walk {
                     let p = PoseStamped::decode(&mut r)?;
                     (p.header.stamp_ns, p.pose, String::new())
                 };
-                let pose = Rigid::from_pose(&pose).map_err(|e| Error::Input(format!("{what}: {e}")))?;
+                let pose =
+                    Rigid::from_pose(&pose).map_err(|e| Error::Input(format!("{what}: {e}")))?;
                 trajectory.push(stamp, pose);
                 child_frame = child;
             } else if m.schema() == TfMessage::SCHEMA {
                 let is_static = m.topic().ends_with("tf_static");
                 for t in TfMessage::decode(&mut CdrReader::new(&m.data, &what)?)?.transforms {
-                    let tr = Rigid::from_pose(&t.transform).map_err(|e| Error::Input(format!("{what}: {e}")))?;
-                    tf.add(&t.header.frame_id, &t.child_frame_id, t.header.stamp_ns, tr, is_static);
+                    let tr = Rigid::from_pose(&t.transform)
+                        .map_err(|e| Error::Input(format!("{what}: {e}")))?;
+                    tf.add(
+                        &t.header.frame_id,
+                        &t.child_frame_id,
+                        t.header.stamp_ns,
+                        tr,
+                        is_static,
+                    );
                 }
             }
         }
@@ -111,10 +152,29 @@ impl Walk {
         tf.finish();
         let camera = match (&opts.intrinsics, camera_info) {
             (Some(c), _) => c.clone(),
-            (None, Some(ci)) => Camera::from_info(&ci).map_err(|e| Error::format(path, e.to_string()))?,
-            (None, None) => return Err(Error::format(path, format!("CameraInfo topic {} holds no message", info.unwrap().topic))),
+            (None, Some(ci)) => {
+                Camera::from_info(&ci).map_err(|e| Error::format(path, e.to_string()))?
+            }
+            (None, None) => {
+                return Err(Error::format(
+                    path,
+                    format!("CameraInfo topic {} holds no message", info.unwrap().topic),
+                ));
+            }
         };
-        Self::assemble(path, image.topic, stamps, camera, trajectory, &child_frame, &image_frame, tf, opts, Some(bag), vec![])
+        Self::assemble(
+            path,
+            image.topic,
+            stamps,
+            camera,
+            trajectory,
+            &child_frame,
+            &image_frame,
+            tf,
+            opts,
+            Some(bag),
+            vec![],
+        )
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -135,7 +195,10 @@ impl Walk {
             return Err(Error::format(path, "the odometry holds no poses"));
         };
         if stamps.is_empty() {
-            return Err(Error::format(path, format!("image topic {image_topic} holds no images")));
+            return Err(Error::format(
+                path,
+                format!("image topic {image_topic} holds no images"),
+            ));
         }
         stamps.sort();
         let total = stamps.len();
@@ -143,13 +206,23 @@ impl Walk {
         if stamps.is_empty() {
             return Err(Error::format(
                 path,
-                format!("no image lies within the odometry's time range ({:.3} s to {:.3} s): they never overlap", t0 as f64 * 1e-9, t1 as f64 * 1e-9),
+                format!(
+                    "no image lies within the odometry's time range ({:.3} s to {:.3} s): they never overlap",
+                    t0 as f64 * 1e-9,
+                    t1 as f64 * 1e-9
+                ),
             ));
         }
         let skipped = total - stamps.len();
         let mid = stamps[stamps.len() / 2];
         let from_tf = (!child_frame.is_empty() && !image_frame.is_empty())
-            .then(|| if child_frame.trim_start_matches('/') == image_frame.trim_start_matches('/') { Some(Rigid::IDENTITY) } else { tf.lookup(child_frame, image_frame, mid) })
+            .then(|| {
+                if child_frame.trim_start_matches('/') == image_frame.trim_start_matches('/') {
+                    Some(Rigid::IDENTITY)
+                } else {
+                    tf.lookup(child_frame, image_frame, mid)
+                }
+            })
             .flatten();
         let extrinsic = match (opts.extrinsic, from_tf) {
             (Some(e), _) => e,
@@ -174,7 +247,19 @@ impl Walk {
                 ));
             }
         };
-        Ok(Walk { source: path.to_path_buf(), image_topic, image_stamps: stamps, skipped, camera, trajectory, extrinsic, camera_height, tf, bag, folder_images })
+        Ok(Walk {
+            source: path.to_path_buf(),
+            image_topic,
+            image_stamps: stamps,
+            skipped,
+            camera,
+            trajectory,
+            extrinsic,
+            camera_height,
+            tf,
+            bag,
+            folder_images,
+        })
     }
 
     /// The authors' format: a folder of images named by their time stamp in seconds
@@ -190,21 +275,39 @@ impl Walk {
             if line.is_empty() || line.starts_with('#') {
                 continue;
             }
-            let v: Vec<f64> = line.split_whitespace().map(|x| x.parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| {
-                Error::format(&traj_path, format!("line {}: expected 't x y z qx qy qz qw' numbers", i + 1))
-            })?;
+            let v: Vec<f64> = line
+                .split_whitespace()
+                .map(|x| x.parse::<f64>())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| {
+                    Error::format(
+                        &traj_path,
+                        format!("line {}: expected 't x y z qx qy qz qw' numbers", i + 1),
+                    )
+                })?;
             if v.len() != 8 || v[0] < 0.0 {
-                return Err(Error::format(&traj_path, format!("line {}: expected 8 values 't x y z qx qy qz qw'", i + 1)));
+                return Err(Error::format(
+                    &traj_path,
+                    format!("line {}: expected 8 values 't x y z qx qy qz qw'", i + 1),
+                ));
             }
-            let pose = super::messages::Pose { position: [v[1], v[2], v[3]], orientation: [v[4], v[5], v[6], v[7]] };
-            let r = Rigid::from_pose(&pose).map_err(|e| Error::format(&traj_path, format!("line {}: {e}", i + 1)))?;
+            let pose = super::messages::Pose {
+                position: [v[1], v[2], v[3]],
+                orientation: [v[4], v[5], v[6], v[7]],
+            };
+            let r = Rigid::from_pose(&pose)
+                .map_err(|e| Error::format(&traj_path, format!("line {}: {e}", i + 1)))?;
             trajectory.push((v[0] * 1e9).round() as u64, r);
         }
         trajectory.finish();
         let mut images = vec![];
         for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
             let p = e.map_err(|e| Error::io(dir, e))?.path();
-            let ext = p.extension().and_then(|x| x.to_str()).unwrap_or("").to_lowercase();
+            let ext = p
+                .extension()
+                .and_then(|x| x.to_str())
+                .unwrap_or("")
+                .to_lowercase();
             if !["png", "jpg", "jpeg"].contains(&ext.as_str()) {
                 continue;
             }
@@ -215,16 +318,42 @@ impl Walk {
             images.push(((t * 1e9).round() as u64, p));
         }
         images.sort();
-        let camera = opts.intrinsics.clone().ok_or_else(|| Error::format(dir, "an image folder needs --intrinsics \"fx fy cx cy width height\""))?;
+        let camera = opts.intrinsics.clone().ok_or_else(|| {
+            Error::format(
+                dir,
+                "an image folder needs --intrinsics \"fx fy cx cy width height\"",
+            )
+        })?;
         let stamps = images.iter().map(|i| i.0).collect();
         let mut o = opts.clone();
         o.extrinsic.get_or_insert(Rigid::IDENTITY);
-        Self::assemble(dir, "(image folder)".into(), stamps, camera, trajectory, "", "", TfTree::default(), &o, None, images)
+        Self::assemble(
+            dir,
+            "(image folder)".into(),
+            stamps,
+            camera,
+            trajectory,
+            "",
+            "",
+            TfTree::default(),
+            &o,
+            None,
+            images,
+        )
     }
 
     /// Visit the in-range images in order, every `every`-th, decoded to RGB.
-    pub fn for_each_image(&self, every: usize, mut f: impl FnMut(usize, u64, RgbImage) -> Result<()>) -> Result<()> {
-        let keep: std::collections::HashSet<u64> = self.image_stamps.iter().step_by(every.max(1)).copied().collect();
+    pub fn for_each_image(
+        &self,
+        every: usize,
+        mut f: impl FnMut(usize, u64, RgbImage) -> Result<()>,
+    ) -> Result<()> {
+        let keep: std::collections::HashSet<u64> = self
+            .image_stamps
+            .iter()
+            .step_by(every.max(1))
+            .copied()
+            .collect();
         let mut index = 0;
         if let Some(bag) = &self.bag {
             for m in bag.messages()? {

@@ -32,11 +32,17 @@ const COMMON: &str = include_str!("../../shaders/common.wgsl");
 pub const SHADERS: &[(&str, &str)] = &[
     (
         "matmul_reg",
-        concat!(include_str!("../../shaders/matmul_common.wgsl"), include_str!("../../shaders/matmul_reg.wgsl")),
+        concat!(
+            include_str!("../../shaders/matmul_common.wgsl"),
+            include_str!("../../shaders/matmul_reg.wgsl")
+        ),
     ),
     (
         "matmul_tiled",
-        concat!(include_str!("../../shaders/matmul_common.wgsl"), include_str!("../../shaders/matmul_tiled.wgsl")),
+        concat!(
+            include_str!("../../shaders/matmul_common.wgsl"),
+            include_str!("../../shaders/matmul_tiled.wgsl")
+        ),
     ),
     ("layernorm", include_str!("../../shaders/layernorm.wgsl")),
     ("attention", include_str!("../../shaders/attention.wgsl")),

@@ -134,9 +134,12 @@ impl OrtBackbone {
         if cuda {
             providers.push(ort::ep::CUDA::default().build());
         }
-        let mut builder = ort::session::Session::builder(&rt.env).map_err(|e| ort_err("session", e))?;
+        let mut builder =
+            ort::session::Session::builder(&rt.env).map_err(|e| ort_err("session", e))?;
         if !providers.is_empty() {
-            builder = builder.with_execution_providers(providers).map_err(|e| ort_err("GPU provider", e))?;
+            builder = builder
+                .with_execution_providers(providers)
+                .map_err(|e| ort_err("GPU provider", e))?;
         }
         let session = builder
             .with_intra_threads(threads)
