@@ -33,9 +33,13 @@ struct FramePlan {
     backbone: Arc<Plan>,
     slic: Arc<SlicPlan>,
     head: Vec<Step>,
+    /// The first `pool_steps` of `head` are the pooling; the rest the autoencoder and cost.
+    pool_steps: usize,
     cost_image: wgpu::Buffer,
     errors: wgpu::Buffer,
     counts: wgpu::Buffer,
+    /// Pooled mean feature per segment (capacity x dim).
+    means: wgpu::Buffer,
     /// rows[0] caps the autoencoder's rows at the frame's segment count.
     rows: wgpu::Buffer,
     capacity: usize,
@@ -48,6 +52,20 @@ pub struct CostFrame {
     pub height: usize,
     /// (height, width) costs, row-major.
     pub cost: Vec<f32>,
+}
+
+/// One frame's superpixels and their pooled features (the training set's raw material).
+pub struct SegmentFeatures {
+    /// Side of the square SLIC/backbone input.
+    pub size: usize,
+    /// size x size labels 0..count-1.
+    pub labels: Vec<u32>,
+    pub count: usize,
+    pub dim: usize,
+    /// count x dim mean features (0 for absent segments).
+    pub means: Vec<f32>,
+    /// Feature-grid cells per segment; 0 = absent from the grid.
+    pub cells: Vec<u32>,
 }
 
 /// Per-segment details, for `--segments-out` and tests.
@@ -66,7 +84,8 @@ pub struct Stepp {
     /// When set, this computes the features instead of the WGSL backbone (onnx, cpu).
     pub host_backbone: Option<HostBackbone>,
     pub slic: GpuSlic,
-    pub autoencoder: GpuAutoencoder,
+    /// None for an engine that only extracts segment features (`stepp extract`).
+    pub autoencoder: Option<GpuAutoencoder>,
     pub config: EngineConfig,
     plans: Mutex<HashMap<(usize, usize), Arc<FramePlan>>>,
 }
@@ -92,6 +111,34 @@ impl Stepp {
     }
 
     /// An engine whose backbone features come from `backend`.
+    /// An engine that stops after pooling: segment labels and mean features per frame,
+    /// the training set's path (one code path with inference).
+    pub fn features_only(
+        gpu: Arc<Gpu>,
+        weights: &VitWeights,
+        config: EngineConfig,
+        backend: BackendKind,
+    ) -> Result<Stepp> {
+        check_input_size(config.size, config.size)?;
+        let host_backbone = match backend {
+            BackendKind::Wgpu => None,
+            other => Some(HostBackbone::new(
+                other,
+                Arc::new(weights.clone()),
+                config.precision,
+            )?),
+        };
+        Ok(Stepp {
+            host_backbone,
+            backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
+            slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
+            autoencoder: None,
+            gpu,
+            config,
+            plans: Mutex::new(HashMap::new()),
+        })
+    }
+
     pub fn with_backend(
         gpu: Arc<Gpu>,
         weights: &VitWeights,
@@ -121,7 +168,7 @@ impl Stepp {
             host_backbone,
             backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
             slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
-            autoencoder: GpuAutoencoder::new(gpu.clone(), autoencoder)?,
+            autoencoder: Some(GpuAutoencoder::new(gpu.clone(), autoencoder)?),
             gpu,
             config,
             plans: Mutex::new(HashMap::new()),
@@ -152,37 +199,49 @@ impl Stepp {
         // The segment count sits at `count_index` of the SLIC prefix-sum buffer; the matmul
         // kernels read their cap at index 0, so each frame copies it there on the GPU.
         let rows = gpu.storage_buffer("segment count", 4);
-        let ae = self.autoencoder.pass(&pool.means, capacity, &rows)?;
-        let cost = cost_pass(
-            gpu,
-            &self.config.cost,
-            &CostInputs {
-                means: &pool.means,
-                reconstruction: &ae.reconstruction,
-                counts: &pool.counts,
-                seg_count: &slic.count,
-                count_index: slic.count_index,
-                segments: &slic.segments,
-                label_size: (s, s),
-                dim,
-                capacity,
-            },
-            (cam_w, cam_h),
-        )?;
+        let pool_steps = pool.steps.len();
         let mut head = pool.steps;
-        head.extend(ae.steps);
-        head.extend(cost.steps);
         let mut keep = pool.keep;
-        keep.extend(ae.keep);
-        keep.extend(cost.keep);
-        keep.extend([ae.reconstruction, pool.means, cost.seg_cost]);
+        let (cost_image, errors) = match &self.autoencoder {
+            Some(autoencoder) => {
+                let ae = autoencoder.pass(&pool.means, capacity, &rows)?;
+                let cost = cost_pass(
+                    gpu,
+                    &self.config.cost,
+                    &CostInputs {
+                        means: &pool.means,
+                        reconstruction: &ae.reconstruction,
+                        counts: &pool.counts,
+                        seg_count: &slic.count,
+                        count_index: slic.count_index,
+                        segments: &slic.segments,
+                        label_size: (s, s),
+                        dim,
+                        capacity,
+                    },
+                    (cam_w, cam_h),
+                )?;
+                head.extend(ae.steps);
+                head.extend(cost.steps);
+                keep.extend(ae.keep);
+                keep.extend(cost.keep);
+                keep.extend([ae.reconstruction, cost.seg_cost]);
+                (cost.cost_image, cost.errors)
+            }
+            None => (
+                gpu.storage_buffer("no cost image", 4),
+                gpu.storage_buffer("no errors", 4),
+            ),
+        };
         let plan = Arc::new(FramePlan {
             backbone,
             slic,
             head,
-            cost_image: cost.cost_image,
-            errors: cost.errors,
+            pool_steps,
+            cost_image,
+            errors,
             counts: pool.counts,
+            means: pool.means,
             rows,
             capacity,
             _keep: keep,
@@ -194,9 +253,11 @@ impl Stepp {
         Ok(plan)
     }
 
+    /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).
     fn submit(
         &self,
         plan: &FramePlan,
+        head: &[Step],
         img: &RgbImage,
         times: Option<&mut StageTimes>,
     ) -> Result<()> {
@@ -236,7 +297,7 @@ impl Stepp {
                 self.gpu.encode_into(&mut enc, backbone_steps);
                 self.gpu.encode_into(&mut enc, &plan.slic.steps);
                 count_copy(&mut enc);
-                self.gpu.encode_into(&mut enc, &plan.head);
+                self.gpu.encode_into(&mut enc, head);
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("processing a frame", Some(idx))?;
             }
@@ -249,7 +310,7 @@ impl Stepp {
                 let c = Instant::now();
                 let mut enc = self.gpu.device.create_command_encoder(&Default::default());
                 count_copy(&mut enc);
-                self.gpu.encode_into(&mut enc, &plan.head);
+                self.gpu.encode_into(&mut enc, head);
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
                 let d = Instant::now();
@@ -274,11 +335,46 @@ impl Stepp {
         Ok(())
     }
 
-    /// The cost image of one camera frame, at the camera's resolution.
-    pub fn process(&self, img: &RgbImage) -> Result<CostFrame> {
+    fn need_autoencoder(&self) -> Result<()> {
+        if self.autoencoder.is_none() {
+            return Err(Error::Input(
+                "this engine was built for feature extraction only: it has no autoencoder".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Superpixels and their mean features for one frame (no autoencoder, no cost).
+    pub fn segment_features(&self, img: &RgbImage) -> Result<SegmentFeatures> {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
-        self.submit(&plan, img, None)?;
+        self.submit(&plan, &plan.head[..plan.pool_steps], img, None)?;
+        let s = self.config.size;
+        let gpu = &*self.gpu;
+        let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
+        let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?
+            [plan.slic.count_index] as usize;
+        let count = count.min(plan.capacity);
+        let dim = self.backbone.config.embed_dim;
+        let means =
+            gpu.read::<f32>(&plan.means, (plan.capacity * dim * 4) as u64)?[..count * dim].to_vec();
+        let cells = gpu.read::<u32>(&plan.counts, (plan.capacity * 4) as u64)?[..count].to_vec();
+        Ok(SegmentFeatures {
+            size: s,
+            labels,
+            count,
+            dim,
+            means,
+            cells,
+        })
+    }
+
+    /// The cost image of one camera frame, at the camera's resolution.
+    pub fn process(&self, img: &RgbImage) -> Result<CostFrame> {
+        self.need_autoencoder()?;
+        Self::check_image(img)?;
+        let plan = self.plan(img.width, img.height)?;
+        self.submit(&plan, &plan.head, img, None)?;
         let cost = self
             .gpu
             .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
@@ -291,10 +387,11 @@ impl Stepp {
 
     /// `process` with stage timings.
     pub fn process_timed(&self, img: &RgbImage) -> Result<(CostFrame, StageTimes)> {
+        self.need_autoencoder()?;
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
         let mut t = StageTimes::default();
-        self.submit(&plan, img, Some(&mut t))?;
+        self.submit(&plan, &plan.head, img, Some(&mut t))?;
         let r = Instant::now();
         let cost = self
             .gpu

@@ -16,6 +16,7 @@ pub mod npy;
 pub mod onnx;
 pub mod pictures;
 pub mod segments;
+pub mod training;
 pub mod weights;
 
 pub use error::{Error, Result};

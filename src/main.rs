@@ -20,6 +20,9 @@ use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::gpu::{Gpu, GpuOptions, Precision};
 use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
+use stepp::training::dataset::{Dataset, Row, walked_segments};
+use stepp::training::eval::{Evaluation, parse_thresholds};
+use stepp::training::train::{TrainConfig, train};
 use stepp::{Error, Result, bench, npy, weights};
 
 #[derive(Parser)]
@@ -280,6 +283,100 @@ enum Command {
         out: PathBuf,
         #[arg(long)]
         preview_dir: Option<PathBuf>,
+    },
+    /// Build a training set: features of the superpixels each image's future path touches.
+    Extract {
+        /// One or more bags (repeat --bag).
+        #[arg(long, required = true)]
+        bag: Vec<PathBuf>,
+        #[command(flatten)]
+        walk: WalkArgs,
+        #[command(flatten)]
+        weights: WeightsArgs,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        #[arg(long, default_value = "f16")]
+        precision: Precision,
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendKind,
+        /// Use every K-th image.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        #[arg(long, default_value_t = 400)]
+        segments: usize,
+        #[arg(long, default_value_t = 15.0)]
+        compactness: f32,
+        #[arg(long, default_value_t = 40)]
+        horizon_frames: usize,
+        #[arg(long)]
+        horizon_m: Option<f64>,
+        #[arg(long, default_value_t = 0.3)]
+        footprint: f64,
+        /// Skip this many images at the start of each bag.
+        #[arg(long, default_value_t = 0)]
+        skip: usize,
+        /// Use at most this many images of each bag (after --skip).
+        #[arg(long)]
+        limit: Option<usize>,
+        /// Dataset folder (resumable: an interrupted run continues).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Train the autoencoder on one or more datasets.
+    Train {
+        #[arg(long, required = true)]
+        dataset: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 200)]
+        epochs: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Layer widths, e.g. 384-256-128-64-32-64-128-256-384 (the paper's, the default).
+        #[arg(long)]
+        arch: Option<String>,
+        #[arg(long, default_value_t = 5)]
+        val_every: usize,
+    },
+    /// Accuracy, IoU, precision and recall against labelled masks, per threshold.
+    Eval {
+        #[arg(long)]
+        model: PathBuf,
+        #[command(flatten)]
+        weights: WeightsArgs,
+        /// Images folder (with --labels: PNG masks of the same names, non-zero = traversable)...
+        #[arg(long, requires = "labels")]
+        images: Option<PathBuf>,
+        #[arg(long)]
+        labels: Option<PathBuf>,
+        /// ...or a bag whose frames carry masks on --mask-topic.
+        #[arg(long, conflicts_with = "images")]
+        bag: Option<PathBuf>,
+        #[arg(long, default_value = "/ground_truth/traversable")]
+        mask_topic: String,
+        #[command(flatten)]
+        walk: WalkArgs,
+        #[arg(long, default_value_t = 0)]
+        skip: usize,
+        #[arg(long)]
+        limit: Option<usize>,
+        #[arg(long, default_value = "0:1:0.05")]
+        thresholds: String,
+        #[arg(long)]
+        normalize: Option<Normalize>,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        #[arg(long, default_value = "f16")]
+        precision: Precision,
+        #[arg(long, default_value_t = 400)]
+        segments: usize,
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendKind,
+        /// Accuracy-vs-threshold plot.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
@@ -632,6 +729,391 @@ fn run(cli: Cli) -> Result<()> {
                 w.camera_height,
                 out.display()
             );
+            Ok(())
+        }
+        Command::Extract {
+            bag,
+            walk,
+            weights,
+            size,
+            precision,
+            backend,
+            every,
+            segments,
+            compactness,
+            horizon_frames,
+            horizon_m,
+            footprint,
+            skip,
+            limit,
+            out,
+        } => {
+            let (w, label) = weights.load()?;
+            let config = EngineConfig {
+                size,
+                precision,
+                slic: SlicParams {
+                    segments,
+                    compactness,
+                    ..Default::default()
+                },
+                cost: CostSettings::for_model(None, None)?,
+            };
+            let engine = Stepp::features_only(gpu(&cli.adapter)?, &w, config, backend)?;
+            let extractor = serde_json::json!({
+                "backbone": label, "size": size, "precision": engine.backbone.precision.name(),
+                "segments": segments, "compactness": compactness,
+            });
+            let mut ds = Dataset::open_or_create(&out, w.config.embed_dim, extractor)?;
+            let resumed = ds.rows.len();
+            for b in &bag {
+                let walk = Walk::open(b, &walk.options()?)?;
+                let cfg = PathConfig {
+                    horizon: horizon_m
+                        .map(Horizon::Metres)
+                        .unwrap_or(Horizon::Frames(horizon_frames)),
+                    camera_height: walk.camera_height,
+                    footprint,
+                    ..Default::default()
+                };
+                let paths = stepp::data::path::walk_paths(&walk, &cfg)?;
+                let name = b.display().to_string();
+                let selected: Vec<u64> = walk
+                    .image_stamps
+                    .iter()
+                    .step_by(every.max(1))
+                    .skip(skip)
+                    .take(limit.unwrap_or(usize::MAX))
+                    .copied()
+                    .collect();
+                let todo: std::collections::HashSet<u64> = selected
+                    .iter()
+                    .copied()
+                    .filter(|&t| !ds.is_done(&name, t))
+                    .collect();
+                let total = todo.len();
+                let start = std::time::Instant::now();
+                let mut done = 0;
+                let mut last_report = -1.0f64;
+                walk.for_each_image(1, |_, t, img| {
+                    if !todo.contains(&t) {
+                        return Ok(());
+                    }
+                    let seg = engine.segment_features(&img)?;
+                    let path = paths
+                        .iter()
+                        .find(|p| p.stamp_ns == t)
+                        .cloned()
+                        .unwrap_or_default();
+                    let mut rows = vec![];
+                    let mut feats = vec![];
+                    for (s_id, hits) in walked_segments(&seg, &path, img.width, img.height) {
+                        let size_px = seg.labels.iter().filter(|&&l| l == s_id).count() as u32;
+                        rows.push(Row {
+                            bag: name.clone(),
+                            stamp_ns: t,
+                            segment: s_id,
+                            segment_pixels: size_px,
+                            path_pixels: hits,
+                        });
+                        feats.extend_from_slice(
+                            &seg.means[s_id as usize * seg.dim..(s_id as usize + 1) * seg.dim],
+                        );
+                    }
+                    ds.append_frame(&name, t, rows, &feats)?;
+                    done += 1;
+                    let el = start.elapsed().as_secs_f64();
+                    if el - last_report >= 1.0 || done == total {
+                        last_report = el;
+                        let fps = done as f64 / el.max(1e-9);
+                        eprintln!(
+                            "{name}: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s, {} rows",
+                            (total - done) as f64 / fps.max(1e-9),
+                            ds.rows.len()
+                        );
+                    }
+                    Ok(())
+                })?;
+                if walk.skipped > 0 {
+                    eprintln!(
+                        "{name}: {} images outside the odometry's time range skipped",
+                        walk.skipped
+                    );
+                }
+            }
+            ds.write_npy()?;
+            eprintln!(
+                "dataset {}: {} rows ({} new)",
+                out.display(),
+                ds.rows.len(),
+                ds.rows.len() - resumed
+            );
+            Ok(())
+        }
+        Command::Train {
+            dataset,
+            out,
+            epochs,
+            seed,
+            arch,
+            val_every,
+        } => {
+            let mut feats = vec![];
+            let mut dim = 0;
+            let mut extractor = serde_json::Value::Null;
+            for d in &dataset {
+                let ds = Dataset::open(d)?;
+                if dim != 0 && ds.dim != dim {
+                    return Err(Error::format(
+                        d,
+                        format!("holds {}-dim features, the others {dim}-dim", ds.dim),
+                    ));
+                }
+                dim = ds.dim;
+                if extractor.is_null() {
+                    extractor = ds.extractor.clone();
+                } else if extractor != ds.extractor {
+                    eprintln!(
+                        "warning: {} was extracted with other settings ({})",
+                        d.display(),
+                        ds.extractor
+                    );
+                }
+                feats.extend_from_slice(&ds.features);
+            }
+            let widths = match &arch {
+                Some(a) => a
+                    .split('-')
+                    .map(|x| x.parse::<usize>())
+                    .collect::<std::result::Result<Vec<_>, _>>()
+                    .map_err(|_| {
+                        Error::Input(format!("--arch {a}: expected widths like 384-256-384"))
+                    })?,
+                None => {
+                    let mut w = Autoencoder::PAPER_WIDTHS.to_vec();
+                    let n = w.len();
+                    w[0] = dim;
+                    w[n - 1] = dim;
+                    w
+                }
+            };
+            let cfg = TrainConfig {
+                widths,
+                epochs,
+                seed,
+                val_every,
+                ..Default::default()
+            };
+            let rows = feats.len() / dim.max(1);
+            eprintln!(
+                "training {} on {rows} rows",
+                cfg.widths
+                    .iter()
+                    .map(|w| w.to_string())
+                    .collect::<Vec<_>>()
+                    .join("-")
+            );
+            let mut trained = train(&feats, dim, &cfg, |e, eta| {
+                if let Some(v) = e.val_loss {
+                    eprintln!(
+                        "epoch {}/{epochs}: train {:.5}, validation {v:.5}, ETA {eta:.0} s",
+                        e.epoch, e.train_loss
+                    );
+                }
+            })?;
+            trained.model.extractor = Some(extractor);
+            trained.model.save(&out)?;
+            let tr: Vec<(f64, f64)> = trained
+                .log
+                .iter()
+                .map(|e| (e.epoch as f64, e.train_loss))
+                .collect();
+            let va: Vec<(f64, f64)> = trained
+                .log
+                .iter()
+                .filter_map(|e| Some((e.epoch as f64, e.val_loss?)))
+                .collect();
+            let plot = out.with_extension("loss.png");
+            stepp::pictures::save_png(
+                &plot,
+                &stepp::pictures::line_plot(&[(&tr, [31, 119, 180]), (&va, [214, 39, 40])], true),
+            )?;
+            let st = trained.model.stats.clone().unwrap();
+            let summary = serde_json::json!({
+                "model": out.display().to_string(), "architecture": trained.model.architecture(),
+                "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
+                "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
+                "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95},
+            });
+            npy::write_atomic(
+                &out.with_extension("summary.json"),
+                serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
+            )?;
+            println!("{}", serde_json::to_string_pretty(&summary).unwrap());
+            eprintln!(
+                "loss curve (blue train, red validation, log scale): {}",
+                plot.display()
+            );
+            Ok(())
+        }
+        Command::Eval {
+            model,
+            weights,
+            images,
+            labels,
+            bag,
+            mask_topic,
+            walk,
+            skip,
+            limit,
+            thresholds,
+            normalize,
+            size,
+            precision,
+            segments,
+            backend,
+            plot,
+            json,
+        } => {
+            let (w, label) = weights.load()?;
+            let ae = Autoencoder::load(&model)?;
+            let cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
+            let config = EngineConfig {
+                size,
+                precision,
+                slic: SlicParams {
+                    segments,
+                    ..Default::default()
+                },
+                cost,
+            };
+            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, config, backend)?;
+            let mut ev = Evaluation::new(parse_thresholds(&thresholds).map_err(Error::Input)?);
+            let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
+                let f = engine.process(img)?;
+                ev.add(&f.cost, mask);
+                Ok(())
+            };
+            match (&images, &labels, &bag) {
+                (Some(idir), Some(ldir), _) => {
+                    let mut files: Vec<PathBuf> = std::fs::read_dir(idir)
+                        .map_err(|e| Error::io(idir, e))?
+                        .filter_map(|e| e.ok().map(|e| e.path()))
+                        .filter(|p| p.is_file())
+                        .collect();
+                    files.sort();
+                    for f in files.iter().skip(skip).take(limit.unwrap_or(usize::MAX)) {
+                        let img = RgbImage::open(f)?;
+                        let stem = f
+                            .file_stem()
+                            .unwrap_or_default()
+                            .to_string_lossy()
+                            .to_string();
+                        let lp = ldir.join(format!("{stem}.png"));
+                        let lab = RgbImage::open(&lp)?;
+                        if (lab.width, lab.height) != (img.width, img.height) {
+                            return Err(Error::format(
+                                &lp,
+                                format!(
+                                    "mask is {}x{}, its image {}x{}",
+                                    lab.width, lab.height, img.width, img.height
+                                ),
+                            ));
+                        }
+                        let mask: Vec<bool> = lab
+                            .data
+                            .chunks_exact(3)
+                            .map(|p| p.iter().any(|&v| v > 0))
+                            .collect();
+                        add(&img, &mask)?;
+                    }
+                }
+                (_, _, Some(b)) => {
+                    let wk = Walk::open(b, &walk.options()?)?;
+                    let bagf = Bag::open(b)?;
+                    let mut masks = std::collections::HashMap::new();
+                    for m in bagf.messages()? {
+                        let m = m?;
+                        if m.topic() == mask_topic {
+                            let what = format!("{}: {}", b.display(), m.describe());
+                            let (img, h) =
+                                stepp::data::frames::decode_rgb(m.schema(), &m.data, &what)?;
+                            masks.insert(
+                                h.stamp_ns,
+                                img.data
+                                    .chunks_exact(3)
+                                    .map(|p| p[0] > 0)
+                                    .collect::<Vec<bool>>(),
+                            );
+                        }
+                    }
+                    if masks.is_empty() {
+                        return Err(Error::format(b, format!("has no masks on {mask_topic}")));
+                    }
+                    let keep: std::collections::HashSet<u64> = wk
+                        .image_stamps
+                        .iter()
+                        .skip(skip)
+                        .take(limit.unwrap_or(usize::MAX))
+                        .copied()
+                        .collect();
+                    wk.for_each_image(1, |_, t, img| {
+                        if let (true, Some(mask)) = (keep.contains(&t), masks.get(&t)) {
+                            add(&img, mask)?;
+                        }
+                        Ok(())
+                    })?;
+                }
+                _ => return Err(Error::Input("give --images and --labels, or --bag".into())),
+            }
+            drop(add);
+            let results = ev.results();
+            println!("weights: {label}; {} frames", ev.frames);
+            println!(
+                "{:>9} {:>9} {:>9} {:>9} {:>9}",
+                "threshold", "accuracy", "IoU", "precision", "recall"
+            );
+            for r in &results {
+                println!(
+                    "{:>9.2} {:>9.4} {:>9.4} {:>9.4} {:>9.4}",
+                    r.threshold, r.accuracy, r.iou, r.precision, r.recall
+                );
+            }
+            let best = ev
+                .best()
+                .ok_or_else(|| Error::Input("no thresholds".into()))?;
+            println!(
+                "best threshold {:.2}: accuracy {:.4} (constant predictor {:.4}), IoU {:.4}",
+                best.threshold,
+                best.accuracy,
+                ev.constant_accuracy(),
+                best.iou
+            );
+            if let Some(p) = plot {
+                let acc: Vec<(f64, f64)> = results
+                    .iter()
+                    .map(|r| (r.threshold as f64, r.accuracy))
+                    .collect();
+                let iou: Vec<(f64, f64)> = results
+                    .iter()
+                    .map(|r| (r.threshold as f64, r.iou))
+                    .collect();
+                stepp::pictures::save_png(
+                    &p,
+                    &stepp::pictures::line_plot(
+                        &[(&acc, [31, 119, 180]), (&iou, [44, 160, 44])],
+                        false,
+                    ),
+                )?;
+            }
+            if let Some(j) = json {
+                let v = serde_json::json!({
+                    "frames": ev.frames, "constant_accuracy": ev.constant_accuracy(),
+                    "best": {"threshold": best.threshold, "accuracy": best.accuracy, "iou": best.iou, "precision": best.precision, "recall": best.recall},
+                    "thresholds": results.iter().map(|r| serde_json::json!({"threshold": r.threshold, "accuracy": r.accuracy, "iou": r.iou, "precision": r.precision, "recall": r.recall})).collect::<Vec<_>>(),
+                });
+                npy::write_atomic(&j, serde_json::to_string_pretty(&v).unwrap().as_bytes())?;
+            }
             Ok(())
         }
         Command::Bench {

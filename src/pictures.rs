@@ -103,3 +103,146 @@ pub fn path_preview(img: &RgbImage, points: &[[f64; 2]], pixels: &[[u32; 2]]) ->
     }
     out
 }
+
+/// 3x5 glyphs for the characters a plot's tick labels need.
+fn glyph(c: char) -> [u8; 5] {
+    match c {
+        '0' => [7, 5, 5, 5, 7],
+        '1' => [2, 6, 2, 2, 7],
+        '2' => [7, 1, 7, 4, 7],
+        '3' => [7, 1, 7, 1, 7],
+        '4' => [5, 5, 7, 1, 1],
+        '5' => [7, 4, 7, 1, 7],
+        '6' => [7, 4, 7, 5, 7],
+        '7' => [7, 1, 1, 1, 1],
+        '8' => [7, 5, 7, 5, 7],
+        '9' => [7, 5, 7, 1, 7],
+        '.' => [0, 0, 0, 0, 2],
+        '-' => [0, 0, 7, 0, 0],
+        'e' => [0, 7, 7, 4, 7],
+        _ => [0; 5],
+    }
+}
+
+struct Canvas {
+    img: RgbImage,
+}
+
+impl Canvas {
+    fn new(w: usize, h: usize) -> Canvas {
+        Canvas {
+            img: RgbImage {
+                width: w,
+                height: h,
+                data: vec![255; w * h * 3],
+            },
+        }
+    }
+    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
+        if x >= 0 && y >= 0 && (x as usize) < self.img.width && (y as usize) < self.img.height {
+            let i = (y as usize * self.img.width + x as usize) * 3;
+            self.img.data[i..i + 3].copy_from_slice(&c);
+        }
+    }
+    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3], thick: i64) {
+        let n = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
+        for i in 0..=n {
+            let t = i as f64 / n as f64;
+            let (x, y) = ((x0 + (x1 - x0) * t) as i64, (y0 + (y1 - y0) * t) as i64);
+            for d in 0..thick {
+                self.put(x, y + d, c);
+            }
+        }
+    }
+    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64) {
+        for (k, ch) in s.chars().enumerate() {
+            let g = glyph(ch);
+            for (row, bits) in g.iter().enumerate() {
+                for col in 0..3 {
+                    if bits & (4 >> col) != 0 {
+                        for dy in 0..scale {
+                            for dx in 0..scale {
+                                self.put(
+                                    x + (k as i64 * 4 + col) * scale + dx,
+                                    y + row as i64 * scale + dy,
+                                    [40, 40, 40],
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn tick_label(v: f64) -> String {
+    if v == 0.0 {
+        "0".into()
+    } else if v.abs() >= 0.01 && v.abs() < 1000.0 {
+        let s = format!("{v:.3}");
+        s.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        format!("{v:.1e}")
+    }
+}
+
+/// A line plot of several series over shared x: axes with tick labels, one colour each.
+pub fn line_plot(series: &[(&[(f64, f64)], [u8; 3])], log_y: bool) -> RgbImage {
+    let (w, h, left, bottom, pad) = (720usize, 420usize, 70.0, 40.0, 20.0);
+    let mut cv = Canvas::new(w, h);
+    let pts = series
+        .iter()
+        .flat_map(|(s, _)| s.iter())
+        .filter(|p| p.1.is_finite() && (!log_y || p.1 > 0.0));
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for &(x, y) in pts {
+        let y = if log_y { y.log10() } else { y };
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    if x0 > x1 {
+        return cv.img;
+    }
+    if x1 == x0 {
+        x1 = x0 + 1.0;
+    }
+    if y1 - y0 < 1e-12 {
+        y1 = y0 + 1.0;
+    }
+    let (pw, ph) = (w as f64 - left - pad, h as f64 - bottom - pad);
+    let px = |x: f64| left + (x - x0) / (x1 - x0) * pw;
+    let py = |y: f64| pad + (1.0 - (y - y0) / (y1 - y0)) * ph;
+    for i in 0..=4 {
+        let fy = y0 + (y1 - y0) * i as f64 / 4.0;
+        cv.line((left, py(fy)), (left + pw, py(fy)), [225, 225, 225], 1);
+        let v = if log_y { 10f64.powf(fy) } else { fy };
+        cv.text(4, py(fy) as i64 - 5, &tick_label(v), 2);
+        let fx = x0 + (x1 - x0) * i as f64 / 4.0;
+        cv.line((px(fx), pad), (px(fx), pad + ph), [225, 225, 225], 1);
+        cv.text(
+            px(fx) as i64 - 10,
+            (pad + ph + 10.0) as i64,
+            &tick_label(fx),
+            2,
+        );
+    }
+    cv.line((left, pad + ph), (left + pw, pad + ph), [0, 0, 0], 2);
+    cv.line((left, pad), (left, pad + ph), [0, 0, 0], 2);
+    for (s, c) in series {
+        let mapped: Vec<(f64, f64)> = s
+            .iter()
+            .filter(|p| p.1.is_finite() && (!log_y || p.1 > 0.0))
+            .map(|&(x, y)| (px(x), py(if log_y { y.log10() } else { y })))
+            .collect();
+        for seg in mapped.windows(2) {
+            cv.line(seg[0], seg[1], *c, 2);
+        }
+        for &(x, y) in &mapped {
+            for d in -2..=2 {
+                cv.put(x as i64 + d, y as i64, *c);
+                cv.put(x as i64, y as i64 + d, *c);
+            }
+        }
+    }
+    cv.img
+}

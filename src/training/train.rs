@@ -1,0 +1,294 @@
+//! Training the autoencoder (the paper's Sec. III-C) in Rust on the CPU: Adam (lr 1e-3),
+//! batch 32, mean squared reconstruction error, a seeded 80/20 split, validation every N
+//! epochs, early stopping after 10 validations without improvement, best weights kept.
+//! Deterministic for a seed. The CPU, not the GPU: at 283,936 parameters and batches of 32
+//! a step is ~30 MFLOP, far below what makes GPU dispatch and readback pay off.
+
+use crate::autoencoder::{Autoencoder, ErrorStats};
+use crate::error::{Error, Result};
+use crate::features::vit::Linear;
+
+#[derive(Clone, Debug)]
+pub struct TrainConfig {
+    pub widths: Vec<usize>,
+    pub epochs: usize,
+    pub batch: usize,
+    pub lr: f32,
+    pub seed: u64,
+    pub val_every: usize,
+    pub patience: usize,
+    pub val_fraction: f64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            widths: Autoencoder::PAPER_WIDTHS.to_vec(),
+            epochs: 200,
+            batch: 32,
+            lr: 1e-3,
+            seed: 0,
+            val_every: 5,
+            patience: 10,
+            val_fraction: 0.2,
+        }
+    }
+}
+
+pub struct EpochLog {
+    pub epoch: usize,
+    pub train_loss: f64,
+    pub val_loss: Option<f64>,
+}
+
+pub struct Trained {
+    pub model: Autoencoder,
+    pub log: Vec<EpochLog>,
+    pub best_epoch: usize,
+    pub best_val: f64,
+    pub train_rows: usize,
+    pub val_rows: usize,
+}
+
+/// splitmix64: a seeded, portable random stream.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
+        z ^ (z >> 31)
+    }
+    fn uniform(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn shuffle<T>(&mut self, v: &mut [T]) {
+        for i in (1..v.len()).rev() {
+            let j = (self.next() % (i as u64 + 1)) as usize;
+            v.swap(i, j);
+        }
+    }
+}
+
+struct Adam {
+    m: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl Adam {
+    fn new(n: usize) -> Adam {
+        Adam {
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+        }
+    }
+    fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f32, t: i32) {
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+        let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        for i in 0..params.len() {
+            self.m[i] = b1 * self.m[i] + (1.0 - b1) * grads[i];
+            self.v[i] = b2 * self.v[i] + (1.0 - b2) * grads[i] * grads[i];
+            params[i] -= lr * (self.m[i] / c1) / ((self.v[i] / c2).sqrt() + eps);
+        }
+    }
+}
+
+/// y = x W^T + b for a batch (rows x in) -> (rows x out).
+fn forward_layer(l: &Linear, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
+    let mut y = vec![0.0; rows * l.out_features];
+    crate::features::cpu::matmul(
+        x,
+        &l.weight,
+        &l.bias,
+        &[],
+        &mut y,
+        rows,
+        l.out_features,
+        l.in_features,
+        0,
+        if relu {
+            crate::features::cpu::Epilogue::BiasRelu
+        } else {
+            crate::features::cpu::Epilogue::Bias
+        },
+    );
+    y
+}
+
+/// Mean squared error per row of x against its reconstruction.
+pub fn batch_loss(model: &Autoencoder, x: &[f32], rows: usize) -> f64 {
+    let e = model.reconstruction_error_cpu(x, rows);
+    e.iter().map(|&v| v as f64).sum::<f64>() / rows.max(1) as f64
+}
+
+fn init(widths: &[usize], rng: &mut Rng) -> Vec<Linear> {
+    // PyTorch's nn.Linear default: U(-1/sqrt(in), 1/sqrt(in)) for weight and bias.
+    widths
+        .windows(2)
+        .map(|w| {
+            let bound = 1.0 / (w[0] as f32).sqrt();
+            let mut u = || (rng.uniform() * 2.0 - 1.0) * bound;
+            Linear {
+                weight: (0..w[0] * w[1]).map(|_| u()).collect(),
+                bias: (0..w[1]).map(|_| u()).collect(),
+                out_features: w[1],
+                in_features: w[0],
+            }
+        })
+        .collect()
+}
+
+pub fn train(
+    features: &[f32],
+    dim: usize,
+    cfg: &TrainConfig,
+    mut progress: impl FnMut(&EpochLog, f64),
+) -> Result<Trained> {
+    let n = features.len() / dim;
+    if cfg.widths.first() != Some(&dim) || cfg.widths.last() != Some(&dim) {
+        return Err(Error::Input(format!(
+            "architecture {:?} must start and end at the feature width {dim}",
+            cfg.widths
+        )));
+    }
+    if n < 10 {
+        return Err(Error::Input(format!(
+            "{n} training rows are too few to train and validate on"
+        )));
+    }
+    if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+        return Err(Error::Input(format!(
+            "training row {} holds a non-finite feature",
+            i / dim
+        )));
+    }
+    let mut rng = Rng(cfg.seed ^ 0x5354_4550_5000);
+    let mut idx: Vec<usize> = (0..n).collect();
+    rng.shuffle(&mut idx);
+    let n_val = ((n as f64 * cfg.val_fraction).round() as usize).clamp(1, n - 1);
+    let (val_idx, train_idx) = idx.split_at(n_val);
+    let gather = |ids: &[usize]| -> Vec<f32> {
+        ids.iter()
+            .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
+            .collect()
+    };
+    let val_x = gather(val_idx);
+    let mut train_ids = train_idx.to_vec();
+    let mut layers = init(&cfg.widths, &mut rng);
+    let mut opt: Vec<(Adam, Adam)> = layers
+        .iter()
+        .map(|l| (Adam::new(l.weight.len()), Adam::new(l.bias.len())))
+        .collect();
+    let mut model = Autoencoder {
+        layers: layers.clone(),
+        source: "<training>".into(),
+        stats: None,
+        extractor: None,
+    };
+    let mut best = (f64::INFINITY, 0usize, layers.clone());
+    let mut since_best = 0;
+    let mut log = vec![];
+    let mut step = 0i32;
+    let start = std::time::Instant::now();
+    for epoch in 1..=cfg.epochs {
+        rng.shuffle(&mut train_ids);
+        let mut epoch_loss = 0.0f64;
+        for chunk in train_ids.chunks(cfg.batch) {
+            let b = chunk.len();
+            let x = gather(chunk);
+            // forward, keeping every activation
+            let mut acts = vec![x.clone()];
+            for (i, l) in layers.iter().enumerate() {
+                let y = forward_layer(l, acts.last().unwrap(), b, i + 1 < layers.len());
+                acts.push(y);
+            }
+            let out = acts.last().unwrap();
+            // d(mean over batch and dims of squared error)
+            let scale = 2.0 / (b * dim) as f32;
+            let mut grad: Vec<f32> = out.iter().zip(&x).map(|(o, t)| scale * (o - t)).collect();
+            epoch_loss += out
+                .iter()
+                .zip(&x)
+                .map(|(o, t)| ((o - t) as f64).powi(2))
+                .sum::<f64>()
+                / dim as f64;
+            step += 1;
+            for li in (0..layers.len()).rev() {
+                let l = &layers[li];
+                let input = &acts[li];
+                let (fi, fo) = (l.in_features, l.out_features);
+                let mut gw = vec![0.0f32; fo * fi];
+                let mut gb = vec![0.0f32; fo];
+                let mut gx = vec![0.0f32; b * fi];
+                for r in 0..b {
+                    let gr = &grad[r * fo..(r + 1) * fo];
+                    let xr = &input[r * fi..(r + 1) * fi];
+                    let gxr = &mut gx[r * fi..(r + 1) * fi];
+                    for o in 0..fo {
+                        let g = gr[o];
+                        if g == 0.0 {
+                            continue;
+                        }
+                        gb[o] += g;
+                        let wrow = &l.weight[o * fi..(o + 1) * fi];
+                        let gwrow = &mut gw[o * fi..(o + 1) * fi];
+                        for i in 0..fi {
+                            gwrow[i] += g * xr[i];
+                            gxr[i] += g * wrow[i];
+                        }
+                    }
+                }
+                if li > 0 {
+                    // through the ReLU of the layer below
+                    for (g, a) in gx.iter_mut().zip(&acts[li]) {
+                        if *a <= 0.0 {
+                            *g = 0.0;
+                        }
+                    }
+                }
+                let (ow, ob) = &mut opt[li];
+                let l = &mut layers[li];
+                ow.step(&mut l.weight, &gw, cfg.lr, step);
+                ob.step(&mut l.bias, &gb, cfg.lr, step);
+                grad = gx;
+            }
+        }
+        let train_loss = epoch_loss / train_ids.len() as f64;
+        let val_loss = (epoch % cfg.val_every == 0 || epoch == cfg.epochs).then(|| {
+            model.layers = layers.clone();
+            batch_loss(&model, &val_x, val_idx.len())
+        });
+        let entry = EpochLog {
+            epoch,
+            train_loss,
+            val_loss,
+        };
+        let eta = start.elapsed().as_secs_f64() / epoch as f64 * (cfg.epochs - epoch) as f64;
+        progress(&entry, eta);
+        if let Some(v) = val_loss {
+            if v < best.0 {
+                best = (v, epoch, layers.clone());
+                since_best = 0;
+            } else {
+                since_best += 1;
+            }
+        }
+        log.push(entry);
+        if since_best >= cfg.patience {
+            break;
+        }
+    }
+    model.layers = best.2;
+    let train_x = gather(train_idx);
+    let errors = model.reconstruction_error_cpu(&train_x, train_idx.len());
+    model.stats = Some(ErrorStats::from_errors(&errors));
+    Ok(Trained {
+        model,
+        log,
+        best_epoch: best.1,
+        best_val: best.0,
+        train_rows: train_idx.len(),
+        val_rows: val_idx.len(),
+    })
+}

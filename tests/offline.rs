@@ -1,0 +1,162 @@
+//! The whole offline chain on a synthetic walk, through the command line:
+//! synth -> path -> extract (resumable) -> train -> eval on held-out frames.
+
+mod common;
+
+use std::path::PathBuf;
+use std::process::Command;
+
+use common::*;
+use stepp::training::dataset::Dataset;
+
+fn stepp(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_stepp"))
+        .args(args)
+        .output()
+        .unwrap();
+    let log =
+        String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "stepp {args:?} failed:\n{log}");
+    log
+}
+
+fn dir() -> PathBuf {
+    let d = std::env::temp_dir().join(format!("stepp-offline-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn synth_extract_train_eval_beats_a_constant_predictor() {
+    if gpu().is_none() {
+        return;
+    }
+    let d = dir();
+    let p = |n: &str| d.join(n).to_string_lossy().into_owned();
+    let weights = fixture("backbone/tiny_reg/model.pth")
+        .to_string_lossy()
+        .into_owned();
+    stepp(&[
+        "synth",
+        "--out",
+        &p("walk.mcap"),
+        "--frames",
+        "64",
+        "--size",
+        "320x240",
+        "--seed",
+        "3",
+    ]);
+    let log = stepp(&["path", "--bag", &p("walk.mcap"), "--out", &p("path.json")]);
+    assert!(log.contains("64 frames"), "{log}");
+    let paths: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("path.json")).unwrap()).unwrap();
+    assert!(paths["frames"][0]["pixels"].as_array().unwrap().len() > 100);
+    let common = [
+        "--bag",
+        &p("walk.mcap"),
+        "--weights",
+        &weights,
+        "--size",
+        "112",
+        "--segments",
+        "60",
+        "--precision",
+        "f32",
+    ];
+    // An interrupted extraction (20 frames), then the full one: no row twice.
+    let (ds, ds_fresh) = (p("ds"), p("ds_fresh"));
+    let mut a: Vec<&str> = vec!["extract"];
+    a.extend(common);
+    let mut first = a.clone();
+    first.extend(["--limit", "20", "--out", &ds]);
+    stepp(&first);
+    let partial = Dataset::open(&d.join("ds")).unwrap().rows.len();
+    let mut full = a.clone();
+    full.extend(["--limit", "48", "--out", &ds]);
+    stepp(&full);
+    let mut fresh = a.clone();
+    fresh.extend(["--limit", "48", "--out", &ds_fresh]);
+    stepp(&fresh);
+    let (resumed, once) = (
+        Dataset::open(&d.join("ds")).unwrap(),
+        Dataset::open(&d.join("ds_fresh")).unwrap(),
+    );
+    assert!(partial > 0 && partial < resumed.rows.len());
+    assert_eq!(
+        resumed.rows, once.rows,
+        "a resumed extraction must equal an uninterrupted one"
+    );
+    // Features agree to float-atomic summation order (pooling adds with atomics).
+    assert_close_f32("resumed features", &resumed.features, &once.features, 1e-5);
+    let (model, eval_json, eval_png) = (p("model.safetensors"), p("eval.json"), p("eval.png"));
+    stepp(&[
+        "train",
+        "--dataset",
+        &ds,
+        "--out",
+        &model,
+        "--epochs",
+        "60",
+        "--seed",
+        "1",
+    ]);
+    assert!(d.join("model.loss.png").exists());
+    let mut e = vec![
+        "eval", "--model", &model, "--skip", "48", "--json", &eval_json, "--plot", &eval_png,
+    ];
+    e.extend(common);
+    stepp(&e);
+    let ev: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(p("eval.json")).unwrap()).unwrap();
+    let (acc, constant) = (
+        ev["best"]["accuracy"].as_f64().unwrap(),
+        ev["constant_accuracy"].as_f64().unwrap(),
+    );
+    assert_eq!(ev["frames"].as_u64(), Some(16));
+    assert!(
+        acc > constant + 0.02,
+        "held-out accuracy {acc:.4} does not beat the constant predictor's {constant:.4}"
+    );
+}
+
+#[test]
+fn an_interrupted_append_is_dropped_on_reopen() {
+    let d = dir().join("broken");
+    let mut ds = Dataset::open_or_create(&d, 4, serde_json::json!({"size": 1})).unwrap();
+    let row = |stamp| stepp::training::dataset::Row {
+        bag: "b".into(),
+        stamp_ns: stamp,
+        segment: 1,
+        segment_pixels: 9,
+        path_pixels: 3,
+    };
+    ds.append_frame("b", 10, vec![row(10)], &[1.0, 2.0, 3.0, 4.0])
+        .unwrap();
+    // A crash after writing a frame's rows but before marking it done:
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .append(true)
+        .open(d.join("features.f32"))
+        .unwrap();
+    f.write_all(bytemuck::cast_slice(&[9.0f32; 4])).unwrap();
+    let mut r = std::fs::OpenOptions::new()
+        .append(true)
+        .open(d.join("rows.jsonl"))
+        .unwrap();
+    writeln!(
+        r,
+        "{{\"bag\":\"b\",\"stamp_ns\":20,\"segment\":2,\"segment_pixels\":1,\"path_pixels\":1}}"
+    )
+    .unwrap();
+    write!(r, "{{\"bag\":\"b\",\"sta").unwrap();
+    let back = Dataset::open(&d).unwrap();
+    assert_eq!(back.rows, vec![row(10)]);
+    assert_eq!(back.features, vec![1.0, 2.0, 3.0, 4.0]);
+    assert!(!back.is_done("b", 20));
+    let err = Dataset::open_or_create(&d, 8, serde_json::json!({"size": 1}))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("4-dim"), "{err}");
+}
