@@ -647,11 +647,11 @@ fn run(cli: Cli) -> Result<()> {
             let t = std::time::Instant::now();
             stepp::data::synth::write_walk(&out, &cfg, |f| {
                 if f % 8 == 0 || f == frames {
-                    eprint!("\rrendering frame {f}/{frames}");
+                    eprintln!("rendered frame {f}/{frames}");
                 }
             })?;
             eprintln!(
-                "\nwrote {} ({frames} frames {w}x{h} in {:.1} s)",
+                "wrote {} ({frames} frames {w}x{h} in {:.1} s)",
                 out.display(),
                 t.elapsed().as_secs_f64()
             );

@@ -428,3 +428,255 @@ fn bad_bags_fail_clearly() {
     .to_string();
     assert!(err.contains("--intrinsics"), "{err}");
 }
+
+/// A bag with one 8x6 rgb8 image at each of `image_ns`, a CameraInfo, and odometry poses.
+fn custom_bag(
+    name: &str,
+    image_ns: &[u64],
+    odom: &[(u64, [f64; 3], [f64; 4])],
+    encoding: &str,
+) -> PathBuf {
+    use stepp::data::schemas;
+    let p = scratch(name);
+    let f = std::io::BufWriter::new(std::fs::File::create(&p).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .use_chunks(false)
+        .create(f)
+        .unwrap();
+    let img_s = w
+        .add_schema(Image::SCHEMA, "ros2msg", schemas::image().as_bytes())
+        .unwrap();
+    let info_s = w
+        .add_schema(
+            CameraInfo::SCHEMA,
+            "ros2msg",
+            schemas::camera_info().as_bytes(),
+        )
+        .unwrap();
+    let odom_s = w
+        .add_schema(Odometry::SCHEMA, "ros2msg", schemas::odometry().as_bytes())
+        .unwrap();
+    let meta = Default::default();
+    let img_c = w.add_channel(img_s, "/cam", "cdr", &meta).unwrap();
+    let info_c = w.add_channel(info_s, "/cam_info", "cdr", &meta).unwrap();
+    let odom_c = w.add_channel(odom_s, "/odom", "cdr", &meta).unwrap();
+    let hdr = |t: u64, f: &str| Header {
+        stamp_ns: t,
+        frame_id: f.into(),
+    };
+    let mut seq = 0;
+    let mut put = |w: &mut mcap::Writer<_>, c, t, d: &[u8]| {
+        seq += 1;
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: c,
+                sequence: seq,
+                log_time: t,
+                publish_time: t,
+            },
+            d,
+        )
+        .unwrap();
+    };
+    let info = CameraInfo {
+        header: hdr(0, "cam"),
+        height: 6,
+        width: 8,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: [5.0, 0.0, 4.0, 0.0, 5.0, 3.0, 0.0, 0.0, 1.0],
+        r: [0.0; 9],
+        p: [0.0; 12],
+    };
+    put(&mut w, info_c, 0, &info.encode());
+    for &t in image_ns {
+        let img = Image {
+            header: hdr(t, "cam"),
+            height: 6,
+            width: 8,
+            encoding: encoding.into(),
+            is_bigendian: false,
+            step: 24,
+            data: vec![100; 144],
+        };
+        put(&mut w, img_c, t, &img.encode());
+    }
+    for &(t, pos, q) in odom {
+        let o = Odometry {
+            header: hdr(t, "odom"),
+            child_frame_id: "cam".into(),
+            pose: Pose {
+                position: pos,
+                orientation: q,
+            },
+        };
+        put(&mut w, odom_c, t, &o.encode());
+    }
+    w.finish().unwrap();
+    p
+}
+
+#[test]
+fn unchunked_bags_odometry_gaps_nan_poses_and_unknown_encodings() {
+    let q = [0.0, 0.0, 0.0, 1.0];
+    let opts = WalkOptions {
+        camera_height: Some(1.5),
+        ..Default::default()
+    };
+    // unchunked, images partly outside the odometry's range: skipped and counted
+    let p = custom_bag(
+        "ok.mcap",
+        &[5, 10, 20, 30],
+        &[(10, [0.0; 3], q), (25, [1.0, 0.0, 0.0], q)],
+        "rgb8",
+    );
+    let w = Walk::open(&p, &opts).unwrap();
+    assert_eq!((w.image_stamps.clone(), w.skipped), (vec![10, 20], 2));
+    let mut n = 0;
+    w.for_each_image(1, |_, _, img| {
+        assert_eq!((img.width, img.height), (8, 6));
+        n += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(n, 2);
+    // the odometry never overlaps the images
+    let p = custom_bag(
+        "gap.mcap",
+        &[1, 2],
+        &[(10, [0.0; 3], q), (20, [0.0; 3], q)],
+        "rgb8",
+    );
+    let err = Walk::open(&p, &opts).err().unwrap().to_string();
+    assert!(err.contains("never overlap"), "{err}");
+    // a NaN pose
+    let p = custom_bag("nan.mcap", &[10], &[(10, [f64::NAN, 0.0, 0.0], q)], "rgb8");
+    let err = Walk::open(&p, &opts).err().unwrap().to_string();
+    assert!(err.contains("NaN") && err.contains("/odom"), "{err}");
+    // an encoding the decoder does not know
+    let p = custom_bag(
+        "yuv.mcap",
+        &[10, 12],
+        &[(10, [0.0; 3], q), (20, [0.0; 3], q)],
+        "yuv422",
+    );
+    let err = Walk::open(
+        &p,
+        &WalkOptions {
+            image_topic: Some("/cam".into()),
+            ..opts.clone()
+        },
+    )
+    .and_then(|w| w.for_each_image(1, |_, _, _| Ok(())))
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("yuv422"), "{err}");
+    // an empty bag
+    let p = custom_bag("empty.mcap", &[], &[], "rgb8");
+    let err = Walk::open(&p, &opts).err().unwrap().to_string();
+    assert!(
+        err.contains("holds no images")
+            || err.contains("no camera image")
+            || err.contains("no odometry"),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_corrupt_chunk_is_an_error_not_garbage() {
+    let good = std::fs::read(small_walk("crc.mcap", 3)).unwrap();
+    let mut bad = good.clone();
+    let mid = bad.len() / 3;
+    for b in &mut bad[mid..mid + 32] {
+        *b ^= 0xff;
+    }
+    let p = scratch("crc_bad.mcap");
+    std::fs::write(&p, &bad).unwrap();
+    let r =
+        Walk::open(&p, &WalkOptions::default()).and_then(|w| w.for_each_image(1, |_, _, _| Ok(())));
+    let err = r
+        .err()
+        .expect("a corrupt chunk must not read as a valid walk")
+        .to_string();
+    assert!(err.contains("crc_bad.mcap"), "{err}");
+}
+
+#[test]
+fn synthetic_walks_are_deterministic_for_a_seed() {
+    let a = std::fs::read(small_walk("det_a.mcap", 2)).unwrap();
+    let b = std::fs::read(small_walk("det_b.mcap", 2)).unwrap();
+    assert_eq!(a, b);
+}
+
+#[test]
+fn the_authors_folder_format_matches_images_to_poses_by_time_stamp() {
+    let dir = scratch("tum");
+    std::fs::create_dir_all(&dir).unwrap();
+    let img = stepp::features::preprocess::RgbImage {
+        width: 64,
+        height: 48,
+        data: vec![90; 64 * 48 * 3],
+    };
+    for t in ["100.0", "100.5", "101.0", "105.0"] {
+        stepp::pictures::save_png(&dir.join(format!("{t}.png")), &img).unwrap();
+    }
+    // camera looking along +x (optical axes), walking at 1 m/s from t = 100 s to 103 s
+    let q = optical_in_body();
+    let mut traj = String::from("# t x y z qx qy qz qw\n");
+    for i in 0..=30 {
+        let t = 100.0 + i as f64 * 0.1;
+        traj.push_str(&format!(
+            "{t} {} 0 1.5 {} {} {} {}\n",
+            t - 100.0,
+            q.x,
+            q.y,
+            q.z,
+            q.w
+        ));
+    }
+    std::fs::write(dir.join("trajectory.txt"), traj).unwrap();
+    let cam = Camera {
+        width: 64,
+        height: 48,
+        fx: 40.0,
+        fy: 40.0,
+        cx: 32.0,
+        cy: 24.0,
+        model: Distortion::None,
+        d: vec![],
+    };
+    let opts = WalkOptions {
+        intrinsics: Some(cam),
+        camera_height: Some(1.5),
+        ..Default::default()
+    };
+    let w = Walk::open(&dir, &opts).unwrap();
+    assert_eq!(
+        w.image_stamps,
+        vec![100_000_000_000, 100_500_000_000, 101_000_000_000]
+    );
+    assert_eq!(w.skipped, 1, "105.0 lies after the trajectory");
+    let cfg = PathConfig {
+        camera_height: 1.5,
+        horizon: Horizon::Metres(3.0),
+        footprint: 0.0,
+        ..Default::default()
+    };
+    let paths = stepp::data::path::walk_paths(&w, &cfg).unwrap();
+    // A metres horizon walks the trajectory's own samples: ground points 2.5..3 m ahead are
+    // the first below the image's bottom edge (v = cy + fy*h/d < 48).
+    let vs: Vec<f64> = paths[0].points.iter().map(|p| p[1]).collect();
+    assert!(
+        !vs.is_empty() && vs.iter().all(|&v| v < 48.0 && v > 24.0),
+        "{vs:?}"
+    );
+    for p in &paths[0].points {
+        assert!((p[0] - 32.0).abs() < 1e-9, "straight ahead: u = cx");
+    }
+    let err = Walk::open(&dir, &WalkOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("--intrinsics"), "{err}");
+}

@@ -172,13 +172,18 @@ pub fn walk_paths(
     cfg: &PathConfig,
 ) -> crate::error::Result<Vec<FramePath>> {
     let pose = |t| walk.camera_pose(t);
+    // Frames: the next image stamps (the paper). Metres: the trajectory's own, denser samples.
+    let trajectory_stamps: Vec<u64> = walk.trajectory.samples.iter().map(|s| s.0).collect();
+    let future = match cfg.horizon {
+        Horizon::Frames(_) => &walk.image_stamps,
+        Horizon::Metres(_) => &trajectory_stamps,
+    };
     Ok(walk
         .image_stamps
         .iter()
         .filter_map(|&t| {
             let now = walk.camera_pose(t)?;
-            let ground =
-                future_ground_points(&pose, t, &walk.image_stamps, cfg.horizon, cfg.camera_height);
+            let ground = future_ground_points(&pose, t, future, cfg.horizon, cfg.camera_height);
             Some(project(&walk.camera, &now, &ground, cfg, t))
         })
         .collect())
