@@ -15,6 +15,7 @@ pub mod gpu;
 pub mod npy;
 pub mod onnx;
 pub mod pictures;
+pub mod robot;
 pub mod segments;
 pub mod training;
 pub mod weights;

@@ -18,6 +18,7 @@ use stepp::engine::{EngineConfig, Stepp};
 use stepp::features::VitWeights;
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::gpu::{Gpu, GpuOptions, Precision};
+use stepp::robot::runner::{Pipeline, RunConfig, RunOptions, RunSummary, run_bag};
 use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
 use stepp::training::dataset::{Dataset, Row, walked_segments};
@@ -378,6 +379,56 @@ enum Command {
         #[arg(long)]
         json: Option<PathBuf>,
     },
+    /// A recorded walk in, cost images and pointclouds for the planner out (ROS 2 MCAP).
+    Run {
+        #[arg(long)]
+        bag: PathBuf,
+        #[arg(long)]
+        model: PathBuf,
+        #[command(flatten)]
+        weights: WeightsArgs,
+        #[command(flatten)]
+        walk: WalkArgs,
+        #[arg(long)]
+        depth_topic: Option<String>,
+        #[arg(long, default_value_t = 700)]
+        size: usize,
+        #[arg(long, default_value = "f16")]
+        precision: Precision,
+        #[arg(long, default_value_t = 400)]
+        segments: usize,
+        #[arg(long)]
+        normalize: Option<Normalize>,
+        /// TOML: tolerance_ms and a [cloud] table (see README).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        /// Do not copy the input topics into the output.
+        #[arg(long)]
+        no_copy: bool,
+        /// Also write an overlay image per frame.
+        #[arg(long)]
+        overlay: bool,
+        /// Replay at the recorded rate like the live system (queue of one, newest wins).
+        #[arg(long)]
+        realtime: bool,
+        #[arg(long, default_value = "wgpu")]
+        backend: BackendKind,
+    },
+    /// The whole story on a fresh machine: synthesise a walk, train on its first part, run
+    /// on the rest, and report.
+    Demo {
+        #[arg(long, default_value = "stepp-demo")]
+        out: PathBuf,
+        #[command(flatten)]
+        weights: WeightsArgs,
+        #[arg(long, default_value_t = 64)]
+        frames: usize,
+        /// Backbone input size (default: 700, or 224 on a CPU adapter).
+        #[arg(long)]
+        size: Option<usize>,
+    },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
         #[command(flatten)]
@@ -419,6 +470,274 @@ fn read_preprocessed(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
         }
     };
     Ok((hw.0, hw.1, data))
+}
+
+fn print_run_summary(s: &RunSummary, out: &Path) {
+    println!(
+        "{} frames in, {} processed, {} without a depth frame within tolerance, {} dropped (late) -> {}",
+        s.frames_in,
+        s.processed,
+        s.unmatched,
+        s.dropped,
+        out.display()
+    );
+    println!(
+        "achieved {:.2} frames/s over {:.1} s; latency p50 {:.0} ms, p95 {:.0} ms, p99 {:.0} ms",
+        s.processed as f64 / s.wall_s.max(1e-9),
+        s.wall_s,
+        s.percentile(0.5),
+        s.percentile(0.95),
+        s.percentile(0.99)
+    );
+    if !s.stage_ms.is_empty() && s.processed > 0 {
+        let parts: Vec<String> = s
+            .stage_ms
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1}", v / s.processed as f64))
+            .collect();
+        println!("per frame (ms): {}", parts.join(", "));
+    }
+}
+
+/// `stepp demo`: synth -> extract (first two thirds) -> train -> run + eval (the rest).
+fn demo(
+    adapter: &Option<String>,
+    out: &Path,
+    weights: &WeightsArgs,
+    frames: usize,
+    size: Option<usize>,
+) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let gpu = gpu(adapter)?;
+    let seeded = weights.seeded_weights
+        || (weights.weights.is_none() && weights::manifest::backbone_path(None).is_err());
+    let (w, label) = if seeded {
+        println!(
+            "No DINOv2 weights found in weights/: using seeded random ViT-S/14 weights. The engine runs exactly as with real ones (same shapes, same cost), but the features carry no learned meaning, so the accuracy below says little about STEPP; put dinov2_vits14_pretrain.pth in weights/ for real numbers."
+        );
+        (bench::seeded_vits14(), "seeded random ViT-S/14".to_string())
+    } else {
+        weights.load()?
+    };
+    let size = size.unwrap_or(if gpu.is_cpu_adapter() { 168 } else { 700 });
+    if gpu.is_cpu_adapter() {
+        println!(
+            "Adapter '{}' is a CPU adapter: using a {size}x{size} backbone input to finish in minutes.",
+            gpu.info.name
+        );
+    }
+    let cells = (size / 14) * (size / 14);
+    // about six feature cells per superpixel, as 400 superpixels on 50x50 cells in the paper
+    let segments = (cells / 6).clamp(16, 400);
+    let bag = out.join("walk.mcap");
+    let t = std::time::Instant::now();
+    stepp::data::synth::write_walk(
+        &bag,
+        &SynthConfig {
+            frames,
+            ..Default::default()
+        },
+        |_| {},
+    )?;
+    println!(
+        "1/4 synthesised {frames} frames -> {} ({:.1} s)",
+        bag.display(),
+        t.elapsed().as_secs_f64()
+    );
+    let train_frames = frames * 2 / 3;
+    let cfg = EngineConfig {
+        size,
+        precision: Precision::F16,
+        slic: SlicParams {
+            segments,
+            ..Default::default()
+        },
+        cost: CostSettings::for_model(None, None)?,
+    };
+    let walk = Walk::open(&bag, &WalkOptions::default())?;
+    let paths = stepp::data::path::walk_paths(
+        &walk,
+        &PathConfig {
+            camera_height: walk.camera_height,
+            ..Default::default()
+        },
+    )?;
+    let extractor = serde_json::json!({"backbone": label, "size": size, "segments": segments});
+    let ds_dir = out.join("dataset");
+    let _ = std::fs::remove_dir_all(&ds_dir);
+    let mut ds = Dataset::open_or_create(&ds_dir, w.config.embed_dim, extractor.clone())?;
+    {
+        let engine = Stepp::features_only(gpu.clone(), &w, cfg.clone(), BackendKind::Wgpu)?;
+        let t = std::time::Instant::now();
+        walk.for_each_image(1, |i, stamp, img| {
+            if i >= train_frames {
+                return Ok(());
+            }
+            let seg = engine.segment_features(&img)?;
+            let path = paths
+                .iter()
+                .find(|p| p.stamp_ns == stamp)
+                .cloned()
+                .unwrap_or_default();
+            let mut rows = vec![];
+            let mut feats = vec![];
+            for (s_id, hits) in walked_segments(&seg, &path, img.width, img.height) {
+                rows.push(Row {
+                    bag: "walk.mcap".into(),
+                    stamp_ns: stamp,
+                    segment: s_id,
+                    segment_pixels: 0,
+                    path_pixels: hits,
+                });
+                feats.extend_from_slice(
+                    &seg.means[s_id as usize * seg.dim..(s_id as usize + 1) * seg.dim],
+                );
+            }
+            ds.append_frame("walk.mcap", stamp, rows, &feats)?;
+            if (i + 1) % 16 == 0 || i + 1 == train_frames {
+                let fps = (i + 1) as f64 / t.elapsed().as_secs_f64();
+                eprintln!(
+                    "   extract: frame {}/{train_frames}, {fps:.2} frames/s, ETA {:.0} s",
+                    i + 1,
+                    (train_frames - i - 1) as f64 / fps
+                );
+            }
+            Ok(())
+        })?;
+    }
+    println!(
+        "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
+        ds.rows.len()
+    );
+    let mut trained = train(
+        &ds.features,
+        ds.dim,
+        &TrainConfig {
+            epochs: 150,
+            ..Default::default()
+        },
+        |_, _| {},
+    )?;
+    trained.model.extractor = Some(extractor);
+    let model = out.join("model.safetensors");
+    trained.model.save(&model)?;
+    let tr: Vec<(f64, f64)> = trained
+        .log
+        .iter()
+        .map(|e| (e.epoch as f64, e.train_loss))
+        .collect();
+    let va: Vec<(f64, f64)> = trained
+        .log
+        .iter()
+        .filter_map(|e| Some((e.epoch as f64, e.val_loss?)))
+        .collect();
+    stepp::pictures::save_png(
+        &out.join("loss.png"),
+        &stepp::pictures::line_plot(&[(&tr, [31, 119, 180]), (&va, [214, 39, 40])], true),
+    )?;
+    println!(
+        "3/4 trained {} (best validation loss {:.4} at epoch {}) -> {}",
+        trained.model.architecture(),
+        trained.best_val,
+        trained.best_epoch,
+        model.display()
+    );
+    // Run on the held-out frames: cost images, clouds, overlays, and accuracy on the masks.
+    let mut run_cfg = cfg.clone();
+    run_cfg.cost = CostSettings::for_model(trained.model.stats.clone(), None)?;
+    let engine = Stepp::new(gpu.clone(), &w, &trained.model, run_cfg)?;
+    let pipeline = Arc::new(Pipeline::new(
+        engine,
+        walk.camera.clone(),
+        RunConfig::default(),
+    ));
+    let run_out = out.join("run.mcap");
+    let run_opts = RunOptions {
+        walk: WalkOptions::default(),
+        depth_topic: None,
+        copy_input: true,
+        overlay: true,
+        realtime: false,
+        skip_frames: train_frames,
+    };
+    let t = std::time::Instant::now();
+    let s = run_bag(&bag, &run_out, pipeline, &walk, &run_opts, |done, total| {
+        if done % 8 == 0 || done == total {
+            eprintln!(
+                "   run: frame {done}/{total}, {:.2} frames/s",
+                done as f64 / t.elapsed().as_secs_f64()
+            );
+        }
+    })?;
+    // Accuracy of the written cost images against the synthetic ground truth; overlays as PNG.
+    let mut ev = Evaluation::new(parse_thresholds("0:1:0.05").map_err(Error::Input)?);
+    let mut masks = std::collections::HashMap::new();
+    for m in Bag::open(&bag)?.messages()? {
+        let m = m?;
+        if m.topic() == stepp::data::synth::MASK_TOPIC {
+            let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, "mask")?;
+            masks.insert(
+                h.stamp_ns,
+                img.data
+                    .chunks_exact(3)
+                    .map(|p| p[0] > 0)
+                    .collect::<Vec<bool>>(),
+            );
+        }
+    }
+    let overlays = out.join("overlays");
+    std::fs::create_dir_all(&overlays).map_err(|e| Error::io(&overlays, e))?;
+    for m in Bag::open(&run_out)?.messages()? {
+        let m = m?;
+        let what = format!("{}: {}", run_out.display(), m.describe());
+        if m.topic() == stepp::robot::runner::COST_TOPIC {
+            let img = stepp::data::messages::Image::decode(&mut stepp::data::cdr::CdrReader::new(
+                &m.data, &what,
+            )?)?;
+            let cost: Vec<f32> = img
+                .data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                .collect();
+            if let Some(mask) = masks.get(&img.header.stamp_ns) {
+                ev.add(&cost, mask);
+            }
+        } else if m.topic() == stepp::robot::runner::OVERLAY_TOPIC {
+            let c = stepp::data::messages::CompressedImage::decode(
+                &mut stepp::data::cdr::CdrReader::new(&m.data, &what)?,
+            )?;
+            let name = overlays.join(format!("{}.png", c.header.stamp_ns));
+            npy::write_atomic(&name, &c.data)?;
+        }
+    }
+    let best = ev.best().unwrap();
+    println!(
+        "4/4 ran the {} held-out frames -> {} ({:.2} frames/s, latency p50 {:.0} ms), overlays -> {}",
+        s.processed,
+        run_out.display(),
+        s.processed as f64 / s.wall_s,
+        s.percentile(0.5),
+        overlays.display()
+    );
+    println!(
+        "held-out accuracy against the synthetic ground truth: {:.3} at threshold {:.2} (IoU {:.3}); a constant predictor gets {:.3}",
+        best.accuracy,
+        best.threshold,
+        best.iou,
+        ev.constant_accuracy()
+    );
+    let summary = serde_json::json!({
+        "weights": label, "adapter": gpu.info.name, "size": size, "segments": segments, "frames": frames,
+        "train_frames": train_frames, "rows": ds.rows.len(), "architecture": trained.model.architecture(),
+        "best_val_loss": trained.best_val, "run_frames": s.processed, "run_fps": s.processed as f64 / s.wall_s,
+        "heldout_accuracy": best.accuracy, "heldout_threshold": best.threshold, "heldout_iou": best.iou,
+        "constant_accuracy": ev.constant_accuracy(),
+    });
+    npy::write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
+    )?;
+    Ok(())
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -1116,6 +1435,67 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Command::Run {
+            bag,
+            model,
+            weights,
+            walk,
+            depth_topic,
+            size,
+            precision,
+            segments,
+            normalize,
+            config,
+            out,
+            no_copy,
+            overlay,
+            realtime,
+            backend,
+        } => {
+            let run_cfg = match &config {
+                Some(p) => RunConfig::load(p)?,
+                None => RunConfig::default(),
+            };
+            let (w, label) = weights.load()?;
+            let ae = Autoencoder::load(&model)?;
+            let cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
+            let engine_cfg = EngineConfig {
+                size,
+                precision,
+                slic: SlicParams {
+                    segments,
+                    ..Default::default()
+                },
+                cost,
+            };
+            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, engine_cfg, backend)?;
+            let wk = Walk::open(&bag, &walk.options()?)?;
+            let pipeline = Arc::new(Pipeline::new(engine, wk.camera.clone(), run_cfg));
+            let opts = RunOptions {
+                walk: walk.options()?,
+                depth_topic,
+                copy_input: !no_copy,
+                overlay,
+                realtime,
+                skip_frames: 0,
+            };
+            eprintln!("weights: {label}; model: {}", model.display());
+            let mut last = std::time::Instant::now();
+            let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
+                if last.elapsed().as_secs_f64() >= 1.0 || done == total {
+                    last = std::time::Instant::now();
+                    eprintln!("frame {done}/{total}");
+                }
+            })?;
+            print_run_summary(&s, &out);
+            Ok(())
+        }
+        Command::Demo {
+            out,
+            weights,
+            frames,
+            size,
+        } => demo(&cli.adapter, &out, &weights, frames, size),
         Command::Bench {
             weights,
             sizes,

@@ -219,3 +219,34 @@ fn bad_input_fails_clearly_and_leaves_no_output() {
         assert!(!out.exists(), "{args:?} left an output file");
     }
 }
+
+#[test]
+fn the_demo_runs_end_to_end_and_says_it_uses_seeded_weights() {
+    if gpu().is_none() {
+        return;
+    }
+    let out = scratch("demo");
+    let (ok, log) = stepp(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--frames",
+        "30",
+        "--size",
+        "56",
+        "--seeded-weights",
+    ]);
+    assert!(ok, "{log}");
+    assert!(
+        log.contains("seeded random ViT-S/14") && log.contains("4/4"),
+        "{log}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["run_frames"].as_u64(), Some(10));
+    assert!(summary["heldout_accuracy"].as_f64().unwrap() > 0.0);
+    for f in ["walk.mcap", "run.mcap", "model.safetensors", "loss.png"] {
+        assert!(out.join(f).exists(), "{f} missing");
+    }
+    assert_eq!(std::fs::read_dir(out.join("overlays")).unwrap().count(), 10);
+}

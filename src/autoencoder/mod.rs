@@ -20,7 +20,8 @@ use crate::weights::{TensorMap, manifest, safetensors};
 
 pub const FORMAT: &str = "stepp-autoencoder-v1";
 
-/// Reconstruction-error statistics over the training set, for the `calibrated` cost.
+/// Reconstruction-error statistics of walked terrain (the training set's validation rows),
+/// for the `calibrated` cost.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ErrorStats {
     pub mean: f32,

@@ -35,6 +35,7 @@ impl TopicInfo {
 pub struct BagMessage<'a> {
     channel: std::sync::Arc<mcap::Channel<'a>>,
     pub log_time: u64,
+    pub publish_time: u64,
     pub data: std::borrow::Cow<'a, [u8]>,
 }
 
@@ -48,6 +49,19 @@ impl BagMessage<'_> {
             .as_ref()
             .map(|s| s.name.as_str())
             .unwrap_or("")
+    }
+    pub fn channel_id(&self) -> u16 {
+        self.channel.id
+    }
+    pub fn message_encoding(&self) -> &str {
+        &self.channel.message_encoding
+    }
+    /// The schema as stored (name, encoding, definition), to copy a channel verbatim.
+    pub fn schema_parts(&self) -> (&str, &str, &[u8]) {
+        match &self.channel.schema {
+            Some(s) => (&s.name, &s.encoding, &s.data),
+            None => ("", "", &[]),
+        }
     }
     /// "topic /camera (sensor_msgs/msg/Image)", for errors.
     pub fn describe(&self) -> String {
@@ -85,6 +99,7 @@ impl Bag {
             Ok(BagMessage {
                 channel: m.channel,
                 log_time: m.log_time,
+                publish_time: m.publish_time,
                 data: m.data,
             })
         }))

@@ -72,6 +72,7 @@ fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
 }
 
 /// A depth image in metres; 0 where there is no return (0, NaN, inf in the message).
+#[derive(Clone, Debug)]
 pub struct Depth {
     pub width: usize,
     pub height: usize,

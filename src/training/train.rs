@@ -280,8 +280,10 @@ pub fn train(
         }
     }
     model.layers = best.2;
-    let train_x = gather(train_idx);
-    let errors = model.reconstruction_error_cpu(&train_x, train_idx.len());
+    // The statistics behind the `calibrated` cost come from the validation rows: walked
+    // terrain the model did not fit, which is what familiar terrain in a new frame looks like
+    // (training rows' errors are optimistic).
+    let errors = model.reconstruction_error_cpu(&val_x, val_idx.len());
     model.stats = Some(ErrorStats::from_errors(&errors));
     Ok(Trained {
         model,

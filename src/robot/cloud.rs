@@ -1,0 +1,244 @@
+//! Depth projection (the paper's Sec. III-E): the aligned depth image back-projected with
+//! the camera intrinsics, each point given its cost from the cost image, moved to `odom`
+//! through the camera pose, filtered by range and height, voxelised, and remembered for a
+//! while after it leaves the field of view (the feature the authors left unfinished).
+
+use std::collections::HashMap;
+
+use glam::DVec3;
+
+use crate::data::frames::Depth;
+use crate::data::geometry::{Camera, Rigid};
+use crate::error::{Error, Result};
+
+/// Filters and memory, from the TOML config (`[cloud]`); defaults documented in the README.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CloudConfig {
+    /// Horizontal distance from the base below which points are dropped, m (the paper: 2.0).
+    pub min_range: f64,
+    pub max_range: f64,
+    /// Points higher than the base plus this are dropped, m.
+    pub max_height: f64,
+    /// Voxel edge, m; each voxel keeps its most recent observation.
+    pub voxel: f64,
+    /// How long points out of view are remembered, s.
+    pub decay_s: f64,
+    /// Remembered points farther than this from the base are dropped, m.
+    pub clearing_distance: f64,
+    /// "latest" (the newest observation of a voxel wins) or "max" (the highest cost wins).
+    pub voxel_cost: String,
+}
+
+impl Default for CloudConfig {
+    fn default() -> Self {
+        CloudConfig {
+            min_range: 2.0,
+            max_range: 5.0,
+            max_height: 0.5,
+            voxel: 0.1,
+            decay_s: 8.0,
+            clearing_distance: 10.0,
+            voxel_cost: "latest".into(),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CostPoint {
+    /// Position in `odom`.
+    pub p: DVec3,
+    pub cost: f32,
+    pub stamp_ns: u64,
+}
+
+/// Intrinsics rescaled to another image size (depth at a different resolution than RGB).
+pub fn scale_camera(cam: &Camera, w: usize, h: usize) -> Camera {
+    let (sx, sy) = (w as f64 / cam.width as f64, h as f64 / cam.height as f64);
+    Camera {
+        width: w as u32,
+        height: h as u32,
+        fx: cam.fx * sx,
+        fy: cam.fy * sy,
+        cx: cam.cx * sx,
+        cy: cam.cy * sy,
+        model: cam.model,
+        d: cam.d.clone(),
+    }
+}
+
+/// Back-project every depth pixel with a return into `odom`, with its cost, filtered.
+/// `cost` is (cost_h, cost_w) at the RGB camera's resolution; `base` is odom_T_base.
+#[allow(clippy::too_many_arguments)]
+pub fn depth_points(
+    depth: &Depth,
+    rgb_camera: &Camera,
+    cost: &[f32],
+    (cost_w, cost_h): (usize, usize),
+    odom_t_camera: &Rigid,
+    base: &Rigid,
+    cfg: &CloudConfig,
+    stamp_ns: u64,
+) -> Result<Vec<CostPoint>> {
+    if cost.len() != cost_w * cost_h {
+        return Err(Error::Input(format!(
+            "cost image holds {} values, expected {cost_w}x{cost_h}",
+            cost.len()
+        )));
+    }
+    let cam = scale_camera(rgb_camera, depth.width, depth.height);
+    let mut out = Vec::new();
+    for v in 0..depth.height {
+        for u in 0..depth.width {
+            let z = depth.metres[v * depth.width + u] as f64;
+            if z <= 0.0 {
+                continue;
+            }
+            let p_cam = DVec3::new(
+                (u as f64 + 0.5 - cam.cx) / cam.fx * z,
+                (v as f64 + 0.5 - cam.cy) / cam.fy * z,
+                z,
+            );
+            let p = odom_t_camera.apply(p_cam);
+            let horizontal = (p - base.translation).truncate().length();
+            if horizontal < cfg.min_range
+                || horizontal > cfg.max_range
+                || p.z > base.translation.z + cfg.max_height
+            {
+                continue;
+            }
+            let cu = ((u * cost_w) / depth.width).min(cost_w - 1);
+            let cv = ((v * cost_h) / depth.height).min(cost_h - 1);
+            out.push(CostPoint {
+                p,
+                cost: cost[cv * cost_w + cu],
+                stamp_ns,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The terrain the planner sees: voxelised points, the newest observation of each voxel,
+/// with memory of what is out of view.
+#[derive(Default)]
+pub struct TerrainMemory {
+    voxels: HashMap<(i64, i64, i64), CostPoint>,
+}
+
+impl TerrainMemory {
+    pub fn len(&self) -> usize {
+        self.voxels.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.voxels.is_empty()
+    }
+
+    /// Replace what is in view by the new observation, keep the rest while young and near.
+    pub fn update(
+        &mut self,
+        points: &[CostPoint],
+        in_view: impl Fn(DVec3) -> bool,
+        base: DVec3,
+        now_ns: u64,
+        cfg: &CloudConfig,
+    ) {
+        let decay_ns = (cfg.decay_s * 1e9) as u64;
+        self.voxels.retain(|_, q| {
+            !in_view(q.p)
+                && now_ns.saturating_sub(q.stamp_ns) <= decay_ns
+                && (q.p - base).truncate().length() <= cfg.clearing_distance
+        });
+        let key = |p: DVec3| {
+            (
+                (p.x / cfg.voxel).floor() as i64,
+                (p.y / cfg.voxel).floor() as i64,
+                (p.z / cfg.voxel).floor() as i64,
+            )
+        };
+        let max = cfg.voxel_cost == "max";
+        let mut fresh: HashMap<(i64, i64, i64), CostPoint> = HashMap::new();
+        for &pt in points {
+            fresh
+                .entry(key(pt.p))
+                .and_modify(|e| {
+                    if max && pt.cost > e.cost {
+                        *e = pt;
+                    } else if !max {
+                        *e = pt;
+                    }
+                })
+                .or_insert(pt);
+        }
+        self.voxels.extend(fresh);
+    }
+
+    /// The cloud, sorted by voxel for a stable output.
+    pub fn points(&self) -> Vec<CostPoint> {
+        let mut v: Vec<(&(i64, i64, i64), &CostPoint)> = self.voxels.iter().collect();
+        v.sort_by_key(|(k, _)| **k);
+        v.into_iter().map(|(_, p)| *p).collect()
+    }
+}
+
+/// `sensor_msgs/PointCloud2` (x, y, z, intensity = cost; float32) in `odom`, CDR encoded.
+pub fn pointcloud2(points: &[CostPoint], stamp_ns: u64) -> Vec<u8> {
+    let mut w = crate::data::cdr::CdrWriter::default();
+    w.i32((stamp_ns / 1_000_000_000) as i32)
+        .u32((stamp_ns % 1_000_000_000) as u32)
+        .string("odom");
+    w.u32(1).u32(points.len() as u32);
+    w.u32(4);
+    for (i, name) in ["x", "y", "z", "intensity"].iter().enumerate() {
+        w.string(name).u32(4 * i as u32).u8(7).u32(1); // FLOAT32, count 1
+    }
+    w.u8(0); // is_bigendian
+    w.u32(16).u32(16 * points.len() as u32);
+    let mut data = Vec::with_capacity(points.len() * 16);
+    for p in points {
+        for v in [p.p.x as f32, p.p.y as f32, p.p.z as f32, p.cost] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    w.bytes(&data);
+    w.u8(1); // is_dense
+    w.buf
+}
+
+/// Decode a PointCloud2 written by `pointcloud2` (x, y, z, intensity).
+pub fn decode_pointcloud2(data: &[u8]) -> Result<Vec<[f32; 4]>> {
+    let mut r = crate::data::cdr::CdrReader::new(data, "PointCloud2")?;
+    let (_sec, _nsec, _frame) = (r.i32()?, r.u32()?, r.string()?);
+    let (_h, _w) = (r.u32()?, r.u32()?);
+    let nf = r.seq_len()?;
+    for _ in 0..nf {
+        let (_n, _off, _dt, _c) = (r.string()?, r.u32()?, r.u8()?, r.u32()?);
+    }
+    let _be = r.u8()?;
+    let (step, _row) = (r.u32()?, r.u32()?);
+    let bytes = r.bytes()?;
+    if step != 16 {
+        return Err(Error::Input(format!(
+            "PointCloud2 point step {step}, expected 16"
+        )));
+    }
+    Ok(bytes
+        .chunks_exact(16)
+        .map(|c| [0, 1, 2, 3].map(|i| f32::from_le_bytes(c[i * 4..i * 4 + 4].try_into().unwrap())))
+        .collect())
+}
+
+/// ASCII PLY with x, y, z, intensity.
+pub fn ply(points: &[CostPoint]) -> Vec<u8> {
+    let mut s = format!(
+        "ply\nformat ascii 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float intensity\nend_header\n",
+        points.len()
+    );
+    for p in points {
+        s.push_str(&format!(
+            "{} {} {} {}\n",
+            p.p.x as f32, p.p.y as f32, p.p.z as f32, p.cost
+        ));
+    }
+    s.into_bytes()
+}

@@ -1,0 +1,5 @@
+//! The paper's online half: cost images and pointclouds for the local planner, and the
+//! bag-to-bag runner that behaves like the live system.
+
+pub mod cloud;
+pub mod runner;

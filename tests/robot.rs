@@ -1,0 +1,460 @@
+//! The online half: depth projection against an analytic scene, the filters and memory,
+//! the bag-to-bag runner's output read back, bad input, and flat memory over long runs.
+
+mod common;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use common::*;
+use glam::{DQuat, DVec3};
+use stepp::cost::{CostSettings, Normalize};
+use stepp::data::bag::Bag;
+use stepp::data::cdr::CdrReader;
+use stepp::data::frames::Depth;
+use stepp::data::geometry::{Camera, Distortion, Rigid, optical_in_body};
+use stepp::data::messages::{Header, Image};
+use stepp::data::synth::{self, SynthConfig};
+use stepp::data::walk::{Walk, WalkOptions};
+use stepp::engine::{EngineConfig, Stepp};
+use stepp::features::vit::VitWeights;
+use stepp::gpu::Precision;
+use stepp::robot::cloud::{
+    CloudConfig, CostPoint, TerrainMemory, decode_pointcloud2, depth_points, scale_camera,
+};
+use stepp::robot::runner::{self, Frame, Pipeline, RunConfig, RunOptions};
+use stepp::segments::SlicParams;
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("stepp-robot-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn camera() -> Camera {
+    Camera {
+        width: 160,
+        height: 120,
+        fx: 120.0,
+        fy: 120.0,
+        cx: 80.0,
+        cy: 60.0,
+        model: Distortion::None,
+        d: vec![],
+    }
+}
+
+/// A camera at height h, pitched down, rolled a little: odom_T_camera.
+fn camera_pose(h: f64, pitch: f64, roll: f64) -> Rigid {
+    Rigid {
+        rotation: DQuat::from_rotation_x(roll) * DQuat::from_rotation_y(pitch) * optical_in_body(),
+        translation: DVec3::new(0.5, -0.2, h),
+    }
+}
+
+/// Millimetre depth of flat ground z = 0 seen by `cam` at `pose` (0 where the ray misses).
+fn ground_depth(cam: &Camera, pose: &Rigid, w: usize, h: usize) -> Depth {
+    let c = scale_camera(cam, w, h);
+    let mut metres = vec![0.0; w * h];
+    for v in 0..h {
+        for u in 0..w {
+            let ray = DVec3::new(
+                (u as f64 + 0.5 - c.cx) / c.fx,
+                (v as f64 + 0.5 - c.cy) / c.fy,
+                1.0,
+            );
+            let d = pose.rotation * ray;
+            if d.z < -1e-6 {
+                let t = -pose.translation.z / d.z; // z-depth, since ray.z = 1
+                if t < 60.0 {
+                    metres[v * w + u] = ((t * 1000.0).round() / 1000.0) as f32;
+                }
+            }
+        }
+    }
+    Depth {
+        width: w,
+        height: h,
+        metres,
+        header: Header {
+            stamp_ns: 0,
+            frame_id: "cam".into(),
+        },
+    }
+}
+
+#[test]
+fn flat_ground_back_projects_to_z_zero_through_a_rolled_and_pitched_camera() {
+    let cam = camera();
+    let pose = camera_pose(1.6, 0.5, 0.08);
+    let base = Rigid {
+        rotation: DQuat::IDENTITY,
+        translation: DVec3::new(0.5, -0.2, 0.0),
+    };
+    // depth at half the RGB resolution: intrinsics scale, the cost is sampled accordingly
+    let depth = ground_depth(&cam, &pose, 80, 60);
+    let cost: Vec<f32> = (0..160 * 120).map(|i| (i % 160) as f32 / 160.0).collect();
+    let cfg = CloudConfig {
+        min_range: 0.0,
+        max_range: 100.0,
+        ..Default::default()
+    };
+    let pts = depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &cfg, 1).unwrap();
+    assert!(pts.len() > 1000, "{}", pts.len());
+    let worst = pts.iter().map(|p| p.p.z.abs()).fold(0.0, f64::max);
+    assert!(
+        worst < 0.02,
+        "ground points up to {worst} m off the ground (depth quantised to 1 mm)"
+    );
+    // each point carries the cost of its pixel: left of the image cheap, right expensive
+    assert!(pts.iter().all(|p| (0.0..1.0).contains(&p.cost)));
+    // filters: range ring and height
+    let cfg = CloudConfig::default();
+    let pts = depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &cfg, 1).unwrap();
+    assert!(!pts.is_empty());
+    for p in &pts {
+        let r = (p.p - base.translation).truncate().length();
+        assert!((2.0..=5.0).contains(&r), "range {r}");
+    }
+    let low = CloudConfig {
+        max_height: -0.5,
+        ..Default::default()
+    };
+    assert!(
+        depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &low, 1)
+            .unwrap()
+            .is_empty(),
+        "ground is above base - 0.5"
+    );
+    let err = depth_points(&depth, &cam, &cost[..10], (160, 120), &pose, &base, &cfg, 1)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("160x120"), "{err}");
+}
+
+#[test]
+fn voxels_keep_the_newest_observation_and_memory_decays() {
+    let cfg = CloudConfig::default();
+    let pt = |x: f64, c: f32, t: u64| CostPoint {
+        p: DVec3::new(x, 0.05, 0.0),
+        cost: c,
+        stamp_ns: t,
+    };
+    let mut mem = TerrainMemory::default();
+    let s = 1_000_000_000u64;
+    mem.update(
+        &[pt(3.01, 0.2, 0), pt(3.04, 0.9, 0), pt(3.5, 0.5, 0)],
+        |_| false,
+        DVec3::ZERO,
+        0,
+        &cfg,
+    );
+    assert_eq!(mem.len(), 2, "3.01 and 3.04 share a 10 cm voxel");
+    assert_eq!(
+        mem.points()[0].cost,
+        0.9,
+        "the newest observation of a voxel wins"
+    );
+    let maxcfg = CloudConfig {
+        voxel_cost: "max".into(),
+        ..Default::default()
+    };
+    let mut m2 = TerrainMemory::default();
+    m2.update(
+        &[pt(3.01, 0.9, 0), pt(3.04, 0.2, 0)],
+        |_| false,
+        DVec3::ZERO,
+        0,
+        &maxcfg,
+    );
+    assert_eq!(m2.points()[0].cost, 0.9);
+    // out of view: kept within the decay time...
+    mem.update(&[], |_| false, DVec3::ZERO, 7 * s, &cfg);
+    assert_eq!(mem.len(), 2);
+    // ...in view: replaced by the new observation (here: nothing seen there any more)
+    mem.update(&[], |p| p.x > 3.2, DVec3::ZERO, 7 * s, &cfg);
+    assert_eq!(mem.len(), 1);
+    // past the decay time: dropped
+    mem.update(&[], |_| false, DVec3::ZERO, 9 * s, &cfg);
+    assert!(mem.is_empty());
+    // past the clearing distance: dropped
+    mem.update(
+        &[pt(3.0, 0.1, 10 * s)],
+        |_| false,
+        DVec3::ZERO,
+        10 * s,
+        &cfg,
+    );
+    mem.update(&[], |_| false, DVec3::new(20.0, 0.0, 0.0), 10 * s, &cfg);
+    assert!(mem.is_empty());
+}
+
+fn tiny_pipeline(gpu: Arc<stepp::gpu::Gpu>, cam: Camera) -> Pipeline {
+    let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let ae = stepp::bench::seeded_autoencoder(&[64, 32, 64]);
+    let cfg = EngineConfig {
+        size: 56,
+        precision: Precision::F32,
+        slic: SlicParams {
+            segments: 12,
+            ..Default::default()
+        },
+        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
+    };
+    Pipeline::new(
+        Stepp::new(gpu, &vit, &ae, cfg).unwrap(),
+        cam,
+        RunConfig::default(),
+    )
+}
+
+#[test]
+fn the_runner_writes_costs_and_clouds_and_copies_the_input_byte_for_byte() {
+    let Some(gpu) = gpu() else { return };
+    let bag = scratch("walk.mcap");
+    synth::write_walk(
+        &bag,
+        &SynthConfig {
+            frames: 6,
+            width: 64,
+            height: 48,
+            ..Default::default()
+        },
+        |_| {},
+    )
+    .unwrap();
+    let walk = Walk::open(&bag, &WalkOptions::default()).unwrap();
+    let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
+    let out = scratch("run.mcap");
+    let opts = RunOptions {
+        walk: WalkOptions::default(),
+        depth_topic: None,
+        copy_input: true,
+        overlay: true,
+        realtime: false,
+        skip_frames: 0,
+    };
+    let s = runner::run_bag(&bag, &out, pipeline, &walk, &opts, |_, _| {}).unwrap();
+    assert_eq!((s.processed, s.unmatched, s.dropped), (6, 0, 0));
+    let (inp, outp) = (Bag::open(&bag).unwrap(), Bag::open(&out).unwrap());
+    let collect = |b: &Bag, pred: &dyn Fn(&str) -> bool| -> Vec<(String, u64, Vec<u8>)> {
+        b.messages()
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| pred(m.topic()))
+            .map(|m| (m.topic().to_string(), m.log_time, m.data.to_vec()))
+            .collect()
+    };
+    let input = collect(&inp, &|_| true);
+    let copied = collect(&outp, &|t| !t.starts_with("/stepp/"));
+    let sort = |mut v: Vec<(String, u64, Vec<u8>)>| {
+        v.sort();
+        v
+    };
+    assert!(
+        sort(input) == sort(copied),
+        "copied topics must be byte-identical"
+    );
+    let mut clouds = 0;
+    for m in outp.messages().unwrap() {
+        let m = m.unwrap();
+        match m.topic() {
+            runner::COST_TOPIC => {
+                let img = Image::decode(&mut CdrReader::new(&m.data, "cost").unwrap()).unwrap();
+                assert_eq!(
+                    (img.encoding.as_str(), img.width, img.height),
+                    ("32FC1", 64, 48)
+                );
+                assert_eq!(
+                    m.log_time, img.header.stamp_ns,
+                    "stamped with the camera's time"
+                );
+                let c: Vec<f32> = img
+                    .data
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+                    .collect();
+                assert!(c.iter().all(|v| (0.0..=1.0).contains(v)));
+            }
+            runner::CLOUD_TOPIC => {
+                let pts = decode_pointcloud2(&m.data).unwrap();
+                assert!(pts.iter().all(|p| p.iter().all(|v| v.is_finite())));
+                clouds += !pts.is_empty() as usize;
+            }
+            _ => {}
+        }
+    }
+    assert!(clouds >= 3, "most frames see ground within 2..5 m");
+}
+
+#[test]
+fn bags_without_depth_or_tf_fail_clearly_and_leave_no_output() {
+    let Some(gpu) = gpu() else { return };
+    let bag = scratch("nodepth_src.mcap");
+    synth::write_walk(
+        &bag,
+        &SynthConfig {
+            frames: 3,
+            width: 64,
+            height: 48,
+            ..Default::default()
+        },
+        |_| {},
+    )
+    .unwrap();
+    let nodepth = scratch("nodepth.mcap");
+    copy_without(&bag, &nodepth, synth::DEPTH_TOPIC);
+    let walk = Walk::open(&nodepth, &WalkOptions::default()).unwrap();
+    let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
+    let out = scratch("never.mcap");
+    let opts = RunOptions {
+        walk: WalkOptions::default(),
+        depth_topic: None,
+        copy_input: true,
+        overlay: false,
+        realtime: false,
+        skip_frames: 0,
+    };
+    let err = runner::run_bag(&nodepth, &out, pipeline.clone(), &walk, &opts, |_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("no depth topic"), "{err}");
+    assert!(!out.exists());
+    let err = runner::run_bag(
+        &bag,
+        &out,
+        pipeline,
+        &walk,
+        &RunOptions {
+            depth_topic: Some(synth::IMAGE_TOPIC.into()),
+            ..opts
+        },
+        |_, _| {},
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("depth encoding 'rgb8'"), "{err}");
+    assert!(!out.exists(), "no half-written output");
+    // no camera TF and no --extrinsic: the walk cannot place the camera
+    let notf = scratch("notf.mcap");
+    copy_without(&bag, &notf, "/tf_static");
+    let err = Walk::open(&notf, &WalkOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("--extrinsic") && err.contains("camera_optical"),
+        "{err}"
+    );
+}
+
+/// Copy a bag, leaving one topic out.
+fn copy_without(src: &std::path::Path, dst: &std::path::Path, topic: &str) {
+    let src = Bag::open(src).unwrap();
+    let f = std::io::BufWriter::new(std::fs::File::create(dst).unwrap());
+    let mut w = mcap::Writer::new(f).unwrap();
+    let mut chans = std::collections::HashMap::new();
+    for m in src.messages().unwrap() {
+        let m = m.unwrap();
+        if m.topic() == topic {
+            continue;
+        }
+        let id = *chans.entry(m.topic().to_string()).or_insert_with(|| {
+            let (n, e, d) = m.schema_parts();
+            let s = w.add_schema(n, e, d).unwrap();
+            w.add_channel(s, m.topic(), "cdr", &Default::default())
+                .unwrap()
+        });
+        w.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: id,
+                sequence: 0,
+                log_time: m.log_time,
+                publish_time: m.log_time,
+            },
+            &m.data,
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn memory_stays_flat_over_a_long_run() {
+    let Some(gpu) = gpu() else { return };
+    let cam = Camera {
+        width: 56,
+        height: 42,
+        fx: 40.0,
+        fy: 40.0,
+        cx: 28.0,
+        cy: 21.0,
+        model: Distortion::None,
+        d: vec![],
+    };
+    let pipeline = tiny_pipeline(gpu, cam.clone());
+    let rss = || -> u64 {
+        let s = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
+        s.split_whitespace()
+            .nth(1)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+            * 4096
+    };
+    let rgb = stepp::features::preprocess::RgbImage {
+        width: 56,
+        height: 42,
+        data: (0..56 * 42 * 3).map(|i| (i * 13 % 251) as u8).collect(),
+    };
+    let mut before = 0;
+    let n = 1500;
+    for i in 0..n {
+        // walking forward: the camera moves, so memory both gains and forgets points
+        let pose = Rigid {
+            rotation: DQuat::from_rotation_y(0.5) * optical_in_body(),
+            translation: DVec3::new(i as f64 * 0.1, 0.0, 1.6),
+        };
+        let depth = ground_depth(&cam, &pose, 56, 42);
+        let base = Rigid {
+            rotation: DQuat::IDENTITY,
+            translation: DVec3::new(i as f64 * 0.1, 0.0, 0.0),
+        };
+        let f = Frame {
+            stamp_ns: i as u64 * 100_000_000,
+            rgb: rgb.clone(),
+            depth,
+            camera_pose: pose,
+            base_pose: base,
+        };
+        let (_, cloud) = pipeline.process(&f).unwrap();
+        assert!(
+            cloud
+                .iter()
+                .all(|p| (p.p.x - base.translation.x).abs() < 12.0),
+            "points past the clearing distance were kept"
+        );
+        if i == 200 {
+            before = rss();
+        }
+    }
+    let after = rss();
+    let grown = after.saturating_sub(before) as f64 / (1 << 20) as f64;
+    eprintln!(
+        "resident memory: {:.1} MiB at frame 200, {:.1} MiB at frame {n}",
+        before as f64 / 1048576.0,
+        after as f64 / 1048576.0
+    );
+    assert!(
+        grown < 16.0,
+        "resident memory grew by {grown:.1} MiB over {} frames",
+        n - 200
+    );
+}
+
+#[test]
+fn the_pipeline_can_be_shared_across_threads() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Pipeline>();
+}
