@@ -21,7 +21,7 @@ use stepp::gpu::{Gpu, GpuOptions, Precision};
 use stepp::robot::runner::{Pipeline, RunConfig, RunOptions, RunSummary, run_bag};
 use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
-use stepp::training::dataset::{Dataset, Row, walked_segments};
+use stepp::training::dataset::{Dataset, extract_walk};
 use stepp::training::eval::{Evaluation, parse_thresholds};
 use stepp::training::train::{TrainConfig, train};
 use stepp::{Error, Result, bench, npy, weights};
@@ -569,41 +569,29 @@ fn demo(
     {
         let engine = Stepp::features_only(gpu.clone(), &w, cfg.clone(), BackendKind::Wgpu)?;
         let t = std::time::Instant::now();
-        walk.for_each_image(1, |i, stamp, img| {
-            if i >= train_frames {
-                return Ok(());
-            }
-            let seg = engine.segment_features(&img)?;
-            let path = paths
-                .iter()
-                .find(|p| p.stamp_ns == stamp)
-                .cloned()
-                .unwrap_or_default();
-            let mut rows = vec![];
-            let mut feats = vec![];
-            for (s_id, hits) in walked_segments(&seg, &path, img.width, img.height) {
-                rows.push(Row {
-                    bag: "walk.mcap".into(),
-                    stamp_ns: stamp,
-                    segment: s_id,
-                    segment_pixels: 0,
-                    path_pixels: hits,
-                });
-                feats.extend_from_slice(
-                    &seg.means[s_id as usize * seg.dim..(s_id as usize + 1) * seg.dim],
-                );
-            }
-            ds.append_frame("walk.mcap", stamp, rows, &feats)?;
-            if (i + 1) % 16 == 0 || i + 1 == train_frames {
-                let fps = (i + 1) as f64 / t.elapsed().as_secs_f64();
-                eprintln!(
-                    "   extract: frame {}/{train_frames}, {fps:.2} frames/s, ETA {:.0} s",
-                    i + 1,
-                    (train_frames - i - 1) as f64 / fps
-                );
-            }
-            Ok(())
-        })?;
+        let selected: Vec<u64> = walk
+            .image_stamps
+            .iter()
+            .take(train_frames)
+            .copied()
+            .collect();
+        extract_walk(
+            &engine,
+            &walk,
+            &paths,
+            &mut ds,
+            "walk.mcap",
+            &selected,
+            |done, total, _| {
+                if done % 16 == 0 || done == total {
+                    let fps = done as f64 / t.elapsed().as_secs_f64();
+                    eprintln!(
+                        "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
+                        (total - done) as f64 / fps
+                    );
+                }
+            },
+        )?;
     }
     println!(
         "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
@@ -1105,54 +1093,27 @@ fn run(cli: Cli) -> Result<()> {
                     .take(limit.unwrap_or(usize::MAX))
                     .copied()
                     .collect();
-                let todo: std::collections::HashSet<u64> = selected
-                    .iter()
-                    .copied()
-                    .filter(|&t| !ds.is_done(&name, t))
-                    .collect();
-                let total = todo.len();
                 let start = std::time::Instant::now();
-                let mut done = 0;
                 let mut last_report = -1.0f64;
-                walk.for_each_image(1, |_, t, img| {
-                    if !todo.contains(&t) {
-                        return Ok(());
-                    }
-                    let seg = engine.segment_features(&img)?;
-                    let path = paths
-                        .iter()
-                        .find(|p| p.stamp_ns == t)
-                        .cloned()
-                        .unwrap_or_default();
-                    let mut rows = vec![];
-                    let mut feats = vec![];
-                    for (s_id, hits) in walked_segments(&seg, &path, img.width, img.height) {
-                        let size_px = seg.labels.iter().filter(|&&l| l == s_id).count() as u32;
-                        rows.push(Row {
-                            bag: name.clone(),
-                            stamp_ns: t,
-                            segment: s_id,
-                            segment_pixels: size_px,
-                            path_pixels: hits,
-                        });
-                        feats.extend_from_slice(
-                            &seg.means[s_id as usize * seg.dim..(s_id as usize + 1) * seg.dim],
-                        );
-                    }
-                    ds.append_frame(&name, t, rows, &feats)?;
-                    done += 1;
-                    let el = start.elapsed().as_secs_f64();
-                    if el - last_report >= 1.0 || done == total {
-                        last_report = el;
-                        let fps = done as f64 / el.max(1e-9);
-                        eprintln!(
-                            "{name}: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s, {} rows",
-                            (total - done) as f64 / fps.max(1e-9),
-                            ds.rows.len()
-                        );
-                    }
-                    Ok(())
-                })?;
+                extract_walk(
+                    &engine,
+                    &walk,
+                    &paths,
+                    &mut ds,
+                    &name,
+                    &selected,
+                    |done, total, rows| {
+                        let el = start.elapsed().as_secs_f64();
+                        if el - last_report >= 1.0 || done == total {
+                            last_report = el;
+                            let fps = done as f64 / el.max(1e-9);
+                            eprintln!(
+                                "{name}: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s, {rows} rows",
+                                (total - done) as f64 / fps.max(1e-9)
+                            );
+                        }
+                    },
+                )?;
                 if walk.skipped > 0 {
                     eprintln!(
                         "{name}: {} images outside the odometry's time range skipped",

@@ -246,3 +246,53 @@ pub fn walked_segments(
     }
     hits.into_iter().collect()
 }
+
+/// Extract one walk into `ds`: for each selected image not yet done, the segment features
+/// of the superpixels its footprint touches. `progress(done, total, rows)` after each frame.
+pub fn extract_walk(
+    engine: &crate::engine::Stepp,
+    walk: &crate::data::walk::Walk,
+    paths: &[FramePath],
+    ds: &mut Dataset,
+    bag_name: &str,
+    selected: &[u64],
+    mut progress: impl FnMut(usize, usize, usize),
+) -> Result<()> {
+    let todo: std::collections::HashSet<u64> = selected
+        .iter()
+        .copied()
+        .filter(|&t| !ds.is_done(bag_name, t))
+        .collect();
+    let total = todo.len();
+    let mut done = 0;
+    walk.for_each_image(1, |_, t, img| {
+        if !todo.contains(&t) {
+            return Ok(());
+        }
+        let seg = engine.segment_features(&img)?;
+        let path = paths
+            .iter()
+            .find(|p| p.stamp_ns == t)
+            .cloned()
+            .unwrap_or_default();
+        let mut rows = vec![];
+        let mut feats = vec![];
+        for (s_id, hits) in walked_segments(&seg, &path, img.width, img.height) {
+            let segment_pixels = seg.labels.iter().filter(|&&l| l == s_id).count() as u32;
+            rows.push(Row {
+                bag: bag_name.to_string(),
+                stamp_ns: t,
+                segment: s_id,
+                segment_pixels,
+                path_pixels: hits,
+            });
+            feats.extend_from_slice(
+                &seg.means[s_id as usize * seg.dim..(s_id as usize + 1) * seg.dim],
+            );
+        }
+        ds.append_frame(bag_name, t, rows, &feats)?;
+        done += 1;
+        progress(done, total, ds.rows.len());
+        Ok(())
+    })
+}
