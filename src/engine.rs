@@ -146,7 +146,6 @@ impl Stepp {
         config: EngineConfig,
         backend: BackendKind,
     ) -> Result<Stepp> {
-        check_input_size(config.size, config.size)?;
         if autoencoder.input_dim() != weights.config.embed_dim {
             return Err(Error::Input(format!(
                 "autoencoder {} takes {}-dim features but the backbone {} makes {}-dim ones",
@@ -156,23 +155,9 @@ impl Stepp {
                 weights.config.embed_dim
             )));
         }
-        let host_backbone = match backend {
-            BackendKind::Wgpu => None,
-            other => Some(HostBackbone::new(
-                other,
-                Arc::new(weights.clone()),
-                config.precision,
-            )?),
-        };
-        Ok(Stepp {
-            host_backbone,
-            backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
-            slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
-            autoencoder: Some(GpuAutoencoder::new(gpu.clone(), autoencoder)?),
-            gpu,
-            config,
-            plans: Mutex::new(HashMap::new()),
-        })
+        let mut engine = Self::features_only(gpu.clone(), weights, config, backend)?;
+        engine.autoencoder = Some(GpuAutoencoder::new(gpu, autoencoder)?);
+        Ok(engine)
     }
 
     fn plan(&self, cam_w: usize, cam_h: usize) -> Result<Arc<FramePlan>> {

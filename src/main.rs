@@ -728,6 +728,48 @@ fn demo(
     Ok(())
 }
 
+/// The engine of a trained model: DINOv2 weights, the checkpoint, cost settings (the
+/// checkpoint's default normalisation unless given), and the extractor settings it was
+/// trained with checked against the ones asked for.
+#[allow(clippy::too_many_arguments)]
+fn model_engine(
+    adapter: &Option<String>,
+    weights: &WeightsArgs,
+    model: &Path,
+    normalize: Option<Normalize>,
+    size: usize,
+    precision: Precision,
+    slic: SlicParams,
+    backend: BackendKind,
+    tweak: impl FnOnce(&mut CostSettings),
+) -> Result<(Stepp, Autoencoder, String)> {
+    let (w, label) = weights.load()?;
+    let ae = Autoencoder::load(model)?;
+    if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64()) {
+        if trained as usize != size {
+            eprintln!(
+                "warning: {} was trained on features at {trained}x{trained}; running at {size}x{size}",
+                model.display()
+            );
+        }
+    }
+    let mut cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
+    tweak(&mut cost);
+    let config = EngineConfig {
+        size,
+        precision,
+        slic,
+        cost,
+    };
+    let engine = Stepp::with_backend(gpu(adapter)?, &w, &ae, config, backend)?;
+    eprintln!(
+        "weights: {label}; model: {} ({})",
+        model.display(),
+        ae.architecture()
+    );
+    Ok((engine, ae, label))
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Adapters => {
@@ -890,28 +932,26 @@ fn run(cli: Cli) -> Result<()> {
             backend,
         } => {
             let img = RgbImage::open(&image)?;
-            let (w, label) = weights.load()?;
-            let ae = Autoencoder::load(&model)?;
-            let mut cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
-            cost.absent_cost = absent_cost;
-            cost.bilinear = bilinear;
-            let threshold = cost.threshold();
-            let config = EngineConfig {
+            let slic = SlicParams {
+                segments,
+                compactness,
+                ..Default::default()
+            };
+            let (engine, _, _) = model_engine(
+                &cli.adapter,
+                &weights,
+                &model,
+                normalize,
                 size,
                 precision,
-                slic: SlicParams {
-                    segments,
-                    compactness,
-                    ..Default::default()
+                slic,
+                backend,
+                |c| {
+                    c.absent_cost = absent_cost;
+                    c.bilinear = bilinear;
                 },
-                cost,
-            };
-            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, config, backend)?;
-            eprintln!(
-                "weights: {label}; model: {} ({})",
-                model.display(),
-                ae.architecture()
-            );
+            )?;
+            let threshold = engine.config.cost.threshold();
             let t = std::time::Instant::now();
             let frame = engine.process(&img)?;
             eprintln!(
@@ -1255,19 +1295,21 @@ fn run(cli: Cli) -> Result<()> {
             plot,
             json,
         } => {
-            let (w, label) = weights.load()?;
-            let ae = Autoencoder::load(&model)?;
-            let cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
-            let config = EngineConfig {
+            let slic = SlicParams {
+                segments,
+                ..Default::default()
+            };
+            let (engine, _, label) = model_engine(
+                &cli.adapter,
+                &weights,
+                &model,
+                normalize,
                 size,
                 precision,
-                slic: SlicParams {
-                    segments,
-                    ..Default::default()
-                },
-                cost,
-            };
-            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, config, backend)?;
+                slic,
+                backend,
+                |_| {},
+            )?;
             let mut ev = Evaluation::new(parse_thresholds(&thresholds).map_err(Error::Input)?);
             let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
                 let f = engine.process(img)?;
@@ -1417,19 +1459,21 @@ fn run(cli: Cli) -> Result<()> {
                 Some(p) => RunConfig::load(p)?,
                 None => RunConfig::default(),
             };
-            let (w, label) = weights.load()?;
-            let ae = Autoencoder::load(&model)?;
-            let cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
-            let engine_cfg = EngineConfig {
+            let slic = SlicParams {
+                segments,
+                ..Default::default()
+            };
+            let (engine, _, _) = model_engine(
+                &cli.adapter,
+                &weights,
+                &model,
+                normalize,
                 size,
                 precision,
-                slic: SlicParams {
-                    segments,
-                    ..Default::default()
-                },
-                cost,
-            };
-            let engine = Stepp::with_backend(gpu(&cli.adapter)?, &w, &ae, engine_cfg, backend)?;
+                slic,
+                backend,
+                |_| {},
+            )?;
             let wk = Walk::open(&bag, &walk.options()?)?;
             let pipeline = Arc::new(Pipeline::new(engine, wk.camera.clone(), run_cfg));
             let opts = RunOptions {
@@ -1440,7 +1484,6 @@ fn run(cli: Cli) -> Result<()> {
                 realtime,
                 skip_frames: 0,
             };
-            eprintln!("weights: {label}; model: {}", model.display());
             let mut last = std::time::Instant::now();
             let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
                 if last.elapsed().as_secs_f64() >= 1.0 || done == total {
