@@ -407,37 +407,34 @@ fn write_to<W: Write + Seek>(
     let odom_dt = 1.0 / (3.0 * cfg.rate);
     // odometry covers the frames and the 40 future frames of the last one
     let odom_n = ((cfg.frames + 41) as f64 / cfg.rate / odom_dt) as usize;
+    // Odometry and the matching dynamic TF at three times the image rate.
+    let odom_at = |i: usize| {
+        let to = i as f64 * odom_dt;
+        let stamp = t0 + (to * 1e9).round() as u64;
+        let pose = pose_msg(&base_pose(cfg, to));
+        let odom = Odometry {
+            header: hdr(stamp, "odom"),
+            child_frame_id: "base_link".into(),
+            pose,
+        }
+        .encode();
+        let tf = TfMessage {
+            transforms: vec![TransformStamped {
+                header: hdr(stamp, "odom"),
+                child_frame_id: "base_link".into(),
+                transform: pose,
+            }],
+        }
+        .encode();
+        (stamp, odom, tf)
+    };
     let mut next_odom = 0usize;
     for f in 0..cfg.frames {
         let t = f as f64 / cfg.rate;
         while next_odom <= odom_n && next_odom as f64 * odom_dt <= t + 1e-9 {
-            let to = next_odom as f64 * odom_dt;
-            let stamp = t0 + (to * 1e9).round() as u64;
-            let b = base_pose(cfg, to);
-            put(
-                &mut out,
-                odom_c,
-                stamp,
-                &Odometry {
-                    header: hdr(stamp, "odom"),
-                    child_frame_id: "base_link".into(),
-                    pose: pose_msg(&b),
-                }
-                .encode(),
-            )?;
-            put(
-                &mut out,
-                tf_c,
-                stamp,
-                &TfMessage {
-                    transforms: vec![TransformStamped {
-                        header: hdr(stamp, "odom"),
-                        child_frame_id: "base_link".into(),
-                        transform: pose_msg(&b),
-                    }],
-                }
-                .encode(),
-            )?;
+            let (stamp, odom, tf) = odom_at(next_odom);
+            put(&mut out, odom_c, stamp, &odom)?;
+            put(&mut out, tf_c, stamp, &tf)?;
             next_odom += 1;
         }
         let stamp = t0 + (t * 1e9).round() as u64;
@@ -485,20 +482,9 @@ fn write_to<W: Write + Seek>(
     }
     // the rest of the odometry (future poses of the last frames)
     while next_odom <= odom_n {
-        let to = next_odom as f64 * odom_dt;
-        let stamp = t0 + (to * 1e9).round() as u64;
-        let b = base_pose(cfg, to);
-        put(
-            &mut out,
-            odom_c,
-            stamp,
-            &Odometry {
-                header: hdr(stamp, "odom"),
-                child_frame_id: "base_link".into(),
-                pose: pose_msg(&b),
-            }
-            .encode(),
-        )?;
+        let (stamp, odom, tf) = odom_at(next_odom);
+        put(&mut out, odom_c, stamp, &odom)?;
+        put(&mut out, tf_c, stamp, &tf)?;
         next_odom += 1;
     }
     out.finish().map_err(mcap_err)?;
