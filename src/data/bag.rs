@@ -93,7 +93,11 @@ impl Bag {
 
     /// Every message in log-time order of the file.
     pub fn messages(&self) -> Result<impl Iterator<Item = Result<BagMessage<'_>>>> {
-        let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.err(e))?;
+        let stream = mcap::MessageStream::new_with_options(
+            &self.map,
+            mcap::read::Options::ValidateChunkCrcs.into(),
+        )
+        .map_err(|e| self.err(e))?;
         Ok(stream.map(move |m| {
             let m = m.map_err(|e| Error::format(&self.path, format!("corrupt MCAP: {e}")))?;
             Ok(BagMessage {
@@ -108,7 +112,11 @@ impl Bag {
     /// Topics with their schema, encoding, message count and time range (one pass).
     pub fn topics(&self) -> Result<Vec<TopicInfo>> {
         let mut t: BTreeMap<String, TopicInfo> = BTreeMap::new();
-        let stream = mcap::MessageStream::new(&self.map).map_err(|e| self.err(e))?;
+        let stream = mcap::MessageStream::new_with_options(
+            &self.map,
+            mcap::read::Options::ValidateChunkCrcs.into(),
+        )
+        .map_err(|e| self.err(e))?;
         for m in stream {
             let m = m.map_err(|e| self.err(e))?;
             let e = t
