@@ -118,6 +118,63 @@ fn synth_extract_train_eval_beats_a_constant_predictor() {
         acc > constant + 0.02,
         "held-out accuracy {acc:.4} does not beat the constant predictor's {constant:.4}"
     );
+    // Two datasets combine (the paper's Table 1 mixes sources).
+    let model2 = p("model2.safetensors");
+    let log = stepp(&[
+        "train",
+        "--dataset",
+        &ds,
+        "--dataset",
+        &ds_fresh,
+        "--out",
+        &model2,
+        "--epochs",
+        "5",
+    ]);
+    assert!(
+        log.contains(&format!("on {} rows", 2 * once.rows.len())),
+        "{log}"
+    );
+    // Evaluation from image and label folders: the held-out frames written out as PNGs.
+    let (img_dir, lab_dir) = (d.join("images"), d.join("labels"));
+    std::fs::create_dir_all(&img_dir).unwrap();
+    std::fs::create_dir_all(&lab_dir).unwrap();
+    let walk = stepp::data::walk::Walk::open(&d.join("walk.mcap"), &Default::default()).unwrap();
+    let bag = stepp::data::bag::Bag::open(&d.join("walk.mcap")).unwrap();
+    let mut masks = std::collections::HashMap::new();
+    for m in bag.messages().unwrap() {
+        let m = m.unwrap();
+        if m.topic() == stepp::data::synth::MASK_TOPIC {
+            let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, "mask").unwrap();
+            masks.insert(h.stamp_ns, img);
+        }
+    }
+    walk.for_each_image(1, |i, t, img| {
+        if i >= 48 {
+            stepp::pictures::save_png(&img_dir.join(format!("{t}.png")), &img)?;
+            stepp::pictures::save_png(&lab_dir.join(format!("{t}.png")), &masks[&t])?;
+        }
+        Ok(())
+    })
+    .unwrap();
+    let json2 = p("eval_dirs.json");
+    let (imgs, labs) = (
+        img_dir.to_string_lossy().into_owned(),
+        lab_dir.to_string_lossy().into_owned(),
+    );
+    let mut e2 = vec![
+        "eval", "--model", &model, "--images", &imgs, "--labels", &labs, "--json", &json2,
+    ];
+    e2.extend(&common[2..]);
+    stepp(&e2);
+    let ev2: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json2).unwrap()).unwrap();
+    assert_eq!(ev2["frames"].as_u64(), Some(16));
+    let a2 = ev2["best"]["accuracy"].as_f64().unwrap();
+    assert!(
+        (acc - a2).abs() < 1e-3,
+        "bag and folder evaluation of the same frames differ: {acc} vs {a2}"
+    );
 }
 
 #[test]

@@ -458,3 +458,110 @@ fn the_pipeline_can_be_shared_across_threads() {
     fn assert_send_sync<T: Send + Sync>() {}
     assert_send_sync::<Pipeline>();
 }
+
+#[test]
+fn the_toml_config_reads_and_rejects_unknown_keys() {
+    let p = scratch("c.toml");
+    std::fs::write(
+        &p,
+        "tolerance_ms = 20.0\n[cloud]\nmin_range = 1.5\nvoxel_cost = \"max\"\n",
+    )
+    .unwrap();
+    let c = RunConfig::load(&p).unwrap();
+    assert_eq!(
+        (
+            c.tolerance_ms,
+            c.cloud.min_range,
+            c.cloud.max_range,
+            c.cloud.voxel_cost.as_str()
+        ),
+        (20.0, 1.5, 5.0, "max")
+    );
+    std::fs::write(&p, "[cloud]\nminrange = 1.5\n").unwrap();
+    let err = RunConfig::load(&p).unwrap_err().to_string();
+    assert!(err.contains("c.toml") && err.contains("minrange"), "{err}");
+    let ply = stepp::robot::cloud::ply(&[CostPoint {
+        p: DVec3::new(1.0, 2.0, 0.5),
+        cost: 0.25,
+        stamp_ns: 0,
+    }]);
+    let text = String::from_utf8(ply).unwrap();
+    assert!(
+        text.starts_with("ply\n")
+            && text.contains("element vertex 1")
+            && text.trim_end().ends_with("1 2 0.5 0.25"),
+        "{text}"
+    );
+}
+
+#[test]
+fn depth_from_another_camera_without_tf_is_refused() {
+    let Some(gpu) = gpu() else { return };
+    let bag = scratch("otherdepth_src.mcap");
+    synth::write_walk(
+        &bag,
+        &SynthConfig {
+            frames: 2,
+            width: 64,
+            height: 48,
+            ..Default::default()
+        },
+        |_| {},
+    )
+    .unwrap();
+    let src = Bag::open(&bag).unwrap();
+    let moved = scratch("otherdepth.mcap");
+    {
+        let f = std::io::BufWriter::new(std::fs::File::create(&moved).unwrap());
+        let mut w = mcap::Writer::new(f).unwrap();
+        let mut chans = std::collections::HashMap::new();
+        for m in src.messages().unwrap() {
+            let m = m.unwrap();
+            let id = *chans.entry(m.topic().to_string()).or_insert_with(|| {
+                let (n, e, d) = m.schema_parts();
+                let s = w.add_schema(n, e, d).unwrap();
+                w.add_channel(s, m.topic(), "cdr", &Default::default())
+                    .unwrap()
+            });
+            let data = if m.topic() == synth::DEPTH_TOPIC {
+                let mut img =
+                    Image::decode(&mut CdrReader::new(&m.data, "depth").unwrap()).unwrap();
+                img.header.frame_id = "other_camera".into();
+                img.encode()
+            } else {
+                m.data.to_vec()
+            };
+            w.write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: id,
+                    sequence: 0,
+                    log_time: m.log_time,
+                    publish_time: m.log_time,
+                },
+                &data,
+            )
+            .unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let walk = Walk::open(&moved, &WalkOptions::default()).unwrap();
+    let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
+    let out = scratch("otherdepth_out.mcap");
+    let opts = RunOptions {
+        walk: WalkOptions::default(),
+        depth_topic: None,
+        copy_input: true,
+        overlay: false,
+        realtime: false,
+        skip_frames: 0,
+    };
+    let err = runner::run_bag(&moved, &out, pipeline, &walk, &opts, |_, _| {})
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("other_camera") && err.contains("aligned"),
+        "{err}"
+    );
+    assert!(!out.exists());
+}
