@@ -166,15 +166,17 @@ pub fn run(
                     vs_onnx
                         .map(|r| format!("; {r:.2}x the speed of onnx"))
                         .unwrap_or_default(),
-                    if b == &BackendKind::Wgpu {
-                        format!(
+                    match b {
+                        BackendKind::Wgpu => format!(
                             "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
                             100.0 * rate / best,
                             e.backbone.matmul.name(),
                             e.backbone.attention.name()
-                        )
-                    } else {
-                        String::new()
+                        ),
+                        BackendKind::Onnx => onnx_provider(e, size)
+                            .map(|p| format!("; {p} provider"))
+                            .unwrap_or_default(),
+                        BackendKind::Cpu => String::new(),
                     }
                 );
                 let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
@@ -195,6 +197,9 @@ pub fn run(
                     "stages_median_ms": {"preprocess": med(|t| t.preprocess), "backbone": bb_med, "slic": med(|t| t.slic),
                         "pooling_autoencoder_cost": med(|t| t.head), "readback": med(|t| t.readback)},
                 });
+                if b == &BackendKind::Onnx {
+                    row["provider"] = serde_json::json!(onnx_provider(e, size));
+                }
                 if b == &BackendKind::Wgpu {
                     row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
                     row["matmul_kernel"] = serde_json::json!(e.backbone.matmul.name());
@@ -236,6 +241,15 @@ pub fn run(
         "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
         "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "results": rows,
     }))
+}
+
+/// The ONNX Runtime execution provider an engine's onnx backbone runs on.
+fn onnx_provider(e: &Stepp, size: usize) -> Option<String> {
+    e.host_backbone
+        .as_ref()?
+        .session(size, size)
+        .ok()?
+        .map(|s| s.provider.clone())
 }
 
 /// An autoencoder of the given widths with seeded weights (benchmarks and the demo).
