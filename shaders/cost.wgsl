@@ -35,31 +35,21 @@ fn segment_total() -> u32 {
     return min(seg_count[p.count_index], p.capacity);
 }
 
-// One workgroup per segment: mean over the feature dimensions of (x - x')^2.
-var<workgroup> partial: array<f32, 64>;
-
+// One invocation per segment: mean over the feature dimensions of (x - x')^2. No
+// workgroup barriers, so the many idle invocations past the frame's segment count (the
+// buffers are sized for the most segments a frame can have) cost nothing.
 @compute @workgroup_size(64, 1, 1)
-fn reconstruction_error(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
-    let s = wid.x + wid.y * 65535u;
-    let lid = lid3.x;
+fn reconstruction_error(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let s = flat_id(gid, nwg);
+    if s >= segment_total() {
+        return;
+    }
     var acc = 0.0;
-    if s < p.capacity {
-        for (var d = lid; d < p.dim; d += 64u) {
-            let e = means[s * p.dim + d] - recon[s * p.dim + d];
-            acc += e * e;
-        }
+    for (var d = 0u; d < p.dim; d++) {
+        let e = means[s * p.dim + d] - recon[s * p.dim + d];
+        acc += e * e;
     }
-    partial[lid] = acc;
-    workgroupBarrier();
-    for (var off = 32u; off > 0u; off >>= 1u) {
-        if lid < off {
-            partial[lid] += partial[lid + off];
-        }
-        workgroupBarrier();
-    }
-    if lid == 0u && s < p.capacity {
-        errors[s] = partial[0] / f32(p.dim);
-    }
+    errors[s] = acc / f32(p.dim);
 }
 
 var<workgroup> lo: array<f32, 256>;

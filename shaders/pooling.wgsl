@@ -20,14 +20,21 @@ struct Params {
 @group(0) @binding(2) var<storage, read> features: array<f32>;
 @group(0) @binding(4) var<storage, read_write> counts: array<atomic<u32>>;
 @group(0) @binding(5) var<storage, read_write> means: array<f32>;
+// The frame's segment count at count_index: only those segments are cleared and averaged.
+@group(0) @binding(6) var<storage, read> seg_count: array<u32>;
+
+fn live_segments() -> u32 {
+    return min(seg_count[p.count_index], p.capacity);
+}
 
 @compute @workgroup_size(64, 1, 1)
 fn clear(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = flat_id(gid, nwg);
-    if i < p.capacity * p.dim {
+    let n = live_segments();
+    if i < n * p.dim {
         clear_sum(i);
     }
-    if i < p.capacity {
+    if i < n {
         atomicStore(&counts[i], 0u);
     }
 }
@@ -61,7 +68,7 @@ fn accumulate(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgr
 @compute @workgroup_size(64, 1, 1)
 fn finalize(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = flat_id(gid, nwg);
-    if i >= p.capacity * p.dim {
+    if i >= live_segments() * p.dim {
         return;
     }
     let n = atomicLoad(&counts[i / p.dim]);

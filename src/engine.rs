@@ -180,6 +180,7 @@ impl Stepp {
             (s / PATCH, s / PATCH),
             dim,
             capacity,
+            (&slic.count, slic.count_index),
         )?;
         // The segment count sits at `count_index` of the SLIC prefix-sum buffer; the matmul
         // kernels read their cap at index 0, so each frame copies it there on the GPU.

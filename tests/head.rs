@@ -159,7 +159,19 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
         shaders.push("pooling_native");
     }
     for shader in shaders {
-        let pass = pooling_pass(&gpu, shader, &gl, (w, h), &gf, (gw, gh), dim, capacity).unwrap();
+        let count = gpu.upload("segment count", &[capacity as u32]);
+        let pass = pooling_pass(
+            &gpu,
+            shader,
+            &gl,
+            (w, h),
+            &gf,
+            (gw, gh),
+            dim,
+            capacity,
+            (&count, 0),
+        )
+        .unwrap();
         gpu.run("pooling test", &pass.steps).unwrap();
         let means = gpu
             .read_elems(&pass.means, capacity * dim, stepp::gpu::Elem::F32)

@@ -144,6 +144,7 @@ impl GpuAutoencoder {
         let input = gpu.upload("features", features);
         let pass = self.pass(&input, rows, gpu.no_row_limit())?;
         let errors = gpu.storage_buffer("errors", (rows * 4) as u64);
+        let count = gpu.upload("row count", &[rows as u32]);
         let uniform = gpu.uniform(
             "cost params",
             &CostUniform {
@@ -155,11 +156,7 @@ impl GpuAutoencoder {
         let pipeline = gpu.pipeline(
             &PipelineKey::new("cost", Elem::F32, Elem::F32).entry("reconstruction_error"),
         )?;
-        let groups = if rows <= 65535 {
-            [rows as u32, 1, 1]
-        } else {
-            [65535, rows.div_ceil(65535) as u32, 1]
-        };
+        let groups = gpu.groups_1d(rows as u64, 64);
         let mut steps = pass.steps;
         steps.push(gpu.step_with(
             "reconstruction error",
@@ -168,6 +165,7 @@ impl GpuAutoencoder {
                 (0, &uniform),
                 (1, &input),
                 (2, &pass.reconstruction),
+                (4, &count),
                 (5, &errors),
             ],
             groups,

@@ -61,12 +61,7 @@ pub fn cost_pass(
     let errors = gpu.storage_buffer("segment errors", (inp.capacity * 4) as u64);
     let seg_cost = gpu.storage_buffer("segment costs", (inp.capacity * 4) as u64);
     let cost_image = gpu.storage_buffer("cost image", (out_w * out_h * 4) as u64);
-    let cap = inp.capacity;
-    let seg_groups = if cap <= 65535 {
-        [cap as u32, 1, 1]
-    } else {
-        [65535, cap.div_ceil(65535) as u32, 1]
-    };
+    let seg_groups = gpu.groups_1d(inp.capacity as u64, 64);
     let steps = vec![
         gpu.step_with(
             "reconstruction error",
@@ -75,6 +70,7 @@ pub fn cost_pass(
                 (0, &uniform),
                 (1, inp.means),
                 (2, inp.reconstruction),
+                (4, inp.seg_count),
                 (5, &errors),
             ],
             seg_groups,

@@ -98,6 +98,7 @@ pub fn pooling_pass(
     (gw, gh): (usize, usize),
     dim: usize,
     capacity: usize,
+    (seg_count, count_index): (&wgpu::Buffer, usize),
 ) -> Result<PoolingPass> {
     let key = |e: &'static str| PipelineKey::new(shader, Elem::F32, Elem::F32).entry(e);
     let uniform = gpu.uniform(
@@ -109,7 +110,7 @@ pub fn pooling_pass(
             height: h as u32,
             dim: dim as u32,
             capacity: capacity as u32,
-            count_index: 0,
+            count_index: count_index as u32,
             _pad: 0,
         },
     );
@@ -121,7 +122,7 @@ pub fn pooling_pass(
         gpu.step_with(
             "pooling",
             gpu.pipeline(&key("clear"))?,
-            &[(0, &uniform), (3, &sums), (4, &counts)],
+            &[(0, &uniform), (3, &sums), (4, &counts), (6, seg_count)],
             all,
         ),
         gpu.step_with(
@@ -139,7 +140,13 @@ pub fn pooling_pass(
         gpu.step_with(
             "pooling",
             gpu.pipeline(&key("finalize"))?,
-            &[(0, &uniform), (3, &sums), (4, &counts), (5, &means)],
+            &[
+                (0, &uniform),
+                (3, &sums),
+                (4, &counts),
+                (5, &means),
+                (6, seg_count),
+            ],
             gpu.groups_1d((capacity * dim) as u64, 64),
         ),
     ];
