@@ -220,18 +220,7 @@ enum Command {
         #[arg(long)]
         image: PathBuf,
         #[command(flatten)]
-        weights: WeightsArgs,
-        #[arg(long)]
-        model: PathBuf,
-        /// paper, upstream or calibrated (default: calibrated if the checkpoint has statistics).
-        #[arg(long)]
-        normalize: Option<Normalize>,
-        #[arg(long, default_value_t = 700)]
-        size: usize,
-        #[arg(long, default_value = "f16")]
-        precision: Precision,
-        #[arg(long, default_value_t = 400)]
-        segments: usize,
+        m: ModelArgs,
         #[arg(long, default_value_t = 15.0)]
         compactness: f32,
         /// Cost of superpixels that miss every feature-grid cell.
@@ -248,8 +237,6 @@ enum Command {
         /// int32 (S, S) superpixel labels.
         #[arg(long)]
         segments_out: Option<PathBuf>,
-        #[arg(long, default_value = "wgpu")]
-        backend: BackendKind,
     },
     /// Render a synthetic walk (trail, grass, obstacles, water) to a ROS 2 MCAP.
     Synth {
@@ -341,10 +328,8 @@ enum Command {
     },
     /// Accuracy, IoU, precision and recall against labelled masks, per threshold.
     Eval {
-        #[arg(long)]
-        model: PathBuf,
         #[command(flatten)]
-        weights: WeightsArgs,
+        m: ModelArgs,
         /// Images folder (with --labels: PNG masks of the same names, non-zero = traversable)...
         #[arg(long, requires = "labels")]
         images: Option<PathBuf>,
@@ -363,16 +348,6 @@ enum Command {
         limit: Option<usize>,
         #[arg(long, default_value = "0:1:0.05")]
         thresholds: String,
-        #[arg(long)]
-        normalize: Option<Normalize>,
-        #[arg(long, default_value_t = 700)]
-        size: usize,
-        #[arg(long, default_value = "f16")]
-        precision: Precision,
-        #[arg(long, default_value_t = 400)]
-        segments: usize,
-        #[arg(long, default_value = "wgpu")]
-        backend: BackendKind,
         /// Accuracy-vs-threshold plot.
         #[arg(long)]
         plot: Option<PathBuf>,
@@ -383,22 +358,12 @@ enum Command {
     Run {
         #[arg(long)]
         bag: PathBuf,
-        #[arg(long)]
-        model: PathBuf,
         #[command(flatten)]
-        weights: WeightsArgs,
+        m: ModelArgs,
         #[command(flatten)]
         walk: WalkArgs,
         #[arg(long)]
         depth_topic: Option<String>,
-        #[arg(long, default_value_t = 700)]
-        size: usize,
-        #[arg(long, default_value = "f16")]
-        precision: Precision,
-        #[arg(long, default_value_t = 400)]
-        segments: usize,
-        #[arg(long)]
-        normalize: Option<Normalize>,
         /// TOML: tolerance_ms and a [cloud] table (see README).
         #[arg(long)]
         config: Option<PathBuf>,
@@ -413,8 +378,6 @@ enum Command {
         /// Replay at the recorded rate like the live system (queue of one, newest wins).
         #[arg(long)]
         realtime: bool,
-        #[arg(long, default_value = "wgpu")]
-        backend: BackendKind,
     },
     /// The whole story on a fresh machine: synthesise a walk, train on its first part, run
     /// on the rest, and report.
@@ -641,7 +604,6 @@ fn demo(
     ));
     let run_out = out.join("run.mcap");
     let run_opts = RunOptions {
-        walk: WalkOptions::default(),
         depth_topic: None,
         copy_input: true,
         overlay: true,
@@ -728,46 +690,70 @@ fn demo(
     Ok(())
 }
 
-/// The engine of a trained model: DINOv2 weights, the checkpoint, cost settings (the
-/// checkpoint's default normalisation unless given), and the extractor settings it was
-/// trained with checked against the ones asked for.
-#[allow(clippy::too_many_arguments)]
-fn model_engine(
-    adapter: &Option<String>,
-    weights: &WeightsArgs,
-    model: &Path,
+/// What runs a trained model: the checkpoint, the DINOv2 weights and the engine's settings
+/// (shared by infer, eval and run).
+#[derive(clap::Args, Clone)]
+struct ModelArgs {
+    /// The authors' .pth or a stepp .safetensors checkpoint.
+    #[arg(long)]
+    model: PathBuf,
+    #[command(flatten)]
+    weights: WeightsArgs,
+    /// paper, upstream or calibrated (default: calibrated if the checkpoint has statistics).
+    #[arg(long)]
     normalize: Option<Normalize>,
+    #[arg(long, default_value_t = 700)]
     size: usize,
+    #[arg(long, default_value = "f16")]
     precision: Precision,
-    slic: SlicParams,
+    #[arg(long, default_value_t = 400)]
+    segments: usize,
+    #[arg(long, default_value = "wgpu")]
     backend: BackendKind,
-    tweak: impl FnOnce(&mut CostSettings),
-) -> Result<(Stepp, Autoencoder, String)> {
-    let (w, label) = weights.load()?;
-    let ae = Autoencoder::load(model)?;
-    if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64()) {
-        if trained as usize != size {
-            eprintln!(
-                "warning: {} was trained on features at {trained}x{trained}; running at {size}x{size}",
-                model.display()
-            );
+}
+
+impl ModelArgs {
+    /// The engine: cost settings from the checkpoint (its default normalisation unless
+    /// given), and a warning when it was trained at another input size.
+    fn engine(
+        &self,
+        adapter: &Option<String>,
+        compactness: f32,
+        tweak: impl FnOnce(&mut CostSettings),
+    ) -> Result<(Stepp, Autoencoder, String)> {
+        let (w, label) = self.weights.load()?;
+        let ae = Autoencoder::load(&self.model)?;
+        if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64()) {
+            if trained as usize != self.size {
+                eprintln!(
+                    "warning: {} was trained on features at {trained}x{trained}; running at {}x{}",
+                    self.model.display(),
+                    self.size,
+                    self.size
+                );
+            }
         }
+        let mut cost = CostSettings::for_model(ae.stats.clone(), self.normalize)?;
+        tweak(&mut cost);
+        let slic = SlicParams {
+            segments: self.segments,
+            compactness,
+            ..Default::default()
+        };
+        let config = EngineConfig {
+            size: self.size,
+            precision: self.precision,
+            slic,
+            cost,
+        };
+        let engine = Stepp::with_backend(gpu(adapter)?, &w, &ae, config, self.backend)?;
+        eprintln!(
+            "weights: {label}; model: {} ({})",
+            self.model.display(),
+            ae.architecture()
+        );
+        Ok((engine, ae, label))
     }
-    let mut cost = CostSettings::for_model(ae.stats.clone(), normalize)?;
-    tweak(&mut cost);
-    let config = EngineConfig {
-        size,
-        precision,
-        slic,
-        cost,
-    };
-    let engine = Stepp::with_backend(gpu(adapter)?, &w, &ae, config, backend)?;
-    eprintln!(
-        "weights: {label}; model: {} ({})",
-        model.display(),
-        ae.architecture()
-    );
-    Ok((engine, ae, label))
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -917,40 +903,19 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Infer {
             image,
-            weights,
-            model,
-            normalize,
-            size,
-            precision,
-            segments,
+            m,
             compactness,
             absent_cost,
             bilinear,
             out,
             overlay,
             segments_out,
-            backend,
         } => {
             let img = RgbImage::open(&image)?;
-            let slic = SlicParams {
-                segments,
-                compactness,
-                ..Default::default()
-            };
-            let (engine, _, _) = model_engine(
-                &cli.adapter,
-                &weights,
-                &model,
-                normalize,
-                size,
-                precision,
-                slic,
-                backend,
-                |c| {
-                    c.absent_cost = absent_cost;
-                    c.bilinear = bilinear;
-                },
-            )?;
+            let (engine, _, _) = m.engine(&cli.adapter, compactness, |c| {
+                c.absent_cost = absent_cost;
+                c.bilinear = bilinear;
+            })?;
             let threshold = engine.config.cost.threshold();
             let t = std::time::Instant::now();
             let frame = engine.process(&img)?;
@@ -970,7 +935,7 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(p) = segments_out {
                 let d = engine.last_segments(img.width, img.height)?;
                 let labels: Vec<i32> = d.labels.iter().map(|&l| l as i32).collect();
-                npy::write_i32(&p, &[size, size], &labels)?;
+                npy::write_i32(&p, &[m.size, m.size], &labels)?;
             }
             Ok(())
         }
@@ -1277,8 +1242,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Eval {
-            model,
-            weights,
+            m,
             images,
             labels,
             bag,
@@ -1287,29 +1251,10 @@ fn run(cli: Cli) -> Result<()> {
             skip,
             limit,
             thresholds,
-            normalize,
-            size,
-            precision,
-            segments,
-            backend,
             plot,
             json,
         } => {
-            let slic = SlicParams {
-                segments,
-                ..Default::default()
-            };
-            let (engine, _, label) = model_engine(
-                &cli.adapter,
-                &weights,
-                &model,
-                normalize,
-                size,
-                precision,
-                slic,
-                backend,
-                |_| {},
-            )?;
+            let (engine, _, label) = m.engine(&cli.adapter, 15.0, |_| {})?;
             let mut ev = Evaluation::new(parse_thresholds(&thresholds).map_err(Error::Input)?);
             let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
                 let f = engine.process(img)?;
@@ -1440,44 +1385,23 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Run {
             bag,
-            model,
-            weights,
+            m,
             walk,
             depth_topic,
-            size,
-            precision,
-            segments,
-            normalize,
             config,
             out,
             no_copy,
             overlay,
             realtime,
-            backend,
         } => {
             let run_cfg = match &config {
                 Some(p) => RunConfig::load(p)?,
                 None => RunConfig::default(),
             };
-            let slic = SlicParams {
-                segments,
-                ..Default::default()
-            };
-            let (engine, _, _) = model_engine(
-                &cli.adapter,
-                &weights,
-                &model,
-                normalize,
-                size,
-                precision,
-                slic,
-                backend,
-                |_| {},
-            )?;
+            let (engine, _, _) = m.engine(&cli.adapter, 15.0, |_| {})?;
             let wk = Walk::open(&bag, &walk.options()?)?;
             let pipeline = Arc::new(Pipeline::new(engine, wk.camera.clone(), run_cfg));
             let opts = RunOptions {
-                walk: walk.options()?,
                 depth_topic,
                 copy_input: !no_copy,
                 overlay,

@@ -227,7 +227,6 @@ fn the_runner_writes_costs_and_clouds_and_copies_the_input_byte_for_byte() {
     let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
     let out = scratch("run.mcap");
     let opts = RunOptions {
-        walk: WalkOptions::default(),
         depth_topic: None,
         copy_input: true,
         overlay: true,
@@ -308,7 +307,6 @@ fn bags_without_depth_or_tf_fail_clearly_and_leave_no_output() {
     let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
     let out = scratch("never.mcap");
     let opts = RunOptions {
-        walk: WalkOptions::default(),
         depth_topic: None,
         copy_input: true,
         overlay: false,
@@ -352,31 +350,37 @@ fn bags_without_depth_or_tf_fail_clearly_and_leave_no_output() {
 
 /// Copy a bag, leaving one topic out.
 fn copy_without(src: &std::path::Path, dst: &std::path::Path, topic: &str) {
+    copy_bag(src, dst, |t, data| (t != topic).then(|| data.to_vec()));
+}
+
+/// Copy a bag message by message through `edit(topic, data)`: None drops the message.
+fn copy_bag(
+    src: &std::path::Path,
+    dst: &std::path::Path,
+    edit: impl Fn(&str, &[u8]) -> Option<Vec<u8>>,
+) {
     let src = Bag::open(src).unwrap();
     let f = std::io::BufWriter::new(std::fs::File::create(dst).unwrap());
     let mut w = mcap::Writer::new(f).unwrap();
     let mut chans = std::collections::HashMap::new();
     for m in src.messages().unwrap() {
         let m = m.unwrap();
-        if m.topic() == topic {
+        let Some(data) = edit(m.topic(), &m.data) else {
             continue;
-        }
+        };
         let id = *chans.entry(m.topic().to_string()).or_insert_with(|| {
             let (n, e, d) = m.schema_parts();
             let s = w.add_schema(n, e, d).unwrap();
             w.add_channel(s, m.topic(), "cdr", &Default::default())
                 .unwrap()
         });
-        w.write_to_known_channel(
-            &mcap::records::MessageHeader {
-                channel_id: id,
-                sequence: 0,
-                log_time: m.log_time,
-                publish_time: m.log_time,
-            },
-            &m.data,
-        )
-        .unwrap();
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: 0,
+            log_time: m.log_time,
+            publish_time: m.log_time,
+        };
+        w.write_to_known_channel(&header, &data).unwrap();
     }
     w.finish().unwrap();
 }
@@ -509,46 +513,19 @@ fn depth_from_another_camera_without_tf_is_refused() {
         |_| {},
     )
     .unwrap();
-    let src = Bag::open(&bag).unwrap();
     let moved = scratch("otherdepth.mcap");
-    {
-        let f = std::io::BufWriter::new(std::fs::File::create(&moved).unwrap());
-        let mut w = mcap::Writer::new(f).unwrap();
-        let mut chans = std::collections::HashMap::new();
-        for m in src.messages().unwrap() {
-            let m = m.unwrap();
-            let id = *chans.entry(m.topic().to_string()).or_insert_with(|| {
-                let (n, e, d) = m.schema_parts();
-                let s = w.add_schema(n, e, d).unwrap();
-                w.add_channel(s, m.topic(), "cdr", &Default::default())
-                    .unwrap()
-            });
-            let data = if m.topic() == synth::DEPTH_TOPIC {
-                let mut img =
-                    Image::decode(&mut CdrReader::new(&m.data, "depth").unwrap()).unwrap();
-                img.header.frame_id = "other_camera".into();
-                img.encode()
-            } else {
-                m.data.to_vec()
-            };
-            w.write_to_known_channel(
-                &mcap::records::MessageHeader {
-                    channel_id: id,
-                    sequence: 0,
-                    log_time: m.log_time,
-                    publish_time: m.log_time,
-                },
-                &data,
-            )
-            .unwrap();
+    copy_bag(&bag, &moved, |topic, data| {
+        if topic != synth::DEPTH_TOPIC {
+            return Some(data.to_vec());
         }
-        w.finish().unwrap();
-    }
+        let mut img = Image::decode(&mut CdrReader::new(data, "depth").unwrap()).unwrap();
+        img.header.frame_id = "other_camera".into();
+        Some(img.encode())
+    });
     let walk = Walk::open(&moved, &WalkOptions::default()).unwrap();
     let pipeline = Arc::new(tiny_pipeline(gpu, walk.camera.clone()));
     let out = scratch("otherdepth_out.mcap");
     let opts = RunOptions {
-        walk: WalkOptions::default(),
         depth_topic: None,
         copy_input: true,
         overlay: false,

@@ -16,16 +16,34 @@ pub enum MatmulKernel {
     Tiled,
 }
 
+/// The kernel variant `var` names, else the one measured fastest on this kind of adapter.
+fn variant<K: Copy>(
+    var: &str,
+    all: [K; 2],
+    name: fn(K) -> &'static str,
+    on_cpu: K,
+    on_gpu: K,
+    gpu: &Gpu,
+) -> K {
+    let wanted = std::env::var(var).ok();
+    all.into_iter()
+        .find(|&k| wanted.as_deref() == Some(name(k)))
+        .unwrap_or(if gpu.is_cpu_adapter() { on_cpu } else { on_gpu })
+}
+
 impl MatmulKernel {
     /// `STEPP_MATMUL=register|tiled` overrides; otherwise by adapter type, as measured by
     /// `stepp bench` (README: lavapipe runs the register kernel faster).
     pub fn for_adapter(gpu: &Gpu) -> MatmulKernel {
-        match std::env::var("STEPP_MATMUL").as_deref() {
-            Ok("register") => MatmulKernel::Register,
-            Ok("tiled") => MatmulKernel::Tiled,
-            _ if gpu.is_cpu_adapter() => MatmulKernel::Register,
-            _ => MatmulKernel::Tiled,
-        }
+        use MatmulKernel::*;
+        variant(
+            "STEPP_MATMUL",
+            [Register, Tiled],
+            Self::name,
+            Register,
+            Tiled,
+            gpu,
+        )
     }
     pub fn name(self) -> &'static str {
         match self {
@@ -289,12 +307,15 @@ pub enum AttentionKernel {
 impl AttentionKernel {
     /// `STEPP_ATTENTION=flash|split` overrides; otherwise split on CPU adapters.
     pub fn for_adapter(gpu: &Gpu) -> AttentionKernel {
-        match std::env::var("STEPP_ATTENTION").as_deref() {
-            Ok("flash") => AttentionKernel::Flash,
-            Ok("split") => AttentionKernel::Split,
-            _ if gpu.is_cpu_adapter() => AttentionKernel::Split,
-            _ => AttentionKernel::Flash,
-        }
+        use AttentionKernel::*;
+        variant(
+            "STEPP_ATTENTION",
+            [Flash, Split],
+            Self::name,
+            Split,
+            Flash,
+            gpu,
+        )
     }
     pub fn name(self) -> &'static str {
         match self {

@@ -117,9 +117,8 @@ impl Names {
             "attn.proj.bias" => "attention.output.dense.bias",
             "ls1.gamma" => "layer_scale1.lambda1",
             "ls2.gamma" => "layer_scale2.lambda1",
-            "mlp.fc1.weight" | "mlp.fc1.bias" | "mlp.fc2.weight" | "mlp.fc2.bias"
-            | "norm1.weight" | "norm1.bias" | "norm2.weight" | "norm2.bias" => meta,
-            other => other,
+            // norms and MLP share Meta's names
+            same => same,
         };
         format!("{}encoder.layer.{i}.{n}", self.prefix)
     }

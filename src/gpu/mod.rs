@@ -430,10 +430,6 @@ impl Gpu {
 
     /// Record steps into an encoder (one compute pass), to chain stages in one submission.
     pub fn encode_into(&self, encoder: &mut wgpu::CommandEncoder, steps: &[Step]) {
-        self.encode(encoder, steps)
-    }
-
-    fn encode(&self, encoder: &mut wgpu::CommandEncoder, steps: &[Step]) {
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("stepp"),
             timestamp_writes: None,
@@ -450,7 +446,7 @@ impl Gpu {
         let mut encoder = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(stage) });
-        self.encode(&mut encoder, steps);
+        self.encode_into(&mut encoder, steps);
         let idx = self.queue.submit([encoder.finish()]);
         self.wait(stage, Some(idx))
     }

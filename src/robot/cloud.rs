@@ -162,9 +162,7 @@ impl TerrainMemory {
             fresh
                 .entry(key(pt.p))
                 .and_modify(|e| {
-                    if max && pt.cost > e.cost {
-                        *e = pt;
-                    } else if !max {
+                    if !max || pt.cost > e.cost {
                         *e = pt;
                     }
                 })

@@ -16,7 +16,7 @@ use crate::data::frames::{Depth, decode_depth, decode_rgb};
 use crate::data::geometry::{Camera, Rigid};
 use crate::data::messages::{CompressedImage, Header, Image};
 use crate::data::schemas;
-use crate::data::walk::{Walk, WalkOptions};
+use crate::data::walk::Walk;
 use crate::engine::{CostFrame, Stepp};
 use crate::error::{Error, Result};
 use crate::features::preprocess::RgbImage;
@@ -152,7 +152,6 @@ impl RunSummary {
 }
 
 pub struct RunOptions {
-    pub walk: WalkOptions,
     pub depth_topic: Option<String>,
     pub copy_input: bool,
     pub overlay: bool,
@@ -270,7 +269,11 @@ pub fn run_bag(
             _ => unmatched += 1,
         }
     }
-    let wanted_depth: std::collections::HashSet<u64> = pairs.values().copied().collect();
+    // How many RGB frames use each depth frame: the last user takes it, earlier ones copy.
+    let mut depth_users: HashMap<u64, usize> = HashMap::new();
+    for &d in pairs.values() {
+        *depth_users.entry(d).or_default() += 1;
+    }
     let total = pairs.len();
 
     // Output MCAP.
@@ -423,7 +426,7 @@ pub fn run_bag(
                 let mut r = CdrReader::new(&m.data, &what)?;
                 let (sec, nsec) = (r.i32()?, r.u32()?);
                 let t = sec as u64 * 1_000_000_000 + nsec as u64;
-                if wanted_depth.contains(&t) {
+                if depth_users.contains_key(&t) {
                     depths.insert(t, decode_depth(&m.data, &what)?);
                 }
             }
@@ -436,7 +439,9 @@ pub fn run_bag(
             for t in ready {
                 let rgb = pending_rgb.remove(&t).unwrap();
                 let d = pairs[&t];
-                let depth = if pairs.values().filter(|&&x| x == d).count() > 1 {
+                let users = depth_users.get_mut(&d).unwrap();
+                *users -= 1;
+                let depth = if *users > 0 {
                     depths[&d].clone()
                 } else {
                     depths.remove(&d).unwrap()
