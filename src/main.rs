@@ -572,19 +572,9 @@ fn demo(
     trained.model.extractor = Some(extractor);
     let model = out.join("model.safetensors");
     trained.model.save(&model)?;
-    let tr: Vec<(f64, f64)> = trained
-        .log
-        .iter()
-        .map(|e| (e.epoch as f64, e.train_loss))
-        .collect();
-    let va: Vec<(f64, f64)> = trained
-        .log
-        .iter()
-        .filter_map(|e| Some((e.epoch as f64, e.val_loss?)))
-        .collect();
     stepp::pictures::save_png(
         &out.join("loss.png"),
-        &stepp::pictures::line_plot(&[(&tr, [31, 119, 180]), (&va, [214, 39, 40])], true),
+        &stepp::training::train::loss_plot(&trained.log),
     )?;
     println!(
         "3/4 trained {} (best validation loss {:.4} at epoch {}) -> {}",
@@ -1208,21 +1198,8 @@ fn run(cli: Cli) -> Result<()> {
             })?;
             trained.model.extractor = Some(extractor);
             trained.model.save(&out)?;
-            let tr: Vec<(f64, f64)> = trained
-                .log
-                .iter()
-                .map(|e| (e.epoch as f64, e.train_loss))
-                .collect();
-            let va: Vec<(f64, f64)> = trained
-                .log
-                .iter()
-                .filter_map(|e| Some((e.epoch as f64, e.val_loss?)))
-                .collect();
             let plot = out.with_extension("loss.png");
-            stepp::pictures::save_png(
-                &plot,
-                &stepp::pictures::line_plot(&[(&tr, [31, 119, 180]), (&va, [214, 39, 40])], true),
-            )?;
+            stepp::pictures::save_png(&plot, &stepp::training::train::loss_plot(&trained.log))?;
             let st = trained.model.stats.clone().unwrap();
             let summary = serde_json::json!({
                 "model": out.display().to_string(), "architecture": trained.model.architecture(),
