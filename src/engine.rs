@@ -43,7 +43,21 @@ struct FramePlan {
     /// rows[0] caps the autoencoder's rows at the frame's segment count.
     rows: wgpu::Buffer,
     capacity: usize,
+    /// Held from writing a frame's input to reading its results, so that concurrent callers
+    /// cannot mix frames in these shared buffers (nor in the backbone's and SLIC's plans,
+    /// whose own locks are taken after this one, always in that order).
+    busy: Mutex<()>,
     _keep: Vec<wgpu::Buffer>,
+}
+
+/// A frame made ready on the host, before any shared GPU buffer is touched.
+struct Prepared {
+    small: RgbImage,
+    /// The backbone's normalised input (WGSL backbone) or its features (host backbone).
+    input: Vec<f32>,
+    host_features: bool,
+    preprocess_ms: f64,
+    host_backbone_ms: f64,
 }
 
 /// A frame's results.
@@ -230,6 +244,7 @@ impl Stepp {
             means: pool.means,
             rows,
             capacity,
+            busy: Mutex::new(()),
             _keep: keep,
         });
         self.plans
@@ -239,35 +254,59 @@ impl Stepp {
         Ok(plan)
     }
 
-    /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).
-    fn submit(
-        &self,
-        plan: &FramePlan,
-        head: &[Step],
-        img: &RgbImage,
-        times: Option<&mut StageTimes>,
-    ) -> Result<()> {
+    /// Resize and normalise (and run a host backbone): work that needs no shared buffer,
+    /// so concurrent callers overlap here.
+    fn prepare(&self, img: &RgbImage) -> Result<Prepared> {
         let s = self.config.size;
         let t0 = Instant::now();
         let small = resize_linear(img, s, s);
         let input = normalize(&small);
-        self.slic.write_frame(&plan.slic, &small.data)?;
         let t1 = Instant::now();
-        // A host backbone fills the features buffer itself; the WGSL backbone's steps are skipped.
-        let backbone_steps: &[Step] = match &self.host_backbone {
-            Some(host) => {
-                let f = host.features(&input, s, s)?;
-                self.gpu
-                    .queue
-                    .write_buffer(&plan.backbone.features, 0, bytemuck::cast_slice(&f));
-                &[]
-            }
-            None => {
-                self.backbone.write_input(&plan.backbone, &input)?;
-                &plan.backbone.steps
-            }
+        let (input, host_features) = match &self.host_backbone {
+            Some(host) => (host.features(&input, s, s)?, true),
+            None => (input, false),
         };
-        let t_features = Instant::now();
+        Ok(Prepared {
+            small,
+            input,
+            host_features,
+            preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
+            host_backbone_ms: t1.elapsed().as_secs_f64() * 1e3,
+        })
+    }
+
+    /// Locks for one frame's use of `plan`: its own, then the backbone's and SLIC's.
+    fn hold<'a>(plan: &'a FramePlan) -> [std::sync::MutexGuard<'a, ()>; 3] {
+        [
+            crate::gpu::hold(&plan.busy),
+            crate::gpu::hold(&plan.backbone.busy),
+            crate::gpu::hold(&plan.slic.busy),
+        ]
+    }
+
+    /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).
+    /// The caller holds `Self::hold(plan)` until it has read the results back.
+    fn submit(
+        &self,
+        plan: &FramePlan,
+        head: &[Step],
+        frame: &Prepared,
+        times: Option<&mut StageTimes>,
+    ) -> Result<()> {
+        self.slic.write_frame(&plan.slic, &frame.small.data)?;
+        // A host backbone's features go straight into the features buffer; the WGSL
+        // backbone's steps are skipped.
+        let backbone_steps: &[Step] = if frame.host_features {
+            self.gpu.queue.write_buffer(
+                &plan.backbone.features,
+                0,
+                bytemuck::cast_slice(&frame.input),
+            );
+            &[]
+        } else {
+            self.backbone.write_input(&plan.backbone, &frame.input)?;
+            &plan.backbone.steps
+        };
         let count_copy = |enc: &mut wgpu::CommandEncoder| {
             enc.copy_buffer_to_buffer(
                 &plan.slic.count,
@@ -288,7 +327,7 @@ impl Stepp {
                 self.gpu.wait("processing a frame", Some(idx))?;
             }
             Some(t) => {
-                t.preprocess = (t1 - t0).as_secs_f64() * 1e3;
+                t.preprocess = frame.preprocess_ms;
                 let a = Instant::now();
                 self.gpu.run("backbone", backbone_steps)?;
                 let b = Instant::now();
@@ -300,8 +339,12 @@ impl Stepp {
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
                 let d = Instant::now();
-                // a host backbone ran between t1 and t_features
-                t.backbone = (b - a + (t_features - t1)).as_secs_f64() * 1e3;
+                let host = if frame.host_features {
+                    frame.host_backbone_ms
+                } else {
+                    0.0
+                };
+                t.backbone = (b - a).as_secs_f64() * 1e3 + host;
                 t.slic = (c - b).as_secs_f64() * 1e3;
                 t.head = (d - c).as_secs_f64() * 1e3;
             }
@@ -334,7 +377,9 @@ impl Stepp {
     pub fn segment_features(&self, img: &RgbImage) -> Result<SegmentFeatures> {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
-        self.submit(&plan, &plan.head[..plan.pool_steps], img, None)?;
+        let frame = self.prepare(img)?;
+        let _held = Self::hold(&plan);
+        self.submit(&plan, &plan.head[..plan.pool_steps], &frame, None)?;
         let s = self.config.size;
         let gpu = &*self.gpu;
         let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
@@ -360,7 +405,9 @@ impl Stepp {
         self.need_autoencoder()?;
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
-        self.submit(&plan, &plan.head, img, None)?;
+        let frame = self.prepare(img)?;
+        let _held = Self::hold(&plan);
+        self.submit(&plan, &plan.head, &frame, None)?;
         let cost = self
             .gpu
             .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
@@ -377,7 +424,9 @@ impl Stepp {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
         let mut t = StageTimes::default();
-        self.submit(&plan, &plan.head, img, Some(&mut t))?;
+        let frame = self.prepare(img)?;
+        let _held = Self::hold(&plan);
+        self.submit(&plan, &plan.head, &frame, Some(&mut t))?;
         let r = Instant::now();
         let cost = self
             .gpu
@@ -393,9 +442,37 @@ impl Stepp {
         ))
     }
 
-    /// Segments, per-segment errors and cell counts of the last processed frame of this size.
+    /// Segments, per-segment errors and cell counts of the last processed frame of this size
+    /// (by any thread: with concurrent callers, call `process_with_segments` instead).
     pub fn last_segments(&self, cam_w: usize, cam_h: usize) -> Result<SegmentDetails> {
         let plan = self.plan(cam_w, cam_h)?;
+        let _held = Self::hold(&plan);
+        self.read_segments(&plan)
+    }
+
+    /// `process` and that frame's segments, read under the same hold.
+    pub fn process_with_segments(&self, img: &RgbImage) -> Result<(CostFrame, SegmentDetails)> {
+        self.need_autoencoder()?;
+        Self::check_image(img)?;
+        let plan = self.plan(img.width, img.height)?;
+        let frame = self.prepare(img)?;
+        let _held = Self::hold(&plan);
+        self.submit(&plan, &plan.head, &frame, None)?;
+        let cost = self
+            .gpu
+            .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
+        let segments = self.read_segments(&plan)?;
+        Ok((
+            CostFrame {
+                width: img.width,
+                height: img.height,
+                cost,
+            },
+            segments,
+        ))
+    }
+
+    fn read_segments(&self, plan: &FramePlan) -> Result<SegmentDetails> {
         let s = self.config.size;
         let gpu = &*self.gpu;
         let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;

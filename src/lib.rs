@@ -11,6 +11,7 @@ pub mod data;
 pub mod engine;
 pub mod error;
 pub mod features;
+pub mod fuzz;
 pub mod gpu;
 pub mod npy;
 pub mod onnx;

@@ -7,17 +7,24 @@ use crate::error::{Error, Result};
 use crate::features::preprocess::RgbImage;
 
 pub fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
+    let bytes = png_bytes(img.width as u32, img.height as u32, &img.data)
+        .map_err(|e| Error::format(path, e))?;
+    crate::npy::write_atomic(path, &bytes)
+}
+
+/// An RGB8 image as PNG bytes.
+pub fn png_bytes(width: u32, height: u32, rgb: &[u8]) -> std::result::Result<Vec<u8>, String> {
     let mut bytes = Vec::new();
     image::write_buffer_with_format(
         &mut std::io::Cursor::new(&mut bytes),
-        &img.data,
-        img.width as u32,
-        img.height as u32,
+        rgb,
+        width,
+        height,
         image::ExtendedColorType::Rgb8,
         image::ImageFormat::Png,
     )
-    .map_err(|e| Error::format(path, format!("PNG encoding failed: {e}")))?;
-    crate::npy::write_atomic(path, &bytes)
+    .map_err(|e| format!("PNG encoding failed: {e}"))?;
+    Ok(bytes)
 }
 
 /// The image with segment boundaries (pixels whose right or lower neighbour differs) in yellow.

@@ -66,12 +66,11 @@ pub struct Autoencoder {
     pub extractor: Option<serde_json::Value>,
 }
 
-fn sha256_hex(path: &Path) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    Ok(sha2::Sha256::digest(&bytes)
+fn sha256_hex(bytes: &[u8]) -> String {
+    sha2::Sha256::digest(bytes)
         .iter()
         .map(|b| format!("{b:02x}"))
-        .collect())
+        .collect()
 }
 
 impl Autoencoder {
@@ -97,10 +96,11 @@ impl Autoencoder {
     }
 
     pub fn load(path: &Path) -> Result<Autoencoder> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         // A known file name must have its published checksum, before anything is parsed.
         if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
             if let Some(want) = manifest::known_sha256(name) {
-                let got = sha256_hex(path)?;
+                let got = sha256_hex(&bytes);
                 if got != want {
                     return Err(Error::format(
                         path,
@@ -111,7 +111,12 @@ impl Autoencoder {
                 }
             }
         }
-        let map = TensorMap::load(path)?;
+        Self::parse(path, &bytes)
+    }
+
+    /// A checkpoint from bytes (either layout; `path` names it in errors).
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<Autoencoder> {
+        let map = TensorMap::parse(path, bytes)?;
         let mut ae = if map.tensors.contains_key("layers.0.weight") {
             Self::from_prefix(&map, "layers.")?
         } else if map.tensors.contains_key("model.0.weight") {
@@ -122,8 +127,8 @@ impl Autoencoder {
                 "not a STEPP autoencoder: no 'model.0.weight' (authors' layout) or 'layers.0.weight' (stepp's)",
             ));
         };
-        if path.extension().is_some_and(|e| e == "safetensors") {
-            let meta = read_metadata(path)?;
+        if !bytes.starts_with(b"PK\x03\x04") {
+            let meta = metadata(path, bytes)?;
             let num =
                 |v: &serde_json::Value, k: &str| v.get(k).and_then(|x| x.as_f64()).unwrap_or(0.0);
             if let Some(s) = meta.get("error_stats") {
@@ -289,12 +294,11 @@ impl Autoencoder {
 /// safetensors `__metadata__` as a map.
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    if bytes.len() < 8 {
-        return Err(Error::format(path, "not a safetensors file"));
-    }
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: serde_json::Value = serde_json::from_slice(bytes.get(8..8 + n).unwrap_or_default())
-        .map_err(|e| Error::format(path, format!("safetensors header is not JSON: {e}")))?;
+    metadata(path, &bytes)
+}
+
+fn metadata(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, String>> {
+    let header = safetensors::header_json(path, bytes)?;
     Ok(header
         .get("__metadata__")
         .and_then(|m| m.as_object())

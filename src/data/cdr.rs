@@ -102,10 +102,7 @@ impl<'a> CdrReader<'a> {
     }
 
     pub fn f64_seq(&mut self) -> Result<Vec<f64>> {
-        let n = self.u32()? as usize;
-        if n > self.data.len() / 8 + 1 {
-            return Err(self.err("sequence length exceeds the message"));
-        }
+        let n = self.seq_len(8)?;
         (0..n).map(|_| self.f64()).collect()
     }
 
@@ -117,10 +114,16 @@ impl<'a> CdrReader<'a> {
         Ok(a)
     }
 
-    pub fn seq_len(&mut self) -> Result<usize> {
+    /// A sequence's length, checked against what the rest of the message can hold when each
+    /// element takes at least `min_bytes`, so that a hostile count cannot reserve more than
+    /// the message's own size.
+    pub fn seq_len(&mut self, min_bytes: usize) -> Result<usize> {
         let n = self.u32()? as usize;
-        if n > self.data.len() {
-            return Err(self.err("sequence length exceeds the message"));
+        let left = self.data.len() - self.pos.min(self.data.len());
+        if n > left / min_bytes.max(1) {
+            return Err(self.err(&format!(
+                "sequence of {n} elements of at least {min_bytes} bytes exceeds the message"
+            )));
         }
         Ok(n)
     }

@@ -32,6 +32,21 @@ pub fn decode_rgb(
     }
 }
 
+/// Whether `h` rows of `w` pixels of `bpp` bytes, `step` bytes apart, lie within `len`
+/// bytes (checked arithmetic: the sizes come from the message).
+fn layout_fits(w: usize, h: usize, step: usize, bpp: usize, len: usize) -> bool {
+    let Some(row) = w.checked_mul(bpp) else {
+        return false;
+    };
+    w > 0
+        && h > 0
+        && step >= row
+        && step
+            .checked_mul(h - 1)
+            .and_then(|b| b.checked_add(row))
+            .is_some_and(|need| need <= len)
+}
+
 fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
     let (w, h) = (m.width as usize, m.height as usize);
     let ch = match m.encoding.as_str() {
@@ -45,7 +60,7 @@ fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
         }
     };
     let step = m.step as usize;
-    if w == 0 || h == 0 || step < w * ch || m.data.len() < step * (h - 1) + w * ch {
+    if !layout_fits(w, h, step, ch, m.data.len()) {
         return Err(Error::Input(format!(
             "{what}: {w}x{h} {} image with step {step} needs {} bytes, has {}",
             m.encoding,
@@ -93,7 +108,7 @@ pub fn decode_depth(data: &[u8], what: &str) -> Result<Depth> {
             )));
         }
     };
-    if w == 0 || h == 0 || step < w * bpp || m.data.len() < step * (h - 1) + w * bpp {
+    if !layout_fits(w, h, step, bpp, m.data.len()) {
         return Err(Error::Input(format!(
             "{what}: {w}x{h} depth image is truncated"
         )));

@@ -215,7 +215,8 @@ pub struct TfMessage {
 impl TfMessage {
     pub const SCHEMA: &'static str = "tf2_msgs/msg/TFMessage";
     pub fn decode(r: &mut CdrReader) -> Result<TfMessage> {
-        let n = r.seq_len()?;
+        // Each transform: stamp (8), frame ids (2 x 4-byte length), pose (7 x 8).
+        let n = r.seq_len(72)?;
         let mut transforms = Vec::with_capacity(n);
         for _ in 0..n {
             transforms.push(TransformStamped {

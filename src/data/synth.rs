@@ -334,7 +334,12 @@ pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize
         std::process::id()
     ));
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let res = write_to(std::io::BufWriter::new(file), cfg, &mut progress);
+    let res = write_to(
+        std::io::BufWriter::new(file),
+        cfg,
+        mcap::WriteOptions::new(),
+        &mut progress,
+    );
     match res {
         Ok(()) => std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)),
         Err(e) => {
@@ -344,13 +349,21 @@ pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize
     }
 }
 
+/// A synthetic walk as MCAP bytes in memory, written with `options` (chunking, compression).
+pub fn walk_bytes(cfg: &SynthConfig, options: mcap::WriteOptions) -> Result<Vec<u8>> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    write_to(&mut buf, cfg, options, &mut |_| {})?;
+    Ok(buf.into_inner())
+}
+
 fn write_to<W: Write + Seek>(
     w: W,
     cfg: &SynthConfig,
+    options: mcap::WriteOptions,
     progress: &mut dyn FnMut(usize),
 ) -> Result<()> {
     let mcap_err = |e: mcap::McapError| Error::Input(format!("writing MCAP: {e}"));
-    let mut out = mcap::Writer::new(w).map_err(mcap_err)?;
+    let mut out = options.create(w).map_err(mcap_err)?;
     let schema = |out: &mut mcap::Writer<W>, name: &str, text: String| {
         out.add_schema(name, "ros2msg", text.as_bytes())
     };

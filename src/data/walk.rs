@@ -269,37 +269,7 @@ impl Walk {
     fn open_folder(dir: &Path, opts: &WalkOptions) -> Result<Walk> {
         let traj_path = dir.join("trajectory.txt");
         let text = std::fs::read_to_string(&traj_path).map_err(|e| Error::io(&traj_path, e))?;
-        let mut trajectory = Trajectory::default();
-        for (i, line) in text.lines().enumerate() {
-            let line = line.trim();
-            if line.is_empty() || line.starts_with('#') {
-                continue;
-            }
-            let v: Vec<f64> = line
-                .split_whitespace()
-                .map(|x| x.parse::<f64>())
-                .collect::<std::result::Result<_, _>>()
-                .map_err(|_| {
-                    Error::format(
-                        &traj_path,
-                        format!("line {}: expected 't x y z qx qy qz qw' numbers", i + 1),
-                    )
-                })?;
-            if v.len() != 8 || v[0] < 0.0 {
-                return Err(Error::format(
-                    &traj_path,
-                    format!("line {}: expected 8 values 't x y z qx qy qz qw'", i + 1),
-                ));
-            }
-            let pose = super::messages::Pose {
-                position: [v[1], v[2], v[3]],
-                orientation: [v[4], v[5], v[6], v[7]],
-            };
-            let r = Rigid::from_pose(&pose)
-                .map_err(|e| Error::format(&traj_path, format!("line {}: {e}", i + 1)))?;
-            trajectory.push((v[0] * 1e9).round() as u64, r);
-        }
-        trajectory.finish();
+        let trajectory = parse_tum(&traj_path, &text)?;
         let mut images = vec![];
         for e in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
             let p = e.map_err(|e| Error::io(dir, e))?.path();
@@ -380,4 +350,44 @@ impl Walk {
         }
         Ok(())
     }
+}
+
+/// A TUM trajectory (`t x y z qx qy qz qw` per line, `#` comments), `path` naming it.
+pub fn parse_tum(path: &Path, text: &str) -> Result<Trajectory> {
+    let mut trajectory = Trajectory::default();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let v: Vec<f64> = line
+            .split_whitespace()
+            .map(|x| x.parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| {
+                Error::format(
+                    path,
+                    format!("line {}: expected 't x y z qx qy qz qw' numbers", i + 1),
+                )
+            })?;
+        // A stamp must fit in u64 nanoseconds (up to year 2554).
+        if v.len() != 8 || !(0.0..1.8e10).contains(&v[0]) {
+            return Err(Error::format(
+                path,
+                format!(
+                    "line {}: expected 8 values 't x y z qx qy qz qw' with t in seconds since the epoch",
+                    i + 1
+                ),
+            ));
+        }
+        let pose = super::messages::Pose {
+            position: [v[1], v[2], v[3]],
+            orientation: [v[4], v[5], v[6], v[7]],
+        };
+        let r = Rigid::from_pose(&pose)
+            .map_err(|e| Error::format(path, format!("line {}: {e}", i + 1)))?;
+        trajectory.push((v[0] * 1e9).round() as u64, r);
+    }
+    trajectory.finish();
+    Ok(trajectory)
 }

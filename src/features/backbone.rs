@@ -39,6 +39,8 @@ pub struct Plan {
     /// (grid_h * grid_w, D) f32 patch features, row-major over the grid.
     pub features: wgpu::Buffer,
     pub steps: Vec<Step>,
+    /// Held from writing the input to reading the features (concurrent callers).
+    pub busy: Mutex<()>,
     _keep: Vec<wgpu::Buffer>,
 }
 
@@ -337,6 +339,7 @@ impl Backbone {
             input,
             features,
             steps,
+            busy: Mutex::new(()),
             _keep: keep,
         })
     }
@@ -366,6 +369,7 @@ impl Backbone {
     /// (grid_h * grid_w, D) features of a normalised (3, h, w) image, read back to the host.
     pub fn features(&self, image: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
         let plan = self.plan(h, w)?;
+        let _held = crate::gpu::hold(&plan.busy);
         self.write_input(&plan, image)?;
         self.gpu.run("backbone forward", &plan.steps)?;
         self.gpu.read::<f32>(
@@ -382,6 +386,7 @@ impl Backbone {
         w: usize,
     ) -> Result<Option<Vec<(&'static str, f64)>>> {
         let plan = self.plan(h, w)?;
+        let _held = crate::gpu::hold(&plan.busy);
         self.write_input(&plan, image)?;
         self.gpu.run_timed("backbone forward", &plan.steps)
     }

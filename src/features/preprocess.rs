@@ -11,6 +11,11 @@ use crate::error::{Error, Result};
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// The largest image side stepp decodes (cameras on robots are far below it).
+pub const MAX_IMAGE_SIDE: u32 = 8192;
+/// The most memory one image decode may take (an 8192x8192 RGBA image is 256 MiB).
+pub const MAX_IMAGE_BYTES: u64 = 512 << 20;
+
 /// An 8-bit RGB image, row-major, 3 bytes per pixel.
 #[derive(Clone, Debug)]
 pub struct RgbImage {
@@ -25,9 +30,26 @@ impl RgbImage {
         Self::decode(&bytes).map_err(|m| Error::format(path, m))
     }
 
+    /// Decode a PNG or JPEG of at most `MAX_IMAGE_SIDE` pixels a side; the decoder may not
+    /// allocate more than `MAX_IMAGE_BYTES`, whatever the file's header claims.
     pub fn decode(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
-        let img = image::load_from_memory(bytes)
-            .map_err(|e| format!("not a readable PNG or JPEG image ({e})"))?
+        let mut reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+            .with_guessed_format()
+            .map_err(|e| format!("not a readable PNG or JPEG image ({e})"))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        limits.max_alloc = Some(MAX_IMAGE_BYTES);
+        reader.limits(limits);
+        let img = reader
+            .decode()
+            .map_err(|e| match e {
+                image::ImageError::Limits(_) => format!(
+                    "image is larger than stepp reads ({MAX_IMAGE_SIDE} pixels a side, {} MiB decoded): {e}",
+                    MAX_IMAGE_BYTES >> 20
+                ),
+                e => format!("not a readable PNG or JPEG image ({e})"),
+            })?
             .to_rgb8();
         let (w, h) = img.dimensions();
         Ok(RgbImage {

@@ -117,6 +117,16 @@ pub struct Gpu {
     readback: Mutex<HashMap<u64, Vec<wgpu::Buffer>>>,
     buffers_created: AtomicU64,
     no_row_limit: std::sync::OnceLock<wgpu::Buffer>,
+    waits: AtomicU64,
+    /// Fault injection for tests: `STEPP_FAULT_GPU_WAIT=N` makes the N-th GPU wait report a
+    /// lost device, so that what a run does when the GPU fails mid-way can be tested.
+    fault_at_wait: Option<u64>,
+}
+
+/// Lock a plan's `busy` mutex. A panic in another holder leaves no state behind that a later
+/// frame depends on (every frame rewrites its inputs), so a poisoned lock is taken as is.
+pub fn hold(m: &Mutex<()>) -> std::sync::MutexGuard<'_, ()> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Gpu {
@@ -210,6 +220,10 @@ impl Gpu {
             features,
             limits,
             poll_timeout: opts.poll_timeout,
+            waits: AtomicU64::new(0),
+            fault_at_wait: std::env::var("STEPP_FAULT_GPU_WAIT")
+                .ok()
+                .and_then(|v| v.parse().ok()),
             errors,
             lost,
             pipelines: Mutex::new(HashMap::new()),
@@ -452,6 +466,12 @@ impl Gpu {
     }
 
     pub fn wait(&self, stage: &str, idx: Option<wgpu::SubmissionIndex>) -> Result<()> {
+        let n = self.waits.fetch_add(1, Ordering::Relaxed) + 1;
+        if self.fault_at_wait == Some(n) {
+            return Err(Error::DeviceLost(format!(
+                "during {stage} (injected by STEPP_FAULT_GPU_WAIT={n})"
+            )));
+        }
         let r = self.device.poll(wgpu::PollType::Wait {
             submission_index: idx,
             timeout: Some(self.poll_timeout),

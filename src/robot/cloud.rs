@@ -208,7 +208,7 @@ pub fn decode_pointcloud2(data: &[u8]) -> Result<Vec<[f32; 4]>> {
     let mut r = crate::data::cdr::CdrReader::new(data, "PointCloud2")?;
     let (_sec, _nsec, _frame) = (r.i32()?, r.u32()?, r.string()?);
     let (_h, _w) = (r.u32()?, r.u32()?);
-    let nf = r.seq_len()?;
+    let nf = r.seq_len(13)?; // name length, offset, datatype, count
     for _ in 0..nf {
         let (_n, _off, _dt, _c) = (r.string()?, r.u32()?, r.u8()?, r.u32()?);
     }

@@ -42,7 +42,56 @@ impl Default for RunConfig {
 impl RunConfig {
     pub fn load(path: &Path) -> Result<RunConfig> {
         let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        toml::from_str(&text).map_err(|e| Error::format(path, format!("config: {e}")))
+        Self::parse(path, &text)
+    }
+
+    /// A config from its TOML text, with every value checked for sense (`path` names it).
+    pub fn parse(path: &Path, text: &str) -> Result<RunConfig> {
+        let c: RunConfig =
+            toml::from_str(text).map_err(|e| Error::format(path, format!("config: {e}")))?;
+        let cl = &c.cloud;
+        let checks = [
+            (
+                "tolerance_ms",
+                c.tolerance_ms,
+                c.tolerance_ms >= 0.0,
+                ">= 0",
+            ),
+            ("cloud.min_range", cl.min_range, cl.min_range >= 0.0, ">= 0"),
+            (
+                "cloud.max_range",
+                cl.max_range,
+                cl.max_range > cl.min_range,
+                "> min_range",
+            ),
+            ("cloud.voxel", cl.voxel, cl.voxel > 0.0, "> 0"),
+            ("cloud.decay_s", cl.decay_s, cl.decay_s >= 0.0, ">= 0"),
+            (
+                "cloud.clearing_distance",
+                cl.clearing_distance,
+                cl.clearing_distance > 0.0,
+                "> 0",
+            ),
+            ("cloud.max_height", cl.max_height, true, "finite"),
+        ];
+        for (key, v, ok, want) in checks {
+            if !v.is_finite() || !ok {
+                return Err(Error::format(
+                    path,
+                    format!("config: {key} = {v} must be {want}"),
+                ));
+            }
+        }
+        if !["latest", "max"].contains(&cl.voxel_cost.as_str()) {
+            return Err(Error::format(
+                path,
+                format!(
+                    "config: cloud.voxel_cost = '{}' must be \"latest\" or \"max\"",
+                    cl.voxel_cost
+                ),
+            ));
+        }
+        Ok(c)
     }
 }
 

@@ -53,6 +53,8 @@ pub struct SlicPlan {
     seeds: Vec<Center>,
     centers: wgpu::Buffer,
     pub steps: Vec<Step>,
+    /// Held from writing a frame to reading its labels (concurrent callers).
+    pub busy: Mutex<()>,
     _keep: Vec<wgpu::Buffer>,
 }
 
@@ -299,6 +301,7 @@ impl GpuSlic {
             seeds: cpu::initial_centers(h, w, k, &lab_dummy),
             centers,
             steps,
+            busy: Mutex::new(()),
             _keep: vec![
                 uniform, lab, spatial, best, sums, ccu, parent, size, kept_root, kept_flag, rank,
                 scu,
@@ -325,6 +328,7 @@ impl GpuSlic {
     /// Segment labels (H*W, 0..n-1) and n, read back to the host.
     pub fn segment(&self, rgb: &[u8], h: usize, w: usize) -> Result<(Vec<u32>, u32)> {
         let plan = self.plan(h, w)?;
+        let _held = crate::gpu::hold(&plan.busy);
         self.write_frame(&plan, rgb)?;
         self.gpu.run("SLIC", &plan.steps)?;
         let labels = self.gpu.read::<u32>(&plan.segments, (h * w * 4) as u64)?;

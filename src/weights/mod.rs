@@ -94,6 +94,18 @@ impl TensorMap {
         }
     }
 
+    /// The same from bytes in memory (what the fuzzer feeds; `path` names them in errors).
+    pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
+        if bytes.len() < 4 {
+            return Err(Error::format(path, "file is too short to be a checkpoint"));
+        }
+        if &bytes[..4] == b"PK\x03\x04" {
+            pth::parse(path, std::io::Cursor::new(bytes), bytes.len() as u64)
+        } else {
+            safetensors::parse(path, bytes)
+        }
+    }
+
     pub fn get(&self, name: &str) -> Result<&Tensor> {
         self.tensors
             .get(name)

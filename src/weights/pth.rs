@@ -75,6 +75,39 @@ struct Machine<'a> {
     pos: usize,
     stack: Vec<Value>,
     memo: HashMap<u32, Value>,
+    /// Values (nodes) this pickle may still create or copy. DUP and memo GET copy whole
+    /// values, so a few hundred bytes of DUP/TUPLE2 could otherwise grow exponentially
+    /// ("billion laughs"); a state dict needs a few nodes per byte at most.
+    budget: usize,
+}
+
+/// Deepest nesting a state dict needs is ~4 (dict, tuple of args, tuple of ints); anything
+/// far deeper is hostile (and deep values would recurse on drop).
+const MAX_DEPTH: usize = 64;
+
+impl Value {
+    /// (nodes, depth) of a value, counting itself.
+    fn measure(&self) -> (usize, usize) {
+        let children: &[Value] = match self {
+            Value::Tuple(v) | Value::List(v) => v,
+            Value::Dict(d) => {
+                let (mut n, mut depth) = (1, 1);
+                for (k, v) in d {
+                    let (a, da) = k.measure();
+                    let (b, db) = v.measure();
+                    n += a + b;
+                    depth = depth.max(1 + da.max(db));
+                }
+                return (n, depth);
+            }
+            Value::Tensor(t) => return (1 + t.shape.len() + t.stride.len(), 2),
+            _ => return (1, 1),
+        };
+        children.iter().fold((1, 1), |(n, d), c| {
+            let (cn, cd) = c.measure();
+            (n + cn, d.max(1 + cd))
+        })
+    }
 }
 
 impl<'a> Machine<'a> {
@@ -111,6 +144,42 @@ impl<'a> Machine<'a> {
         let s = String::from_utf8_lossy(&self.data[start..self.pos]).into_owned();
         self.pos += 1;
         Ok(s)
+    }
+    /// Spend `n` nodes of the budget.
+    fn charge(&mut self, n: usize) -> Result<()> {
+        self.budget = self.budget.checked_sub(n).ok_or_else(|| {
+            self.err("the pickle builds far more values than a state dict of its size holds (a decompression-bomb pattern)")
+        })?;
+        Ok(())
+    }
+    /// Push a value, refusing nesting deeper than any state dict has.
+    fn push(&mut self, v: Value) -> Result<()> {
+        self.charge(1)?;
+        if matches!(v, Value::Tuple(_) | Value::List(_) | Value::Dict(_))
+            && v.measure().1 > MAX_DEPTH
+        {
+            return Err(self.err(format!("values nest deeper than {MAX_DEPTH} levels")));
+        }
+        self.stack.push(v);
+        Ok(())
+    }
+    /// A copy of the top of the stack (DUP, PUT), paid for by its size.
+    fn copy_top(&mut self, op: &str) -> Result<Value> {
+        let n = self
+            .stack
+            .last()
+            .ok_or_else(|| self.err(format!("{op} on an empty stack")))?
+            .measure()
+            .0;
+        self.charge(n)?;
+        Ok(self.stack[self.stack.len() - 1].clone())
+    }
+    /// Items about to go into a container already on the stack must not nest too deep.
+    fn check_nesting(&self, items: &[&Value]) -> Result<()> {
+        if items.iter().any(|v| v.measure().1 + 1 > MAX_DEPTH) {
+            return Err(self.err(format!("values nest deeper than {MAX_DEPTH} levels")));
+        }
+        Ok(())
     }
     fn pop(&mut self) -> Result<Value> {
         self.stack.pop().ok_or_else(|| self.err("stack underflow"))
@@ -153,24 +222,24 @@ impl<'a> Machine<'a> {
                     self.take(8)?; // FRAME
                 }
                 b'.' => return self.pop(),
-                b'(' => self.stack.push(Value::Mark),
-                b')' => self.stack.push(Value::Tuple(vec![])),
-                b']' => self.stack.push(Value::List(vec![])),
-                b'}' => self.stack.push(Value::Dict(vec![])),
-                b'N' => self.stack.push(Value::None),
-                0x88 => self.stack.push(Value::Bool(true)),
-                0x89 => self.stack.push(Value::Bool(false)),
+                b'(' => self.push(Value::Mark)?,
+                b')' => self.push(Value::Tuple(vec![]))?,
+                b']' => self.push(Value::List(vec![]))?,
+                b'}' => self.push(Value::Dict(vec![]))?,
+                b'N' => self.push(Value::None)?,
+                0x88 => self.push(Value::Bool(true))?,
+                0x89 => self.push(Value::Bool(false))?,
                 b'K' => {
                     let v = self.u8()? as i64;
-                    self.stack.push(Value::Int(v))
+                    self.push(Value::Int(v))?
                 }
                 b'M' => {
                     let v = self.u16()? as i64;
-                    self.stack.push(Value::Int(v))
+                    self.push(Value::Int(v))?
                 }
                 b'J' => {
                     let v = self.u32()? as i32 as i64;
-                    self.stack.push(Value::Int(v))
+                    self.push(Value::Int(v))?
                 }
                 0x8a => {
                     // LONG1: little-endian two's complement of n bytes
@@ -186,7 +255,7 @@ impl<'a> Machine<'a> {
                     if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
                         v -= 1i64 << (8 * n);
                     }
-                    self.stack.push(Value::Int(v))
+                    self.push(Value::Int(v))?
                 }
                 b'G' => {
                     let b = self.take(8)?;
@@ -196,51 +265,51 @@ impl<'a> Machine<'a> {
                 b'X' => {
                     let n = self.u32()? as usize;
                     let s = self.string(n)?;
-                    self.stack.push(s)
+                    self.push(s)?
                 }
                 0x8c => {
                     let n = self.u8()? as usize;
                     let s = self.string(n)?;
-                    self.stack.push(s)
+                    self.push(s)?
                 }
                 b'U' => {
                     let n = self.u8()? as usize;
                     let s = self.string(n)?;
-                    self.stack.push(s)
+                    self.push(s)?
                 }
                 b'T' => {
                     let n = self.u32()? as usize;
                     let s = self.string(n)?;
-                    self.stack.push(s)
+                    self.push(s)?
                 }
                 b'C' => {
                     let n = self.u8()? as usize;
                     let b = self.take(n)?.to_vec();
-                    self.stack.push(Value::Bytes(b))
+                    self.push(Value::Bytes(b))?
                 }
                 b'B' => {
                     let n = self.u32()? as usize;
                     let b = self.take(n)?.to_vec();
-                    self.stack.push(Value::Bytes(b))
+                    self.push(Value::Bytes(b))?
                 }
                 b't' => {
                     let items = self.pop_mark()?;
-                    self.stack.push(Value::Tuple(items))
+                    self.push(Value::Tuple(items))?
                 }
                 0x85 => {
                     let a = self.pop()?;
-                    self.stack.push(Value::Tuple(vec![a]))
+                    self.push(Value::Tuple(vec![a]))?
                 }
                 0x86 => {
                     let b = self.pop()?;
                     let a = self.pop()?;
-                    self.stack.push(Value::Tuple(vec![a, b]))
+                    self.push(Value::Tuple(vec![a, b]))?
                 }
                 0x87 => {
                     let c = self.pop()?;
                     let b = self.pop()?;
                     let a = self.pop()?;
-                    self.stack.push(Value::Tuple(vec![a, b, c]))
+                    self.push(Value::Tuple(vec![a, b, c]))?
                 }
                 b'q' => {
                     let i = self.u8()? as u32;
@@ -266,18 +335,14 @@ impl<'a> Machine<'a> {
                     self.pop()?;
                 }
                 b'2' => {
-                    let v = self
-                        .stack
-                        .last()
-                        .cloned()
-                        .ok_or_else(|| self.err("DUP on empty stack"))?;
-                    self.stack.push(v)
+                    let v = self.copy_top("DUP")?;
+                    self.push(v)?
                 }
                 b'c' => {
                     let module = self.line()?;
                     let name = self.line()?;
                     let g = self.global(&module, &name)?;
-                    self.stack.push(g)
+                    self.push(g)?
                 }
                 0x93 => {
                     let name = self.pop()?;
@@ -285,7 +350,7 @@ impl<'a> Machine<'a> {
                     match (module, name) {
                         (Value::Str(m), Value::Str(n)) => {
                             let g = self.global(&m, &n)?;
-                            self.stack.push(g)
+                            self.push(g)?
                         }
                         _ => return Err(self.err("STACK_GLOBAL needs two strings")),
                     }
@@ -293,13 +358,13 @@ impl<'a> Machine<'a> {
                 b'Q' => {
                     let pid = self.pop()?;
                     let v = self.persistent(pid)?;
-                    self.stack.push(v)
+                    self.push(v)?
                 }
                 b'R' => {
                     let args = self.pop()?;
                     let func = self.pop()?;
                     let v = self.reduce(func, args)?;
-                    self.stack.push(v)
+                    self.push(v)?
                 }
                 b'b' => {
                     // BUILD: state for an OrderedDict or a tensor; tensors carry none we need.
@@ -308,6 +373,7 @@ impl<'a> Machine<'a> {
                 b's' => {
                     let v = self.pop()?;
                     let k = self.pop()?;
+                    self.check_nesting(&[&k, &v])?;
                     match self.stack.last_mut() {
                         Some(Value::Dict(d)) => d.push((k, v)),
                         _ => return Err(self.err("SETITEM on a non-dict")),
@@ -318,6 +384,7 @@ impl<'a> Machine<'a> {
                     if items.len() % 2 != 0 {
                         return Err(self.err("SETITEMS with an odd number of items"));
                     }
+                    self.check_nesting(&items.iter().collect::<Vec<_>>())?;
                     let mut it = items.into_iter();
                     let mut pairs = vec![];
                     while let (Some(k), Some(v)) = (it.next(), it.next()) {
@@ -330,6 +397,7 @@ impl<'a> Machine<'a> {
                 }
                 b'a' => {
                     let v = self.pop()?;
+                    self.check_nesting(&[&v])?;
                     match self.stack.last_mut() {
                         Some(Value::List(l)) => l.push(v),
                         _ => return Err(self.err("APPEND on a non-list")),
@@ -337,6 +405,7 @@ impl<'a> Machine<'a> {
                 }
                 b'e' => {
                     let items = self.pop_mark()?;
+                    self.check_nesting(&items.iter().collect::<Vec<_>>())?;
                     match self.stack.last_mut() {
                         Some(Value::List(l)) => l.extend(items),
                         _ => return Err(self.err("APPENDS on a non-list")),
@@ -352,21 +421,20 @@ impl<'a> Machine<'a> {
     }
 
     fn put(&mut self, i: u32) -> Result<()> {
-        let v = self
-            .stack
-            .last()
-            .cloned()
-            .ok_or_else(|| self.err("PUT on empty stack"))?;
+        let v = self.copy_top("PUT")?;
         self.memo.insert(i, v);
         Ok(())
     }
     fn get(&mut self, i: u32) -> Result<()> {
-        let v = self
+        let n = self
             .memo
             .get(&i)
-            .cloned()
-            .ok_or_else(|| self.err(format!("memo {i} is undefined")))?;
-        self.stack.push(v);
+            .ok_or_else(|| self.err(format!("memo {i} is undefined")))?
+            .measure()
+            .0;
+        self.charge(n)?;
+        let v = self.memo[&i].clone();
+        self.push(v)?;
         Ok(())
     }
 
@@ -465,7 +533,52 @@ fn state_dict(path: &Path, v: Value) -> Result<Vec<(String, TensorRef)>> {
 
 pub fn load(path: &Path) -> Result<TensorMap> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    let mut zip = zip::ZipArchive::new(file).map_err(|e| {
+    let len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+    parse(path, std::io::BufReader::new(file), len)
+}
+
+/// Read one zip entry, trusting none of its stated sizes: an entry may not claim more than
+/// the file could hold (stored: the file's length; deflated: deflate's best ratio, 1032:1,
+/// of its compressed size), and reading stops at the claimed size.
+fn read_entry<R: Read + std::io::Seek>(
+    path: &Path,
+    zip: &mut zip::ZipArchive<R>,
+    name: &str,
+    file_len: u64,
+) -> Result<Vec<u8>> {
+    let e = zip
+        .by_name(name)
+        .map_err(|e| Error::format(path, format!("entry '{name}': {e}")))?;
+    let claimed = e.size();
+    let most = match e.compression() {
+        zip::CompressionMethod::Stored => file_len,
+        _ => e.compressed_size().saturating_mul(1032),
+    };
+    if claimed > most.min(file_len.saturating_mul(1032)) {
+        return Err(Error::format(
+            path,
+            format!("entry '{name}' claims {claimed} bytes, more than the file can hold"),
+        ));
+    }
+    let mut buf = Vec::with_capacity(claimed as usize);
+    e.take(claimed)
+        .read_to_end(&mut buf)
+        .map_err(|e| Error::format(path, format!("entry '{name}' is corrupt: {e}")))?;
+    if buf.len() as u64 != claimed {
+        return Err(Error::format(
+            path,
+            format!(
+                "entry '{name}' holds {} bytes, not the {claimed} its header states (truncated?)",
+                buf.len()
+            ),
+        ));
+    }
+    Ok(buf)
+}
+
+/// A checkpoint from any seekable reader of `file_len` bytes (a file, or bytes in memory).
+pub fn parse<R: Read + std::io::Seek>(path: &Path, reader: R, file_len: u64) -> Result<TensorMap> {
+    let mut zip = zip::ZipArchive::new(reader).map_err(|e| {
         Error::format(
             path,
             format!("not a readable torch zip checkpoint ({e}); legacy pre-1.6 .pth files are not supported"),
@@ -487,17 +600,8 @@ pub fn load(path: &Path) -> Result<TensorMap> {
         })?
         .clone();
     let prefix = pkl.trim_end_matches("data.pkl").to_string();
-    let read_entry = |zip: &mut zip::ZipArchive<std::fs::File>, name: &str| -> Result<Vec<u8>> {
-        let mut e = zip
-            .by_name(name)
-            .map_err(|e| Error::format(path, format!("entry '{name}': {e}")))?;
-        let mut buf = Vec::with_capacity(e.size() as usize);
-        e.read_to_end(&mut buf)
-            .map_err(|e| Error::format(path, format!("entry '{name}' is corrupt: {e}")))?;
-        Ok(buf)
-    };
     if names.contains(&format!("{prefix}byteorder")) {
-        let bo = read_entry(&mut zip, &format!("{prefix}byteorder"))?;
+        let bo = read_entry(path, &mut zip, &format!("{prefix}byteorder"), file_len)?;
         if bo != b"little" {
             return Err(Error::format(
                 path,
@@ -505,13 +609,14 @@ pub fn load(path: &Path) -> Result<TensorMap> {
             ));
         }
     }
-    let data = read_entry(&mut zip, &pkl)?;
+    let data = read_entry(path, &mut zip, &pkl, file_len)?;
     let mut m = Machine {
         path,
         data: &data,
         pos: 0,
         stack: vec![],
         memo: HashMap::new(),
+        budget: data.len().saturating_mul(16).saturating_add(4096),
     };
     let root = m.run()?;
     let refs = state_dict(path, root)?;
@@ -519,53 +624,80 @@ pub fn load(path: &Path) -> Result<TensorMap> {
     let mut tensors = BTreeMap::new();
     for (name, r) in refs {
         if !storages.contains_key(&r.key) {
-            let bytes = read_entry(&mut zip, &format!("{prefix}data/{}", r.key))?;
+            let bytes = read_entry(path, &mut zip, &format!("{prefix}data/{}", r.key), file_len)?;
             storages.insert(r.key.clone(), bytes);
         }
         let bytes = &storages[&r.key];
-        let es = r.dtype.size();
-        let numel: usize = r.shape.iter().product();
-        if r.shape.len() != r.stride.len() {
-            return Err(Error::tensor(path, &name, "has mismatched size and stride"));
-        }
-        let mut contiguous_stride = vec![1usize; r.shape.len()];
-        for d in (0..r.shape.len().saturating_sub(1)).rev() {
-            contiguous_stride[d] = contiguous_stride[d + 1] * r.shape[d + 1];
-        }
-        if r.stride == contiguous_stride || numel <= 1 {
-            let b = bytes
-                .get(r.offset * es..(r.offset + numel) * es)
-                .ok_or_else(|| {
-                    Error::tensor(
-                        path,
-                        &name,
-                        "points past the end of its storage (truncated file?)",
-                    )
-                })?;
-            let data = r.dtype.decode(b);
-            tensors.insert(
-                name,
-                Tensor {
-                    shape: r.shape,
-                    dtype: r.dtype,
-                    data,
-                },
-            );
-            continue;
-        }
+        let tensor = gather(path, &name, &r, bytes)?;
+        tensors.insert(name, tensor);
+    }
+    Ok(TensorMap {
+        path: path.to_path_buf(),
+        tensors,
+    })
+}
+
+/// A tensor's values from its storage. Its shape, stride and offset come from the pickle,
+/// so every element it claims must lie inside the storage before anything is allocated:
+/// a 1 KB file must not be able to ask for 10^12 elements.
+fn gather(path: &Path, name: &str, r: &TensorRef, bytes: &[u8]) -> Result<Tensor> {
+    let es = r.dtype.size();
+    let storage_elems = bytes.len() / es;
+    if r.shape.len() != r.stride.len() {
+        return Err(Error::tensor(path, name, "has mismatched size and stride"));
+    }
+    let past_storage = || {
+        Error::tensor(
+            path,
+            name,
+            format!(
+                "shape {:?}, stride {:?} and offset {} reach past its storage of {storage_elems} elements (truncated or corrupt file)",
+                r.shape, r.stride, r.offset
+            ),
+        )
+    };
+    let numel = r
+        .shape
+        .iter()
+        .try_fold(1usize, |n, &d| n.checked_mul(d))
+        .ok_or_else(past_storage)?;
+    // A saved tensor never has more elements than its storage (stride-0 broadcasts are not
+    // what state dicts hold), so this bounds the allocation by the file's size.
+    if numel > storage_elems {
+        return Err(past_storage());
+    }
+    if numel == 0 {
+        return Ok(Tensor {
+            shape: r.shape.clone(),
+            dtype: r.dtype,
+            data: vec![],
+        });
+    }
+    // The last element's offset; every other lies between `offset` and it.
+    let last = r
+        .shape
+        .iter()
+        .zip(&r.stride)
+        .try_fold(r.offset, |o, (&d, &s)| {
+            o.checked_add((d - 1).checked_mul(s)?)
+        })
+        .filter(|&l| l < storage_elems)
+        .ok_or_else(past_storage)?;
+    let mut contiguous_stride = vec![1usize; r.shape.len()];
+    for d in (0..r.shape.len().saturating_sub(1)).rev() {
+        contiguous_stride[d] = contiguous_stride[d + 1] * r.shape[d + 1];
+    }
+    let data = if r.stride == contiguous_stride || numel == 1 {
+        debug_assert_eq!(last + 1, r.offset + numel);
+        r.dtype
+            .decode(&bytes[r.offset * es..(r.offset + numel) * es])
+    } else {
         // Gather by strides (state dicts are nearly always contiguous, but need not be).
         let mut data = Vec::with_capacity(numel);
         let mut idx = vec![0usize; r.shape.len()];
         for _ in 0..numel {
             let off = r.offset + idx.iter().zip(&r.stride).map(|(i, s)| i * s).sum::<usize>();
-            let b = bytes.get(off * es..(off + 1) * es).ok_or_else(|| {
-                Error::tensor(
-                    path,
-                    &name,
-                    "points past the end of its storage (truncated file?)",
-                )
-            })?;
-            data.push(r.dtype.decode(b)[0]);
+            data.push(r.dtype.decode(&bytes[off * es..(off + 1) * es])[0]);
             for d in (0..idx.len()).rev() {
                 idx[d] += 1;
                 if idx[d] < r.shape[d] {
@@ -574,17 +706,11 @@ pub fn load(path: &Path) -> Result<TensorMap> {
                 idx[d] = 0;
             }
         }
-        tensors.insert(
-            name,
-            Tensor {
-                shape: r.shape,
-                dtype: r.dtype,
-                data,
-            },
-        );
-    }
-    Ok(TensorMap {
-        path: path.to_path_buf(),
-        tensors,
+        data
+    };
+    Ok(Tensor {
+        shape: r.shape.clone(),
+        dtype: r.dtype,
+        data,
     })
 }

@@ -32,17 +32,28 @@ pub fn load(path: &Path) -> Result<TensorMap> {
     parse(path, &bytes)
 }
 
+/// The JSON header: an 8-byte little-endian length, then that many bytes of JSON, which must
+/// lie inside the file (and under 100 MiB, safetensors' own limit).
+pub fn header_json(path: &Path, bytes: &[u8]) -> Result<serde_json::Value> {
+    let bad = |m: &str| Error::format(path, format!("not a safetensors file: {m}"));
+    if bytes.len() < 8 {
+        return Err(bad("shorter than its 8-byte header length"));
+    }
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap());
+    if n > (bytes.len() - 8) as u64 || n > 100 << 20 {
+        return Err(bad("header length points past the end of the file"));
+    }
+    serde_json::from_slice(&bytes[8..8 + n as usize])
+        .map_err(|e| bad(&format!("header is not JSON ({e})")))
+}
+
 pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
     let bad = |m: &str| Error::format(path, format!("not a safetensors file: {m}"));
     if bytes.len() < 8 {
         return Err(bad("shorter than its 8-byte header length"));
     }
+    let header = header_json(path, bytes)?;
     let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    if n > bytes.len() - 8 || n > 100 << 20 {
-        return Err(bad("header length points past the end of the file"));
-    }
-    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])
-        .map_err(|e| bad(&format!("header is not JSON ({e})")))?;
     let obj = header
         .as_object()
         .ok_or_else(|| bad("header is not a JSON object"))?;
@@ -71,8 +82,10 @@ pub fn parse(path: &Path, bytes: &[u8]) -> Result<TensorMap> {
             .filter(|a| a.len() == 2)
             .and_then(|a| Some((a[0].as_u64()? as usize, a[1].as_u64()? as usize)))
             .ok_or_else(|| Error::tensor(path, name, "has no data_offsets in the header"))?;
-        let numel: usize = shape.iter().product();
-        if offs.1 < offs.0 || offs.1 - offs.0 != numel * dt.size() {
+        // Checked: a shape like [2^32, 2^32] must not wrap around to match a small range.
+        let nbytes = shape.iter().try_fold(dt.size(), |n, &d| n.checked_mul(d));
+        let numel = nbytes.map_or(0, |b| b / dt.size());
+        if offs.1 < offs.0 || Some(offs.1 - offs.0) != nbytes {
             return Err(Error::tensor(
                 path,
                 name,
@@ -110,6 +123,11 @@ pub fn save(
     tensors: &[(&str, &[usize], &[f32])],
     metadata: &[(&str, String)],
 ) -> Result<()> {
+    crate::npy::write_atomic(path, &serialize(tensors, metadata))
+}
+
+/// The bytes `save` writes.
+pub fn serialize(tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, String)]) -> Vec<u8> {
     let mut header = serde_json::Map::new();
     if !metadata.is_empty() {
         let m: serde_json::Map<String, serde_json::Value> = metadata
@@ -137,5 +155,5 @@ pub fn save(
     for (_, _, data) in tensors {
         out.extend_from_slice(bytemuck::cast_slice(data));
     }
-    crate::npy::write_atomic(path, &out)
+    out
 }

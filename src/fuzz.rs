@@ -1,0 +1,930 @@
+//! An in-process mutation fuzzer for every reader a user can point stepp at (stable Rust:
+//! no nightly toolchain, no libFuzzer). Each target has seed inputs made here (small, so a
+//! campaign runs ~10^4-10^5 executions a second) and a function that reads bytes the way the
+//! CLI does. Inputs are mutated by truncation, bit flips, planted huge lengths, duplicated
+//! slices, header damage and splicing. A reader may return any error; it may not panic,
+//! abort, allocate without bound or hang. `stepp fuzz` runs each target in a child process
+//! under an address-space cap (RLIMIT_AS), so an unbounded allocation is a failure, not a
+//! slow machine; input `i` of a campaign is a pure function of (seed, target, i), so every
+//! failure can be written out again with `stepp fuzz --replay`.
+
+use std::io::Write;
+use std::path::Path;
+
+use crate::autoencoder::Autoencoder;
+use crate::data::bag::Bag;
+use crate::data::cdr::CdrReader;
+use crate::data::frames::{decode_depth, decode_rgb};
+use crate::data::messages::{
+    CameraInfo, CompressedImage, Header, Image, Odometry, Pose, PoseStamped, TfMessage,
+    TransformStamped,
+};
+use crate::data::synth::{SynthConfig, walk_bytes};
+use crate::error::Result;
+use crate::features::VitWeights;
+use crate::features::preprocess::RgbImage;
+use crate::weights::TensorMap;
+
+/// One reader under test.
+pub struct Target {
+    pub name: &'static str,
+    pub what: &'static str,
+    pub seeds: fn() -> Vec<Vec<u8>>,
+    pub run: fn(&[u8]) -> Result<()>,
+}
+
+/// Every reader a user's file reaches, by the name `stepp fuzz --targets` takes.
+pub fn targets() -> Vec<Target> {
+    vec![
+        Target {
+            name: "pth",
+            what: "PyTorch .pth checkpoints (zip + pickle): DINOv2 and the authors' autoencoders",
+            seeds: pth_seeds,
+            run: run_checkpoint,
+        },
+        Target {
+            name: "pickle",
+            what: "the .pth pickle alone (inside a valid zip, so mutations reach the stack machine)",
+            seeds: || {
+                pth_seeds()
+                    .iter()
+                    .filter_map(|z| {
+                        let mut a = zip::ZipArchive::new(std::io::Cursor::new(z)).ok()?;
+                        let mut e = a.by_name("archive/data.pkl").ok()?;
+                        let mut v = vec![];
+                        std::io::Read::read_to_end(&mut e, &mut v).ok()?;
+                        Some(v)
+                    })
+                    .collect()
+            },
+            run: |b| {
+                let z = zip_with_pickle(b);
+                run_checkpoint(&z)
+            },
+        },
+        Target {
+            name: "safetensors",
+            what: "safetensors: Hugging Face DINOv2 layout and the stepp autoencoder checkpoint",
+            seeds: safetensors_seeds,
+            run: run_checkpoint,
+        },
+        Target {
+            name: "npy",
+            what: ".npy arrays (stepp score --features)",
+            seeds: npy_seeds,
+            run: |b| crate::npy::parse_f32(Path::new("fuzz.npy"), b).map(|_| ()),
+        },
+        Target {
+            name: "mcap",
+            what: "MCAP bags (chunked, unchunked, zstd, lz4), every message decoded",
+            seeds: mcap_seeds,
+            run: run_mcap,
+        },
+        Target {
+            name: "cdr",
+            what: "CDR messages: Image, CompressedImage, CameraInfo, Odometry, PoseStamped, TFMessage, depth, PointCloud2",
+            seeds: cdr_seeds,
+            run: run_cdr,
+        },
+        Target {
+            name: "image",
+            what: "PNG and JPEG images (camera frames, label masks)",
+            seeds: image_seeds,
+            run: |b| {
+                RgbImage::decode(b).map_err(crate::Error::Input)?;
+                Ok(())
+            },
+        },
+        Target {
+            name: "tum",
+            what: "TUM trajectories (trajectory.txt of an image folder)",
+            seeds: || {
+                vec![
+                    b"# t x y z qx qy qz qw\n1712345678.0 0 0 0 0 0 0 1\n1712345678.1 0.1 0 0 0 0 0.0499792 0.9987503\n".to_vec(),
+                    b"1.5 1e3 -2 3 0.5 0.5 0.5 0.5\n".to_vec(),
+                ]
+            },
+            run: |b| {
+                let text = String::from_utf8_lossy(b);
+                crate::data::walk::parse_tum(Path::new("trajectory.txt"), &text).map(|_| ())
+            },
+        },
+        Target {
+            name: "config",
+            what: "TOML run config (stepp run --config)",
+            seeds: || {
+                vec![
+                    b"tolerance_ms = 50.0\n[cloud]\nmin_range = 2.0\nmax_range = 5.0\nmax_height = 0.5\nvoxel = 0.1\nvoxel_cost = \"latest\"\ndecay_s = 8.0\nclearing_distance = 10.0\n".to_vec(),
+                    b"[cloud]\nvoxel_cost = \"max\"\n".to_vec(),
+                ]
+            },
+            run: |b| {
+                let text = String::from_utf8_lossy(b);
+                crate::robot::runner::RunConfig::parse(Path::new("config.toml"), &text).map(|_| ())
+            },
+        },
+    ]
+}
+
+fn run_checkpoint(b: &[u8]) -> Result<()> {
+    let path = Path::new("fuzz-checkpoint");
+    let map = TensorMap::parse(path, b)?;
+    // Both consumers of a checkpoint, as `--weights` and `--model` use it.
+    let _ = VitWeights::from_tensors(&map, None);
+    let _ = Autoencoder::parse(path, b);
+    Ok(())
+}
+
+fn run_mcap(b: &[u8]) -> Result<()> {
+    let bag = Bag::from_bytes(Path::new("fuzz.mcap"), b.to_vec())?;
+    bag.topics()?;
+    for m in bag.messages()? {
+        let m = m?;
+        let what = m.describe();
+        let _ = decode_by_schema(m.schema(), &m.data, &what);
+    }
+    Ok(())
+}
+
+/// The CDR target's first byte picks the message type (so one target covers all of them).
+fn run_cdr(b: &[u8]) -> Result<()> {
+    let Some((&kind, data)) = b.split_first() else {
+        return Ok(());
+    };
+    let schema = CDR_KINDS[kind as usize % CDR_KINDS.len()];
+    decode_by_schema(schema, data, "fuzz message")
+}
+
+const CDR_KINDS: [&str; 8] = [
+    Image::SCHEMA,
+    CompressedImage::SCHEMA,
+    CameraInfo::SCHEMA,
+    Odometry::SCHEMA,
+    PoseStamped::SCHEMA,
+    TfMessage::SCHEMA,
+    "depth",
+    "sensor_msgs/msg/PointCloud2",
+];
+
+fn decode_by_schema(schema: &str, data: &[u8], what: &str) -> Result<()> {
+    match schema {
+        Image::SCHEMA | CompressedImage::SCHEMA => {
+            let _ = decode_rgb(schema, data, what);
+            if schema == Image::SCHEMA {
+                let _ = decode_depth(data, what);
+            }
+            Ok(())
+        }
+        "depth" => decode_depth(data, what).map(|_| ()),
+        CameraInfo::SCHEMA => CameraInfo::decode(&mut CdrReader::new(data, what)?).map(|_| ()),
+        Odometry::SCHEMA => Odometry::decode(&mut CdrReader::new(data, what)?).map(|_| ()),
+        PoseStamped::SCHEMA => PoseStamped::decode(&mut CdrReader::new(data, what)?).map(|_| ()),
+        TfMessage::SCHEMA => TfMessage::decode(&mut CdrReader::new(data, what)?).map(|_| ()),
+        "sensor_msgs/msg/PointCloud2" => crate::robot::cloud::decode_pointcloud2(data).map(|_| ()),
+        _ => Ok(()),
+    }
+}
+
+// ---- seeds ----------------------------------------------------------------------------
+
+/// A tiny torch.save-style zip: `archive/data.pkl` (pickle protocol 2 of an OrderedDict of
+/// float tensors), `archive/data/<i>`, `archive/byteorder`.
+pub fn pth_bytes(tensors: &[(&str, &[usize], &[f32])]) -> Vec<u8> {
+    let mut pkl = b"\x80\x02ccollections\nOrderedDict\nq\x00)Rq\x01(".to_vec();
+    let int = |p: &mut Vec<u8>, v: usize| match i32::try_from(v) {
+        Ok(v) => {
+            p.push(b'J');
+            p.extend_from_slice(&v.to_le_bytes());
+        }
+        Err(_) => {
+            p.extend_from_slice(&[0x8a, 8]); // LONG1, 8 bytes
+            p.extend_from_slice(&(v as u64).to_le_bytes());
+        }
+    };
+    let text = |p: &mut Vec<u8>, s: &str| {
+        p.push(b'X');
+        p.extend_from_slice(&(s.len() as u32).to_le_bytes());
+        p.extend_from_slice(s.as_bytes());
+    };
+    for (i, (name, shape, data)) in tensors.iter().enumerate() {
+        text(&mut pkl, name);
+        pkl.extend_from_slice(b"ctorch._utils\n_rebuild_tensor_v2\n((");
+        text(&mut pkl, "storage");
+        pkl.extend_from_slice(b"ctorch\nFloatStorage\n");
+        text(&mut pkl, &i.to_string());
+        text(&mut pkl, "cpu");
+        int(&mut pkl, data.len());
+        pkl.extend_from_slice(b"tQ");
+        int(&mut pkl, 0);
+        pkl.push(b'(');
+        for &d in *shape {
+            int(&mut pkl, d);
+        }
+        pkl.extend_from_slice(b"t(");
+        let mut stride = vec![1usize; shape.len()];
+        for d in (0..shape.len().saturating_sub(1)).rev() {
+            stride[d] = stride[d + 1] * shape[d + 1];
+        }
+        for s in stride {
+            int(&mut pkl, s);
+        }
+        pkl.extend_from_slice(b"t\x89ccollections\nOrderedDict\n)RtR");
+    }
+    pkl.extend_from_slice(b"u.");
+    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let mut put = |name: &str, bytes: &[u8]| {
+        z.start_file(name, opts).expect("in-memory zip");
+        z.write_all(bytes).expect("in-memory zip");
+    };
+    put("archive/data.pkl", &pkl);
+    put("archive/byteorder", b"little");
+    for (i, (_, _, data)) in tensors.iter().enumerate() {
+        put(&format!("archive/data/{i}"), bytemuck::cast_slice(data));
+    }
+    z.finish().expect("in-memory zip").into_inner()
+}
+
+/// A torch zip around `pickle`, with storages '0'..'3' of 64 floats each.
+pub fn zip_with_pickle(pickle: &[u8]) -> Vec<u8> {
+    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    let mut put = |name: &str, bytes: &[u8]| {
+        z.start_file(name, opts).expect("in-memory zip");
+        z.write_all(bytes).expect("in-memory zip");
+    };
+    put("archive/data.pkl", pickle);
+    put("archive/byteorder", b"little");
+    let storage = [0x3fu8; 256];
+    for i in 0..4 {
+        put(&format!("archive/data/{i}"), &storage);
+    }
+    z.finish().expect("in-memory zip").into_inner()
+}
+
+fn ramp(n: usize) -> Vec<f32> {
+    (0..n).map(|i| (i as f32 * 0.37).sin()).collect()
+}
+
+/// A 6-4-6 autoencoder in the authors' layout, and a few DINOv2-named tensors.
+fn pth_seeds() -> Vec<Vec<u8>> {
+    let (w0, b0, w2, b2) = (ramp(24), ramp(4), ramp(24), ramp(6));
+    let (cls, pos) = (ramp(64), ramp(2 * 64));
+    vec![
+        pth_bytes(&[
+            ("model.0.weight", &[4, 6], &w0),
+            ("model.0.bias", &[4], &b0),
+            ("model.2.weight", &[6, 4], &w2),
+            ("model.2.bias", &[6], &b2),
+        ]),
+        pth_bytes(&[
+            ("cls_token", &[1, 1, 64], &cls),
+            ("pos_embed", &[1, 2, 64], &pos),
+        ]),
+    ]
+}
+
+fn safetensors_seeds() -> Vec<Vec<u8>> {
+    use crate::weights::safetensors::serialize;
+    let (w0, b0, w1, b1) = (ramp(24), ramp(4), ramp(24), ramp(6));
+    let (cls, pos) = (ramp(64), ramp(2 * 64));
+    let stats = r#"{"mean":0.1,"std":0.05,"p50":0.09,"p95":0.2,"count":12}"#.to_string();
+    vec![
+        serialize(
+            &[
+                ("layers.0.weight", &[4, 6], &w0),
+                ("layers.0.bias", &[4], &b0),
+                ("layers.1.weight", &[6, 4], &w1),
+                ("layers.1.bias", &[6], &b1),
+            ],
+            &[
+                ("format", crate::autoencoder::FORMAT.to_string()),
+                ("error_stats", stats),
+            ],
+        ),
+        serialize(
+            &[
+                ("embeddings.cls_token", &[1, 1, 64], &cls),
+                ("embeddings.position_embeddings", &[1, 2, 64], &pos),
+            ],
+            &[],
+        ),
+    ]
+}
+
+fn npy_seeds() -> Vec<Vec<u8>> {
+    let mut out = vec![];
+    for (shape, descr, elem) in [
+        ("(3, 4)", "<f4", 4usize),
+        ("(5,)", "<f8", 8),
+        ("()", "<f4", 4),
+    ] {
+        let n: usize = match shape {
+            "(3, 4)" => 12,
+            "(5,)" => 5,
+            _ => 1,
+        };
+        let h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape}, }}\n");
+        let mut b = b"\x93NUMPY\x01\x00".to_vec();
+        b.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        b.extend_from_slice(h.as_bytes());
+        b.extend(std::iter::repeat_n(0x3fu8, n * elem));
+        out.push(b);
+    }
+    out
+}
+
+fn tiny_walk() -> SynthConfig {
+    SynthConfig {
+        frames: 2,
+        width: 16,
+        height: 16,
+        ..Default::default()
+    }
+}
+
+fn mcap_seeds() -> Vec<Vec<u8>> {
+    let cfg = tiny_walk();
+    let w = || mcap::WriteOptions::new();
+    [
+        w(),
+        w().use_chunks(false),
+        w().compression(Some(mcap::Compression::Lz4)),
+        w().compression(None),
+    ]
+    .into_iter()
+    .map(|o| walk_bytes(&cfg, o).expect("synthetic walk"))
+    .collect()
+}
+
+fn cdr_seeds() -> Vec<Vec<u8>> {
+    let header = Header {
+        stamp_ns: 1_712_345_678_123_456_789,
+        frame_id: "camera_optical".into(),
+    };
+    let pose = Pose {
+        position: [1.0, 2.0, 0.5],
+        orientation: [0.0, 0.0, 0.0499792, 0.9987503],
+    };
+    let image = |encoding: &str, bpp: u32, data: Vec<u8>| Image {
+        header: header.clone(),
+        height: 2,
+        width: 3,
+        encoding: encoding.into(),
+        is_bigendian: false,
+        step: 3 * bpp,
+        data,
+    };
+    let png = crate::pictures::png_bytes(3, 2, &[90u8; 18]).expect("in-memory PNG");
+    let msgs: Vec<(usize, Vec<u8>)> = vec![
+        (0, image("rgb8", 3, (0..18).collect()).encode()),
+        (0, image("mono8", 1, (0..6).collect()).encode()),
+        (
+            1,
+            CompressedImage {
+                header: header.clone(),
+                format: "png".into(),
+                data: png,
+            }
+            .encode(),
+        ),
+        (
+            2,
+            CameraInfo {
+                header: header.clone(),
+                height: 2,
+                width: 3,
+                distortion_model: "plumb_bob".into(),
+                d: vec![0.1, -0.05, 0.0, 0.0, 0.0],
+                k: [100.0, 0.0, 1.5, 0.0, 100.0, 1.0, 0.0, 0.0, 1.0],
+                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: [
+                    100.0, 0.0, 1.5, 0.0, 0.0, 100.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0,
+                ],
+            }
+            .encode(),
+        ),
+        (
+            3,
+            Odometry {
+                header: header.clone(),
+                child_frame_id: "base_link".into(),
+                pose,
+            }
+            .encode(),
+        ),
+        (
+            5,
+            TfMessage {
+                transforms: vec![
+                    TransformStamped {
+                        header: header.clone(),
+                        child_frame_id: "base_link".into(),
+                        transform: pose,
+                    };
+                    2
+                ],
+            }
+            .encode(),
+        ),
+        (6, image("16UC1", 2, vec![0x10; 12]).encode()),
+        (6, image("32FC1", 4, vec![0x3f; 24]).encode()),
+        (
+            7,
+            crate::robot::cloud::pointcloud2(
+                &[crate::robot::cloud::CostPoint {
+                    p: glam::DVec3::new(1.0, 2.0, 0.0),
+                    cost: 0.5,
+                    stamp_ns: 0,
+                }],
+                header.stamp_ns,
+            ),
+        ),
+    ];
+    msgs.into_iter()
+        .map(|(k, m)| {
+            let mut b = vec![k as u8];
+            b.extend(m);
+            b
+        })
+        .collect()
+}
+
+fn image_seeds() -> Vec<Vec<u8>> {
+    let rgb: Vec<u8> = (0..8 * 6 * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let mut jpeg = vec![];
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 80)
+        .encode(&rgb, 8, 6, image::ExtendedColorType::Rgb8)
+        .expect("in-memory JPEG");
+    vec![
+        crate::pictures::png_bytes(8, 6, &rgb).expect("in-memory PNG"),
+        jpeg,
+    ]
+}
+
+// ---- mutation -------------------------------------------------------------------------
+
+/// splitmix64: small, fast, and the same everywhere.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+    pub fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        if n == 0 {
+            0
+        } else {
+            (self.next() % n as u64) as usize
+        }
+    }
+}
+
+fn name_hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+/// Lengths and counts that break readers which trust them.
+const HUGE: [u64; 10] = [
+    0xffff_ffff,
+    0x7fff_ffff,
+    0x8000_0000,
+    0x4000_0000,
+    0x0100_0000,
+    0xffff,
+    1 << 62,
+    u64::MAX,
+    1_000_000_000_000,
+    0,
+];
+
+/// Input `i` of the campaign `seed` on `target`: a seed (or two spliced) with 1-4 mutations.
+pub fn input(target: &str, seeds: &[Vec<u8>], seed: u64, i: u64) -> Vec<u8> {
+    let mut r = Rng::new(seed ^ name_hash(target) ^ i.wrapping_mul(0x2545_f491_4f6c_dd1d));
+    let mut b = seeds[r.below(seeds.len())].clone();
+    if i == 0 {
+        return b; // the seed itself must read
+    }
+    for _ in 0..1 + r.below(4) {
+        mutate(&mut b, seeds, &mut r);
+    }
+    b
+}
+
+fn mutate(b: &mut Vec<u8>, seeds: &[Vec<u8>], r: &mut Rng) {
+    let len = b.len();
+    match r.below(9) {
+        // truncation
+        0 => b.truncate(r.below(len + 1)),
+        // bit flips
+        1 => {
+            for _ in 0..1 + r.below(8) {
+                if !b.is_empty() {
+                    let at = r.below(b.len());
+                    b[at] ^= 1 << r.below(8);
+                }
+            }
+        }
+        // a planted huge length, little or big endian, 2/4/8 bytes wide
+        2 => {
+            let v = HUGE[r.below(HUGE.len())];
+            let width = [2usize, 4, 8][r.below(3)];
+            let bytes = if r.below(2) == 0 {
+                v.to_le_bytes()
+            } else {
+                v.to_be_bytes()
+            };
+            let bytes = &bytes[..width];
+            if len >= width {
+                let at = r.below(len - width + 1);
+                b[at..at + width].copy_from_slice(bytes);
+            }
+        }
+        // a duplicated slice inserted elsewhere
+        3 => {
+            if len > 0 {
+                let from = r.below(len);
+                let n = 1 + r.below((len - from).min(4096));
+                let slice = b[from..from + n].to_vec();
+                let at = r.below(len + 1);
+                b.splice(at..at, slice);
+            }
+        }
+        // header damage: the first 64 bytes
+        4 => {
+            for _ in 0..1 + r.below(4) {
+                let n = b.len().min(64);
+                if n > 0 {
+                    let at = r.below(n);
+                    b[at] = r.next() as u8;
+                }
+            }
+        }
+        // a removed range
+        5 => {
+            if len > 0 {
+                let from = r.below(len);
+                let n = 1 + r.below((len - from).min(1024));
+                b.drain(from..from + n);
+            }
+        }
+        // splice: our head, another seed's tail
+        6 => {
+            let other = &seeds[r.below(seeds.len())];
+            let cut = r.below(len + 1);
+            let from = r.below(other.len() + 1);
+            b.truncate(cut);
+            b.extend_from_slice(&other[from..]);
+        }
+        // interesting bytes
+        7 => {
+            if len > 0 {
+                let at = r.below(len);
+                b[at] = [0u8, 0xff, 0x7f, 0x80, b'(', b')', b'\'', b',', b'\n'][r.below(9)];
+            }
+        }
+        // random bytes inserted
+        _ => {
+            let at = r.below(len + 1);
+            let n = 1 + r.below(16);
+            let junk: Vec<u8> = (0..n).map(|_| r.next() as u8).collect();
+            b.splice(at..at, junk);
+        }
+    }
+}
+
+// ---- campaigns ------------------------------------------------------------------------
+
+/// What one campaign on one target saw.
+#[derive(Clone, Debug, Default, serde::Serialize, serde::Deserialize)]
+pub struct Report {
+    pub target: String,
+    pub seed: u64,
+    pub execs: u64,
+    /// Inputs the reader accepted / refused with an error.
+    pub accepted: u64,
+    pub refused: u64,
+    /// (input index, panic message)
+    pub panics: Vec<(u64, String)>,
+    /// (input index, ms) of executions slower than the time limit.
+    pub slow: Vec<(u64, f64)>,
+    pub max_exec_ms: f64,
+    pub seconds: f64,
+    /// The process's peak resident memory, KiB (Linux: VmHWM).
+    pub peak_rss_kib: u64,
+    /// Set by the parent when the child died: "aborted (signal 6) at input 1234", ...
+    pub died: Option<String>,
+    /// The first error message of each of a few refused inputs (to check they are clear).
+    pub sample_errors: Vec<String>,
+}
+
+impl Report {
+    pub fn clean(&self) -> bool {
+        self.panics.is_empty() && self.slow.is_empty() && self.died.is_none()
+    }
+}
+
+/// Peak resident memory of this process, KiB (0 where /proc is not there).
+pub fn peak_rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// Run `execs` inputs on `target` in this process. `at(i)` is told each input's index
+/// before it runs (the parent reads it back if this process dies).
+pub fn campaign(
+    target: &Target,
+    seed: u64,
+    execs: u64,
+    slow_ms: f64,
+    mut at: impl FnMut(u64),
+    mut progress: impl FnMut(&Report),
+) -> Report {
+    let seeds = (target.seeds)();
+    let mut rep = Report {
+        target: target.name.into(),
+        seed,
+        ..Default::default()
+    };
+    // Panics are caught and recorded; the default hook would print every one.
+    let last_panic = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let lp = last_panic.clone();
+    let previous = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        *lp.lock().unwrap_or_else(|e| e.into_inner()) = info.to_string();
+    }));
+    let start = std::time::Instant::now();
+    let mut last_report = start;
+    for i in 0..execs {
+        at(i);
+        let data = input(target.name, &seeds, seed, i);
+        let t = std::time::Instant::now();
+        let r = std::panic::catch_unwind(|| (target.run)(&data));
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        rep.max_exec_ms = rep.max_exec_ms.max(ms);
+        if ms > slow_ms {
+            rep.slow.push((i, ms));
+        }
+        match r {
+            Ok(Ok(())) => rep.accepted += 1,
+            Ok(Err(e)) => {
+                rep.refused += 1;
+                if rep.sample_errors.len() < 5 && rep.refused % 997 == 1 {
+                    rep.sample_errors.push(e.to_string());
+                }
+            }
+            Err(_) => {
+                let msg = last_panic.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                rep.panics.push((i, msg));
+            }
+        }
+        rep.execs = i + 1;
+        if last_report.elapsed().as_secs_f64() >= 5.0 {
+            last_report = std::time::Instant::now();
+            rep.seconds = start.elapsed().as_secs_f64();
+            progress(&rep);
+        }
+    }
+    std::panic::set_hook(previous);
+    rep.seconds = start.elapsed().as_secs_f64();
+    rep.peak_rss_kib = peak_rss_kib();
+    rep
+}
+
+// ---- isolation ------------------------------------------------------------------------
+
+/// How `supervise` runs campaigns.
+#[derive(Clone, Debug)]
+pub struct Options {
+    pub targets: Vec<String>,
+    pub execs: u64,
+    pub seed: u64,
+    /// Address-space cap of each child, MiB.
+    pub mem_mb: u64,
+    /// An execution slower than this counts as a failure (a reader that is slow on a small
+    /// input is a denial of service on a large one).
+    pub slow_ms: f64,
+    /// A child whose single execution runs this long is killed and reported as hung.
+    pub hang_s: f64,
+    /// Where failing inputs are written (`<target>-<seed>-<index>.bin`).
+    pub crashes: Option<std::path::PathBuf>,
+    pub quiet: bool,
+}
+
+/// Run each target's campaign in a child process (`exe fuzz --child`) under the memory cap;
+/// a child that dies (abort on a failed allocation, a signal, a hang) becomes a failed
+/// report naming the input, which is written to `crashes`.
+pub fn supervise(exe: &Path, opts: &Options) -> Result<Vec<Report>> {
+    let all = targets();
+    let mut reports = vec![];
+    for name in &opts.targets {
+        let Some(target) = all.iter().find(|t| t.name == name) else {
+            return Err(crate::Error::Input(format!(
+                "unknown fuzz target '{name}'; targets: {}",
+                all.iter().map(|t| t.name).collect::<Vec<_>>().join(", ")
+            )));
+        };
+        let progress = tempfile_path(&format!("fuzz-{name}"));
+        std::fs::write(&progress, [0u8; 8]).map_err(|e| crate::Error::io(&progress, e))?;
+        let mut cmd = std::process::Command::new(exe);
+        cmd.args(["fuzz", "--child", "--targets", name])
+            .args(["--execs", &opts.execs.to_string()])
+            .args(["--seed", &opts.seed.to_string()])
+            .args(["--slow-ms", &opts.slow_ms.to_string()])
+            .args(["--hang-s", &opts.hang_s.to_string()])
+            .arg("--progress-file")
+            .arg(&progress)
+            .stdout(std::process::Stdio::piped())
+            .stderr(if opts.quiet {
+                std::process::Stdio::null()
+            } else {
+                std::process::Stdio::inherit()
+            });
+        limit_memory(&mut cmd, opts.mem_mb);
+        let out = cmd
+            .output()
+            .map_err(|e| crate::Error::Input(format!("could not start {}: {e}", exe.display())))?;
+        let index = std::fs::read(&progress)
+            .ok()
+            .and_then(|b| Some(u64::from_le_bytes(b.get(..8)?.try_into().ok()?)))
+            .unwrap_or(0);
+        let _ = std::fs::remove_file(&progress);
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        let mut rep: Report = match stdout
+            .lines()
+            .rev()
+            .find_map(|l| serde_json::from_str(l).ok())
+        {
+            Some(r) if out.status.success() => r,
+            parsed => {
+                let mut r = parsed.unwrap_or_else(|| Report {
+                    target: name.clone(),
+                    seed: opts.seed,
+                    execs: index,
+                    ..Default::default()
+                });
+                r.died.get_or_insert_with(|| {
+                    format!("{} at input {index}", describe_exit(&out.status))
+                });
+                r
+            }
+        };
+        if let Some(dir) = &opts.crashes {
+            let seeds = (target.seeds)();
+            let mut bad: Vec<u64> = rep.panics.iter().map(|p| p.0).collect();
+            bad.extend(rep.slow.iter().map(|s| s.0));
+            if rep.died.is_some() {
+                bad.push(index);
+            }
+            bad.sort();
+            bad.dedup();
+            for i in bad.into_iter().take(20) {
+                std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
+                let p = dir.join(format!("{name}-{}-{i}.bin", opts.seed));
+                crate::npy::write_atomic(&p, &input(name, &seeds, opts.seed, i))?;
+            }
+        }
+        rep.target = name.clone();
+        reports.push(rep);
+    }
+    Ok(reports)
+}
+
+/// The child's side: one campaign in this process, its report as the last line of stdout.
+pub fn child(
+    name: &str,
+    execs: u64,
+    seed: u64,
+    slow_ms: f64,
+    hang_s: f64,
+    progress: &Path,
+) -> Result<()> {
+    let all = targets();
+    let target = all
+        .iter()
+        .find(|t| t.name == name)
+        .ok_or_else(|| crate::Error::Input(format!("unknown fuzz target '{name}'")))?;
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(progress)
+        .map_err(|e| crate::Error::io(progress, e))?;
+    // Safety: the file is ours (made by the parent for this child) and 8 bytes long; the
+    // parent reads it only after this process has ended.
+    let mut map =
+        unsafe { memmap2::MmapMut::map_mut(&file) }.map_err(|e| crate::Error::io(progress, e))?;
+    // A watchdog: one execution running past `hang_s` ends the process with code 3 (the
+    // parent reports the input whose index is in the progress file).
+    let started = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let s = started.clone();
+    let epoch = std::time::Instant::now();
+    std::thread::spawn(move || {
+        loop {
+            std::thread::sleep(std::time::Duration::from_millis(200));
+            let t = s.load(std::sync::atomic::Ordering::Relaxed);
+            if t > 0 && epoch.elapsed().as_secs_f64() - (t as f64 * 1e-6) > hang_s {
+                eprintln!("fuzz: an execution ran past {hang_s} s: hung");
+                std::process::exit(3);
+            }
+        }
+    });
+    let rep = campaign(
+        target,
+        seed,
+        execs,
+        slow_ms,
+        |i| {
+            map[..8].copy_from_slice(&i.to_le_bytes());
+            started.store(
+                (epoch.elapsed().as_micros() as u64).max(1),
+                std::sync::atomic::Ordering::Relaxed,
+            );
+        },
+        |r| {
+            eprintln!(
+                "fuzz {}: {} execs ({:.0}/s), {} refused, {} panics, {} slow",
+                r.target,
+                r.execs,
+                r.execs as f64 / r.seconds.max(1e-9),
+                r.refused,
+                r.panics.len(),
+                r.slow.len()
+            )
+        },
+    );
+    started.store(0, std::sync::atomic::Ordering::Relaxed);
+    println!(
+        "{}",
+        serde_json::to_string(&rep).expect("report serialises")
+    );
+    Ok(())
+}
+
+fn tempfile_path(stem: &str) -> std::path::PathBuf {
+    static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    std::env::temp_dir().join(format!(
+        "stepp-{stem}-{}-{}",
+        std::process::id(),
+        N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
+    ))
+}
+
+fn describe_exit(status: &std::process::ExitStatus) -> String {
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        if let Some(sig) = status.signal() {
+            let what = match sig {
+                6 => "aborted (SIGABRT: typically a failed allocation under the memory cap)",
+                9 => "killed (SIGKILL)",
+                11 => "crashed (SIGSEGV: stack overflow or memory fault)",
+                _ => "killed by a signal",
+            };
+            return format!("{what}, signal {sig},");
+        }
+    }
+    match status.code() {
+        Some(3) => "hung (an execution ran past the hang limit)".into(),
+        Some(c) => format!("exited with code {c}"),
+        None => "ended abnormally".into(),
+    }
+}
+
+#[cfg(unix)]
+fn limit_memory(cmd: &mut std::process::Command, mem_mb: u64) {
+    use std::os::unix::process::CommandExt;
+    let bytes = mem_mb.saturating_mul(1 << 20);
+    // Safety: setrlimit is async-signal-safe, as pre_exec requires.
+    unsafe {
+        cmd.pre_exec(move || {
+            let lim = libc::rlimit {
+                rlim_cur: bytes as libc::rlim_t,
+                rlim_max: bytes as libc::rlim_t,
+            };
+            if libc::setrlimit(libc::RLIMIT_AS, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+#[cfg(not(unix))]
+fn limit_memory(_cmd: &mut std::process::Command, _mem_mb: u64) {}
