@@ -73,3 +73,18 @@ impl Error {
         }
     }
 }
+
+/// An error and the errors that caused it, as one line: "I/O error from writing: No space
+/// left on device (os error 28)". Some crates' messages (mcap's) hide the cause.
+pub fn with_causes(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let s = c.to_string();
+        if !text.contains(&s) {
+            text = format!("{text}: {s}");
+        }
+        cause = c.source();
+    }
+    text
+}

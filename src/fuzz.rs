@@ -798,7 +798,7 @@ pub fn supervise(exe: &Path, opts: &Options) -> Result<Vec<Report>> {
             for i in bad.into_iter().take(20) {
                 std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, e))?;
                 let p = dir.join(format!("{name}-{}-{i}.bin", opts.seed));
-                crate::npy::write_atomic(&p, &input(name, &seeds, opts.seed, i))?;
+                crate::io::write_atomic(&p, &input(name, &seeds, opts.seed, i))?;
             }
         }
         rep.target = name.clone();

@@ -13,6 +13,7 @@ pub mod error;
 pub mod features;
 pub mod fuzz;
 pub mod gpu;
+pub mod io;
 pub mod npy;
 pub mod onnx;
 pub mod pictures;

@@ -650,7 +650,7 @@ fn demo(
                 &mut stepp::data::cdr::CdrReader::new(&m.data, &what)?,
             )?;
             let name = overlays.join(format!("{}.png", c.header.stamp_ns));
-            npy::write_atomic(&name, &c.data)?;
+            stepp::io::write_atomic(&name, &c.data)?;
         }
     }
     let best = ev.best().unwrap();
@@ -676,7 +676,7 @@ fn demo(
         "heldout_accuracy": best.accuracy, "heldout_threshold": best.threshold, "heldout_iou": best.iou,
         "constant_accuracy": ev.constant_accuracy(),
     });
-    npy::write_atomic(
+    stepp::io::write_atomic(
         &out.join("summary.json"),
         serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
     )?;
@@ -810,7 +810,7 @@ fn fuzz(a: FuzzArgs) -> Result<()> {
             .find(|t| t.name == name)
             .ok_or_else(|| Error::Input(format!("unknown fuzz target '{name}'")))?;
         let out = a.out.as_deref().expect("clap requires --out");
-        npy::write_atomic(out, &fuzz::input(name, &(target.seeds)(), a.seed, index))?;
+        stepp::io::write_atomic(out, &fuzz::input(name, &(target.seeds)(), a.seed, index))?;
         eprintln!(
             "wrote input {index} of {name} (seed {}) to {}",
             a.seed,
@@ -862,7 +862,7 @@ fn fuzz(a: FuzzArgs) -> Result<()> {
         }
     }
     if let Some(p) = &a.json {
-        npy::write_atomic(
+        stepp::io::write_atomic(
             p,
             serde_json::to_string_pretty(&reports).unwrap().as_bytes(),
         )?;
@@ -1160,7 +1160,7 @@ fn run(cli: Cli) -> Result<()> {
             let json = serde_json::json!({
                 "frames": paths.iter().map(|p| serde_json::json!({"stamp_ns": p.stamp_ns, "points": p.points, "pixels": p.pixels})).collect::<Vec<_>>()
             });
-            npy::write_atomic(&out, json.to_string().as_bytes())?;
+            stepp::io::write_atomic(&out, json.to_string().as_bytes())?;
             eprintln!(
                 "{} frames ({} outside the odometry's time range skipped), camera height {:.2} m -> {}",
                 paths.len(),
@@ -1344,7 +1344,7 @@ fn run(cli: Cli) -> Result<()> {
                 "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
                 "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95},
             });
-            npy::write_atomic(
+            stepp::io::write_atomic(
                 &out.with_extension("summary.json"),
                 serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
             )?;
@@ -1493,7 +1493,7 @@ fn run(cli: Cli) -> Result<()> {
                     "best": {"threshold": best.threshold, "accuracy": best.accuracy, "iou": best.iou, "precision": best.precision, "recall": best.recall},
                     "thresholds": results.iter().map(|r| serde_json::json!({"threshold": r.threshold, "accuracy": r.accuracy, "iou": r.iou, "precision": r.precision, "recall": r.recall})).collect::<Vec<_>>(),
                 });
-                npy::write_atomic(&j, serde_json::to_string_pretty(&v).unwrap().as_bytes())?;
+                stepp::io::write_atomic(&j, serde_json::to_string_pretty(&v).unwrap().as_bytes())?;
             }
             Ok(())
         }
@@ -1564,7 +1564,7 @@ fn run(cli: Cli) -> Result<()> {
                 },
             )?;
             if let Some(p) = json {
-                npy::write_atomic(
+                stepp::io::write_atomic(
                     &p,
                     serde_json::to_string_pretty(&report).unwrap().as_bytes(),
                 )?;

@@ -1,27 +1,8 @@
-//! NumPy `.npy` (format 1.0) for the CLI's inputs and outputs, and atomic file writes.
+//! NumPy `.npy` (format 1.0) for the CLI's inputs and outputs.
 
 use std::path::Path;
 
 use crate::error::{Error, Result};
-
-/// Write via a temporary file in the same folder and rename, so a failed run leaves no
-/// half-written output.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        Error::io(path, e)
-    })
-}
 
 fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
     let shape_s = match shape.len() {
@@ -50,14 +31,14 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
     assert_eq!(shape.iter().product::<usize>(), data.len());
     let mut out = header("<f4", shape);
     out.extend_from_slice(bytemuck::cast_slice(data));
-    write_atomic(path, &out)
+    crate::io::write_atomic(path, &out)
 }
 
 pub fn write_i32(path: &Path, shape: &[usize], data: &[i32]) -> Result<()> {
     assert_eq!(shape.iter().product::<usize>(), data.len());
     let mut out = header("<i4", shape);
     out.extend_from_slice(bytemuck::cast_slice(data));
-    write_atomic(path, &out)
+    crate::io::write_atomic(path, &out)
 }
 
 /// Read a little-endian f32 (or f64, converted) C-order array.

@@ -9,7 +9,7 @@ use crate::features::preprocess::RgbImage;
 pub fn save_png(path: &Path, img: &RgbImage) -> Result<()> {
     let bytes = png_bytes(img.width as u32, img.height as u32, &img.data)
         .map_err(|e| Error::format(path, e))?;
-    crate::npy::write_atomic(path, &bytes)
+    crate::io::write_atomic(path, &bytes)
 }
 
 /// An RGB8 image as PNG bytes.

@@ -60,10 +60,12 @@ fn features_from_a_preprocessed_input_match_meta() {
 
 #[test]
 fn score_matches_pytorch() {
-    let dir =
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream");
-    let ckpt = dir.join("unreal_full_ViT_small_big_nn_checkpoint_20240819-2003.pth");
-    if gpu().is_none() || !ckpt.exists() {
+    let Some(ckpt) =
+        upstream_checkpoint("unreal_full_ViT_small_big_nn_checkpoint_20240819-2003.pth")
+    else {
+        return;
+    };
+    if gpu().is_none() {
         return;
     }
     let out = scratch("e.npy");
@@ -124,7 +126,38 @@ fn infer_writes_costs_segments_and_an_overlay() {
     assert!(c.iter().all(|v| (0.0..=1.0).contains(v)));
     let img = stepp::features::preprocess::RgbImage::open(&overlay).unwrap();
     assert_eq!((img.width, img.height), (140, 98));
-    assert!(std::fs::metadata(&segs).unwrap().len() > 112 * 112 * 4);
+    // The segments file: int32 (112, 112) labels 0..n-1, every label used.
+    let bytes = std::fs::read(&segs).unwrap();
+    assert!(
+        bytes.starts_with(b"\x93NUMPY")
+            && std::str::from_utf8(&bytes[10..128])
+                .unwrap()
+                .contains("'<i4'")
+    );
+    assert!(
+        std::str::from_utf8(&bytes[10..128])
+            .unwrap()
+            .contains("(112, 112)")
+    );
+    let labels: Vec<i32> = bytemuck::pod_collect_to_vec(&bytes[bytes.len() - 112 * 112 * 4..]);
+    let n = *labels.iter().max().unwrap() + 1;
+    assert!(
+        labels.iter().all(|&l| l >= 0) && (10..=60).contains(&n),
+        "{n} segments"
+    );
+    let mut seen = vec![false; n as usize];
+    labels.iter().for_each(|&l| seen[l as usize] = true);
+    assert!(seen.iter().all(|&s| s), "labels are not 0..n-1");
+    // The overlay is the photo blended with the cost, not blank.
+    let photo =
+        stepp::features::preprocess::RgbImage::open(&fixture("preprocess/cv2_140x98.png")).unwrap();
+    assert_ne!(img.data, photo.data);
+    let distinct: std::collections::HashSet<&[u8]> = img.data.chunks(3).collect();
+    assert!(
+        distinct.len() > 100,
+        "overlay has {} colours",
+        distinct.len()
+    );
 }
 
 #[test]
@@ -245,8 +278,35 @@ fn the_demo_runs_end_to_end_and_says_it_uses_seeded_weights() {
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["run_frames"].as_u64(), Some(10));
     assert!(summary["heldout_accuracy"].as_f64().unwrap() > 0.0);
-    for f in ["walk.mcap", "run.mcap", "model.safetensors", "loss.png"] {
-        assert!(out.join(f).exists(), "{f} missing");
+    // Each output read back by the project's own readers, not only found on disk.
+    let walk = stepp::data::bag::Bag::open(&out.join("walk.mcap")).unwrap();
+    assert!(
+        walk.topics()
+            .unwrap()
+            .iter()
+            .any(|t| t.topic == stepp::data::synth::IMAGE_TOPIC)
+    );
+    let run = stepp::data::bag::Bag::open(&out.join("run.mcap")).unwrap();
+    let clouds = run
+        .topics()
+        .unwrap()
+        .into_iter()
+        .find(|t| t.topic == "/stepp/cloud")
+        .unwrap();
+    assert_eq!(clouds.count, 10);
+    let model = stepp::autoencoder::Autoencoder::load(&out.join("model.safetensors")).unwrap();
+    assert!(
+        model.stats.is_some(),
+        "the demo's model must carry calibration statistics"
+    );
+    let loss = stepp::features::preprocess::RgbImage::open(&out.join("loss.png")).unwrap();
+    assert!(loss.width >= 300 && loss.height >= 200);
+    let overlays: Vec<_> = std::fs::read_dir(out.join("overlays"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(overlays.len(), 10);
+    for p in overlays {
+        stepp::features::preprocess::RgbImage::open(&p).unwrap();
     }
-    assert_eq!(std::fs::read_dir(out.join("overlays")).unwrap().count(), 10);
 }

@@ -21,22 +21,6 @@ use stepp::npy;
 use stepp::segments::pooling::{self, pooling_pass};
 use stepp::segments::{SlicParams, cpu as slic_cpu};
 
-fn upstream_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream")
-}
-
-fn upstream_checkpoints() -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(upstream_dir())
-        .map(|d| {
-            d.filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "pth"))
-                .collect()
-        })
-        .unwrap_or_default();
-    v.sort();
-    v
-}
-
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stepp-head-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -47,11 +31,9 @@ use stepp::bench::seeded_autoencoder;
 
 #[test]
 fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
-    let ckpts = upstream_checkpoints();
-    if ckpts.is_empty() {
-        eprintln!("skipping: {} is absent", upstream_dir().display());
+    let Some(ckpts) = upstream_checkpoints() else {
         return;
-    }
+    };
     let (_, x) = npy::read_f32(&fixture("autoencoder/features.npy")).unwrap();
     let gpu = gpu();
     for p in ckpts {
@@ -104,7 +86,7 @@ fn project_checkpoint_round_trips_with_its_metadata() {
 
 #[test]
 fn altered_known_checkpoint_fails_its_checksum() {
-    let Some(src) = upstream_checkpoints().into_iter().next() else {
+    let Some(src) = upstream_checkpoints().and_then(|v| v.into_iter().next()) else {
         return;
     };
     let mut bytes = std::fs::read(&src).unwrap();

@@ -23,9 +23,13 @@ fn resize_matches_opencv_within_one_level() {
             off += (d > 0) as usize;
         }
         assert!(worst <= 1, "{w}x{h}: max difference {worst}/255 from cv2");
-        eprintln!(
-            "{w}x{h}: {:.3}% of values off by 1",
-            100.0 * off as f64 / got.data.len() as f64
+        let exact = 1.0 - off as f64 / got.data.len() as f64;
+        eprintln!("{w}x{h}: {:.3}% of values bit-exact", 100.0 * exact);
+        // The README states bit-exact on at least 99.6% of the values.
+        assert!(
+            exact >= 0.996,
+            "{w}x{h}: only {:.3}% of values equal cv2's exactly (README: >= 99.6%)",
+            100.0 * exact
         );
     }
 }

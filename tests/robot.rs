@@ -399,13 +399,18 @@ fn memory_stays_flat_over_a_long_run() {
         d: vec![],
     };
     let pipeline = tiny_pipeline(gpu, cam.clone());
+    // Resident pages from /proc/self/statm; a figure that cannot be read fails the test
+    // (it must not pass by measuring 0 twice).
     let rss = || -> u64 {
-        let s = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
-        s.split_whitespace()
+        let s = std::fs::read_to_string("/proc/self/statm")
+            .expect("/proc/self/statm is needed to measure resident memory");
+        let pages: u64 = s
+            .split_whitespace()
             .nth(1)
             .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
-            * 4096
+            .unwrap_or_else(|| panic!("cannot parse /proc/self/statm: {s:?}"));
+        assert!(pages > 0, "resident memory read as 0");
+        pages * 4096
     };
     let rgb = stepp::features::preprocess::RgbImage {
         width: 56,
@@ -541,4 +546,76 @@ fn depth_from_another_camera_without_tf_is_refused() {
         "{err}"
     );
     assert!(!out.exists());
+}
+
+/// `--realtime`: frames offered at their recorded times to a queue of one. With an engine
+/// slower than the camera every frame is either processed or dropped (the newest wins, so
+/// the last is always processed), the output holds one cloud per processed frame in stamp
+/// order, and latencies are measured; with a camera slower than the engine nothing drops.
+#[test]
+fn realtime_replay_drops_what_a_slow_engine_cannot_take() {
+    let Some(gpu) = gpu() else { return };
+    for (rate, frames, expect_drops) in [(1000.0, 20usize, true), (5.0, 5, false)] {
+        let bag = scratch(&format!("rt_{rate}.mcap"));
+        synth::write_walk(
+            &bag,
+            &SynthConfig {
+                frames,
+                width: 64,
+                height: 48,
+                rate,
+                ..Default::default()
+            },
+            |_| {},
+        )
+        .unwrap();
+        let walk = Walk::open(&bag, &WalkOptions::default()).unwrap();
+        let pipeline = Arc::new(tiny_pipeline(gpu.clone(), walk.camera.clone()));
+        let out = scratch(&format!("rt_{rate}_out.mcap"));
+        let opts = RunOptions {
+            depth_topic: None,
+            copy_input: false,
+            overlay: false,
+            realtime: true,
+            skip_frames: 0,
+        };
+        let s = runner::run_bag(&bag, &out, pipeline, &walk, &opts, |_, _| {}).unwrap();
+        eprintln!(
+            "{rate} Hz: {} processed, {} dropped, p50 {:.1} ms",
+            s.processed,
+            s.dropped,
+            s.percentile(0.5)
+        );
+        assert_eq!(
+            s.processed + s.dropped,
+            frames,
+            "every frame processed or dropped"
+        );
+        if expect_drops {
+            // 20 frames in 19 ms: the engine cannot take them all
+            assert!(
+                s.dropped > 0 && s.processed >= 1,
+                "{rate} Hz: no frame was dropped"
+            );
+        } else {
+            assert_eq!(s.dropped, 0, "{rate} Hz: frames were dropped");
+        }
+        assert_eq!(s.latencies_ms.len(), s.processed);
+        assert!(s.latencies_ms.iter().all(|l| l.is_finite() && *l >= 0.0));
+        let outp = Bag::open(&out).unwrap();
+        let stamps: Vec<u64> = outp
+            .messages()
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| m.topic() == runner::CLOUD_TOPIC)
+            .map(|m| m.log_time)
+            .collect();
+        assert_eq!(stamps.len(), s.processed);
+        assert!(
+            stamps.windows(2).all(|w| w[0] < w[1]),
+            "clouds out of order"
+        );
+        // the newest frame always wins: the last image is processed
+        assert_eq!(stamps.last(), walk.image_stamps.last());
+    }
 }

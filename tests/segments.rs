@@ -88,9 +88,13 @@ fn gpu_slic_matches_cpu_twin() {
             "{w}x{h} K={k}: raw labels agree on {:.4}% of pixels, {n} segments",
             agree * 100.0
         );
+        // The README claims identical raw labels: integer atomics make the GPU's result
+        // independent of thread order, so anything short of every pixel is a bug.
         assert!(
-            agree >= 0.99,
-            "{w}x{h}: GPU and CPU SLIC agree on only {:.3}%",
+            same == h * w,
+            "{w}x{h}: GPU and CPU SLIC differ on {} of {} pixels ({:.4}% agree)",
+            h * w - same,
+            h * w,
             agree * 100.0
         );
         // Connectivity on the GPU's own raw labels must equal the twin's exactly.

@@ -41,15 +41,12 @@ fn meta_pth_reads_every_tensor() {
 
 #[test]
 fn authors_autoencoder_checkpoints_read() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream");
-    let Ok(entries) = std::fs::read_dir(&dir) else {
-        eprintln!("skipping: {} is absent", dir.display());
+    let Some(ckpts) = common::upstream_checkpoints() else {
         return;
     };
     let mut n = 0;
-    for e in entries {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "pth") {
+    for p in ckpts {
+        {
             let m = TensorMap::load(&p).unwrap();
             assert_eq!(m.get("model.0.weight").unwrap().shape, vec![256, 384]);
             assert_eq!(m.get("model.14.weight").unwrap().shape, vec![384, 256]);
@@ -149,11 +146,11 @@ fn wrong_shapes_name_the_tensor_and_the_expected_shape() {
 
 #[test]
 fn a_checkpoint_of_something_else_is_not_taken_for_dinov2() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream");
-    let p = dir.join("unreal_full_ViT_small_big_nn_checkpoint_20240819-2003.pth");
-    if !p.exists() {
+    let Some(p) =
+        common::upstream_checkpoint("unreal_full_ViT_small_big_nn_checkpoint_20240819-2003.pth")
+    else {
         return;
-    }
+    };
     let err = VitWeights::load(&p).unwrap_err().to_string();
     assert!(
         err.contains("not a DINOv2 checkpoint") && err.contains("model.0"),

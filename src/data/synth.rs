@@ -324,15 +324,7 @@ pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize
             "synth needs at least 1 frame of at least 16x16 pixels".into(),
         ));
     }
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("walk"),
-        std::process::id()
-    ));
+    let tmp = crate::io::temporary(path);
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let res = write_to(
         std::io::BufWriter::new(file),
@@ -362,7 +354,9 @@ fn write_to<W: Write + Seek>(
     options: mcap::WriteOptions,
     progress: &mut dyn FnMut(usize),
 ) -> Result<()> {
-    let mcap_err = |e: mcap::McapError| Error::Input(format!("writing MCAP: {e}"));
+    let mcap_err = |e: mcap::McapError| {
+        Error::Input(format!("writing MCAP: {}", crate::error::with_causes(&e)))
+    };
     let mut out = options.create(w).map_err(mcap_err)?;
     let schema = |out: &mut mcap::Writer<W>, name: &str, text: String| {
         out.add_schema(name, "ros2msg", text.as_bytes())

@@ -119,8 +119,9 @@ pub struct Gpu {
     no_row_limit: std::sync::OnceLock<wgpu::Buffer>,
     waits: AtomicU64,
     /// Fault injection for tests: `STEPP_FAULT_GPU_WAIT=N` makes the N-th GPU wait report a
-    /// lost device, so that what a run does when the GPU fails mid-way can be tested.
-    fault_at_wait: Option<u64>,
+    /// lost device (`N:timeout`: a timed-out wait), so that what a run does when the GPU
+    /// fails mid-way can be tested.
+    fault_at_wait: Option<(u64, bool)>,
 }
 
 /// Lock a plan's `busy` mutex. A panic in another holder leaves no state behind that a later
@@ -221,9 +222,10 @@ impl Gpu {
             limits,
             poll_timeout: opts.poll_timeout,
             waits: AtomicU64::new(0),
-            fault_at_wait: std::env::var("STEPP_FAULT_GPU_WAIT")
-                .ok()
-                .and_then(|v| v.parse().ok()),
+            fault_at_wait: std::env::var("STEPP_FAULT_GPU_WAIT").ok().and_then(|v| {
+                let (n, kind) = v.split_once(':').unwrap_or((&v, "lost"));
+                Some((n.parse().ok()?, kind == "timeout"))
+            }),
             errors,
             lost,
             pipelines: Mutex::new(HashMap::new()),
@@ -467,10 +469,19 @@ impl Gpu {
 
     pub fn wait(&self, stage: &str, idx: Option<wgpu::SubmissionIndex>) -> Result<()> {
         let n = self.waits.fetch_add(1, Ordering::Relaxed) + 1;
-        if self.fault_at_wait == Some(n) {
-            return Err(Error::DeviceLost(format!(
-                "during {stage} (injected by STEPP_FAULT_GPU_WAIT={n})"
-            )));
+        match self.fault_at_wait {
+            Some((at, false)) if at == n => {
+                return Err(Error::DeviceLost(format!(
+                    "during {stage} (injected by STEPP_FAULT_GPU_WAIT={n})"
+                )));
+            }
+            Some((at, true)) if at == n => {
+                return Err(Error::Timeout {
+                    stage: format!("{stage} (injected by STEPP_FAULT_GPU_WAIT={n}:timeout)"),
+                    seconds: self.poll_timeout.as_secs(),
+                });
+            }
+            _ => {}
         }
         let r = self.device.poll(wgpu::PollType::Wait {
             submission_index: idx,

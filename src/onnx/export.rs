@@ -253,5 +253,5 @@ pub fn write(
     w: usize,
     precision: Precision,
 ) -> Result<()> {
-    crate::npy::write_atomic(path, &backbone_model(wts, h, w, precision)?)
+    crate::io::write_atomic(path, &backbone_model(wts, h, w, precision)?)
 }

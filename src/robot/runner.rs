@@ -326,18 +326,16 @@ pub fn run_bag(
     let total = pairs.len();
 
     // Output MCAP.
-    let dir = out
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        out.file_name().and_then(|n| n.to_str()).unwrap_or("run"),
-        std::process::id()
-    ));
+    let tmp = crate::io::temporary(out);
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let result = (|| -> Result<RunSummary> {
-        let mcap_err = |e: mcap::McapError| Error::Input(format!("writing {}: {e}", out.display()));
+        let mcap_err = |e: mcap::McapError| {
+            Error::Input(format!(
+                "writing {}: {}",
+                out.display(),
+                crate::error::with_causes(&e)
+            ))
+        };
         let mut w = mcap::Writer::new(std::io::BufWriter::new(file)).map_err(mcap_err)?;
         let meta = BTreeMap::new();
         let img_s = w

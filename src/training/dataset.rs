@@ -150,8 +150,8 @@ impl Dataset {
             lines.push_str(&row_json(r));
             lines.push('\n');
         }
-        crate::npy::write_atomic(&self.dir.join("rows.jsonl"), lines.as_bytes())?;
-        crate::npy::write_atomic(
+        crate::io::write_atomic(&self.dir.join("rows.jsonl"), lines.as_bytes())?;
+        crate::io::write_atomic(
             &self.dir.join("features.f32"),
             bytemuck::cast_slice(&self.features),
         )
@@ -164,7 +164,7 @@ impl Dataset {
             .map(|(b, s)| (b.clone(), serde_json::json!(s.iter().collect::<Vec<_>>())))
             .collect();
         let meta = serde_json::json!({"format": "stepp-dataset-v1", "dim": self.dim, "extractor": self.extractor, "rows": self.rows.len(), "frames_done": done});
-        crate::npy::write_atomic(
+        crate::io::write_atomic(
             &meta_path(&self.dir),
             serde_json::to_string_pretty(&meta).unwrap().as_bytes(),
         )

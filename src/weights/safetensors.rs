@@ -123,7 +123,7 @@ pub fn save(
     tensors: &[(&str, &[usize], &[f32])],
     metadata: &[(&str, String)],
 ) -> Result<()> {
-    crate::npy::write_atomic(path, &serialize(tensors, metadata))
+    crate::io::write_atomic(path, &serialize(tensors, metadata))
 }
 
 /// The bytes `save` writes.

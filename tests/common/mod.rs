@@ -103,3 +103,45 @@ pub fn random(n: usize, seed: u64, scale: f32) -> Vec<f32> {
         .map(|v| v * scale)
         .collect()
 }
+
+/// The authors' three trained checkpoints in ../shared/weights/stepp-upstream/, sorted.
+/// None where that folder does not exist (a checkout without shared/); if it exists, it
+/// must be readable and hold all three, or the test fails instead of skipping.
+pub fn upstream_checkpoints() -> Option<Vec<std::path::PathBuf>> {
+    let dir =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/weights/stepp-upstream");
+    if !dir.exists() {
+        eprintln!("skipping: {} is absent", dir.display());
+        return None;
+    }
+    let mut v: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{} exists but cannot be read: {e}", dir.display()))
+        .map(|e| {
+            e.unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+                .path()
+        })
+        .filter(|p| p.extension().is_some_and(|x| x == "pth"))
+        .collect();
+    v.sort();
+    assert_eq!(
+        v.len(),
+        3,
+        "{} exists but holds {} of the authors' 3 checkpoints",
+        dir.display(),
+        v.len()
+    );
+    for p in &v {
+        std::fs::File::open(p).unwrap_or_else(|e| panic!("{} cannot be read: {e}", p.display()));
+    }
+    Some(v)
+}
+
+/// One of the authors' checkpoints by file name (None where shared/ is absent).
+pub fn upstream_checkpoint(name: &str) -> Option<std::path::PathBuf> {
+    let all = upstream_checkpoints()?;
+    Some(
+        all.into_iter()
+            .find(|p| p.file_name().is_some_and(|n| n == name))
+            .unwrap_or_else(|| panic!("the authors' {name} is missing")),
+    )
+}
