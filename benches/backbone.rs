@@ -4,7 +4,8 @@
 
 use std::sync::Arc;
 
-use stepp::bench::{BenchOptions, run, seeded_vits14};
+use stepp::bench::{BenchOptions, run};
+use stepp::features::VitWeights;
 use stepp::gpu::{Gpu, GpuOptions, Precision};
 
 fn list<T: std::str::FromStr>(var: &str, default: &str) -> Vec<T> {
@@ -35,7 +36,7 @@ fn main() {
         profile: true,
         backends,
     };
-    let w = seeded_vits14();
+    let w = VitWeights::seeded_vits14();
     if let Err(e) = run(
         gpu,
         &w,

@@ -14,7 +14,6 @@ use crate::features::VitWeights;
 use crate::features::cpu::Epilogue;
 use crate::features::ops::{self, MatmulKernel, MatmulShape};
 use crate::features::preprocess::RgbImage;
-use crate::features::vit::Linear;
 use crate::gpu::{Gpu, Precision};
 use crate::segments::SlicParams;
 use crate::weights::seeded;
@@ -114,7 +113,7 @@ pub fn run(
             );
         }
     }
-    let ae = seeded_autoencoder(&Autoencoder::PAPER_WIDTHS);
+    let ae = Autoencoder::seeded(&Autoencoder::PAPER_WIDTHS);
     let (cw, ch) = (1280, 720);
     let cam = RgbImage {
         width: cw,
@@ -252,28 +251,3 @@ fn onnx_provider(e: &Stepp, size: usize) -> Option<String> {
         .map(|s| s.provider.clone())
 }
 
-/// An autoencoder of the given widths with seeded weights (benchmarks and the demo).
-pub fn seeded_autoencoder(widths: &[usize]) -> Autoencoder {
-    let layers = widths
-        .windows(2)
-        .enumerate()
-        .map(|(i, w)| Linear {
-            weight: seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
-            bias: seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
-            out_features: w[1],
-            in_features: w[0],
-        })
-        .collect();
-    Autoencoder {
-        layers,
-        source: "<seeded autoencoder>".into(),
-        stats: None,
-        extractor: None,
-    }
-}
-
-/// Seeded ViT-S/14 weights: same shapes and cost as the real ones.
-pub fn seeded_vits14() -> VitWeights {
-    VitWeights::from_tensors(&seeded::dinov2_state_dict(384, 12, 0, 37, 1), None)
-        .expect("seeded weights are well-formed")
-}

@@ -8,6 +8,7 @@ pub mod backend;
 pub mod bench;
 pub mod cost;
 pub mod data;
+pub mod demo;
 pub mod engine;
 pub mod error;
 pub mod features;

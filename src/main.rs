@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
-use stepp::autoencoder::Autoencoder;
+use stepp::autoencoder::{Autoencoder, Calibration};
 use stepp::autoencoder::gpu::GpuAutoencoder;
 use stepp::backend::BackendKind;
 use stepp::cost::{CostSettings, Normalize};
@@ -23,7 +23,7 @@ use stepp::segments::SlicParams;
 use stepp::segments::slic::GpuSlic;
 use stepp::training::dataset::{Dataset, extract_walk};
 use stepp::training::eval::{Evaluation, parse_thresholds};
-use stepp::training::train::{TrainConfig, train};
+use stepp::training::train::{RowFrame, Split, TrainConfig, train};
 use stepp::{Error, Result, bench, npy, weights};
 
 #[derive(Parser)]
@@ -54,7 +54,7 @@ impl WeightsArgs {
     fn load(&self) -> Result<(VitWeights, String)> {
         if self.seeded_weights {
             return Ok((
-                bench::seeded_vits14(),
+                VitWeights::seeded_vits14(),
                 "seeded random ViT-S/14 (seed 1)".into(),
             ));
         }
@@ -328,6 +328,16 @@ enum Command {
         arch: Option<String>,
         #[arg(long, default_value_t = 5)]
         val_every: usize,
+        /// Validation: time (the last 20% of each bag's frames, the default) or rows (a random
+        /// 20% of rows: near-duplicates of training rows, so an optimistic loss).
+        #[arg(long, default_value = "time")]
+        split: Split,
+        /// Time split: frames before each held-out block used for neither side.
+        #[arg(long, default_value_t = 5)]
+        val_gap_frames: usize,
+        /// Calibration rule recorded in the checkpoint: p95 or mean+3std (for comparison).
+        #[arg(long, default_value = "p95")]
+        calibration: Calibration,
     },
     /// Accuracy, IoU, precision and recall against labelled masks, per threshold.
     Eval {
@@ -391,9 +401,19 @@ enum Command {
         weights: WeightsArgs,
         #[arg(long, default_value_t = 64)]
         frames: usize,
-        /// Backbone input size (default: 700, or 224 on a CPU adapter).
+        /// Backbone input size (default: 700, or 168 on a CPU adapter).
         #[arg(long)]
         size: Option<usize>,
+        /// Seed of the synthetic scene.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Validation split: time (hold out the last frames) or rows (random rows; optimistic).
+        #[arg(long, default_value = "time")]
+        split: Split,
+        /// Calibration rule: p95 (cost 0.35 at the 95th percentile of held-out walked-terrain
+        /// error) or mean+3std (the rule before it, kept for comparison).
+        #[arg(long, default_value = "p95")]
+        calibration: Calibration,
     },
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
@@ -472,8 +492,10 @@ fn demo(
     weights: &WeightsArgs,
     frames: usize,
     size: Option<usize>,
+    seed: u64,
+    split: Split,
+    calibration: Calibration,
 ) -> Result<()> {
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     let gpu = gpu(adapter)?;
     let seeded = weights.seeded_weights
         || (weights.weights.is_none() && weights::manifest::backbone_path(None).is_err());
@@ -481,7 +503,7 @@ fn demo(
         println!(
             "No DINOv2 weights found in weights/: using seeded random ViT-S/14 weights. The engine runs exactly as with real ones (same shapes, same cost), but the features carry no learned meaning, so the accuracy below says little about STEPP; put dinov2_vits14_pretrain.pth in weights/ for real numbers."
         );
-        (bench::seeded_vits14(), "seeded random ViT-S/14".to_string())
+        (VitWeights::seeded_vits14(), "seeded random ViT-S/14".to_string())
     } else {
         weights.load()?
     };
@@ -492,194 +514,25 @@ fn demo(
             gpu.info.name
         );
     }
-    let cells = (size / 14) * (size / 14);
-    // about six feature cells per superpixel, as 400 superpixels on 50x50 cells in the paper
-    let segments = (cells / 6).clamp(16, 400);
-    let bag = out.join("walk.mcap");
-    let t = std::time::Instant::now();
-    stepp::data::synth::write_walk(
-        &bag,
-        &SynthConfig {
+    let report = stepp::demo::run(
+        gpu,
+        &w,
+        &label,
+        &stepp::demo::DemoOptions {
+            out: out.to_path_buf(),
             frames,
-            ..Default::default()
-        },
-        |_| {},
-    )?;
-    println!(
-        "1/4 synthesised {frames} frames -> {} ({:.1} s)",
-        bag.display(),
-        t.elapsed().as_secs_f64()
-    );
-    let train_frames = frames * 2 / 3;
-    let cfg = EngineConfig {
-        size,
-        precision: Precision::F16,
-        slic: SlicParams {
-            segments,
-            ..Default::default()
-        },
-        cost: CostSettings::for_model(None, None)?,
-    };
-    let walk = Walk::open(&bag, &WalkOptions::default())?;
-    let paths = stepp::data::path::walk_paths(
-        &walk,
-        &PathConfig {
-            camera_height: walk.camera_height,
-            ..Default::default()
-        },
-    )?;
-    let extractor = serde_json::json!({"backbone": label, "size": size, "segments": segments});
-    let ds_dir = out.join("dataset");
-    let _ = std::fs::remove_dir_all(&ds_dir);
-    let mut ds = Dataset::open_or_create(&ds_dir, w.config.embed_dim, extractor.clone())?;
-    {
-        let engine = Stepp::features_only(gpu.clone(), &w, cfg.clone(), BackendKind::Wgpu)?;
-        let t = std::time::Instant::now();
-        let selected: Vec<u64> = walk
-            .image_stamps
-            .iter()
-            .take(train_frames)
-            .copied()
-            .collect();
-        extract_walk(
-            &engine,
-            &walk,
-            &paths,
-            &mut ds,
-            "walk.mcap",
-            &selected,
-            |done, total, _| {
-                if done % 16 == 0 || done == total {
-                    let fps = done as f64 / t.elapsed().as_secs_f64();
-                    eprintln!(
-                        "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
-                        (total - done) as f64 / fps
-                    );
-                }
-            },
-        )?;
-    }
-    println!(
-        "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
-        ds.rows.len()
-    );
-    let mut trained = train(
-        &ds.features,
-        ds.dim,
-        &TrainConfig {
+            size,
+            seed,
+            split,
+            calibration,
             epochs: 150,
-            ..Default::default()
         },
-        |_, _| {},
+        &mut |line| println!("{line}"),
     )?;
-    trained.model.extractor = Some(extractor);
-    let model = out.join("model.safetensors");
-    trained.model.save(&model)?;
-    stepp::pictures::save_png(
-        &out.join("loss.png"),
-        &stepp::training::train::loss_plot(&trained.log),
-    )?;
-    println!(
-        "3/4 trained {} (best validation loss {:.4} at epoch {}) -> {}",
-        trained.model.architecture(),
-        trained.best_val,
-        trained.best_epoch,
-        model.display()
-    );
-    // Run on the held-out frames: cost images, clouds, overlays, and accuracy on the masks.
-    let mut run_cfg = cfg.clone();
-    run_cfg.cost = CostSettings::for_model(trained.model.stats.clone(), None)?;
-    let engine = Stepp::new(gpu.clone(), &w, &trained.model, run_cfg)?;
-    let pipeline = Arc::new(Pipeline::new(
-        engine,
-        walk.camera.clone(),
-        RunConfig::default(),
-    ));
-    let run_out = out.join("run.mcap");
-    let run_opts = RunOptions {
-        depth_topic: None,
-        copy_input: true,
-        overlay: true,
-        realtime: false,
-        skip_frames: train_frames,
-    };
-    let t = std::time::Instant::now();
-    let s = run_bag(&bag, &run_out, pipeline, &walk, &run_opts, |done, total| {
-        if done % 8 == 0 || done == total {
-            eprintln!(
-                "   run: frame {done}/{total}, {:.2} frames/s",
-                done as f64 / t.elapsed().as_secs_f64()
-            );
-        }
-    })?;
-    // Accuracy of the written cost images against the synthetic ground truth; overlays as PNG.
-    let mut ev = Evaluation::new(parse_thresholds("0:1:0.05").map_err(Error::Input)?);
-    let mut masks = std::collections::HashMap::new();
-    for m in Bag::open(&bag)?.messages()? {
-        let m = m?;
-        if m.topic() == stepp::data::synth::MASK_TOPIC {
-            let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, "mask")?;
-            masks.insert(
-                h.stamp_ns,
-                img.data
-                    .chunks_exact(3)
-                    .map(|p| p[0] > 0)
-                    .collect::<Vec<bool>>(),
-            );
-        }
+    for line in report.summary_lines() {
+        println!("{line}");
     }
-    let overlays = out.join("overlays");
-    std::fs::create_dir_all(&overlays).map_err(|e| Error::io(&overlays, e))?;
-    for m in Bag::open(&run_out)?.messages()? {
-        let m = m?;
-        let what = format!("{}: {}", run_out.display(), m.describe());
-        if m.topic() == stepp::robot::runner::COST_TOPIC {
-            let img = stepp::data::messages::Image::decode(&mut stepp::data::cdr::CdrReader::new(
-                &m.data, &what,
-            )?)?;
-            let cost: Vec<f32> = img
-                .data
-                .chunks_exact(4)
-                .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
-                .collect();
-            if let Some(mask) = masks.get(&img.header.stamp_ns) {
-                ev.add(&cost, mask);
-            }
-        } else if m.topic() == stepp::robot::runner::OVERLAY_TOPIC {
-            let c = stepp::data::messages::CompressedImage::decode(
-                &mut stepp::data::cdr::CdrReader::new(&m.data, &what)?,
-            )?;
-            let name = overlays.join(format!("{}.png", c.header.stamp_ns));
-            stepp::io::write_atomic(&name, &c.data)?;
-        }
-    }
-    let best = ev.best().unwrap();
-    println!(
-        "4/4 ran the {} held-out frames -> {} ({:.2} frames/s, latency p50 {:.0} ms), overlays -> {}",
-        s.processed,
-        run_out.display(),
-        s.processed as f64 / s.wall_s,
-        s.percentile(0.5),
-        overlays.display()
-    );
-    println!(
-        "held-out accuracy against the synthetic ground truth: {:.3} at threshold {:.2} (IoU {:.3}); a constant predictor gets {:.3}",
-        best.accuracy,
-        best.threshold,
-        best.iou,
-        ev.constant_accuracy()
-    );
-    let summary = serde_json::json!({
-        "weights": label, "adapter": gpu.info.name, "size": size, "segments": segments, "frames": frames,
-        "train_frames": train_frames, "rows": ds.rows.len(), "architecture": trained.model.architecture(),
-        "best_val_loss": trained.best_val, "run_frames": s.processed, "run_fps": s.processed as f64 / s.wall_s,
-        "heldout_accuracy": best.accuracy, "heldout_threshold": best.threshold, "heldout_iou": best.iou,
-        "constant_accuracy": ev.constant_accuracy(),
-    });
-    stepp::io::write_atomic(
-        &out.join("summary.json"),
-        serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
-    )?;
+    println!("summary -> {}", out.join("summary.json").display());
     Ok(())
 }
 
@@ -1269,8 +1122,12 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             arch,
             val_every,
+            split,
+            val_gap_frames,
+            calibration,
         } => {
             let mut feats = vec![];
+            let mut frames = vec![];
             let mut dim = 0;
             let mut extractor = serde_json::Value::Null;
             for d in &dataset {
@@ -1292,6 +1149,11 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
                 feats.extend_from_slice(&ds.features);
+                // The same bag in two datasets is two recordings for the split.
+                frames.extend(ds.rows.iter().map(|r| RowFrame {
+                    recording: format!("{}#{}", d.display(), r.bag),
+                    stamp_ns: r.stamp_ns,
+                }));
             }
             let widths = match &arch {
                 Some(a) => a
@@ -1314,6 +1176,9 @@ fn run(cli: Cli) -> Result<()> {
                 epochs,
                 seed,
                 val_every,
+                split,
+                gap_frames: val_gap_frames,
+                calibration,
                 ..Default::default()
             };
             let rows = feats.len() / dim.max(1);
@@ -1325,7 +1190,7 @@ fn run(cli: Cli) -> Result<()> {
                     .collect::<Vec<_>>()
                     .join("-")
             );
-            let mut trained = train(&feats, dim, &cfg, |e, eta| {
+            let mut trained = train(&feats, dim, &frames, &cfg, |e, eta| {
                 if let Some(v) = e.val_loss {
                     eprintln!(
                         "epoch {}/{epochs}: train {:.5}, validation {v:.5}, ETA {eta:.0} s",
@@ -1342,7 +1207,9 @@ fn run(cli: Cli) -> Result<()> {
                 "model": out.display().to_string(), "architecture": trained.model.architecture(),
                 "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
                 "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
-                "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95},
+                "split": cfg.split.name(), "val_frames": trained.split.val_frames,
+                "train_frames": trained.split.train_frames, "gap_rows": trained.split.dropped,
+                "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95, "rule": st.rule.name()},
             });
             stepp::io::write_atomic(
                 &out.with_extension("summary.json"),
@@ -1369,7 +1236,14 @@ fn run(cli: Cli) -> Result<()> {
             json,
         } => {
             let (engine, _, label) = m.engine(&cli.adapter, 15.0, |_| {})?;
-            let mut ev = Evaluation::new(parse_thresholds(&thresholds).map_err(Error::Input)?);
+            // The grid, plus the thresholds a robot would run with: the paper's fixed one and
+            // the checkpoint's calibrated one.
+            let fixed = engine.config.cost.threshold();
+            let calibrated = engine.config.cost.calibrated_threshold();
+            let mut grid = parse_thresholds(&thresholds).map_err(Error::Input)?;
+            grid.push(fixed);
+            grid.extend(calibrated);
+            let mut ev = Evaluation::new(grid);
             let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
                 let f = engine.process(img)?;
                 ev.add(&f.cost, mask);
@@ -1463,8 +1337,20 @@ fn run(cli: Cli) -> Result<()> {
             let best = ev
                 .best()
                 .ok_or_else(|| Error::Input("no thresholds".into()))?;
+            let at_fixed = ev.at(fixed).expect("the fixed threshold is on the grid");
+            let at_calibrated = calibrated.and_then(|c| ev.at(c));
             println!(
-                "best threshold {:.2}: accuracy {:.4} (constant predictor {:.4}), IoU {:.4}",
+                "at the paper's fixed threshold {:.2}: accuracy {:.4}, IoU {:.4}",
+                at_fixed.threshold, at_fixed.accuracy, at_fixed.iou
+            );
+            if let Some(c) = &at_calibrated {
+                println!(
+                    "at the checkpoint's calibrated threshold {:.2} (95% of its held-out walked terrain below): accuracy {:.4}, IoU {:.4}",
+                    c.threshold, c.accuracy, c.iou
+                );
+            }
+            println!(
+                "best threshold {:.2} (chosen on these labels): accuracy {:.4} (constant predictor {:.4}), IoU {:.4}",
                 best.threshold,
                 best.accuracy,
                 ev.constant_accuracy(),
@@ -1490,7 +1376,7 @@ fn run(cli: Cli) -> Result<()> {
             if let Some(j) = json {
                 let v = serde_json::json!({
                     "frames": ev.frames, "constant_accuracy": ev.constant_accuracy(),
-                    "best": {"threshold": best.threshold, "accuracy": best.accuracy, "iou": best.iou, "precision": best.precision, "recall": best.recall},
+                    "best": best, "fixed": at_fixed, "calibrated": at_calibrated,
                     "thresholds": results.iter().map(|r| serde_json::json!({"threshold": r.threshold, "accuracy": r.accuracy, "iou": r.iou, "precision": r.precision, "recall": r.recall})).collect::<Vec<_>>(),
                 });
                 stepp::io::write_atomic(&j, serde_json::to_string_pretty(&v).unwrap().as_bytes())?;
@@ -1521,6 +1407,7 @@ fn run(cli: Cli) -> Result<()> {
                 overlay,
                 realtime,
                 skip_frames: 0,
+                keep_costs: false,
             };
             let mut last = std::time::Instant::now();
             let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
@@ -1537,7 +1424,10 @@ fn run(cli: Cli) -> Result<()> {
             weights,
             frames,
             size,
-        } => demo(&cli.adapter, &out, &weights, frames, size),
+            seed,
+            split,
+            calibration,
+        } => demo(&cli.adapter, &out, &weights, frames, size, seed, split, calibration),
         Command::Bench {
             weights,
             sizes,

@@ -44,34 +44,32 @@ pub fn boundaries(img: &RgbImage, labels: &[u32]) -> RgbImage {
     out
 }
 
-/// Blue (0) -> white (0.5) -> red (1), a diverging map like the paper's figures.
-pub fn cost_colour(c: f32) -> [u8; 3] {
+/// The overlay colour of a cost and how strongly it is blended in: blue below the
+/// traversability threshold, red at or above it, stronger the farther from it (at least 40%,
+/// so the side of the threshold is always readable; a map centred at 0.5 left costs near a
+/// 0.35 threshold almost white).
+pub fn cost_colour(c: f32, threshold: f32) -> ([u8; 3], f32) {
     let c = c.clamp(0.0, 1.0);
-    let (lo, mid, hi) = (
-        [49.0, 54.0, 149.0],
-        [255.0, 255.0, 191.0],
-        [165.0, 0.0, 38.0],
-    );
-    let (a, b, t) = if c < 0.5 {
-        (lo, mid, c * 2.0)
+    let t = threshold.clamp(1e-3, 1.0 - 1e-3);
+    if c < t {
+        ([49, 54, 149], 0.4 + 0.4 * (t - c) / t)
     } else {
-        (mid, hi, (c - 0.5) * 2.0)
-    };
-    [0, 1, 2].map(|i| (a[i] + (b[i] - a[i]) * t) as u8)
+        ([165, 0, 38], 0.4 + 0.4 * (c - t) / (1.0 - t))
+    }
 }
 
-/// The camera image with the cost blended at 50% and the traversability threshold's
-/// contour drawn in black.
+/// The camera image with the cost blended in (blue traversable, red not) and the
+/// traversability threshold's contour drawn in black.
 pub fn cost_overlay(img: &RgbImage, cost: &[f32], threshold: f32) -> RgbImage {
     let (w, h) = (img.width, img.height);
     let mut out = img.clone();
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
-            let c = cost_colour(cost[i]);
+            let (c, alpha) = cost_colour(cost[i], threshold);
             let px = &mut out.data[i * 3..i * 3 + 3];
             for k in 0..3 {
-                px[k] = ((px[k] as u16 + c[k] as u16) / 2) as u8;
+                px[k] = (px[k] as f32 * (1.0 - alpha) + c[k] as f32 * alpha).round() as u8;
             }
             let above = cost[i] >= threshold;
             let edge = (x + 1 < w && (cost[i + 1] >= threshold) != above)
@@ -252,4 +250,63 @@ pub fn line_plot(series: &[(&[(f64, f64)], [u8; 3])], log_y: bool) -> RgbImage {
         }
     }
     cv.img
+}
+
+/// `img` with the boundary of `mask` (pixels whose right or lower neighbour differs) drawn in
+/// `colour`: ground truth over a prediction.
+pub fn outline(img: &RgbImage, mask: &[bool], colour: [u8; 3]) -> RgbImage {
+    let (w, h) = (img.width, img.height);
+    let mut out = img.clone();
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            let edge = (x + 1 < w && mask[i + 1] != mask[i]) || (y + 1 < h && mask[i + w] != mask[i]);
+            if edge {
+                out.data[i * 3..i * 3 + 3].copy_from_slice(&colour);
+            }
+        }
+    }
+    out
+}
+
+/// Pictures placed left to right (top-aligned) on white, `gap` pixels apart.
+pub fn side_by_side(parts: &[&RgbImage], gap: usize) -> RgbImage {
+    let w = parts.iter().map(|p| p.width).sum::<usize>() + gap * parts.len().saturating_sub(1);
+    let h = parts.iter().map(|p| p.height).max().unwrap_or(0);
+    let mut out = RgbImage {
+        width: w,
+        height: h,
+        data: vec![255; w * h * 3],
+    };
+    let mut x0 = 0;
+    for p in parts {
+        blit(&mut out, p, x0, 0);
+        x0 += p.width + gap;
+    }
+    out
+}
+
+/// Pictures placed top to bottom (left-aligned) on white, `gap` pixels apart.
+pub fn stacked(parts: &[&RgbImage], gap: usize) -> RgbImage {
+    let w = parts.iter().map(|p| p.width).max().unwrap_or(0);
+    let h = parts.iter().map(|p| p.height).sum::<usize>() + gap * parts.len().saturating_sub(1);
+    let mut out = RgbImage {
+        width: w.max(1),
+        height: h.max(1),
+        data: vec![255; w.max(1) * h.max(1) * 3],
+    };
+    let mut y0 = 0;
+    for p in parts {
+        blit(&mut out, p, 0, y0);
+        y0 += p.height + gap;
+    }
+    out
+}
+
+fn blit(dst: &mut RgbImage, src: &RgbImage, x0: usize, y0: usize) {
+    for y in 0..src.height {
+        let d = ((y0 + y) * dst.width + x0) * 3;
+        dst.data[d..d + src.width * 3]
+            .copy_from_slice(&src.data[y * src.width * 3..(y + 1) * src.width * 3]);
+    }
 }

@@ -96,7 +96,7 @@ fn infer_writes_costs_segments_and_an_overlay() {
     }
     let (cost, overlay, segs) = (scratch("c.npy"), scratch("o.png"), scratch("s.npy"));
     let ae = scratch("ae.safetensors");
-    stepp::bench::seeded_autoencoder(&[64, 32, 64])
+    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
         .save(&ae)
         .unwrap();
     let (ok, log) = stepp(&[
@@ -277,7 +277,23 @@ fn the_demo_runs_end_to_end_and_says_it_uses_seeded_weights() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["run_frames"].as_u64(), Some(10));
-    assert!(summary["heldout_accuracy"].as_f64().unwrap() > 0.0);
+    assert_eq!(summary["split"].as_str(), Some("time"));
+    assert_eq!(summary["calibration_rule"].as_str(), Some("p95"));
+    // Results at the fixed threshold beside the best one, and the cost of each class.
+    assert!((summary["fixed"]["threshold"].as_f64().unwrap() - 0.35).abs() < 1e-6);
+    for k in ["best", "fixed"] {
+        let a = summary[k]["accuracy"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&a), "{k}: {a}");
+    }
+    assert!(summary["best"]["accuracy"].as_f64() >= summary["fixed"]["accuracy"].as_f64());
+    for class in ["trail", "grass", "sky"] {
+        assert!(summary["classes"][class]["pixels"].as_u64().unwrap() > 0, "{class}");
+    }
+    assert_eq!(summary["trail_cost_per_frame"].as_array().unwrap().len(), 10);
+    assert!(log.contains("at the paper's fixed threshold 0.35"), "{log}");
+    // The one picture: held-out frames side by side with their overlays.
+    let strip = stepp::features::preprocess::RgbImage::open(&out.join("heldout.png")).unwrap();
+    assert!(strip.width > 2 * 64 && strip.height > 2 * 48, "{}x{}", strip.width, strip.height);
     // Each output read back by the project's own readers, not only found on disk.
     let walk = stepp::data::bag::Bag::open(&out.join("walk.mcap")).unwrap();
     assert!(

@@ -98,7 +98,7 @@ fn fixture_walk(d: &Path) -> Fixture {
         "64x48",
     ]);
     let model = d.join("model.safetensors");
-    stepp::bench::seeded_autoencoder(&[64, 32, 64])
+    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
         .save(&model)
         .unwrap();
     Fixture {

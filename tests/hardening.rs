@@ -390,7 +390,7 @@ fn fuzz_every_reader_with_a_fixed_budget() {
 
 fn tiny_engine(gpu: Arc<stepp::gpu::Gpu>) -> (Stepp, Autoencoder) {
     let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
-    let ae = stepp::bench::seeded_autoencoder(&[64, 32, 64]);
+    let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
     let cfg = EngineConfig {
         size: 56,
         precision: Precision::F32,
@@ -512,4 +512,27 @@ fn four_threads_get_the_sequential_results() {
     for h in handles {
         h.join().unwrap();
     }
+}
+
+/// Inputs that fuzzing found (tests/fixtures/fuzz/<target>-<seed>-<index>.bin): each must now
+/// be read to an answer (an error, or the data it still holds) without a panic.
+#[test]
+fn inputs_fuzzing_found_stay_fixed() {
+    let dir = fixture("fuzz");
+    let targets = stepp::fuzz::targets();
+    let mut n = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().into_owned();
+        let target = name.split('-').next().unwrap();
+        let t = targets
+            .iter()
+            .find(|t| t.name == target)
+            .unwrap_or_else(|| panic!("{name}: no fuzz target '{target}'"));
+        let bytes = std::fs::read(&p).unwrap();
+        let r = std::panic::catch_unwind(|| (t.run)(&bytes));
+        assert!(r.is_ok(), "{name} panics the {target} reader again");
+        n += 1;
+    }
+    assert!(n >= 5, "the regression inputs are missing from {}", dir.display());
 }

@@ -27,7 +27,6 @@ fn scratch(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-use stepp::bench::seeded_autoencoder;
 
 #[test]
 fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
@@ -65,13 +64,14 @@ fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
 
 #[test]
 fn project_checkpoint_round_trips_with_its_metadata() {
-    let mut ae = seeded_autoencoder(&[64, 32, 16, 32, 64]);
+    let mut ae = Autoencoder::seeded(&[64, 32, 16, 32, 64]);
     ae.stats = Some(ErrorStats {
         mean: 0.5,
         std: 0.1,
         p50: 0.45,
         p95: 0.7,
         count: 1234,
+        rule: stepp::autoencoder::Calibration::P95,
     });
     ae.extractor =
         Some(serde_json::json!({"backbone": "dinov2_vits14", "size": 700, "precision": "f16"}));
@@ -102,7 +102,7 @@ fn altered_known_checkpoint_fails_its_checksum() {
 fn autoencoder_of_the_wrong_width_is_refused() {
     let Some(gpu) = gpu() else { return };
     let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
-    let ae = seeded_autoencoder(&[384, 32, 384]);
+    let ae = Autoencoder::seeded(&[384, 32, 384]);
     let config = EngineConfig {
         size: 112,
         precision: Precision::F32,
@@ -196,6 +196,7 @@ fn cost_normalisation_and_painting_match_cpu() {
         p50: 2.0,
         p95: 3.0,
         count: 10,
+        rule: stepp::autoencoder::Calibration::MeanThreeStd,
     };
     let (gm, gr, gc, gs) = (
         gpu.upload("m", &means),
@@ -204,7 +205,17 @@ fn cost_normalisation_and_painting_match_cpu() {
         gpu.upload("s", &labels),
     );
     let gn = gpu.upload("n", &[7u32, n]);
-    for mode in [Normalize::Paper, Normalize::Upstream, Normalize::Calibrated] {
+    // Calibrated twice: the p95 rule and the older mean+3std one (old checkpoints keep it).
+    let p95 = ErrorStats {
+        rule: stepp::autoencoder::Calibration::P95,
+        ..stats.clone()
+    };
+    for (mode, stats) in [
+        (Normalize::Paper, &stats),
+        (Normalize::Upstream, &stats),
+        (Normalize::Calibrated, &stats),
+        (Normalize::Calibrated, &p95),
+    ] {
         for bilinear in [false, true] {
             let mut settings = CostSettings::for_model(Some(stats.clone()), Some(mode)).unwrap();
             settings.bilinear = bilinear;
@@ -280,7 +291,7 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     }
     let gpu = Arc::new(stepp::gpu::Gpu::new(Default::default()).unwrap());
     let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
-    let ae = seeded_autoencoder(&[64, 32, 8, 32, 64]);
+    let ae = Autoencoder::seeded(&[64, 32, 8, 32, 64]);
     let cfg = EngineConfig {
         size: 112,
         precision: Precision::F32,

@@ -217,3 +217,60 @@ fn an_interrupted_append_is_dropped_on_reopen() {
         .to_string();
     assert!(err.contains("4-dim"), "{err}");
 }
+
+#[test]
+fn the_time_split_holds_out_the_last_frames_of_each_recording() {
+    use stepp::training::train::{RowFrame, Split, TrainConfig, split_rows};
+    // Two recordings of 20 and 10 frames, three rows per frame.
+    let mut frames = vec![];
+    for (rec, n) in [("a", 20u64), ("b", 10)] {
+        for t in 0..n {
+            for _ in 0..3 {
+                frames.push(RowFrame {
+                    recording: rec.into(),
+                    stamp_ns: 1000 + t,
+                });
+            }
+        }
+    }
+    let cfg = TrainConfig {
+        gap_frames: 2,
+        ..Default::default()
+    };
+    let s = split_rows(&frames, &cfg).unwrap();
+    let stamps = |ids: &[usize], rec: &str| -> std::collections::BTreeSet<u64> {
+        ids.iter()
+            .filter(|&&i| frames[i].recording == rec)
+            .map(|&i| frames[i].stamp_ns)
+            .collect()
+    };
+    // the last 20%: frames 16..19 of a, 8..9 of b; the 2 before them are dropped
+    assert_eq!(stamps(&s.val, "a"), (1016..1020).collect());
+    assert_eq!(stamps(&s.val, "b"), (1008..1010).collect());
+    assert_eq!(stamps(&s.train, "a"), (1000..1014).collect());
+    assert_eq!(stamps(&s.train, "b"), (1000..1006).collect());
+    assert_eq!(s.dropped, 3 * 4);
+    assert_eq!((s.val_frames, s.train_frames), (6, 20));
+    assert_eq!(s.val.len() + s.train.len() + s.dropped, frames.len());
+    // the row split mixes frames: some frame has rows on both sides
+    let r = split_rows(
+        &frames,
+        &TrainConfig {
+            split: Split::Rows,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let (v, t) = (stamps(&r.val, "a"), stamps(&r.train, "a"));
+    assert!(v.intersection(&t).count() > 0);
+    // one frame per recording cannot be split in time
+    let one = vec![
+        RowFrame {
+            recording: "x".into(),
+            stamp_ns: 1
+        };
+        12
+    ];
+    let e = split_rows(&one, &cfg).unwrap_err().to_string();
+    assert!(e.contains("--split rows"), "{e}");
+}

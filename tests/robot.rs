@@ -191,7 +191,7 @@ fn voxels_keep_the_newest_observation_and_memory_decays() {
 
 fn tiny_pipeline(gpu: Arc<stepp::gpu::Gpu>, cam: Camera) -> Pipeline {
     let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
-    let ae = stepp::bench::seeded_autoencoder(&[64, 32, 64]);
+    let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
     let cfg = EngineConfig {
         size: 56,
         precision: Precision::F32,
@@ -232,6 +232,7 @@ fn the_runner_writes_costs_and_clouds_and_copies_the_input_byte_for_byte() {
         overlay: true,
         realtime: false,
         skip_frames: 0,
+        keep_costs: false,
     };
     let s = runner::run_bag(&bag, &out, pipeline, &walk, &opts, |_, _| {}).unwrap();
     assert_eq!((s.processed, s.unmatched, s.dropped), (6, 0, 0));
@@ -312,6 +313,7 @@ fn bags_without_depth_or_tf_fail_clearly_and_leave_no_output() {
         overlay: false,
         realtime: false,
         skip_frames: 0,
+        keep_costs: false,
     };
     let err = runner::run_bag(&nodepth, &out, pipeline.clone(), &walk, &opts, |_, _| {})
         .err()
@@ -536,6 +538,7 @@ fn depth_from_another_camera_without_tf_is_refused() {
         overlay: false,
         realtime: false,
         skip_frames: 0,
+        keep_costs: false,
     };
     let err = runner::run_bag(&moved, &out, pipeline, &walk, &opts, |_, _| {})
         .err()
@@ -578,6 +581,7 @@ fn realtime_replay_drops_what_a_slow_engine_cannot_take() {
             overlay: false,
             realtime: true,
             skip_frames: 0,
+            keep_costs: false,
         };
         let s = runner::run_bag(&bag, &out, pipeline, &walk, &opts, |_, _| {}).unwrap();
         eprintln!(

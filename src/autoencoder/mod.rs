@@ -20,8 +20,8 @@ use crate::weights::{TensorMap, manifest, safetensors};
 
 pub const FORMAT: &str = "stepp-autoencoder-v1";
 
-/// Reconstruction-error statistics of walked terrain (the training set's validation rows),
-/// for the `calibrated` cost.
+/// Reconstruction-error statistics of walked terrain in frames the model did not train on
+/// (the time-split validation frames), for the `calibrated` cost.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ErrorStats {
     pub mean: f32,
@@ -29,6 +29,39 @@ pub struct ErrorStats {
     pub p50: f32,
     pub p95: f32,
     pub count: usize,
+    pub rule: Calibration,
+}
+
+/// How `calibrated` maps a reconstruction error to a cost.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Calibration {
+    /// cost = 0.35 x error / p95, clamped to [0, 1]: the paper's threshold keeps 95% of
+    /// held-out walked terrain traversable, and an error 2.9x that of typical walked terrain
+    /// costs 1. Robust: one quantile of held-out errors, no assumption of a normal spread.
+    P95,
+    /// cost = (error - mean) / (3 std): stepp checkpoints written before the P95 rule
+    /// (their metadata names no rule) keep the meaning they were written with.
+    MeanThreeStd,
+}
+
+impl std::str::FromStr for Calibration {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Calibration, String> {
+        match s {
+            "p95" => Ok(Calibration::P95),
+            "mean+3std" => Ok(Calibration::MeanThreeStd),
+            o => Err(format!("unknown calibration '{o}' (expected p95 or mean+3std)")),
+        }
+    }
+}
+
+impl Calibration {
+    pub fn name(self) -> &'static str {
+        match self {
+            Calibration::P95 => "p95",
+            Calibration::MeanThreeStd => "mean+3std",
+        }
+    }
 }
 
 impl ErrorStats {
@@ -53,6 +86,7 @@ impl ErrorStats {
             p50: q(0.5),
             p95: q(0.95),
             count: errors.len(),
+            rule: Calibration::P95,
         }
     }
 }
@@ -76,6 +110,26 @@ fn sha256_hex(bytes: &[u8]) -> String {
 impl Autoencoder {
     /// The paper's architecture with given weights: 384-256-128-64-32-64-128-256-384.
     pub const PAPER_WIDTHS: [usize; 9] = [384, 256, 128, 64, 32, 64, 128, 256, 384];
+
+    /// Seeded weights of any architecture (tests, benchmarks, examples).
+    pub fn seeded(widths: &[usize]) -> Autoencoder {
+        let layers = widths
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| Linear {
+                weight: crate::weights::seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
+                bias: crate::weights::seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
+                out_features: w[1],
+                in_features: w[0],
+            })
+            .collect();
+        Autoencoder {
+            layers,
+            source: "<seeded autoencoder>".into(),
+            stats: None,
+            extractor: None,
+        }
+    }
 
     pub fn input_dim(&self) -> usize {
         self.layers[0].in_features
@@ -135,13 +189,32 @@ impl Autoencoder {
                 let v: serde_json::Value = serde_json::from_str(s).map_err(|e| {
                     Error::format(path, format!("error_stats metadata is not JSON: {e}"))
                 })?;
-                ae.stats = Some(ErrorStats {
+                let rule = match v.get("rule").and_then(|r| r.as_str()) {
+                    None | Some("mean+3std") => Calibration::MeanThreeStd,
+                    Some("p95") => Calibration::P95,
+                    Some(other) => {
+                        return Err(Error::format(
+                            path,
+                            format!("error_stats rule '{other}' is not p95 or mean+3std"),
+                        ));
+                    }
+                };
+                let stats = ErrorStats {
                     mean: num(&v, "mean") as f32,
                     std: num(&v, "std") as f32,
                     p50: num(&v, "p50") as f32,
                     p95: num(&v, "p95") as f32,
                     count: num(&v, "count") as usize,
-                });
+                    rule,
+                };
+                let vals = [stats.mean, stats.std, stats.p50, stats.p95];
+                if vals.iter().any(|x| !x.is_finite() || *x < 0.0) {
+                    return Err(Error::format(
+                        path,
+                        format!("error_stats metadata {vals:?} are not non-negative finite errors"),
+                    ));
+                }
+                ae.stats = Some(stats);
             }
             if let Some(s) = meta.get("extractor") {
                 ae.extractor = serde_json::from_str(s).ok();
@@ -238,7 +311,7 @@ impl Autoencoder {
         if let Some(s) = &self.stats {
             meta.push((
                 "error_stats",
-                serde_json::json!({"mean": s.mean, "std": s.std, "p50": s.p50, "p95": s.p95, "count": s.count}).to_string(),
+                serde_json::json!({"mean": s.mean, "std": s.std, "p50": s.p50, "p95": s.p95, "count": s.count, "rule": s.rule.name()}).to_string(),
             ));
         }
         if let Some(e) = &self.extractor {

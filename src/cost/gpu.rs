@@ -48,7 +48,7 @@ pub fn cost_pass(
             cutoff: s.cutoff,
             clamp_max: s.clamp_max,
             absent_cost: s.absent_cost,
-            mean: s.stats.as_ref().map(|st| st.mean).unwrap_or(0.0),
+            mean: s.offset(),
             spread: s.spread(),
             width: inp.label_size.0 as u32,
             height: inp.label_size.1 as u32,

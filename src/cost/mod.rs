@@ -8,10 +8,11 @@
 //! - `upstream`: what the authors' ROS node publishes: cap 10, min-max over the frame's
 //!   segments, times `cutoff` (their launch file: 0.45), then clamped at 0.2. Values lie in
 //!   [0, 0.2] and a frame of only safe terrain still has a maximum-cost segment.
-//! - `calibrated`: 0 at the training-error mean, 1 at mean + k standard deviations (k = 3),
-//!   from the statistics stored in a stepp checkpoint: familiar terrain stays cheap.
+//! - `calibrated`: from the statistics a stepp checkpoint stores (errors of walked terrain in
+//!   held-out frames): cost 0.35 at their 95th percentile, linear from 0 (checkpoints from
+//!   before that rule: 0 at the mean, 1 at mean + 3 std).
 
-use crate::autoencoder::ErrorStats;
+use crate::autoencoder::{Calibration, ErrorStats};
 pub mod gpu;
 
 use crate::error::{Error, Result};
@@ -90,11 +91,32 @@ impl CostSettings {
         }
     }
 
+    /// Calibrated cost = (error - offset) / spread, clamped to [0, 1].
+    pub fn offset(&self) -> f32 {
+        match &self.stats {
+            Some(s) if s.rule == Calibration::MeanThreeStd => s.mean,
+            _ => 0.0,
+        }
+    }
+
     pub fn spread(&self) -> f32 {
-        self.stats
-            .as_ref()
-            .map(|s| (self.k_std * s.std).max(1e-12))
-            .unwrap_or(1.0)
+        match &self.stats {
+            Some(s) if s.rule == Calibration::P95 => (s.p95 / 0.35).max(1e-12),
+            Some(s) => (self.k_std * s.std).max(1e-12),
+            None => 1.0,
+        }
+    }
+
+    /// The threshold, in this mode's units, below which 95% of the checkpoint's held-out
+    /// walked terrain falls: what a robot can use without tuning on test labels. None
+    /// without statistics, and for `upstream` (its costs are relative to each frame).
+    pub fn calibrated_threshold(&self) -> Option<f32> {
+        let s = self.stats.as_ref()?;
+        match self.normalize {
+            Normalize::Calibrated => Some(((s.p95 - self.offset()) / self.spread()).clamp(0.0, 1.0)),
+            Normalize::Paper => Some(s.p95.min(self.cap) / self.cap),
+            Normalize::Upstream => None,
+        }
     }
 }
 
@@ -116,10 +138,7 @@ pub fn segment_costs(errors: &[f32], counts: &[u32], s: &CostSettings) -> Vec<f3
                 (v * s.cutoff).min(s.clamp_max)
             }
             _ if counts[i] == 0 => s.absent_cost,
-            Normalize::Calibrated => {
-                let mean = s.stats.as_ref().map(|st| st.mean).unwrap_or(0.0);
-                ((errors[i] - mean) / s.spread()).clamp(0.0, 1.0)
-            }
+            Normalize::Calibrated => ((errors[i] - s.offset()) / s.spread()).clamp(0.0, 1.0),
             Normalize::Paper => errors[i].min(s.cap) / s.cap,
         })
         .collect()

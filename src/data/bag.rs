@@ -411,13 +411,12 @@ fn check_chunks(path: &Path, b: &[u8]) -> Result<u64> {
     let mut p = 8usize;
     while let (Some(&op), Some(len)) = (b.get(p), u64_at(p + 1)) {
         let body = p + 9;
-        let Some(end) = usize::try_from(len)
+        // A record running past the file's end is still checked: the mcap crate streams
+        // what it holds before it reports the truncation.
+        let end = usize::try_from(len)
             .ok()
             .and_then(|l| body.checked_add(l))
-            .filter(|&e| e <= b.len())
-        else {
-            break;
-        };
+            .unwrap_or(usize::MAX);
         match op {
             0x02 => break, // footer
             0x06 => {
@@ -453,21 +452,25 @@ fn check_chunks(path: &Path, b: &[u8]) -> Result<u64> {
             }
             _ => {}
         }
+        if end >= b.len() {
+            break;
+        }
         p = end;
     }
     Ok(largest)
 }
 
 fn check_chunk_records(path: &Path, b: &[u8], start: usize, len: u64) -> Result<()> {
-    let Some(end) = usize::try_from(len)
-        .ok()
-        .and_then(|l| start.checked_add(l))
-        .filter(|&e| e <= b.len())
-    else {
-        return Ok(()); // a chunk past the file's end: the mcap crate reports it
+    // The chunk may claim to run past the file's end (the mcap crate reports that, but only
+    // after streaming the records before it), so its records are checked up to the file's end.
+    let Some(end) = usize::try_from(len).ok().and_then(|l| start.checked_add(l)) else {
+        return Err(Error::format(
+            path,
+            format!("corrupt MCAP: a chunk at byte {start} states {len} bytes of records"),
+        ));
     };
     let mut q = start;
-    while q < end {
+    while q < end && q + 9 <= b.len() {
         let rec = b
             .get(q + 1..q + 9)
             .map(|l| u64::from_le_bytes(l.try_into().unwrap()))

@@ -48,6 +48,47 @@ pub const DEPTH_TOPIC: &str = "/camera/depth/image_raw";
 pub const INFO_TOPIC: &str = "/camera/camera_info";
 pub const ODOM_TOPIC: &str = "/odom";
 pub const MASK_TOPIC: &str = "/ground_truth/traversable";
+/// Per-pixel scene classes (mono8), for per-class evaluation: see `Class`.
+pub const CLASS_TOPIC: &str = "/ground_truth/class";
+
+/// What a synthetic pixel shows (the values of `CLASS_TOPIC`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Class {
+    Sky = 0,
+    Trail = 1,
+    Grass = 2,
+    Water = 3,
+    Box = 4,
+    Post = 5,
+    Tree = 6,
+}
+
+impl Class {
+    pub const ALL: [Class; 7] = [
+        Class::Sky,
+        Class::Trail,
+        Class::Grass,
+        Class::Water,
+        Class::Box,
+        Class::Post,
+        Class::Tree,
+    ];
+    pub fn name(self) -> &'static str {
+        match self {
+            Class::Sky => "sky",
+            Class::Trail => "trail",
+            Class::Grass => "grass",
+            Class::Water => "water",
+            Class::Box => "box",
+            Class::Post => "post",
+            Class::Tree => "tree",
+        }
+    }
+    pub fn from_u8(v: u8) -> Option<Class> {
+        Class::ALL.get(v as usize).copied()
+    }
+}
 
 const TRAIL_HALF_WIDTH: f64 = 0.6;
 
@@ -106,6 +147,7 @@ enum Shape {
 struct Object {
     shape: Shape,
     colour: [f64; 3],
+    class: Class,
 }
 
 struct Scene {
@@ -136,6 +178,7 @@ impl Scene {
                             max: DVec3::new(x + s, y + s, 0.4 + 0.8 * r(4)),
                         },
                         colour: [0.45, 0.45, 0.5],
+                        class: Class::Box,
                     });
                 }
                 1 => objects.push(Object {
@@ -146,12 +189,14 @@ impl Scene {
                         h: 1.2,
                     },
                     colour: [0.25, 0.18, 0.12],
+                    class: Class::Post,
                 }),
                 2 => {
                     let h = 1.5 + 1.5 * r(5);
                     objects.push(Object {
                         shape: Shape::Cylinder { x, y, r: 0.15, h },
                         colour: [0.35, 0.22, 0.1],
+                        class: Class::Tree,
                     });
                     objects.push(Object {
                         shape: Shape::Sphere {
@@ -159,6 +204,7 @@ impl Scene {
                             r: 1.0,
                         },
                         colour: [0.1, 0.4, 0.12],
+                        class: Class::Tree,
                     });
                 }
                 _ => pools.push((x, ty + side * (1.4 + 1.5 * r(6)), 0.5 + 0.6 * r(7))),
@@ -173,9 +219,9 @@ impl Scene {
         }
     }
 
-    /// (colour, hit distance along the ray, traversable)
-    fn trace(&self, o: DVec3, d: DVec3) -> ([f64; 3], f64, bool) {
-        let mut best = (f64::INFINITY, [0.0; 3], false);
+    /// (colour, hit distance along the ray, class)
+    fn trace(&self, o: DVec3, d: DVec3) -> ([f64; 3], f64, Class) {
+        let mut best = (f64::INFINITY, [0.0; 3], Class::Sky);
         if d.z < -1e-9 {
             let t = -o.z / d.z;
             let p = o + d * t;
@@ -202,7 +248,14 @@ impl Scene {
                     0.12 + 0.05 * n,
                 ]
             };
-            best = (t, c, on_trail && !pool);
+            let class = if pool {
+                Class::Water
+            } else if on_trail {
+                Class::Trail
+            } else {
+                Class::Grass
+            };
+            best = (t, c, class);
         }
         for ob in &self.objects {
             let t = match ob.shape {
@@ -232,12 +285,12 @@ impl Scene {
             if let Some(t) = t.filter(|&t| t < best.0) {
                 let shade =
                     0.8 + 0.2 * noise(self.seed ^ 3, (o.x + d.x * t) * 8.0, (o.z + d.z * t) * 8.0);
-                best = (t, ob.colour.map(|v| v * shade), false);
+                best = (t, ob.colour.map(|v| v * shade), ob.class);
             }
         }
         if best.0.is_infinite() {
             let s = d.z.max(0.0);
-            return ([0.6 + 0.2 * s, 0.75 + 0.15 * s, 0.95], f64::INFINITY, false);
+            return ([0.6 + 0.2 * s, 0.75 + 0.15 * s, 0.95], f64::INFINITY, Class::Sky);
         }
         (best.1, best.0, best.2)
     }
@@ -274,11 +327,12 @@ fn pose_msg(r: &Rigid) -> Pose {
     }
 }
 
-/// One rendered frame: RGB, depth in mm, ground-truth mask (255 = traversable).
+/// One rendered frame: RGB, depth in mm, ground-truth mask (255 = traversable) and class.
 pub struct Rendered {
     pub rgb: Vec<u8>,
     pub depth_mm: Vec<u16>,
     pub mask: Vec<u8>,
+    pub class: Vec<u8>,
 }
 
 pub fn render(cfg: &SynthConfig, scene_len: f64, t: f64) -> Rendered {
@@ -294,12 +348,13 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
         rgb: vec![0; w * h * 3],
         depth_mm: vec![0; w * h],
         mask: vec![0; w * h],
+        class: vec![0; w * h],
     };
     for v in 0..h {
         for u in 0..w {
             let dir_cam = DVec3::new((u as f64 + 0.5 - cx) / fx, (v as f64 + 0.5 - cy) / fy, 1.0);
             let d = (cam.rotation * dir_cam).normalize();
-            let (c, dist, trav) = scene.trace(cam.translation, d);
+            let (c, dist, class) = scene.trace(cam.translation, d);
             let i = v * w + u;
             for k in 0..3 {
                 out.rgb[i * 3 + k] = (c[k].clamp(0.0, 1.0) * 255.0) as u8;
@@ -311,7 +366,8 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
             } else {
                 0
             };
-            out.mask[i] = if trav { 255 } else { 0 };
+            out.mask[i] = if class == Class::Trail { 255 } else { 0 };
+            out.class[i] = class as u8;
         }
     }
     out
@@ -371,6 +427,7 @@ fn write_to<W: Write + Seek>(
     let image_c = ch(&mut out, IMAGE_TOPIC, image_s).map_err(mcap_err)?;
     let depth_c = ch(&mut out, DEPTH_TOPIC, image_s).map_err(mcap_err)?;
     let mask_c = ch(&mut out, MASK_TOPIC, image_s).map_err(mcap_err)?;
+    let class_c = ch(&mut out, CLASS_TOPIC, image_s).map_err(mcap_err)?;
     let info_c = ch(&mut out, INFO_TOPIC, info_s).map_err(mcap_err)?;
     let odom_c = ch(&mut out, ODOM_TOPIC, odom_s).map_err(mcap_err)?;
     let tf_c = ch(&mut out, "/tf", tf_s).map_err(mcap_err)?;
@@ -474,6 +531,7 @@ fn write_to<W: Write + Seek>(
             .encode(),
         )?;
         put(&mut out, mask_c, stamp, &img("mono8", w, r.mask).encode())?;
+        put(&mut out, class_c, stamp, &img("mono8", w, r.class).encode())?;
         let info = CameraInfo {
             header: hdr(stamp, "camera_optical"),
             height: h,

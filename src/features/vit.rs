@@ -150,6 +150,13 @@ impl VitWeights {
         Self::from_tensors(&map, config_json.as_deref())
     }
 
+    /// Seeded ViT-S/14 weights: the real model's shapes and cost, features without meaning
+    /// (the demo and benchmarks without downloads).
+    pub fn seeded_vits14() -> VitWeights {
+        Self::from_tensors(&crate::weights::seeded::dinov2_state_dict(384, 12, 0, 37, 1), None)
+            .expect("seeded weights are well-formed")
+    }
+
     pub fn from_tensors(map: &TensorMap, hf_config: Option<&Path>) -> Result<VitWeights> {
         let names = if map.tensors.contains_key("cls_token") {
             Names {
@@ -193,6 +200,12 @@ impl VitWeights {
                 .map_err(|e| Error::format(cfg, format!("config.json is not JSON: {e}")))?;
             let get = |k: &str| v.get(k).and_then(|x| x.as_u64()).map(|x| x as usize);
             if let Some(h) = get("num_attention_heads") {
+                if h == 0 || d % h != 0 {
+                    return Err(Error::format(
+                        cfg,
+                        format!("num_attention_heads {h} does not divide the width {d}"),
+                    ));
+                }
                 heads = h;
             }
             if let Some(hs) = get("hidden_size").filter(|&hs| hs != d) {

@@ -186,6 +186,8 @@ pub struct RunSummary {
     pub dropped: usize,
     pub wall_s: f64,
     pub latencies_ms: Vec<f64>,
+    /// (stamp, cost image) of each processed frame, with `RunOptions::keep_costs`.
+    pub costs: Vec<(u64, CostFrame)>,
     pub stage_ms: BTreeMap<&'static str, f64>,
 }
 
@@ -207,6 +209,9 @@ pub struct RunOptions {
     pub realtime: bool,
     /// Process only the frames after the first `skip_frames` (the rest is still copied).
     pub skip_frames: usize,
+    /// Also return each processed frame's cost image (`RunSummary::costs`), for callers
+    /// that evaluate them (the demo) without decoding the output again.
+    pub keep_costs: bool,
 }
 
 pub const COST_TOPIC: &str = "/stepp/cost";
@@ -368,6 +373,7 @@ pub fn run_bag(
         let seq = std::cell::Cell::new(0u32);
         let mut stage: BTreeMap<&'static str, f64> = BTreeMap::new();
         let mut latencies = vec![];
+        let mut costs: Vec<(u64, CostFrame)> = vec![];
         let mut processed = 0;
         let mut dropped = 0;
         let start = Instant::now();
@@ -511,6 +517,9 @@ pub fn run_bag(
                     let (cost, cloud) = pipeline.process_timed(&f, &mut stage)?;
                     latencies.push(t0.elapsed().as_secs_f64() * 1e3);
                     write_outputs(&mut w, &f, &cost, &cloud, &mut stage)?;
+                    if opts.keep_costs {
+                        costs.push((f.stamp_ns, cost));
+                    }
                     processed += 1;
                     progress(processed, total);
                 }
@@ -559,6 +568,9 @@ pub fn run_bag(
                 let (cost, cloud) = pipeline.process(&f)?;
                 latencies.push(arrived.elapsed().as_secs_f64() * 1e3);
                 write_outputs(&mut w, &f, &cost, &cloud, &mut stage)?;
+                if opts.keep_costs {
+                    costs.push((f.stamp_ns, cost));
+                }
                 processed += 1;
                 progress(processed, total);
             }
@@ -576,6 +588,7 @@ pub fn run_bag(
             wall_s: start.elapsed().as_secs_f64(),
             latencies_ms: latencies,
             stage_ms: stage,
+            costs,
         })
     })();
     match result {

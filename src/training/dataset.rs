@@ -97,7 +97,7 @@ impl Dataset {
         let rp = dir.join("rows.jsonl");
         let text = std::fs::read_to_string(&rp).map_err(|e| Error::io(&rp, e))?;
         let mut rows = vec![];
-        for (i, line) in text.lines().enumerate() {
+        for line in text.lines() {
             let v: serde_json::Value = match serde_json::from_str(line) {
                 Ok(v) => v,
                 Err(_) => break, // a half-written last line
@@ -115,12 +115,15 @@ impl Dataset {
             {
                 break; // rows of an unfinished frame, and nothing after them, are dropped
             }
-            let _ = i;
             rows.push(row);
         }
         let fp = dir.join("features.f32");
         let bytes = std::fs::read(&fp).map_err(|e| Error::io(&fp, e))?;
-        let need = rows.len() * dim * 4;
+        let need = rows
+            .len()
+            .checked_mul(dim)
+            .and_then(|n| n.checked_mul(4))
+            .ok_or_else(|| Error::format(&mp, format!("dim {dim} is not a feature width")))?;
         if bytes.len() < need {
             return Err(Error::format(
                 &fp,

@@ -1,6 +1,8 @@
 //! Evaluation (the protocol behind the paper's Table 1): cost images against labelled
 //! traversability masks, per threshold: pixel accuracy, IoU of the traversable class,
-//! precision and recall; the best threshold by accuracy.
+//! precision and recall; the best threshold by accuracy. The best threshold is chosen on the
+//! test labels, which a robot cannot do, so results are also reported at fixed thresholds:
+//! the paper's 0.35 and the checkpoint's calibrated one (see `CostSettings`).
 
 #[derive(Clone, Debug, Default)]
 pub struct Counts {
@@ -11,7 +13,7 @@ pub struct Counts {
     pub tn: u64,
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, serde::Serialize)]
 pub struct ThresholdResult {
     pub threshold: f32,
     pub accuracy: f64,
@@ -27,7 +29,10 @@ pub struct Evaluation {
 }
 
 impl Evaluation {
-    pub fn new(thresholds: Vec<f32>) -> Evaluation {
+    /// Evaluate at `thresholds` (sorted, duplicates removed; add the fixed ones to the grid).
+    pub fn new(mut thresholds: Vec<f32>) -> Evaluation {
+        thresholds.sort_by(|a, b| a.total_cmp(b));
+        thresholds.dedup_by(|a, b| (*a - *b).abs() < 1e-6);
         let counts = vec![Counts::default(); thresholds.len()];
         Evaluation {
             thresholds,
@@ -64,6 +69,13 @@ impl Evaluation {
                 recall: r(c.tp, c.tp + c.fn_),
             })
             .collect()
+    }
+
+    /// The result at `threshold`, which must be one of the evaluated ones.
+    pub fn at(&self, threshold: f32) -> Option<ThresholdResult> {
+        self.results()
+            .into_iter()
+            .find(|r| (r.threshold - threshold).abs() < 1e-6)
     }
 
     pub fn best(&self) -> Option<ThresholdResult> {

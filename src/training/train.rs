@@ -1,10 +1,17 @@
 //! Training the autoencoder (the paper's Sec. III-C) in Rust on the CPU: Adam (lr 1e-3),
-//! batch 32, mean squared reconstruction error, a seeded 80/20 split, validation every N
-//! epochs, early stopping after 10 validations without improvement, best weights kept.
+//! batch 32, mean squared reconstruction error, validation every N epochs, early stopping
+//! after 10 validations without improvement, best weights kept.
+//!
+//! Validation is split by time: the last 20% of each recording's frames are held out (and
+//! the few frames just before them dropped), never rows of frames the model trains on.
+//! Rows are superpixels, and neighbouring superpixels of one frame and of adjacent frames
+//! are near-duplicates, so a random row split validates on terrain the model has seen: its
+//! loss is optimistic, early stopping stops late, and statistics taken from it under-state
+//! the errors that new frames of the same terrain give.
 //! Deterministic for a seed. The CPU, not the GPU: at 283,936 parameters and batches of 32
 //! a step is ~30 MFLOP, far below what makes GPU dispatch and readback pay off.
 
-use crate::autoencoder::{Autoencoder, ErrorStats};
+use crate::autoencoder::{Autoencoder, Calibration, ErrorStats};
 use crate::error::{Error, Result};
 use crate::features::vit::Linear;
 
@@ -18,6 +25,134 @@ pub struct TrainConfig {
     pub val_every: usize,
     pub patience: usize,
     pub val_fraction: f64,
+    pub split: Split,
+    /// Time split: frames just before each held-out block that neither train nor validate
+    /// (they see much of what the first held-out frames see).
+    pub gap_frames: usize,
+    /// The rule the checkpoint's `calibrated` cost follows (P95; the old rule for comparison).
+    pub calibration: Calibration,
+}
+
+/// How rows are divided into training and validation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// Hold out the last frames of each recording (the default).
+    Time,
+    /// A seeded random split of rows (optimistic: kept for comparison).
+    Rows,
+}
+
+impl std::str::FromStr for Split {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Split, String> {
+        match s {
+            "time" => Ok(Split::Time),
+            "rows" => Ok(Split::Rows),
+            o => Err(format!("unknown split '{o}' (expected time or rows)")),
+        }
+    }
+}
+
+impl Split {
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Time => "time",
+            Split::Rows => "rows",
+        }
+    }
+}
+
+/// The frame a training row came from: its recording (a bag within a dataset) and stamp.
+#[derive(Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct RowFrame {
+    pub recording: String,
+    pub stamp_ns: u64,
+}
+
+/// Which rows validate and which train, and how many frames each side has.
+#[derive(Clone, Debug, Default)]
+pub struct RowSplit {
+    pub val: Vec<usize>,
+    pub train: Vec<usize>,
+    /// Rows of gap frames, used for neither.
+    pub dropped: usize,
+    pub val_frames: usize,
+    pub train_frames: usize,
+}
+
+/// Divide rows by `cfg.split`. The time split holds out, per recording, the last
+/// `val_fraction` of its frames (at least one), dropping the `gap_frames` before them.
+pub fn split_rows(frames: &[RowFrame], cfg: &TrainConfig) -> Result<RowSplit> {
+    let n = frames.len();
+    match cfg.split {
+        Split::Rows => {
+            let mut rng = Rng(cfg.seed ^ 0x5354_4550_5000);
+            let mut idx: Vec<usize> = (0..n).collect();
+            rng.shuffle(&mut idx);
+            let n_val = ((n as f64 * cfg.val_fraction).round() as usize).clamp(1, n - 1);
+            let distinct = |ids: &[usize]| {
+                ids.iter()
+                    .map(|&i| &frames[i])
+                    .collect::<std::collections::BTreeSet<_>>()
+                    .len()
+            };
+            Ok(RowSplit {
+                val_frames: distinct(&idx[..n_val]),
+                train_frames: distinct(&idx[n_val..]),
+                val: idx[..n_val].to_vec(),
+                train: idx[n_val..].to_vec(),
+                dropped: 0,
+            })
+        }
+        Split::Time => {
+            use std::collections::{BTreeMap, BTreeSet};
+            let mut by_recording: BTreeMap<&str, BTreeSet<u64>> = BTreeMap::new();
+            for f in frames {
+                by_recording
+                    .entry(&f.recording)
+                    .or_default()
+                    .insert(f.stamp_ns);
+            }
+            // stamp -> 0 train, 1 gap, 2 validation, per recording
+            let mut side: BTreeMap<(&str, u64), u8> = BTreeMap::new();
+            let mut out = RowSplit::default();
+            for (rec, stamps) in &by_recording {
+                let m = stamps.len();
+                if m < 2 {
+                    continue; // a one-frame recording can only train
+                }
+                let k = ((m as f64 * cfg.val_fraction).round() as usize).clamp(1, m - 1);
+                let gap = cfg.gap_frames.min(m - k - 1);
+                for (j, &t) in stamps.iter().enumerate() {
+                    let s = if j >= m - k {
+                        2
+                    } else if j >= m - k - gap {
+                        1
+                    } else {
+                        0
+                    };
+                    side.insert((rec, t), s);
+                }
+                out.val_frames += k;
+                out.train_frames += m - k - gap;
+            }
+            for (i, f) in frames.iter().enumerate() {
+                match side.get(&(f.recording.as_str(), f.stamp_ns)).copied().unwrap_or(0) {
+                    2 => out.val.push(i),
+                    1 => out.dropped += 1,
+                    _ => out.train.push(i),
+                }
+            }
+            if out.val.is_empty() || out.train.is_empty() {
+                return Err(Error::Input(format!(
+                    "the time split needs recordings of at least 2 frames with walked rows on both sides                      ({} training, {} validation rows); extract more frames or use --split rows",
+                    out.train.len(),
+                    out.val.len()
+                )));
+            }
+            Ok(out)
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -31,6 +166,9 @@ impl Default for TrainConfig {
             val_every: 5,
             patience: 10,
             val_fraction: 0.2,
+            split: Split::Time,
+            gap_frames: 5,
+            calibration: Calibration::P95,
         }
     }
 }
@@ -48,6 +186,7 @@ pub struct Trained {
     pub best_val: f64,
     pub train_rows: usize,
     pub val_rows: usize,
+    pub split: RowSplit,
 }
 
 /// splitmix64: a seeded, portable random stream.
@@ -149,13 +288,21 @@ fn init(widths: &[usize], rng: &mut Rng) -> Vec<Linear> {
         .collect()
 }
 
+/// Train on `features` (rows x dim); `frames[i]` is where row i came from.
 pub fn train(
     features: &[f32],
     dim: usize,
+    frames: &[RowFrame],
     cfg: &TrainConfig,
     mut progress: impl FnMut(&EpochLog, f64),
 ) -> Result<Trained> {
     let n = features.len() / dim;
+    if frames.len() != n {
+        return Err(Error::Input(format!(
+            "{n} training rows but {} frame records",
+            frames.len()
+        )));
+    }
     if cfg.widths.first() != Some(&dim) || cfg.widths.last() != Some(&dim) {
         return Err(Error::Input(format!(
             "architecture {:?} must start and end at the feature width {dim}",
@@ -173,11 +320,9 @@ pub fn train(
             i / dim
         )));
     }
+    let split = split_rows(frames, cfg)?;
     let mut rng = Rng(cfg.seed ^ 0x5354_4550_5000);
-    let mut idx: Vec<usize> = (0..n).collect();
-    rng.shuffle(&mut idx);
-    let n_val = ((n as f64 * cfg.val_fraction).round() as usize).clamp(1, n - 1);
-    let (val_idx, train_idx) = idx.split_at(n_val);
+    let (val_idx, train_idx) = (split.val.as_slice(), split.train.as_slice());
     let gather = |ids: &[usize]| -> Vec<f32> {
         ids.iter()
             .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
@@ -291,10 +436,13 @@ pub fn train(
     }
     model.layers = best.2;
     // The statistics behind the `calibrated` cost come from the validation rows: walked
-    // terrain the model did not fit, which is what familiar terrain in a new frame looks like
-    // (training rows' errors are optimistic).
+    // terrain in frames the model never trained on, which is what familiar terrain in a new
+    // frame looks like (training rows' errors are optimistic).
     let errors = model.reconstruction_error_cpu(&val_x, val_idx.len());
-    model.stats = Some(ErrorStats::from_errors(&errors));
+    model.stats = Some(ErrorStats {
+        rule: cfg.calibration,
+        ..ErrorStats::from_errors(&errors)
+    });
     Ok(Trained {
         model,
         log,
@@ -302,5 +450,6 @@ pub fn train(
         best_val: best.0,
         train_rows: train_idx.len(),
         val_rows: val_idx.len(),
+        split,
     })
 }

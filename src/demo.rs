@@ -1,0 +1,424 @@
+//! The main job end to end, as a library call (`stepp demo` is a thin wrapper): a synthetic
+//! walk, the training set from its first two thirds (future-path projection, features of the
+//! walked superpixels), the autoencoder trained with a time-split validation, then the robot
+//! pipeline on the held-out third, judged against the walk's ground truth: accuracy and IoU
+//! at the best threshold, at the paper's fixed 0.35 and at the checkpoint's calibrated one,
+//! the cost of each scene class, and one picture of held-out frames a person can read.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::autoencoder::Autoencoder;
+use crate::backend::BackendKind;
+use crate::cost::CostSettings;
+use crate::data::bag::Bag;
+use crate::data::cdr::CdrReader;
+use crate::data::messages::Image;
+use crate::data::path::{PathConfig, walk_paths};
+use crate::data::synth::{CLASS_TOPIC, Class, SynthConfig, write_walk};
+use crate::data::walk::{Walk, WalkOptions};
+use crate::engine::{EngineConfig, Stepp};
+use crate::error::{Error, Result};
+use crate::features::VitWeights;
+use crate::gpu::{Gpu, Precision};
+use crate::robot::runner::{Pipeline, RunConfig, RunOptions, run_bag};
+use crate::segments::SlicParams;
+use crate::training::dataset::{Dataset, extract_walk};
+use crate::training::eval::{Evaluation, ThresholdResult, parse_thresholds};
+use crate::training::train::{RowFrame, Split, TrainConfig, loss_plot, train};
+
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    pub out: PathBuf,
+    pub frames: usize,
+    /// Backbone input side.
+    pub size: usize,
+    /// Seed of the synthetic scene.
+    pub seed: u64,
+    pub split: Split,
+    pub calibration: crate::autoencoder::Calibration,
+    pub epochs: usize,
+}
+
+/// The cost of one scene class on the held-out frames.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct ClassCost {
+    pub pixels: u64,
+    pub mean_cost: f64,
+    /// Share of its pixels below the paper's fixed threshold (traversable).
+    pub traversable_at_fixed: f64,
+}
+
+/// What `summary.json` holds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DemoReport {
+    pub weights: String,
+    pub adapter: String,
+    pub size: usize,
+    pub segments: usize,
+    pub frames: usize,
+    pub seed: u64,
+    pub train_frames: usize,
+    pub rows: usize,
+    pub architecture: String,
+    pub split: &'static str,
+    pub train_rows: usize,
+    pub val_rows: usize,
+    pub val_frames: usize,
+    pub best_epoch: usize,
+    pub best_val_loss: f64,
+    /// Training loss at the best epoch, beside the validation loss.
+    pub train_loss_at_best: f64,
+    pub calibration_rule: &'static str,
+    pub calibration_p95: f32,
+    pub run_frames: usize,
+    pub run_fps: f64,
+    pub latency_p50_ms: f64,
+    pub constant_accuracy: f64,
+    pub best: ThresholdResult,
+    pub fixed: ThresholdResult,
+    pub calibrated: Option<ThresholdResult>,
+    pub classes: std::collections::BTreeMap<&'static str, ClassCost>,
+    /// Mean cost of the trail per held-out frame.
+    pub trail_cost_per_frame: Vec<f64>,
+}
+
+/// Run the demo into `opts.out`; `log` gets one line per step.
+pub fn run(
+    gpu: Arc<Gpu>,
+    weights: &VitWeights,
+    label: &str,
+    opts: &DemoOptions,
+    log: &mut dyn FnMut(&str),
+) -> Result<DemoReport> {
+    let out = &opts.out;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    let (size, frames) = (opts.size, opts.frames);
+    let cells = (size / 14) * (size / 14);
+    // about six feature cells per superpixel, as 400 superpixels on 50x50 cells in the paper
+    let segments = (cells / 6).clamp(16, 400);
+    let bag = out.join("walk.mcap");
+    let t = std::time::Instant::now();
+    write_walk(
+        &bag,
+        &SynthConfig {
+            frames,
+            seed: opts.seed,
+            ..Default::default()
+        },
+        |_| {},
+    )?;
+    log(&format!(
+        "1/4 synthesised {frames} frames (scene seed {}) -> {} ({:.1} s)",
+        opts.seed,
+        bag.display(),
+        t.elapsed().as_secs_f64()
+    ));
+    let train_frames = frames * 2 / 3;
+    let cfg = EngineConfig {
+        size,
+        precision: Precision::F16,
+        slic: SlicParams {
+            segments,
+            ..Default::default()
+        },
+        cost: CostSettings::for_model(None, None)?,
+    };
+    let walk = Walk::open(&bag, &WalkOptions::default())?;
+
+    // 2: the training set from the first two thirds.
+    let extractor = serde_json::json!({"backbone": label, "size": size, "segments": segments});
+    let ds_dir = out.join("dataset");
+    let _ = std::fs::remove_dir_all(&ds_dir);
+    let mut ds = Dataset::open_or_create(&ds_dir, weights.config.embed_dim, extractor.clone())?;
+    {
+        let paths = walk_paths(
+            &walk,
+            &PathConfig {
+                camera_height: walk.camera_height,
+                ..Default::default()
+            },
+        )?;
+        let engine = Stepp::features_only(gpu.clone(), weights, cfg.clone(), BackendKind::Wgpu)?;
+        let t = std::time::Instant::now();
+        let selected: Vec<u64> = walk.image_stamps.iter().take(train_frames).copied().collect();
+        extract_walk(&engine, &walk, &paths, &mut ds, "walk.mcap", &selected, |done, total, _| {
+            if done % 16 == 0 || done == total {
+                let fps = done as f64 / t.elapsed().as_secs_f64();
+                eprintln!(
+                    "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
+                    (total - done) as f64 / fps
+                );
+            }
+        })?;
+    }
+    log(&format!(
+        "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
+        ds.rows.len()
+    ));
+
+    // 3: train, validating on the last frames of the training part.
+    let row_frames: Vec<RowFrame> = ds
+        .rows
+        .iter()
+        .map(|r| RowFrame {
+            recording: r.bag.clone(),
+            stamp_ns: r.stamp_ns,
+        })
+        .collect();
+    let mut trained = train(
+        &ds.features,
+        ds.dim,
+        &row_frames,
+        &TrainConfig {
+            epochs: opts.epochs,
+            split: opts.split,
+            calibration: opts.calibration,
+            widths: widths_for(ds.dim),
+            ..Default::default()
+        },
+        |_, _| {},
+    )?;
+    trained.model.extractor = Some(extractor);
+    let model_path = out.join("model.safetensors");
+    trained.model.save(&model_path)?;
+    crate::pictures::save_png(&out.join("loss.png"), &loss_plot(&trained.log))?;
+    let train_loss_at_best = trained
+        .log
+        .iter()
+        .find(|e| e.epoch == trained.best_epoch)
+        .map(|e| e.train_loss)
+        .unwrap_or(f64::NAN);
+    log(&format!(
+        "3/4 trained {} with a {} split ({} training rows, {} validation rows from {} held-out frames): \
+         best validation loss {:.4} at epoch {} (training loss {:.4}) -> {}",
+        trained.model.architecture(),
+        opts.split.name(),
+        trained.train_rows,
+        trained.val_rows,
+        trained.split.val_frames,
+        trained.best_val,
+        trained.best_epoch,
+        train_loss_at_best,
+        model_path.display()
+    ));
+
+    // 4: the robot pipeline on the held-out third, costs kept for evaluation.
+    let model: &Autoencoder = &trained.model;
+    let stats = model.stats.clone().expect("training records statistics");
+    let mut run_cfg = cfg.clone();
+    run_cfg.cost = CostSettings::for_model(Some(stats.clone()), None)?;
+    let cost_settings = run_cfg.cost.clone();
+    let engine = Stepp::new(gpu.clone(), weights, model, run_cfg)?;
+    let pipeline = Arc::new(Pipeline::new(engine, walk.camera.clone(), RunConfig::default()));
+    let run_out = out.join("run.mcap");
+    let t = std::time::Instant::now();
+    let s = run_bag(
+        &bag,
+        &run_out,
+        pipeline,
+        &walk,
+        &RunOptions {
+            depth_topic: None,
+            copy_input: true,
+            overlay: true,
+            realtime: false,
+            skip_frames: train_frames,
+            keep_costs: true,
+        },
+        |done, total| {
+            if done % 8 == 0 || done == total {
+                eprintln!(
+                    "   run: frame {done}/{total}, {:.2} frames/s",
+                    done as f64 / t.elapsed().as_secs_f64()
+                );
+            }
+        },
+    )?;
+
+    // Judge the held-out costs against the walk's ground truth.
+    let classes = ground_truth(&bag)?;
+    let fixed = cost_settings.threshold();
+    let calibrated = cost_settings.calibrated_threshold();
+    let mut grid = parse_thresholds("0:1:0.05").map_err(Error::Input)?;
+    grid.push(fixed);
+    grid.extend(calibrated);
+    let mut ev = Evaluation::new(grid);
+    let mut per_class: HashMap<u8, (u64, f64, u64)> = HashMap::new();
+    let mut trail_cost_per_frame = vec![];
+    let costs: HashMap<u64, &[f32]> = s.costs.iter().map(|(t, c)| (*t, c.cost.as_slice())).collect();
+    for (stamp, cost) in &s.costs {
+        let class = classes.get(stamp).ok_or_else(|| {
+            Error::format(&bag, format!("no ground-truth class image at stamp {stamp}"))
+        })?;
+        let traversable: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
+        ev.add(&cost.cost, &traversable);
+        let (mut trail_sum, mut trail_n) = (0.0, 0u64);
+        for (&c, &v) in class.iter().zip(&cost.cost) {
+            let e = per_class.entry(c).or_default();
+            e.0 += 1;
+            e.1 += v as f64;
+            e.2 += (v < fixed) as u64;
+            if c == Class::Trail as u8 {
+                trail_sum += v as f64;
+                trail_n += 1;
+            }
+        }
+        trail_cost_per_frame.push(trail_sum / trail_n.max(1) as f64);
+    }
+    let classes_report = per_class
+        .iter()
+        .filter_map(|(&c, &(n, sum, below))| {
+            Some((
+                Class::from_u8(c)?.name(),
+                ClassCost {
+                    pixels: n,
+                    mean_cost: sum / n.max(1) as f64,
+                    traversable_at_fixed: below as f64 / n.max(1) as f64,
+                },
+            ))
+        })
+        .collect();
+
+    // Pictures: every held-out overlay with the ground-truth trail outlined, and one strip.
+    let overlays = out.join("overlays");
+    let _ = std::fs::remove_dir_all(&overlays);
+    std::fs::create_dir_all(&overlays).map_err(|e| Error::io(&overlays, e))?;
+    let mut strip_rows = vec![];
+    let pick: Vec<u64> = {
+        let stamps: Vec<u64> = s.costs.iter().map(|c| c.0).collect();
+        let n = stamps.len().min(6);
+        (0..n).map(|i| stamps[i * stamps.len() / n.max(1)]).collect()
+    };
+    walk.for_each_image(1, |_, t, rgb| {
+        let (Some(cost), Some(class)) = (costs.get(&t), classes.get(&t)) else {
+            return Ok(());
+        };
+        let trail: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
+        let overlay = crate::pictures::outline(
+            &crate::pictures::cost_overlay(&rgb, cost, fixed),
+            &trail,
+            [0, 230, 0],
+        );
+        crate::pictures::save_png(&overlays.join(format!("{t}.png")), &overlay)?;
+        if pick.contains(&t) {
+            let camera = crate::pictures::outline(&rgb, &trail, [0, 230, 0]);
+            strip_rows.push(crate::pictures::side_by_side(&[&camera, &overlay], 4));
+        }
+        Ok(())
+    })?;
+    let strip = crate::pictures::stacked(&strip_rows.iter().collect::<Vec<_>>(), 4);
+    crate::pictures::save_png(&out.join("heldout.png"), &strip)?;
+
+    let best = ev.best().ok_or_else(|| Error::Input("no held-out frames".into()))?;
+    let fixed_r = ev.at(fixed).expect("the fixed threshold is on the grid");
+    let calibrated_r = calibrated.and_then(|c| ev.at(c));
+    log(&format!(
+        "4/4 ran the {} held-out frames -> {} ({:.2} frames/s, latency p50 {:.0} ms); overlays -> {}, strip -> {}",
+        s.processed,
+        run_out.display(),
+        s.processed as f64 / s.wall_s,
+        s.percentile(0.5),
+        overlays.display(),
+        out.join("heldout.png").display()
+    ));
+    let report = DemoReport {
+        weights: label.to_string(),
+        adapter: gpu.info.name.clone(),
+        size,
+        segments,
+        frames,
+        seed: opts.seed,
+        train_frames,
+        rows: ds.rows.len(),
+        architecture: model.architecture(),
+        split: opts.split.name(),
+        train_rows: trained.train_rows,
+        val_rows: trained.val_rows,
+        val_frames: trained.split.val_frames,
+        best_epoch: trained.best_epoch,
+        best_val_loss: trained.best_val,
+        train_loss_at_best,
+        calibration_rule: stats.rule.name(),
+        calibration_p95: stats.p95,
+        run_frames: s.processed,
+        run_fps: s.processed as f64 / s.wall_s,
+        latency_p50_ms: s.percentile(0.5),
+        constant_accuracy: ev.constant_accuracy(),
+        best,
+        fixed: fixed_r,
+        calibrated: calibrated_r,
+        classes: classes_report,
+        trail_cost_per_frame,
+    };
+    crate::io::write_atomic(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&report)
+            .expect("report serialises")
+            .as_bytes(),
+    )?;
+    Ok(report)
+}
+
+/// The paper's architecture with the backbone's width at both ends.
+fn widths_for(dim: usize) -> Vec<usize> {
+    let mut w = Autoencoder::PAPER_WIDTHS.to_vec();
+    let n = w.len();
+    w[0] = dim;
+    w[n - 1] = dim;
+    w
+}
+
+/// Ground-truth class images of a synthetic walk, by stamp.
+fn ground_truth(bag: &Path) -> Result<HashMap<u64, Vec<u8>>> {
+    let mut out = HashMap::new();
+    for m in Bag::open(bag)?.messages()? {
+        let m = m?;
+        if m.topic() == CLASS_TOPIC {
+            let what = format!("{}: {}", bag.display(), m.describe());
+            let img = Image::decode(&mut CdrReader::new(&m.data, &what)?)?;
+            if img.encoding != "mono8" || img.data.len() != (img.width * img.height) as usize {
+                return Err(Error::Input(format!("{what}: expected a packed mono8 class image")));
+            }
+            out.insert(img.header.stamp_ns, img.data);
+        }
+    }
+    Ok(out)
+}
+
+impl DemoReport {
+    /// The lines `stepp demo` prints at the end.
+    pub fn summary_lines(&self) -> Vec<String> {
+        let mut v = vec![format!(
+            "held-out frames against the synthetic ground truth (trail = traversable): at the paper's fixed threshold {:.2}: accuracy {:.3}, IoU {:.3}{}; best threshold {:.2} (chosen on these labels): accuracy {:.3}, IoU {:.3}; a constant predictor gets {:.3}",
+            self.fixed.threshold,
+            self.fixed.accuracy,
+            self.fixed.iou,
+            self.calibrated
+                .as_ref()
+                .filter(|c| (c.threshold - self.fixed.threshold).abs() > 1e-6)
+                .map(|c| format!(
+                    "; at the calibrated threshold {:.2}: accuracy {:.3}, IoU {:.3}",
+                    c.threshold, c.accuracy, c.iou
+                ))
+                .unwrap_or_default(),
+            self.best.threshold,
+            self.best.accuracy,
+            self.best.iou,
+            self.constant_accuracy
+        )];
+        let mut classes: Vec<_> = self.classes.iter().collect();
+        classes.sort_by(|a, b| a.1.mean_cost.total_cmp(&b.1.mean_cost));
+        v.push(format!(
+            "cost by class (mean; share traversable at {:.2}): {}",
+            self.fixed.threshold,
+            classes
+                .iter()
+                .map(|(n, c)| format!("{n} {:.2} ({:.0}%)", c.mean_cost, 100.0 * c.traversable_at_fixed))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+        v
+    }
+}
