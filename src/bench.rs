@@ -11,10 +11,10 @@ use crate::cost::CostSettings;
 use crate::engine::{EngineConfig, StageTimes, Stepp};
 use crate::error::Result;
 use crate::features::VitWeights;
-use crate::features::cpu::Epilogue;
 use crate::features::ops::{self, MatmulKernel, MatmulShape};
 use crate::features::preprocess::RgbImage;
 use crate::gpu::{Gpu, Precision};
+use crate::nn::Epilogue;
 use crate::segments::SlicParams;
 use crate::weights::seeded;
 
@@ -250,4 +250,3 @@ fn onnx_provider(e: &Stepp, size: usize) -> Option<String> {
         .ok()?
         .map(|s| s.provider.clone())
 }
-

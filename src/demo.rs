@@ -142,16 +142,29 @@ pub fn run(
         )?;
         let engine = Stepp::features_only(gpu.clone(), weights, cfg.clone(), BackendKind::Wgpu)?;
         let t = std::time::Instant::now();
-        let selected: Vec<u64> = walk.image_stamps.iter().take(train_frames).copied().collect();
-        extract_walk(&engine, &walk, &paths, &mut ds, "walk.mcap", &selected, |done, total, _| {
-            if done % 16 == 0 || done == total {
-                let fps = done as f64 / t.elapsed().as_secs_f64();
-                eprintln!(
-                    "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
-                    (total - done) as f64 / fps
-                );
-            }
-        })?;
+        let selected: Vec<u64> = walk
+            .image_stamps
+            .iter()
+            .take(train_frames)
+            .copied()
+            .collect();
+        extract_walk(
+            &engine,
+            &walk,
+            &paths,
+            &mut ds,
+            "walk.mcap",
+            &selected,
+            |done, total, _| {
+                if done % 16 == 0 || done == total {
+                    let fps = done as f64 / t.elapsed().as_secs_f64();
+                    eprintln!(
+                        "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
+                        (total - done) as f64 / fps
+                    );
+                }
+            },
+        )?;
     }
     log(&format!(
         "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
@@ -211,7 +224,11 @@ pub fn run(
     run_cfg.cost = CostSettings::for_model(Some(stats.clone()), None)?;
     let cost_settings = run_cfg.cost.clone();
     let engine = Stepp::new(gpu.clone(), weights, model, run_cfg)?;
-    let pipeline = Arc::new(Pipeline::new(engine, walk.camera.clone(), RunConfig::default()));
+    let pipeline = Arc::new(Pipeline::new(
+        engine,
+        walk.camera.clone(),
+        RunConfig::default(),
+    ));
     let run_out = out.join("run.mcap");
     let t = std::time::Instant::now();
     let s = run_bag(
@@ -247,10 +264,17 @@ pub fn run(
     let mut ev = Evaluation::new(grid);
     let mut per_class: HashMap<u8, (u64, f64, u64)> = HashMap::new();
     let mut trail_cost_per_frame = vec![];
-    let costs: HashMap<u64, &[f32]> = s.costs.iter().map(|(t, c)| (*t, c.cost.as_slice())).collect();
+    let costs: HashMap<u64, &[f32]> = s
+        .costs
+        .iter()
+        .map(|(t, c)| (*t, c.cost.as_slice()))
+        .collect();
     for (stamp, cost) in &s.costs {
         let class = classes.get(stamp).ok_or_else(|| {
-            Error::format(&bag, format!("no ground-truth class image at stamp {stamp}"))
+            Error::format(
+                &bag,
+                format!("no ground-truth class image at stamp {stamp}"),
+            )
         })?;
         let traversable: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
         ev.add(&cost.cost, &traversable);
@@ -289,7 +313,9 @@ pub fn run(
     let pick: Vec<u64> = {
         let stamps: Vec<u64> = s.costs.iter().map(|c| c.0).collect();
         let n = stamps.len().min(6);
-        (0..n).map(|i| stamps[i * stamps.len() / n.max(1)]).collect()
+        (0..n)
+            .map(|i| stamps[i * stamps.len() / n.max(1)])
+            .collect()
     };
     walk.for_each_image(1, |_, t, rgb| {
         let (Some(cost), Some(class)) = (costs.get(&t), classes.get(&t)) else {
@@ -311,7 +337,9 @@ pub fn run(
     let strip = crate::pictures::stacked(&strip_rows.iter().collect::<Vec<_>>(), 4);
     crate::pictures::save_png(&out.join("heldout.png"), &strip)?;
 
-    let best = ev.best().ok_or_else(|| Error::Input("no held-out frames".into()))?;
+    let best = ev
+        .best()
+        .ok_or_else(|| Error::Input("no held-out frames".into()))?;
     let fixed_r = ev.at(fixed).expect("the fixed threshold is on the grid");
     let calibrated_r = calibrated.and_then(|c| ev.at(c));
     log(&format!(
@@ -379,7 +407,9 @@ fn ground_truth(bag: &Path) -> Result<HashMap<u64, Vec<u8>>> {
             let what = format!("{}: {}", bag.display(), m.describe());
             let img = Image::decode(&mut CdrReader::new(&m.data, &what)?)?;
             if img.encoding != "mono8" || img.data.len() != (img.width * img.height) as usize {
-                return Err(Error::Input(format!("{what}: expected a packed mono8 class image")));
+                return Err(Error::Input(format!(
+                    "{what}: expected a packed mono8 class image"
+                )));
             }
             out.insert(img.header.stamp_ns, img.data);
         }
@@ -415,7 +445,11 @@ impl DemoReport {
             self.fixed.threshold,
             classes
                 .iter()
-                .map(|(n, c)| format!("{n} {:.2} ({:.0}%)", c.mean_cost, 100.0 * c.traversable_at_fixed))
+                .map(|(n, c)| format!(
+                    "{n} {:.2} ({:.0}%)",
+                    c.mean_cost,
+                    100.0 * c.traversable_at_fixed
+                ))
                 .collect::<Vec<_>>()
                 .join(", ")
         ));

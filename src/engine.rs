@@ -124,7 +124,6 @@ impl Stepp {
         Self::with_backend(gpu, weights, autoencoder, config, BackendKind::Wgpu)
     }
 
-    /// An engine whose backbone features come from `backend`.
     /// An engine that stops after pooling: segment labels and mean features per frame,
     /// the training set's path (one code path with inference).
     pub fn features_only(
@@ -153,6 +152,7 @@ impl Stepp {
         })
     }
 
+    /// An engine whose backbone features come from `backend`.
     pub fn with_backend(
         gpu: Arc<Gpu>,
         weights: &VitWeights,

@@ -473,7 +473,7 @@ impl Rng {
     pub fn new(seed: u64) -> Rng {
         Rng(seed)
     }
-    pub fn next(&mut self) -> u64 {
+    pub fn next_u64(&mut self) -> u64 {
         self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
         let mut z = self.0;
         z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
@@ -484,7 +484,7 @@ impl Rng {
         if n == 0 {
             0
         } else {
-            (self.next() % n as u64) as usize
+            (self.next_u64() % n as u64) as usize
         }
     }
 }
@@ -567,7 +567,7 @@ fn mutate(b: &mut Vec<u8>, seeds: &[Vec<u8>], r: &mut Rng) {
                 let n = b.len().min(64);
                 if n > 0 {
                     let at = r.below(n);
-                    b[at] = r.next() as u8;
+                    b[at] = r.next_u64() as u8;
                 }
             }
         }
@@ -598,7 +598,7 @@ fn mutate(b: &mut Vec<u8>, seeds: &[Vec<u8>], r: &mut Rng) {
         _ => {
             let at = r.below(len + 1);
             let n = 1 + r.below(16);
-            let junk: Vec<u8> = (0..n).map(|_| r.next() as u8).collect();
+            let junk: Vec<u8> = (0..n).map(|_| r.next_u64() as u8).collect();
             b.splice(at..at, junk);
         }
     }

@@ -15,6 +15,7 @@ pub mod features;
 pub mod fuzz;
 pub mod gpu;
 pub mod io;
+pub mod nn;
 pub mod npy;
 pub mod onnx;
 pub mod pictures;

@@ -5,8 +5,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use clap::{Parser, Subcommand};
-use stepp::autoencoder::{Autoencoder, Calibration};
 use stepp::autoencoder::gpu::GpuAutoencoder;
+use stepp::autoencoder::{Autoencoder, Calibration};
 use stepp::backend::BackendKind;
 use stepp::cost::{CostSettings, Normalize};
 use stepp::data::bag::Bag;
@@ -394,27 +394,7 @@ enum Command {
     },
     /// The whole story on a fresh machine: synthesise a walk, train on its first part, run
     /// on the rest, and report.
-    Demo {
-        #[arg(long, default_value = "stepp-demo")]
-        out: PathBuf,
-        #[command(flatten)]
-        weights: WeightsArgs,
-        #[arg(long, default_value_t = 64)]
-        frames: usize,
-        /// Backbone input size (default: 700, or 168 on a CPU adapter).
-        #[arg(long)]
-        size: Option<usize>,
-        /// Seed of the synthetic scene.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Validation split: time (hold out the last frames) or rows (random rows; optimistic).
-        #[arg(long, default_value = "time")]
-        split: Split,
-        /// Calibration rule: p95 (cost 0.35 at the 95th percentile of held-out walked-terrain
-        /// error) or mean+3std (the rule before it, kept for comparison).
-        #[arg(long, default_value = "p95")]
-        calibration: Calibration,
-    },
+    Demo(DemoArgs),
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench {
         #[command(flatten)]
@@ -486,16 +466,8 @@ fn print_run_summary(s: &RunSummary, out: &Path) {
 }
 
 /// `stepp demo`: synth -> extract (first two thirds) -> train -> run + eval (the rest).
-fn demo(
-    adapter: &Option<String>,
-    out: &Path,
-    weights: &WeightsArgs,
-    frames: usize,
-    size: Option<usize>,
-    seed: u64,
-    split: Split,
-    calibration: Calibration,
-) -> Result<()> {
+fn demo(adapter: &Option<String>, a: &DemoArgs) -> Result<()> {
+    let (out, weights) = (&a.out, &a.weights);
     let gpu = gpu(adapter)?;
     let seeded = weights.seeded_weights
         || (weights.weights.is_none() && weights::manifest::backbone_path(None).is_err());
@@ -503,11 +475,16 @@ fn demo(
         println!(
             "No DINOv2 weights found in weights/: using seeded random ViT-S/14 weights. The engine runs exactly as with real ones (same shapes, same cost), but the features carry no learned meaning, so the accuracy below says little about STEPP; put dinov2_vits14_pretrain.pth in weights/ for real numbers."
         );
-        (VitWeights::seeded_vits14(), "seeded random ViT-S/14".to_string())
+        (
+            VitWeights::seeded_vits14(),
+            "seeded random ViT-S/14".to_string(),
+        )
     } else {
         weights.load()?
     };
-    let size = size.unwrap_or(if gpu.is_cpu_adapter() { 168 } else { 700 });
+    let size = a
+        .size
+        .unwrap_or(if gpu.is_cpu_adapter() { 168 } else { 700 });
     if gpu.is_cpu_adapter() {
         println!(
             "Adapter '{}' is a CPU adapter: using a {size}x{size} backbone input to finish in minutes.",
@@ -520,11 +497,11 @@ fn demo(
         &label,
         &stepp::demo::DemoOptions {
             out: out.to_path_buf(),
-            frames,
+            frames: a.frames,
             size,
-            seed,
-            split,
-            calibration,
+            seed: a.seed,
+            split: a.split,
+            calibration: a.calibration,
             epochs: 150,
         },
         &mut |line| println!("{line}"),
@@ -569,15 +546,15 @@ impl ModelArgs {
     ) -> Result<(Stepp, Autoencoder, String)> {
         let (w, label) = self.weights.load()?;
         let ae = Autoencoder::load(&self.model)?;
-        if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64()) {
-            if trained as usize != self.size {
-                eprintln!(
-                    "warning: {} was trained on features at {trained}x{trained}; running at {}x{}",
-                    self.model.display(),
-                    self.size,
-                    self.size
-                );
-            }
+        if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64())
+            && trained as usize != self.size
+        {
+            eprintln!(
+                "warning: {} was trained on features at {trained}x{trained}; running at {}x{}",
+                self.model.display(),
+                self.size,
+                self.size
+            );
         }
         let mut cost = CostSettings::for_model(ae.stats.clone(), self.normalize)?;
         tweak(&mut cost);
@@ -600,6 +577,29 @@ impl ModelArgs {
         );
         Ok((engine, ae, label))
     }
+}
+
+#[derive(clap::Args)]
+struct DemoArgs {
+    #[arg(long, default_value = "stepp-demo")]
+    out: PathBuf,
+    #[command(flatten)]
+    weights: WeightsArgs,
+    #[arg(long, default_value_t = 64)]
+    frames: usize,
+    /// Backbone input size (default: 700, or 168 on a CPU adapter).
+    #[arg(long)]
+    size: Option<usize>,
+    /// Seed of the synthetic scene.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Validation split: time (hold out the last frames) or rows (random rows; optimistic).
+    #[arg(long, default_value = "time")]
+    split: Split,
+    /// Calibration rule: p95 (cost 0.35 at the 95th percentile of held-out walked-terrain
+    /// error) or mean+3std (the rule before it, kept for comparison).
+    #[arg(long, default_value = "p95")]
+    calibration: Calibration,
 }
 
 #[derive(clap::Args)]
@@ -1321,7 +1321,6 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 _ => return Err(Error::Input("give --images and --labels, or --bag".into())),
             }
-            drop(add);
             let results = ev.results();
             println!("weights: {label}; {} frames", ev.frames);
             println!(
@@ -1419,15 +1418,7 @@ fn run(cli: Cli) -> Result<()> {
             print_run_summary(&s, &out);
             Ok(())
         }
-        Command::Demo {
-            out,
-            weights,
-            frames,
-            size,
-            seed,
-            split,
-            calibration,
-        } => demo(&cli.adapter, &out, &weights, frames, size, seed, split, calibration),
+        Command::Demo(a) => demo(&cli.adapter, &a),
         Command::Bench {
             weights,
             sizes,

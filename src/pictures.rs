@@ -45,16 +45,16 @@ pub fn boundaries(img: &RgbImage, labels: &[u32]) -> RgbImage {
 }
 
 /// The overlay colour of a cost and how strongly it is blended in: blue below the
-/// traversability threshold, red at or above it, stronger the farther from it (at least 40%,
+/// traversability threshold, red at or above it, stronger the farther from it (at least 50%,
 /// so the side of the threshold is always readable; a map centred at 0.5 left costs near a
 /// 0.35 threshold almost white).
 pub fn cost_colour(c: f32, threshold: f32) -> ([u8; 3], f32) {
     let c = c.clamp(0.0, 1.0);
     let t = threshold.clamp(1e-3, 1.0 - 1e-3);
     if c < t {
-        ([49, 54, 149], 0.4 + 0.4 * (t - c) / t)
+        ([49, 54, 149], 0.5 + 0.35 * (t - c) / t)
     } else {
-        ([165, 0, 38], 0.4 + 0.4 * (c - t) / (1.0 - t))
+        ([165, 0, 38], 0.5 + 0.35 * (c - t) / (1.0 - t))
     }
 }
 
@@ -193,7 +193,10 @@ fn tick_label(v: f64) -> String {
 }
 
 /// A line plot of several series over shared x: axes with tick labels, one colour each.
-pub fn line_plot(series: &[(&[(f64, f64)], [u8; 3])], log_y: bool) -> RgbImage {
+/// One line of a plot: its (x, y) points and colour.
+pub type Series<'a> = (&'a [(f64, f64)], [u8; 3]);
+
+pub fn line_plot(series: &[Series], log_y: bool) -> RgbImage {
     let (w, h, left, bottom, pad) = (720usize, 420usize, 70.0, 40.0, 20.0);
     let mut cv = Canvas::new(w, h);
     let pts = series
@@ -260,7 +263,8 @@ pub fn outline(img: &RgbImage, mask: &[bool], colour: [u8; 3]) -> RgbImage {
     for y in 0..h {
         for x in 0..w {
             let i = y * w + x;
-            let edge = (x + 1 < w && mask[i + 1] != mask[i]) || (y + 1 < h && mask[i + w] != mask[i]);
+            let edge =
+                (x + 1 < w && mask[i + 1] != mask[i]) || (y + 1 < h && mask[i + w] != mask[i]);
             if edge {
                 out.data[i * 3..i * 3 + 3].copy_from_slice(&colour);
             }

@@ -198,7 +198,7 @@ fn sizes_not_divisible_by_14_are_refused() {
         err.contains("50x56") && err.contains("multiple of the 14"),
         "{err}"
     );
-    let err = bb.features(&vec![0.0; 10], 56, 56).unwrap_err().to_string();
+    let err = bb.features(&[0.0; 10], 56, 56).unwrap_err().to_string();
     assert!(err.contains("expected 3x56x56"), "{err}");
     // The largest input the issue names builds within the adapter's limits.
     assert!(bb.plan(1022, 1022).is_ok());

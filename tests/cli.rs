@@ -287,13 +287,24 @@ fn the_demo_runs_end_to_end_and_says_it_uses_seeded_weights() {
     }
     assert!(summary["best"]["accuracy"].as_f64() >= summary["fixed"]["accuracy"].as_f64());
     for class in ["trail", "grass", "sky"] {
-        assert!(summary["classes"][class]["pixels"].as_u64().unwrap() > 0, "{class}");
+        assert!(
+            summary["classes"][class]["pixels"].as_u64().unwrap() > 0,
+            "{class}"
+        );
     }
-    assert_eq!(summary["trail_cost_per_frame"].as_array().unwrap().len(), 10);
+    assert_eq!(
+        summary["trail_cost_per_frame"].as_array().unwrap().len(),
+        10
+    );
     assert!(log.contains("at the paper's fixed threshold 0.35"), "{log}");
     // The one picture: held-out frames side by side with their overlays.
     let strip = stepp::features::preprocess::RgbImage::open(&out.join("heldout.png")).unwrap();
-    assert!(strip.width > 2 * 64 && strip.height > 2 * 48, "{}x{}", strip.width, strip.height);
+    assert!(
+        strip.width > 2 * 64 && strip.height > 2 * 48,
+        "{}x{}",
+        strip.width,
+        strip.height
+    );
     // Each output read back by the project's own readers, not only found on disk.
     let walk = stepp::data::bag::Bag::open(&out.join("walk.mcap")).unwrap();
     assert!(

@@ -596,8 +596,7 @@ fn a_corrupt_chunk_is_an_error_not_garbage() {
     let r =
         Walk::open(&p, &WalkOptions::default()).and_then(|w| w.for_each_image(1, |_, _, _| Ok(())));
     let err = r
-        .err()
-        .expect("a corrupt chunk must not read as a valid walk")
+        .expect_err("a corrupt chunk must not read as a valid walk")
         .to_string();
     assert!(err.contains("crc_bad.mcap"), "{err}");
 }

@@ -534,5 +534,9 @@ fn inputs_fuzzing_found_stay_fixed() {
         assert!(r.is_ok(), "{name} panics the {target} reader again");
         n += 1;
     }
-    assert!(n >= 5, "the regression inputs are missing from {}", dir.display());
+    assert!(
+        n >= 5,
+        "the regression inputs are missing from {}",
+        dir.display()
+    );
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use common::*;
@@ -26,7 +26,6 @@ fn scratch(name: &str) -> PathBuf {
     std::fs::create_dir_all(&dir).unwrap();
     dir.join(name)
 }
-
 
 #[test]
 fn authors_checkpoints_match_pytorch_on_cpu_and_gpu() {
@@ -128,12 +127,21 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
     let labels: Vec<u32> = (0..w * h).map(|i| ((i / w) / 3) as u32).collect();
     let capacity = 20;
     let feats = random(gw * gh * dim, 3, 2.0);
-    let (want_means, want_counts) =
-        pooling::segment_means(&labels, w, h, &feats, gw, gh, dim, capacity);
-    assert!(
-        want_counts.iter().any(|&c| c == 0),
-        "the test needs absent segments"
+    let (want_means, want_counts) = pooling::segment_means(
+        &pooling::Labels {
+            segments: &labels,
+            w,
+            h,
+        },
+        &pooling::FeatureGrid {
+            features: &feats,
+            gw,
+            gh,
+            dim,
+        },
+        capacity,
     );
+    assert!(want_counts.contains(&0), "the test needs absent segments");
     let gl = gpu.upload("labels", &labels);
     let gf = gpu.upload("features", &feats);
     let mut shaders = vec!["pooling"];
@@ -269,8 +277,20 @@ fn cpu_frame(vit: &VitWeights, ae: &Autoencoder, cfg: &EngineConfig, img: &RgbIm
     let feats = vit_cpu::forward(vit, &normalize(&small), s, s);
     let (labels, n) = slic_cpu::slic(&small.data, s, s, &cfg.slic);
     let dim = vit.config.embed_dim;
-    let (means, counts) =
-        pooling::segment_means(&labels, s, s, &feats, s / 14, s / 14, dim, n as usize);
+    let (means, counts) = pooling::segment_means(
+        &pooling::Labels {
+            segments: &labels,
+            w: s,
+            h: s,
+        },
+        &pooling::FeatureGrid {
+            features: &feats,
+            gw: s / 14,
+            gh: s / 14,
+            dim,
+        },
+        n as usize,
+    );
     let errors = ae.reconstruction_error_cpu(&means, n as usize);
     let seg = cost::segment_costs(&errors, &counts, &cfg.cost);
     cost::paint(

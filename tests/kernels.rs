@@ -4,9 +4,10 @@
 mod common;
 
 use common::*;
-use stepp::features::cpu::{self, Epilogue};
+use stepp::features::cpu;
 use stepp::features::ops::{self, MatmulKernel, MatmulShape};
 use stepp::gpu::{Elem, Gpu};
+use stepp::nn::Epilogue;
 
 fn f16_round(v: &[f32]) -> Vec<f32> {
     v.iter().map(|&x| half::f16::from_f32(x).to_f32()).collect()
@@ -237,10 +238,10 @@ fn pos_embed_resize_matches_cpu() {
 fn gelu_twin_is_exact_erf_gelu() {
     // x * Phi(x) from Python's math.erf; the tanh form differs by up to 4e-4 here.
     for (x, want) in [
-        (-3.0f32, -0.0040496941),
+        (-3.0f32, -0.004_049_694),
         (-1.0, -0.15865525),
         (0.5, 0.34573123),
-        (2.0, 1.95449974),
+        (2.0, 1.954_499_7),
     ] {
         assert!(
             (cpu::gelu(x) - want).abs() < 3e-7,

@@ -7,9 +7,9 @@ use bytemuck::{Pod, Zeroable};
 
 use super::Autoencoder;
 use crate::error::{Error, Result};
-use crate::features::cpu::Epilogue;
 use crate::features::ops::{self, MatmulKernel, MatmulShape};
 use crate::gpu::{Elem, Gpu, PipelineKey, Step};
+use crate::nn::Epilogue;
 
 struct Layer {
     weight: wgpu::Buffer,

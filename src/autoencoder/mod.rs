@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use sha2::Digest;
 
 use crate::error::{Error, Result};
-use crate::features::vit::Linear;
+use crate::nn::Linear;
 use crate::weights::{TensorMap, manifest, safetensors};
 
 pub const FORMAT: &str = "stepp-autoencoder-v1";
@@ -50,7 +50,9 @@ impl std::str::FromStr for Calibration {
         match s {
             "p95" => Ok(Calibration::P95),
             "mean+3std" => Ok(Calibration::MeanThreeStd),
-            o => Err(format!("unknown calibration '{o}' (expected p95 or mean+3std)")),
+            o => Err(format!(
+                "unknown calibration '{o}' (expected p95 or mean+3std)"
+            )),
         }
     }
 }
@@ -117,7 +119,12 @@ impl Autoencoder {
             .windows(2)
             .enumerate()
             .map(|(i, w)| Linear {
-                weight: crate::weights::seeded::tensor(&format!("ae.{i}.weight"), &[w[1], w[0]], 11).data,
+                weight: crate::weights::seeded::tensor(
+                    &format!("ae.{i}.weight"),
+                    &[w[1], w[0]],
+                    11,
+                )
+                .data,
                 bias: crate::weights::seeded::tensor(&format!("ae.{i}.bias"), &[w[1]], 11).data,
                 out_features: w[1],
                 in_features: w[0],
@@ -152,17 +159,17 @@ impl Autoencoder {
     pub fn load(path: &Path) -> Result<Autoencoder> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         // A known file name must have its published checksum, before anything is parsed.
-        if let Some(name) = path.file_name().and_then(|n| n.to_str()) {
-            if let Some(want) = manifest::known_sha256(name) {
-                let got = sha256_hex(&bytes);
-                if got != want {
-                    return Err(Error::format(
-                        path,
-                        format!(
-                            "sha256 {got} differs from the published {want}: corrupt or altered download"
-                        ),
-                    ));
-                }
+        if let Some(name) = path.file_name().and_then(|n| n.to_str())
+            && let Some(want) = manifest::known_sha256(name)
+        {
+            let got = sha256_hex(&bytes);
+            if got != want {
+                return Err(Error::format(
+                    path,
+                    format!(
+                        "sha256 {got} differs from the published {want}: corrupt or altered download"
+                    ),
+                ));
             }
         }
         Self::parse(path, &bytes)
@@ -249,17 +256,17 @@ impl Autoencoder {
                 ));
             }
             let (out, inp) = (w.shape[0], w.shape[1]);
-            if let Some(prev) = layers.last() {
-                if prev.out_features != inp {
-                    return Err(Error::tensor(
-                        &map.path,
-                        &wname,
-                        format!(
-                            "has shape {:?}, expected ({out}, {}) to follow the previous layer",
-                            w.shape, prev.out_features
-                        ),
-                    ));
-                }
+            if let Some(prev) = layers.last()
+                && prev.out_features != inp
+            {
+                return Err(Error::tensor(
+                    &map.path,
+                    &wname,
+                    format!(
+                        "has shape {:?}, expected ({out}, {}) to follow the previous layer",
+                        w.shape, prev.out_features
+                    ),
+                ));
             }
             let w = map.expect(&wname, &[out, inp])?;
             let b = map.expect(&format!("{prefix}{i}.bias"), &[out])?;
@@ -327,9 +334,9 @@ impl Autoencoder {
         for (i, l) in self.layers.iter().enumerate() {
             let mut out = vec![0.0; rows * l.out_features];
             let epi = if i == last {
-                crate::features::cpu::Epilogue::Bias
+                crate::nn::Epilogue::Bias
             } else {
-                crate::features::cpu::Epilogue::BiasRelu
+                crate::nn::Epilogue::BiasRelu
             };
             crate::features::cpu::matmul(
                 &h,

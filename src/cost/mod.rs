@@ -113,7 +113,9 @@ impl CostSettings {
     pub fn calibrated_threshold(&self) -> Option<f32> {
         let s = self.stats.as_ref()?;
         match self.normalize {
-            Normalize::Calibrated => Some(((s.p95 - self.offset()) / self.spread()).clamp(0.0, 1.0)),
+            Normalize::Calibrated => {
+                Some(((s.p95 - self.offset()) / self.spread()).clamp(0.0, 1.0))
+            }
             Normalize::Paper => Some(s.p95.min(self.cap) / self.cap),
             Normalize::Upstream => None,
         }

@@ -290,7 +290,11 @@ impl Scene {
         }
         if best.0.is_infinite() {
             let s = d.z.max(0.0);
-            return ([0.6 + 0.2 * s, 0.75 + 0.15 * s, 0.95], f64::INFINITY, Class::Sky);
+            return (
+                [0.6 + 0.2 * s, 0.75 + 0.15 * s, 0.95],
+                f64::INFINITY,
+                Class::Sky,
+            );
         }
         (best.1, best.0, best.2)
     }
@@ -335,11 +339,6 @@ pub struct Rendered {
     pub class: Vec<u8>,
 }
 
-pub fn render(cfg: &SynthConfig, scene_len: f64, t: f64) -> Rendered {
-    let scene = Scene::new(cfg.seed, scene_len);
-    render_in(&scene, cfg, t)
-}
-
 fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
     let cam = base_pose(cfg, t).then_after(&camera_in_base(cfg));
     let (fx, fy, cx, cy) = intrinsics(cfg);
@@ -356,8 +355,8 @@ fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
             let d = (cam.rotation * dir_cam).normalize();
             let (c, dist, class) = scene.trace(cam.translation, d);
             let i = v * w + u;
-            for k in 0..3 {
-                out.rgb[i * 3 + k] = (c[k].clamp(0.0, 1.0) * 255.0) as u8;
+            for (o, v) in out.rgb[i * 3..i * 3 + 3].iter_mut().zip(c) {
+                *o = (v.clamp(0.0, 1.0) * 255.0) as u8;
             }
             // z-depth in the optical frame: distance times the cosine to the optical axis
             let z = dist / dir_cam.length();

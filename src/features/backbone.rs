@@ -6,11 +6,11 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use super::cpu::Epilogue;
 use super::ops::{self, AttentionKernel, MatmulKernel, MatmulShape, SplitScratch};
 use super::vit::{LN_EPS, PATCH, VitConfig, VitWeights, check_input_size};
 use crate::error::{Error, Result};
 use crate::gpu::{Elem, Gpu, Precision, Step};
+use crate::nn::Epilogue;
 
 struct GpuLinear {
     weight: wgpu::Buffer,
@@ -63,8 +63,11 @@ pub struct Backbone {
 impl Backbone {
     pub fn new(gpu: Arc<Gpu>, weights: &VitWeights, precision: Precision) -> Result<Backbone> {
         let precision = gpu.resolve_precision(precision);
-        let matmul = MatmulKernel::for_adapter(&gpu);
-        Self::with_kernel(gpu, weights, precision, matmul)
+        let (matmul, attention) = (
+            MatmulKernel::for_adapter(&gpu),
+            AttentionKernel::for_adapter(&gpu),
+        );
+        Self::with_kernels(gpu, weights, precision, matmul, attention)
     }
 
     /// A backbone with chosen kernels (tests and benches run every variant).
@@ -75,20 +78,9 @@ impl Backbone {
         matmul: MatmulKernel,
         attention: AttentionKernel,
     ) -> Result<Backbone> {
-        let mut b = Self::with_kernel(gpu, weights, precision, matmul)?;
-        b.attention = attention;
-        Ok(b)
-    }
-
-    fn with_kernel(
-        gpu: Arc<Gpu>,
-        weights: &VitWeights,
-        precision: Precision,
-        matmul: MatmulKernel,
-    ) -> Result<Backbone> {
         let s = precision.elem();
         let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
-        let lin = |label: &str, l: &super::vit::Linear| GpuLinear {
+        let lin = |label: &str, l: &crate::nn::Linear| GpuLinear {
             weight: up(label, &l.weight),
             bias: up(label, &l.bias),
         };
@@ -110,7 +102,7 @@ impl Backbone {
             config: weights.config.clone(),
             precision,
             matmul,
-            attention: AttentionKernel::for_adapter(&gpu),
+            attention,
             cls: gpu.upload("cls_token", &weights.cls_token),
             registers: gpu.upload("register_tokens", &weights.register_tokens),
             pos_embed: gpu.upload("pos_embed", &weights.pos_embed),

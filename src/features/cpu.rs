@@ -3,6 +3,7 @@
 //! backbone for machines without an adapter.
 
 use super::vit::{HEAD_DIM, LN_EPS, PATCH, VitWeights};
+use crate::nn::Epilogue;
 
 /// Abramowitz & Stegun 7.1.26 in f64 (|error| < 1.5e-7).
 pub fn erf(x: f64) -> f64 {
@@ -34,27 +35,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
         s += a[i] * b[i];
     }
     s
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Epilogue {
-    Bias,
-    BiasGelu,
-    /// c = c + gamma * (a.b + bias): LayerScale and the residual connection.
-    Residual,
-    /// max(a.b + bias, 0): the autoencoder's hidden layers.
-    BiasRelu,
-}
-
-impl Epilogue {
-    pub fn code(self) -> u32 {
-        match self {
-            Epilogue::Bias => 0,
-            Epilogue::BiasGelu => 1,
-            Epilogue::Residual => 2,
-            Epilogue::BiasRelu => 3,
-        }
-    }
 }
 
 /// c[(row + c_row_offset) * n + col] = epilogue(sum_k a[row, k] * b[col, k] + bias[col]).

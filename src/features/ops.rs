@@ -3,9 +3,9 @@
 
 use bytemuck::{Pod, Zeroable};
 
-use super::cpu::Epilogue;
 use crate::error::Result;
 use crate::gpu::{Elem, Gpu, PipelineKey, Step};
+use crate::nn::Epilogue;
 
 /// Which matmul kernel to use; both are kept tested, the faster is picked per adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]

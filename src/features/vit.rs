@@ -5,6 +5,7 @@
 //! `encoder.layer.3.attention.attention.query.weight`, ...). Every tensor's shape is checked
 //! here, with its name in the error; depth, width and heads come from the weights.
 
+use crate::nn::Linear;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
@@ -48,15 +49,6 @@ impl VitConfig {
 pub struct LayerNorm {
     pub weight: Vec<f32>,
     pub bias: Vec<f32>,
-}
-
-#[derive(Clone, Debug)]
-pub struct Linear {
-    /// (out, in), row-major, as PyTorch stores it.
-    pub weight: Vec<f32>,
-    pub bias: Vec<f32>,
-    pub out_features: usize,
-    pub in_features: usize,
 }
 
 #[derive(Clone, Debug)]
@@ -153,8 +145,11 @@ impl VitWeights {
     /// Seeded ViT-S/14 weights: the real model's shapes and cost, features without meaning
     /// (the demo and benchmarks without downloads).
     pub fn seeded_vits14() -> VitWeights {
-        Self::from_tensors(&crate::weights::seeded::dinov2_state_dict(384, 12, 0, 37, 1), None)
-            .expect("seeded weights are well-formed")
+        Self::from_tensors(
+            &crate::weights::seeded::dinov2_state_dict(384, 12, 0, 37, 1),
+            None,
+        )
+        .expect("seeded weights are well-formed")
     }
 
     pub fn from_tensors(map: &TensorMap, hf_config: Option<&Path>) -> Result<VitWeights> {
@@ -342,7 +337,7 @@ impl VitWeights {
 
 /// Input sizes the backbone accepts: positive multiples of the patch size.
 pub fn check_input_size(h: usize, w: usize) -> Result<()> {
-    if h == 0 || w == 0 || h % PATCH != 0 || w % PATCH != 0 {
+    if h == 0 || w == 0 || !h.is_multiple_of(PATCH) || !w.is_multiple_of(PATCH) {
         return Err(Error::Input(format!(
             "input size {h}x{w} is not a multiple of the {PATCH}-pixel patch; use e.g. {}x{}",
             (h / PATCH).max(1) * PATCH,

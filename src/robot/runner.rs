@@ -214,6 +214,10 @@ pub struct RunOptions {
     pub keep_costs: bool,
 }
 
+/// The realtime replay's queue of one: (frame waiting with its arrival time, feeder done,
+/// frames dropped), and the worker's wake-up.
+type Slot = (Mutex<(Option<(Frame, Instant)>, bool, usize)>, Condvar);
+
 pub const COST_TOPIC: &str = "/stepp/cost";
 pub const OVERLAY_TOPIC: &str = "/stepp/overlay";
 pub const CLOUD_TOPIC: &str = "/stepp/cloud";
@@ -530,8 +534,7 @@ pub fn run_bag(
             // slot holds one frame and a newer one replaces an unprocessed older one.
             frames.sort_by_key(|f| f.stamp_ns);
             let t_first = frames.first().map(|f| f.stamp_ns).unwrap_or(0);
-            let slot: Arc<(Mutex<(Option<(Frame, Instant)>, bool, usize)>, Condvar)> =
-                Arc::new((Mutex::new((None, false, 0)), Condvar::new()));
+            let slot: Arc<Slot> = Arc::new((Mutex::new((None, false, 0)), Condvar::new()));
             let feeder_slot = slot.clone();
             let replay_start = Instant::now();
             let feeder = std::thread::spawn(move || {
@@ -559,10 +562,7 @@ pub fn run_bag(
                     while g.0.is_none() && !g.1 {
                         g = cv.wait(g).unwrap();
                     }
-                    match g.0.take() {
-                        Some(x) => Some(x),
-                        None => None,
-                    }
+                    g.0.take()
                 };
                 let Some((f, arrived)) = item else { break };
                 let (cost, cloud) = pipeline.process(&f)?;

@@ -31,8 +31,15 @@ impl LabTables {
             })
             .collect();
         let c: [f32; 9] = [
-            0.43395633, 0.37621531, 0.18984309, 0.2126729, 0.7151522, 0.072175, 0.01775782,
-            0.1094756, 0.87283638,
+            0.43395633,
+            0.376_215_3,
+            0.18984309,
+            0.2126729,
+            0.7151522,
+            0.072175,
+            0.01775782,
+            0.1094756,
+            0.87283638,
         ];
         let mut matrix = [0i32; 9];
         for i in 0..9 {
@@ -302,7 +309,7 @@ pub fn connectivity(raw: &[u32], h: usize, w: usize, min_size: u32) -> (Vec<u32>
     let resolve = |mut r: u32| -> u32 {
         while r != 0 && size[r as usize] < min_size {
             let leader = r as usize;
-            let nb = if leader % w > 0 {
+            let nb = if !leader.is_multiple_of(w) {
                 leader - 1
             } else {
                 leader - w

@@ -1,5 +1,5 @@
 //! Segment pooling: the mean backbone feature of each superpixel. CPU twin here; the GPU
-//! kernels are `shaders/pooling*.wgsl`, driven by `crate::head`.
+//! kernels are `shaders/pooling*.wgsl`, recorded by `pooling_pass` into the engine's frame.
 
 /// Label of the feature-grid cell (gx, gy): the label image sampled with nearest
 /// sampling, source = floor(dst * in / out), as the authors' `F.interpolate(mode='nearest')`.
@@ -17,17 +17,30 @@ pub fn cell_segment(
     segments[sy * w + sx]
 }
 
+/// A segment label image (w x h), as the pooling reads it.
+pub struct Labels<'a> {
+    pub segments: &'a [u32],
+    pub w: usize,
+    pub h: usize,
+}
+
+/// Backbone features on their grid: gw x gh cells of `dim` values.
+pub struct FeatureGrid<'a> {
+    pub features: &'a [f32],
+    pub gw: usize,
+    pub gh: usize,
+    pub dim: usize,
+}
+
 /// (means (capacity x dim), cell counts (capacity)). Absent segments: count 0, mean 0.
-pub fn segment_means(
-    segments: &[u32],
-    w: usize,
-    h: usize,
-    features: &[f32],
-    gw: usize,
-    gh: usize,
-    dim: usize,
-    capacity: usize,
-) -> (Vec<f32>, Vec<u32>) {
+pub fn segment_means(labels: &Labels, grid: &FeatureGrid, capacity: usize) -> (Vec<f32>, Vec<u32>) {
+    let Labels { segments, w, h } = *labels;
+    let FeatureGrid {
+        features,
+        gw,
+        gh,
+        dim,
+    } = *grid;
     let mut sums = vec![0.0f64; capacity * dim];
     let mut counts = vec![0u32; capacity];
     for cell in 0..gw * gh {

@@ -7,6 +7,7 @@
 //! - `features.f32`: rows of `dim` little-endian float32;
 //! - `rows.jsonl`: one JSON object per row (bag, stamp_ns, segment, segment_pixels, path_pixels);
 //! - `meta.json`: dim, the feature-extractor settings, and the frames done per bag.
+//!
 //! `features.npy` (N, dim) is written next to them at the end for other tools.
 
 use std::collections::{BTreeMap, BTreeSet};

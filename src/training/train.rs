@@ -13,7 +13,7 @@
 
 use crate::autoencoder::{Autoencoder, Calibration, ErrorStats};
 use crate::error::{Error, Result};
-use crate::features::vit::Linear;
+use crate::nn::Linear;
 
 #[derive(Clone, Debug)]
 pub struct TrainConfig {
@@ -137,7 +137,11 @@ pub fn split_rows(frames: &[RowFrame], cfg: &TrainConfig) -> Result<RowSplit> {
                 out.train_frames += m - k - gap;
             }
             for (i, f) in frames.iter().enumerate() {
-                match side.get(&(f.recording.as_str(), f.stamp_ns)).copied().unwrap_or(0) {
+                match side
+                    .get(&(f.recording.as_str(), f.stamp_ns))
+                    .copied()
+                    .unwrap_or(0)
+                {
                     2 => out.val.push(i),
                     1 => out.dropped += 1,
                     _ => out.train.push(i),
@@ -247,9 +251,9 @@ fn forward_layer(l: &Linear, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
         l.in_features,
         0,
         if relu {
-            crate::features::cpu::Epilogue::BiasRelu
+            crate::nn::Epilogue::BiasRelu
         } else {
-            crate::features::cpu::Epilogue::Bias
+            crate::nn::Epilogue::Bias
         },
     );
     y

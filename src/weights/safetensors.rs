@@ -146,7 +146,7 @@ pub fn serialize(tensors: &[(&str, &[usize], &[f32])], metadata: &[(&str, String
         off += n;
     }
     let mut h = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap();
-    while (h.len() + 8) % 8 != 0 {
+    while !(h.len() + 8).is_multiple_of(8) {
         h.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + h.len() + off);
