@@ -1,0 +1,245 @@
+//! The command line, one module per group of commands: each command is an `Args` struct
+//! (its flags and help) with a `run` that turns them into a library call. This module holds
+//! the flag groups several commands share.
+
+pub mod image;
+pub mod offline;
+pub mod robot;
+pub mod tools;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use stepp::autoencoder::Autoencoder;
+use stepp::backend::BackendKind;
+use stepp::cost::{CostSettings, Normalize};
+use stepp::data::geometry::{Camera, Distortion, Rigid};
+use stepp::data::walk::WalkOptions;
+use stepp::engine::{EngineConfig, Stepp};
+use stepp::features::VitWeights;
+use stepp::gpu::{Gpu, GpuOptions, Precision};
+use stepp::robot::runner::RunSummary;
+use stepp::segments::SlicParams;
+use stepp::{Error, Result, npy, weights};
+
+#[derive(clap::Args, Clone)]
+pub struct WeightsArgs {
+    /// DINOv2 weights: a .pth, .safetensors or folder (default: see weights/README.md).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// Use seeded random ViT-S/14 weights (exercises the engine; features mean nothing).
+    #[arg(long, conflicts_with = "weights")]
+    pub seeded_weights: bool,
+}
+
+impl WeightsArgs {
+    pub fn load(&self) -> Result<(VitWeights, String)> {
+        if self.seeded_weights {
+            return Ok((
+                VitWeights::seeded_vits14(),
+                "seeded random ViT-S/14 (seed 1)".into(),
+            ));
+        }
+        let path = weights::manifest::backbone_path(self.weights.as_deref())?;
+        let w = VitWeights::load(&path)?;
+        let c = &w.config;
+        let label = format!(
+            "{} (dim {}, depth {}, heads {}, registers {})",
+            path.display(),
+            c.embed_dim,
+            c.depth,
+            c.heads,
+            c.registers
+        );
+        Ok((w, label))
+    }
+}
+
+#[derive(clap::Args, Clone)]
+pub struct WalkArgs {
+    #[arg(long)]
+    pub image_topic: Option<String>,
+    #[arg(long)]
+    pub camera_info_topic: Option<String>,
+    #[arg(long)]
+    pub odom_topic: Option<String>,
+    /// Camera height above the ground, m (default: from TF).
+    #[arg(long)]
+    pub camera_height: Option<f64>,
+    /// Camera optical frame in the odometry frame: "x y z qx qy qz qw" (default: from TF).
+    #[arg(long)]
+    pub extrinsic: Option<String>,
+    /// Pinhole intrinsics instead of CameraInfo: "fx fy cx cy width height".
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+}
+
+impl WalkArgs {
+    pub fn options(&self) -> Result<WalkOptions> {
+        let extrinsic = match &self.extrinsic {
+            Some(s) => {
+                let v = numbers(s, 7, "--extrinsic")?;
+                let pose = stepp::data::messages::Pose {
+                    position: [v[0], v[1], v[2]],
+                    orientation: [v[3], v[4], v[5], v[6]],
+                };
+                Some(Rigid::from_pose(&pose)?)
+            }
+            None => None,
+        };
+        let intrinsics = match &self.intrinsics {
+            Some(s) => {
+                let v = numbers(s, 6, "--intrinsics")?;
+                Some(Camera {
+                    fx: v[0],
+                    fy: v[1],
+                    cx: v[2],
+                    cy: v[3],
+                    width: v[4] as u32,
+                    height: v[5] as u32,
+                    model: Distortion::None,
+                    d: vec![],
+                })
+            }
+            None => None,
+        };
+        Ok(WalkOptions {
+            image_topic: self.image_topic.clone(),
+            camera_info_topic: self.camera_info_topic.clone(),
+            odom_topic: self.odom_topic.clone(),
+            extrinsic,
+            camera_height: self.camera_height,
+            intrinsics,
+        })
+    }
+}
+
+pub fn numbers(s: &str, n: usize, flag: &str) -> Result<Vec<f64>> {
+    let v: Vec<f64> = s
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|x| !x.is_empty())
+        .map(|x| x.parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|_| Error::Input(format!("{flag} \"{s}\": expected {n} numbers")))?;
+    if v.len() != n || v.iter().any(|x| !x.is_finite()) {
+        return Err(Error::Input(format!(
+            "{flag} \"{s}\": expected {n} finite numbers"
+        )));
+    }
+    Ok(v)
+}
+
+/// What runs a trained model: the checkpoint, the DINOv2 weights and the engine's settings
+/// (shared by infer, eval and run).
+#[derive(clap::Args, Clone)]
+pub struct ModelArgs {
+    /// The authors' .pth or a stepp .safetensors checkpoint.
+    #[arg(long)]
+    pub model: PathBuf,
+    #[command(flatten)]
+    pub weights: WeightsArgs,
+    /// paper, upstream or calibrated (default: calibrated if the checkpoint has statistics).
+    #[arg(long)]
+    pub normalize: Option<Normalize>,
+    #[arg(long, default_value_t = 700)]
+    pub size: usize,
+    #[arg(long, default_value = "f16")]
+    pub precision: Precision,
+    #[arg(long, default_value_t = 400)]
+    pub segments: usize,
+    #[arg(long, default_value = "wgpu")]
+    pub backend: BackendKind,
+}
+
+impl ModelArgs {
+    /// The engine: cost settings from the checkpoint (its default normalisation unless
+    /// given), and a warning when it was trained at another input size.
+    pub fn engine(
+        &self,
+        adapter: &Option<String>,
+        compactness: f32,
+        tweak: impl FnOnce(&mut CostSettings),
+    ) -> Result<(Stepp, Autoencoder, String)> {
+        let (w, label) = self.weights.load()?;
+        let ae = Autoencoder::load(&self.model)?;
+        if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64())
+            && trained as usize != self.size
+        {
+            eprintln!(
+                "warning: {} was trained on features at {trained}x{trained}; running at {}x{}",
+                self.model.display(),
+                self.size,
+                self.size
+            );
+        }
+        let mut cost = CostSettings::for_model(ae.stats.clone(), self.normalize)?;
+        tweak(&mut cost);
+        let slic = SlicParams {
+            segments: self.segments,
+            compactness,
+            ..Default::default()
+        };
+        let config = EngineConfig {
+            size: self.size,
+            precision: self.precision,
+            slic,
+            cost,
+        };
+        let engine = Stepp::with_backend(gpu(adapter)?, &w, &ae, config, self.backend)?;
+        eprintln!(
+            "weights: {label}; model: {} ({})",
+            self.model.display(),
+            ae.architecture()
+        );
+        Ok((engine, ae, label))
+    }
+}
+
+pub fn gpu(adapter: &Option<String>) -> Result<Arc<Gpu>> {
+    Ok(Arc::new(Gpu::new(GpuOptions {
+        adapter: adapter.clone(),
+        ..Default::default()
+    })?))
+}
+
+pub fn read_preprocessed(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
+    let (shape, data) = npy::read_f32(path)?;
+    let hw = match shape.as_slice() {
+        [3, h, w] | [1, 3, h, w] => (*h, *w),
+        other => {
+            return Err(Error::format(
+                path,
+                format!(
+                    "preprocessed input has shape {other:?}, expected (3, S, S) or (1, 3, S, S)"
+                ),
+            ));
+        }
+    };
+    Ok((hw.0, hw.1, data))
+}
+
+pub fn print_run_summary(s: &RunSummary, out: &Path) {
+    println!(
+        "{} frames in, {} processed, {} without a depth frame within tolerance, {} dropped (late) -> {}",
+        s.frames_in,
+        s.processed,
+        s.unmatched,
+        s.dropped,
+        out.display()
+    );
+    println!(
+        "achieved {:.2} frames/s over {:.1} s; latency p50 {:.0} ms, p95 {:.0} ms, p99 {:.0} ms",
+        s.processed as f64 / s.wall_s.max(1e-9),
+        s.wall_s,
+        s.percentile(0.5),
+        s.percentile(0.95),
+        s.percentile(0.99)
+    );
+    if !s.stage_ms.is_empty() && s.processed > 0 {
+        let parts: Vec<String> = s
+            .stage_ms
+            .iter()
+            .map(|(k, v)| format!("{k} {:.1}", v / s.processed as f64))
+            .collect();
+        println!("per frame (ms): {}", parts.join(", "));
+    }
+}

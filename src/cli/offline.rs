@@ -1,0 +1,640 @@
+//! The paper's offline half: synthetic walks, bag inspection, future-path projection, the
+//! training set, training and evaluation.
+
+use super::{ModelArgs, WalkArgs, WeightsArgs, gpu};
+use std::path::PathBuf;
+use stepp::autoencoder::{Autoencoder, Calibration};
+use stepp::backend::BackendKind;
+use stepp::cost::CostSettings;
+use stepp::data::bag::Bag;
+use stepp::data::path::{Horizon, PathConfig};
+use stepp::data::synth::SynthConfig;
+use stepp::data::walk::Walk;
+use stepp::engine::{EngineConfig, Stepp};
+use stepp::features::preprocess::RgbImage;
+use stepp::gpu::Precision;
+use stepp::segments::SlicParams;
+use stepp::training::dataset::{Dataset, extract_walk};
+use stepp::training::eval::{Evaluation, parse_thresholds};
+use stepp::training::train::{RowFrame, Split, TrainConfig, train};
+use stepp::{Error, Result};
+
+#[derive(clap::Args)]
+pub struct SynthArgs {
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 64)]
+    pub frames: usize,
+    /// WIDTHxHEIGHT
+    #[arg(long, default_value = "320x240")]
+    pub size: String,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+impl SynthArgs {
+    pub fn run(self, _adapter: &Option<String>) -> Result<()> {
+        let SynthArgs {
+            out,
+            frames,
+            size,
+            seed,
+        } = self;
+        let (w, h) = size
+            .split_once('x')
+            .and_then(|(a, b)| Some((a.parse().ok()?, b.parse().ok()?)))
+            .ok_or_else(|| Error::Input(format!("--size {size}: expected WIDTHxHEIGHT")))?;
+        let cfg = SynthConfig {
+            frames,
+            width: w,
+            height: h,
+            seed,
+            ..Default::default()
+        };
+        let t = std::time::Instant::now();
+        stepp::data::synth::write_walk(&out, &cfg, |f| {
+            if f % 8 == 0 || f == frames {
+                eprintln!("rendered frame {f}/{frames}");
+            }
+        })?;
+        eprintln!(
+            "wrote {} ({frames} frames {w}x{h} in {:.1} s)",
+            out.display(),
+            t.elapsed().as_secs_f64()
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct InspectArgs {
+    pub bag: PathBuf,
+}
+
+impl InspectArgs {
+    pub fn run(self, _adapter: &Option<String>) -> Result<()> {
+        let InspectArgs { bag } = self;
+        let b = Bag::open(&bag)?;
+        let topics = b.topics()?;
+        if topics.is_empty() {
+            println!("{}: no messages", bag.display());
+        }
+        let (t0, t1) = topics.iter().fold((u64::MAX, 0), |(a, c), t| {
+            (a.min(t.first_ns), c.max(t.last_ns))
+        });
+        println!(
+            "{:<32} {:<34} {:>8} {:>9}",
+            "topic", "type", "count", "rate Hz"
+        );
+        for t in &topics {
+            println!(
+                "{:<32} {:<34} {:>8} {:>9.2}",
+                t.topic,
+                t.schema,
+                t.count,
+                t.rate_hz()
+            );
+        }
+        if !topics.is_empty() {
+            println!(
+                "time range: {:.3} s to {:.3} s ({:.2} s)",
+                t0 as f64 * 1e-9,
+                t1 as f64 * 1e-9,
+                (t1 - t0) as f64 * 1e-9
+            );
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct PathArgs {
+    #[arg(long)]
+    pub bag: PathBuf,
+    #[command(flatten)]
+    pub walk: WalkArgs,
+    /// Future poses at the next N image stamps (the paper: 40)...
+    #[arg(long, default_value_t = 40)]
+    pub horizon_frames: usize,
+    /// ...or along the next D metres walked instead.
+    #[arg(long)]
+    pub horizon_m: Option<f64>,
+    /// Footprint width in metres (0: points only).
+    #[arg(long, default_value_t = 0.3)]
+    pub footprint: f64,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long)]
+    pub preview_dir: Option<PathBuf>,
+}
+
+impl PathArgs {
+    pub fn run(self, _adapter: &Option<String>) -> Result<()> {
+        let PathArgs {
+            bag,
+            walk,
+            horizon_frames,
+            horizon_m,
+            footprint,
+            out,
+            preview_dir,
+        } = self;
+        let w = Walk::open(&bag, &walk.options()?)?;
+        let cfg = PathConfig {
+            horizon: horizon_m
+                .map(Horizon::Metres)
+                .unwrap_or(Horizon::Frames(horizon_frames)),
+            camera_height: w.camera_height,
+            footprint,
+            ..Default::default()
+        };
+        let paths = stepp::data::path::walk_paths(&w, &cfg)?;
+        if let Some(dir) = &preview_dir {
+            std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+            w.for_each_image(1, |i, t, img| {
+                if let Some(p) = paths.iter().find(|p| p.stamp_ns == t) {
+                    let pic = stepp::pictures::path_preview(&img, &p.points, &p.pixels);
+                    stepp::pictures::save_png(&dir.join(format!("{i:05}_{t}.png")), &pic)?;
+                }
+                Ok(())
+            })?;
+        }
+        let json = serde_json::json!({
+            "frames": paths.iter().map(|p| serde_json::json!({"stamp_ns": p.stamp_ns, "points": p.points, "pixels": p.pixels})).collect::<Vec<_>>()
+        });
+        stepp::io::write_atomic(&out, json.to_string().as_bytes())?;
+        eprintln!(
+            "{} frames ({} outside the odometry's time range skipped), camera height {:.2} m -> {}",
+            paths.len(),
+            w.skipped,
+            w.camera_height,
+            out.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct ExtractArgs {
+    /// One or more bags (repeat --bag).
+    #[arg(long, required = true)]
+    pub bag: Vec<PathBuf>,
+    #[command(flatten)]
+    pub walk: WalkArgs,
+    #[command(flatten)]
+    pub weights: WeightsArgs,
+    #[arg(long, default_value_t = 700)]
+    pub size: usize,
+    #[arg(long, default_value = "f16")]
+    pub precision: Precision,
+    #[arg(long, default_value = "wgpu")]
+    pub backend: BackendKind,
+    /// Use every K-th image.
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    #[arg(long, default_value_t = 400)]
+    pub segments: usize,
+    #[arg(long, default_value_t = 15.0)]
+    pub compactness: f32,
+    #[arg(long, default_value_t = 40)]
+    pub horizon_frames: usize,
+    #[arg(long)]
+    pub horizon_m: Option<f64>,
+    #[arg(long, default_value_t = 0.3)]
+    pub footprint: f64,
+    /// Skip this many images at the start of each bag.
+    #[arg(long, default_value_t = 0)]
+    pub skip: usize,
+    /// Use at most this many images of each bag (after --skip).
+    #[arg(long)]
+    pub limit: Option<usize>,
+    /// Dataset folder (resumable: an interrupted run continues).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl ExtractArgs {
+    pub fn run(self, adapter: &Option<String>) -> Result<()> {
+        let ExtractArgs {
+            bag,
+            walk,
+            weights,
+            size,
+            precision,
+            backend,
+            every,
+            segments,
+            compactness,
+            horizon_frames,
+            horizon_m,
+            footprint,
+            skip,
+            limit,
+            out,
+        } = self;
+        let (w, label) = weights.load()?;
+        let config = EngineConfig {
+            size,
+            precision,
+            slic: SlicParams {
+                segments,
+                compactness,
+                ..Default::default()
+            },
+            cost: CostSettings::for_model(None, None)?,
+        };
+        let engine = Stepp::features_only(gpu(adapter)?, &w, config, backend)?;
+        let extractor = serde_json::json!({
+            "backbone": label, "size": size, "precision": engine.backbone.precision.name(),
+            "segments": segments, "compactness": compactness,
+        });
+        let mut ds = Dataset::open_or_create(&out, w.config.embed_dim, extractor)?;
+        let resumed = ds.rows.len();
+        for b in &bag {
+            let walk = Walk::open(b, &walk.options()?)?;
+            let cfg = PathConfig {
+                horizon: horizon_m
+                    .map(Horizon::Metres)
+                    .unwrap_or(Horizon::Frames(horizon_frames)),
+                camera_height: walk.camera_height,
+                footprint,
+                ..Default::default()
+            };
+            let paths = stepp::data::path::walk_paths(&walk, &cfg)?;
+            let name = b.display().to_string();
+            let selected: Vec<u64> = walk
+                .image_stamps
+                .iter()
+                .step_by(every.max(1))
+                .skip(skip)
+                .take(limit.unwrap_or(usize::MAX))
+                .copied()
+                .collect();
+            let start = std::time::Instant::now();
+            let mut last_report = -1.0f64;
+            extract_walk(
+                &engine,
+                &walk,
+                &paths,
+                &mut ds,
+                &name,
+                &selected,
+                |done, total, rows| {
+                    let el = start.elapsed().as_secs_f64();
+                    if el - last_report >= 1.0 || done == total {
+                        last_report = el;
+                        let fps = done as f64 / el.max(1e-9);
+                        eprintln!(
+                            "{name}: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s, {rows} rows",
+                            (total - done) as f64 / fps.max(1e-9)
+                        );
+                    }
+                },
+            )?;
+            if walk.skipped > 0 {
+                eprintln!(
+                    "{name}: {} images outside the odometry's time range skipped",
+                    walk.skipped
+                );
+            }
+        }
+        ds.write_npy()?;
+        eprintln!(
+            "dataset {}: {} rows ({} new)",
+            out.display(),
+            ds.rows.len(),
+            ds.rows.len() - resumed
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct TrainArgs {
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, default_value_t = 200)]
+    pub epochs: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Layer widths, e.g. 384-256-128-64-32-64-128-256-384 (the paper's, the default).
+    #[arg(long)]
+    pub arch: Option<String>,
+    #[arg(long, default_value_t = 5)]
+    pub val_every: usize,
+    /// Validation: time (the last 20% of each bag's frames, the default) or rows (a random
+    /// 20% of rows: near-duplicates of training rows, so an optimistic loss).
+    #[arg(long, default_value = "time")]
+    pub split: Split,
+    /// Time split: frames before each held-out block used for neither side.
+    #[arg(long, default_value_t = 5)]
+    pub val_gap_frames: usize,
+    /// Calibration rule recorded in the checkpoint: p95 or mean+3std (for comparison).
+    #[arg(long, default_value = "p95")]
+    pub calibration: Calibration,
+}
+
+impl TrainArgs {
+    pub fn run(self, _adapter: &Option<String>) -> Result<()> {
+        let TrainArgs {
+            dataset,
+            out,
+            epochs,
+            seed,
+            arch,
+            val_every,
+            split,
+            val_gap_frames,
+            calibration,
+        } = self;
+        let mut feats = vec![];
+        let mut frames = vec![];
+        let mut dim = 0;
+        let mut extractor = serde_json::Value::Null;
+        for d in &dataset {
+            let ds = Dataset::open(d)?;
+            if dim != 0 && ds.dim != dim {
+                return Err(Error::format(
+                    d,
+                    format!("holds {}-dim features, the others {dim}-dim", ds.dim),
+                ));
+            }
+            dim = ds.dim;
+            if extractor.is_null() {
+                extractor = ds.extractor.clone();
+            } else if extractor != ds.extractor {
+                eprintln!(
+                    "warning: {} was extracted with other settings ({})",
+                    d.display(),
+                    ds.extractor
+                );
+            }
+            feats.extend_from_slice(&ds.features);
+            // The same bag in two datasets is two recordings for the split.
+            frames.extend(ds.rows.iter().map(|r| RowFrame {
+                recording: format!("{}#{}", d.display(), r.bag),
+                stamp_ns: r.stamp_ns,
+            }));
+        }
+        let widths = match &arch {
+            Some(a) => a
+                .split('-')
+                .map(|x| x.parse::<usize>())
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(|_| {
+                    Error::Input(format!("--arch {a}: expected widths like 384-256-384"))
+                })?,
+            None => {
+                let mut w = Autoencoder::PAPER_WIDTHS.to_vec();
+                let n = w.len();
+                w[0] = dim;
+                w[n - 1] = dim;
+                w
+            }
+        };
+        let cfg = TrainConfig {
+            widths,
+            epochs,
+            seed,
+            val_every,
+            split,
+            gap_frames: val_gap_frames,
+            calibration,
+            ..Default::default()
+        };
+        let rows = feats.len() / dim.max(1);
+        eprintln!(
+            "training {} on {rows} rows",
+            cfg.widths
+                .iter()
+                .map(|w| w.to_string())
+                .collect::<Vec<_>>()
+                .join("-")
+        );
+        let mut trained = train(&feats, dim, &frames, &cfg, |e, eta| {
+            if let Some(v) = e.val_loss {
+                eprintln!(
+                    "epoch {}/{epochs}: train {:.5}, validation {v:.5}, ETA {eta:.0} s",
+                    e.epoch, e.train_loss
+                );
+            }
+        })?;
+        trained.model.extractor = Some(extractor);
+        trained.model.save(&out)?;
+        let plot = out.with_extension("loss.png");
+        stepp::pictures::save_png(&plot, &stepp::training::train::loss_plot(&trained.log))?;
+        let st = trained.model.stats.clone().unwrap();
+        let summary = serde_json::json!({
+            "model": out.display().to_string(), "architecture": trained.model.architecture(),
+            "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
+            "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
+            "split": cfg.split.name(), "val_frames": trained.split.val_frames,
+            "train_frames": trained.split.train_frames, "gap_rows": trained.split.dropped,
+            "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95, "rule": st.rule.name()},
+        });
+        stepp::io::write_atomic(
+            &out.with_extension("summary.json"),
+            serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
+        )?;
+        println!("{}", serde_json::to_string_pretty(&summary).unwrap());
+        eprintln!(
+            "loss curve (blue train, red validation, log scale): {}",
+            plot.display()
+        );
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    pub m: ModelArgs,
+    /// Images folder (with --labels: PNG masks of the same names, non-zero = traversable)...
+    #[arg(long, requires = "labels")]
+    pub images: Option<PathBuf>,
+    #[arg(long)]
+    pub labels: Option<PathBuf>,
+    /// ...or a bag whose frames carry masks on --mask-topic.
+    #[arg(long, conflicts_with = "images")]
+    pub bag: Option<PathBuf>,
+    #[arg(long, default_value = "/ground_truth/traversable")]
+    pub mask_topic: String,
+    #[command(flatten)]
+    pub walk: WalkArgs,
+    #[arg(long, default_value_t = 0)]
+    pub skip: usize,
+    #[arg(long)]
+    pub limit: Option<usize>,
+    #[arg(long, default_value = "0:1:0.05")]
+    pub thresholds: String,
+    /// Accuracy-vs-threshold plot.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl EvalArgs {
+    pub fn run(self, adapter: &Option<String>) -> Result<()> {
+        let EvalArgs {
+            m,
+            images,
+            labels,
+            bag,
+            mask_topic,
+            walk,
+            skip,
+            limit,
+            thresholds,
+            plot,
+            json,
+        } = self;
+        let (engine, _, label) = m.engine(adapter, 15.0, |_| {})?;
+        // The grid, plus the thresholds a robot would run with: the paper's fixed one and
+        // the checkpoint's calibrated one.
+        let fixed = engine.config.cost.threshold();
+        let calibrated = engine.config.cost.calibrated_threshold();
+        let mut grid = parse_thresholds(&thresholds).map_err(Error::Input)?;
+        grid.push(fixed);
+        grid.extend(calibrated);
+        let mut ev = Evaluation::new(grid);
+        let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
+            let f = engine.process(img)?;
+            ev.add(&f.cost, mask);
+            Ok(())
+        };
+        match (&images, &labels, &bag) {
+            (Some(idir), Some(ldir), _) => {
+                let mut files: Vec<PathBuf> = std::fs::read_dir(idir)
+                    .map_err(|e| Error::io(idir, e))?
+                    .filter_map(|e| e.ok().map(|e| e.path()))
+                    .filter(|p| p.is_file())
+                    .collect();
+                files.sort();
+                for f in files.iter().skip(skip).take(limit.unwrap_or(usize::MAX)) {
+                    let img = RgbImage::open(f)?;
+                    let stem = f
+                        .file_stem()
+                        .unwrap_or_default()
+                        .to_string_lossy()
+                        .to_string();
+                    let lp = ldir.join(format!("{stem}.png"));
+                    let lab = RgbImage::open(&lp)?;
+                    if (lab.width, lab.height) != (img.width, img.height) {
+                        return Err(Error::format(
+                            &lp,
+                            format!(
+                                "mask is {}x{}, its image {}x{}",
+                                lab.width, lab.height, img.width, img.height
+                            ),
+                        ));
+                    }
+                    let mask: Vec<bool> = lab
+                        .data
+                        .chunks_exact(3)
+                        .map(|p| p.iter().any(|&v| v > 0))
+                        .collect();
+                    add(&img, &mask)?;
+                }
+            }
+            (_, _, Some(b)) => {
+                let wk = Walk::open(b, &walk.options()?)?;
+                let bagf = Bag::open(b)?;
+                let mut masks = std::collections::HashMap::new();
+                for m in bagf.messages()? {
+                    let m = m?;
+                    if m.topic() == mask_topic {
+                        let what = format!("{}: {}", b.display(), m.describe());
+                        let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, &what)?;
+                        masks.insert(
+                            h.stamp_ns,
+                            img.data
+                                .chunks_exact(3)
+                                .map(|p| p[0] > 0)
+                                .collect::<Vec<bool>>(),
+                        );
+                    }
+                }
+                if masks.is_empty() {
+                    return Err(Error::format(b, format!("has no masks on {mask_topic}")));
+                }
+                let keep: std::collections::HashSet<u64> = wk
+                    .image_stamps
+                    .iter()
+                    .skip(skip)
+                    .take(limit.unwrap_or(usize::MAX))
+                    .copied()
+                    .collect();
+                wk.for_each_image(1, |_, t, img| {
+                    if let (true, Some(mask)) = (keep.contains(&t), masks.get(&t)) {
+                        add(&img, mask)?;
+                    }
+                    Ok(())
+                })?;
+            }
+            _ => return Err(Error::Input("give --images and --labels, or --bag".into())),
+        }
+        let results = ev.results();
+        println!("weights: {label}; {} frames", ev.frames);
+        println!(
+            "{:>9} {:>9} {:>9} {:>9} {:>9}",
+            "threshold", "accuracy", "IoU", "precision", "recall"
+        );
+        for r in &results {
+            println!(
+                "{:>9.2} {:>9.4} {:>9.4} {:>9.4} {:>9.4}",
+                r.threshold, r.accuracy, r.iou, r.precision, r.recall
+            );
+        }
+        let best = ev
+            .best()
+            .ok_or_else(|| Error::Input("no thresholds".into()))?;
+        let at_fixed = ev.at(fixed).expect("the fixed threshold is on the grid");
+        let at_calibrated = calibrated.and_then(|c| ev.at(c));
+        println!(
+            "at the paper's fixed threshold {:.2}: accuracy {:.4}, IoU {:.4}",
+            at_fixed.threshold, at_fixed.accuracy, at_fixed.iou
+        );
+        if let Some(c) = &at_calibrated {
+            println!(
+                "at the checkpoint's calibrated threshold {:.2} (95% of its held-out walked terrain below): accuracy {:.4}, IoU {:.4}",
+                c.threshold, c.accuracy, c.iou
+            );
+        }
+        println!(
+            "best threshold {:.2} (chosen on these labels): accuracy {:.4} (constant predictor {:.4}), IoU {:.4}",
+            best.threshold,
+            best.accuracy,
+            ev.constant_accuracy(),
+            best.iou
+        );
+        if let Some(p) = plot {
+            let acc: Vec<(f64, f64)> = results
+                .iter()
+                .map(|r| (r.threshold as f64, r.accuracy))
+                .collect();
+            let iou: Vec<(f64, f64)> = results
+                .iter()
+                .map(|r| (r.threshold as f64, r.iou))
+                .collect();
+            stepp::pictures::save_png(
+                &p,
+                &stepp::pictures::line_plot(
+                    &[(&acc, [31, 119, 180]), (&iou, [44, 160, 44])],
+                    false,
+                ),
+            )?;
+        }
+        if let Some(j) = json {
+            let v = serde_json::json!({
+                "frames": ev.frames, "constant_accuracy": ev.constant_accuracy(),
+                "best": best, "fixed": at_fixed, "calibrated": at_calibrated,
+                "thresholds": results.iter().map(|r| serde_json::json!({"threshold": r.threshold, "accuracy": r.accuracy, "iou": r.iou, "precision": r.precision, "recall": r.recall})).collect::<Vec<_>>(),
+            });
+            stepp::io::write_atomic(&j, serde_json::to_string_pretty(&v).unwrap().as_bytes())?;
+        }
+        Ok(())
+    }
+}

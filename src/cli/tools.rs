@@ -1,0 +1,215 @@
+//! The machinery around the pipeline: adapters, benchmarks and the fuzzer.
+
+use super::{WeightsArgs, gpu};
+use std::path::PathBuf;
+use stepp::backend::BackendKind;
+use stepp::gpu::Precision;
+use stepp::{Error, Result, bench};
+
+pub fn adapters(_adapter: &Option<String>) -> Result<()> {
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle());
+    let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+    if adapters.is_empty() {
+        println!(
+            "no adapters (install a Vulkan driver, e.g. apt-get install -y mesa-vulkan-drivers)"
+        );
+    }
+    for a in adapters {
+        let i = a.get_info();
+        let f16 = a.features().contains(wgpu::Features::SHADER_F16);
+        println!(
+            "{} ({:?}, {:?}, driver {} {}), shader-f16: {f16}",
+            i.name, i.backend, i.device_type, i.driver, i.driver_info
+        );
+    }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub weights: WeightsArgs,
+    #[arg(long, value_delimiter = ',', default_value = "wgpu,onnx")]
+    pub backends: Vec<BackendKind>,
+    #[arg(long, value_delimiter = ',', default_value = "224,448,700")]
+    pub sizes: Vec<usize>,
+    #[arg(long, value_delimiter = ',', default_value = "f16,f32")]
+    pub precision: Vec<Precision>,
+    #[arg(long, default_value_t = 3)]
+    pub frames: usize,
+    /// Per-kernel GPU times (timestamp queries) for each size.
+    #[arg(long)]
+    pub profile: bool,
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl BenchArgs {
+    pub fn run(self, adapter: &Option<String>) -> Result<()> {
+        let BenchArgs {
+            weights,
+            backends,
+            sizes,
+            precision,
+            frames,
+            profile,
+            json,
+        } = self;
+        let (w, label) = weights.load()?;
+        for &s in &sizes {
+            stepp::features::vit::check_input_size(s, s)?;
+        }
+        let report = bench::run(
+            gpu(adapter)?,
+            &w,
+            &label,
+            &bench::BenchOptions {
+                sizes,
+                precisions: precision,
+                frames,
+                profile,
+                backends,
+            },
+        )?;
+        if let Some(p) = json {
+            stepp::io::write_atomic(
+                &p,
+                serde_json::to_string_pretty(&report).unwrap().as_bytes(),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct FuzzArgs {
+    /// Comma-separated targets, or "all": pth, pickle, safetensors, npy, mcap, cdr, image, tum, config.
+    #[arg(long, value_delimiter = ',', default_value = "all")]
+    pub targets: Vec<String>,
+    /// Executions per target.
+    #[arg(long, default_value_t = 10_000)]
+    pub execs: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Address-space cap of each target's process, MiB.
+    #[arg(long, default_value_t = 2048)]
+    pub mem_mb: u64,
+    /// An execution slower than this fails the campaign, ms.
+    #[arg(long, default_value_t = 1000.0)]
+    pub slow_ms: f64,
+    /// An execution running this long is killed as hung, s.
+    #[arg(long, default_value_t = 30.0)]
+    pub hang_s: f64,
+    /// Folder for failing inputs.
+    #[arg(long, default_value = "fuzz-crashes")]
+    pub crashes: PathBuf,
+    /// Write the reports as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// TARGET:INDEX: write that input of the campaign (--seed) to --out instead of fuzzing.
+    #[arg(long, requires = "out")]
+    pub replay: Option<String>,
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[arg(long, hide = true)]
+    pub child: bool,
+    #[arg(long, hide = true)]
+    pub progress_file: Option<PathBuf>,
+}
+
+pub fn fuzz(a: FuzzArgs) -> Result<()> {
+    use stepp::fuzz;
+    let all: Vec<String> = fuzz::targets().iter().map(|t| t.name.to_string()).collect();
+    let targets = if a.targets.iter().any(|t| t == "all") {
+        all
+    } else {
+        a.targets.clone()
+    };
+    if a.child {
+        let progress = a
+            .progress_file
+            .as_deref()
+            .ok_or_else(|| Error::Input("--child needs --progress-file".into()))?;
+        return fuzz::child(&targets[0], a.execs, a.seed, a.slow_ms, a.hang_s, progress);
+    }
+    if let Some(r) = &a.replay {
+        let (name, index) = r
+            .split_once(':')
+            .and_then(|(n, i)| Some((n, i.parse::<u64>().ok()?)))
+            .ok_or_else(|| Error::Input(format!("--replay '{r}': expected TARGET:INDEX")))?;
+        let target = fuzz::targets()
+            .into_iter()
+            .find(|t| t.name == name)
+            .ok_or_else(|| Error::Input(format!("unknown fuzz target '{name}'")))?;
+        let out = a.out.as_deref().expect("clap requires --out");
+        stepp::io::write_atomic(out, &fuzz::input(name, &(target.seeds)(), a.seed, index))?;
+        eprintln!(
+            "wrote input {index} of {name} (seed {}) to {}",
+            a.seed,
+            out.display()
+        );
+        return Ok(());
+    }
+    let exe = std::env::current_exe().map_err(|e| Error::Input(format!("own executable: {e}")))?;
+    let opts = fuzz::Options {
+        targets,
+        execs: a.execs,
+        seed: a.seed,
+        mem_mb: a.mem_mb,
+        slow_ms: a.slow_ms,
+        hang_s: a.hang_s,
+        crashes: Some(a.crashes.clone()),
+        quiet: false,
+    };
+    eprintln!(
+        "fuzzing {} target(s), {} executions each, seed {}, memory cap {} MiB per target",
+        opts.targets.len(),
+        opts.execs,
+        opts.seed,
+        opts.mem_mb
+    );
+    let reports = fuzz::supervise(&exe, &opts)?;
+    println!(
+        "| target | executions | refused | accepted | panics | aborts/hangs | slowest ms | peak RSS MiB | execs/s |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for r in &reports {
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {:.0} | {:.0} |",
+            r.target,
+            r.execs,
+            r.refused,
+            r.accepted,
+            r.panics.len(),
+            r.died.as_deref().unwrap_or("0"),
+            r.max_exec_ms,
+            r.peak_rss_kib as f64 / 1024.0,
+            r.execs as f64 / r.seconds.max(1e-9)
+        );
+        for (i, m) in r.panics.iter().take(3) {
+            println!("  panic at input {i}: {m}");
+        }
+        for (i, ms) in r.slow.iter().take(3) {
+            println!("  slow input {i}: {ms:.0} ms");
+        }
+    }
+    if let Some(p) = &a.json {
+        stepp::io::write_atomic(
+            p,
+            serde_json::to_string_pretty(&reports).unwrap().as_bytes(),
+        )?;
+    }
+    let bad: Vec<&str> = reports
+        .iter()
+        .filter(|r| !r.clean())
+        .map(|r| r.target.as_str())
+        .collect();
+    if !bad.is_empty() {
+        return Err(Error::Input(format!(
+            "fuzzing found failures in {}; failing inputs are in {} (replay one with --replay TARGET:INDEX --out F)",
+            bad.join(", "),
+            a.crashes.display()
+        )));
+    }
+    Ok(())
+}
