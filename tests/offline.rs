@@ -118,6 +118,41 @@ fn synth_extract_train_eval_beats_a_constant_predictor() {
         acc > constant + 0.02,
         "held-out accuracy {acc:.4} does not beat the constant predictor's {constant:.4}"
     );
+    // Inference takes the extraction settings the checkpoint recorded (size 112, 60
+    // superpixels) unless a flag overrides them, and says so when one does.
+    let photo = fixture("preprocess/cv2_140x98.png")
+        .to_string_lossy()
+        .into_owned();
+    let (segs, cost) = (p("segs.npy"), p("cost.npy"));
+    let infer = |extra: &[&str]| {
+        let mut a = vec![
+            "infer",
+            "--image",
+            &photo,
+            "--model",
+            &model,
+            "--weights",
+            &weights,
+            "--precision",
+            "f32",
+            "--out",
+            &cost,
+            "--segments-out",
+            &segs,
+        ];
+        a.extend(extra);
+        stepp(&a)
+    };
+    let log = infer(&[]);
+    assert!(!log.contains("warning"), "{log}");
+    let header = |f: &str| String::from_utf8_lossy(&std::fs::read(f).unwrap()[..128]).into_owned();
+    assert!(header(&segs).contains("(112, 112)"), "{}", header(&segs));
+    let log = infer(&["--size", "56"]);
+    assert!(
+        log.contains("was trained with --size 112; running with --size 56"),
+        "{log}"
+    );
+    assert!(header(&segs).contains("(56, 56)"));
     // Two datasets combine (the paper's Table 1 mixes sources).
     let model2 = p("model2.safetensors");
     let log = stepp(&[

@@ -218,8 +218,6 @@ pub struct InferArgs {
     pub image: PathBuf,
     #[command(flatten)]
     pub m: ModelArgs,
-    #[arg(long, default_value_t = 15.0)]
-    pub compactness: f32,
     /// Cost of superpixels that miss every feature-grid cell.
     #[arg(long, default_value_t = 1.0)]
     pub absent_cost: f32,
@@ -241,7 +239,6 @@ impl InferArgs {
         let InferArgs {
             image,
             m,
-            compactness,
             absent_cost,
             bilinear,
             out,
@@ -249,7 +246,7 @@ impl InferArgs {
             segments_out,
         } = self;
         let img = RgbImage::open(&image)?;
-        let (engine, _, _) = m.engine(adapter, compactness, |c| {
+        let (engine, _, _) = m.engine(adapter, |c| {
             c.absent_cost = absent_cost;
             c.bilinear = bilinear;
         })?;
@@ -272,7 +269,8 @@ impl InferArgs {
         if let Some(p) = segments_out {
             let d = engine.last_segments(img.width, img.height)?;
             let labels: Vec<i32> = d.labels.iter().map(|&l| l as i32).collect();
-            npy::write_i32(&p, &[m.size, m.size], &labels)?;
+            let s = engine.config.size;
+            npy::write_i32(&p, &[s, s], &labels)?;
         }
         Ok(())
     }

@@ -140,46 +140,60 @@ pub struct ModelArgs {
     /// paper, upstream or calibrated (default: calibrated if the checkpoint has statistics).
     #[arg(long)]
     pub normalize: Option<Normalize>,
-    #[arg(long, default_value_t = 700)]
-    pub size: usize,
+    /// Backbone input side (default: what the checkpoint's features were extracted at,
+    /// else 700).
+    #[arg(long)]
+    pub size: Option<usize>,
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
-    #[arg(long, default_value_t = 400)]
-    pub segments: usize,
+    /// SLIC superpixels (default: the checkpoint's extraction setting, else 400).
+    #[arg(long)]
+    pub segments: Option<usize>,
+    /// SLIC compactness (default: the checkpoint's extraction setting, else 15, the paper's).
+    #[arg(long)]
+    pub compactness: Option<f32>,
     #[arg(long, default_value = "wgpu")]
     pub backend: BackendKind,
 }
 
 impl ModelArgs {
     /// The engine: cost settings from the checkpoint (its default normalisation unless
-    /// given), and a warning when it was trained at another input size.
+    /// given), and the input size and superpixel settings its training features were
+    /// extracted with (a flag overrides them, with a warning when it differs).
     pub fn engine(
         &self,
         adapter: &Option<String>,
-        compactness: f32,
         tweak: impl FnOnce(&mut CostSettings),
     ) -> Result<(Stepp, Autoencoder, String)> {
         let (w, label) = self.weights.load()?;
         let ae = Autoencoder::load(&self.model)?;
-        if let Some(trained) = ae.extractor.as_ref().and_then(|e| e["size"].as_u64())
-            && trained as usize != self.size
-        {
-            eprintln!(
-                "warning: {} was trained on features at {trained}x{trained}; running at {}x{}",
-                self.model.display(),
-                self.size,
-                self.size
-            );
-        }
+        let recorded = |key: &str| ae.extractor.as_ref().and_then(|e| e[key].as_f64());
+        let setting = |flag: Option<f64>, key: &str, default: f64| -> f64 {
+            match (flag, recorded(key)) {
+                (Some(f), Some(r)) if (f - r).abs() > 1e-6 => {
+                    eprintln!(
+                        "warning: {} was trained with --{key} {r}; running with --{key} {f}",
+                        self.model.display()
+                    );
+                    f
+                }
+                (Some(f), _) => f,
+                (None, Some(r)) => r,
+                (None, None) => default,
+            }
+        };
+        let size = setting(self.size.map(|v| v as f64), "size", 700.0) as usize;
+        let segments = setting(self.segments.map(|v| v as f64), "segments", 400.0) as usize;
+        let compactness = setting(self.compactness.map(f64::from), "compactness", 15.0) as f32;
         let mut cost = CostSettings::for_model(ae.stats.clone(), self.normalize)?;
         tweak(&mut cost);
         let slic = SlicParams {
-            segments: self.segments,
+            segments,
             compactness,
             ..Default::default()
         };
         let config = EngineConfig {
-            size: self.size,
+            size,
             precision: self.precision,
             slic,
             cost,

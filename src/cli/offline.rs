@@ -491,7 +491,7 @@ impl EvalArgs {
             plot,
             json,
         } = self;
-        let (engine, _, label) = m.engine(adapter, 15.0, |_| {})?;
+        let (engine, _, label) = m.engine(adapter, |_| {})?;
         // The grid, plus the thresholds a robot would run with: the paper's fixed one and
         // the checkpoint's calibrated one.
         let fixed = engine.config.cost.threshold();

@@ -53,7 +53,7 @@ impl RunArgs {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
         };
-        let (engine, _, _) = m.engine(adapter, 15.0, |_| {})?;
+        let (engine, _, _) = m.engine(adapter, |_| {})?;
         let wk = Walk::open(&bag, &walk.options()?)?;
         let pipeline = Arc::new(Pipeline::new(engine, wk.camera.clone(), run_cfg));
         let opts = RunOptions {

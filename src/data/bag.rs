@@ -427,12 +427,12 @@ fn check_chunks(path: &Path, b: &[u8]) -> Result<u64> {
                 let compression = b.get(body + 32..body + 32 + clen as usize).unwrap_or(&[]);
                 let records = body as u64 + 32 + clen as u64;
                 let compressed = u64_at(records as usize).unwrap_or(0);
+                // What the file can actually hold of the records, however long they claim to be.
+                let held = compressed.min((b.len() as u64).saturating_sub(records + 8));
                 let most = if compression.is_empty() {
-                    compressed
+                    held
                 } else {
-                    compressed
-                        .saturating_mul(MAX_CHUNK_RATIO)
-                        .min(MAX_CHUNK_BYTES)
+                    held.saturating_mul(MAX_CHUNK_RATIO).min(MAX_CHUNK_BYTES)
                 };
                 largest = largest.max(size);
                 if compression.is_empty() {
@@ -444,8 +444,12 @@ fn check_chunks(path: &Path, b: &[u8]) -> Result<u64> {
                     return Err(Error::format(
                         path,
                         format!(
-                            "corrupt MCAP: the chunk at byte {p} states {size} bytes uncompressed, more than its {compressed} {} bytes can hold (at most {most})",
-                            String::from_utf8_lossy(compression)
+                            "corrupt MCAP: the chunk at byte {p} states {size} bytes uncompressed, more than its {compressed} bytes of {} records can hold (at most {most})",
+                            if compression.is_empty() {
+                                "uncompressed".into()
+                            } else {
+                                String::from_utf8_lossy(compression)
+                            }
                         ),
                     ));
                 }

@@ -36,6 +36,11 @@ impl<'a> CdrReader<'a> {
         })
     }
 
+    /// An error naming the message and the byte where decoding stood.
+    pub fn error(&self, msg: &str) -> Error {
+        self.err(msg)
+    }
+
     fn err(&self, msg: &str) -> Error {
         Error::Input(format!(
             "{}: {msg} at byte {} of {}",

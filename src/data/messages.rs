@@ -2,7 +2,7 @@
 //! hand after their message definitions (`ros2msg` text, kept here for the MCAP schemas).
 
 use super::cdr::{CdrReader, CdrWriter};
-use crate::error::{Error, Result};
+use crate::error::Result;
 
 #[derive(Clone, Debug, PartialEq)]
 pub struct Header {
@@ -11,14 +11,14 @@ pub struct Header {
     pub frame_id: String,
 }
 
-fn header(r: &mut CdrReader) -> Result<Header> {
+/// A `std_msgs/Header`: the stamp (checked: non-negative seconds, nanoseconds below 10^9)
+/// and the frame. Every message's header is read by this one function.
+pub fn header(r: &mut CdrReader) -> Result<Header> {
     let sec = r.i32()?;
     let nsec = r.u32()?;
     let frame_id = r.string()?;
     if sec < 0 || nsec >= 1_000_000_000 {
-        return Err(Error::Input(format!(
-            "header stamp {sec}.{nsec:09} is not a valid time"
-        )));
+        return Err(r.error(&format!("header stamp {sec}.{nsec:09} is not a valid time")));
     }
     Ok(Header {
         stamp_ns: sec as u64 * 1_000_000_000 + nsec as u64,

@@ -206,7 +206,7 @@ pub fn pointcloud2(points: &[CostPoint], stamp_ns: u64) -> Vec<u8> {
 /// Decode a PointCloud2 written by `pointcloud2` (x, y, z, intensity).
 pub fn decode_pointcloud2(data: &[u8]) -> Result<Vec<[f32; 4]>> {
     let mut r = crate::data::cdr::CdrReader::new(data, "PointCloud2")?;
-    let (_sec, _nsec, _frame) = (r.i32()?, r.u32()?, r.string()?);
+    crate::data::messages::header(&mut r)?;
     let (_h, _w) = (r.u32()?, r.u32()?);
     let nf = r.seq_len(13)?; // name length, offset, datatype, count
     for _ in 0..nf {

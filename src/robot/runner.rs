@@ -14,7 +14,7 @@ use crate::data::bag::Bag;
 use crate::data::cdr::CdrReader;
 use crate::data::frames::{Depth, decode_depth, decode_rgb};
 use crate::data::geometry::{Camera, Rigid};
-use crate::data::messages::{CompressedImage, Header, Image};
+use crate::data::messages::{CompressedImage, Header, Image, header};
 use crate::data::schemas;
 use crate::data::walk::Walk;
 use crate::engine::{CostFrame, Stepp};
@@ -280,19 +280,16 @@ pub fn run_bag(
     for m in bag.messages()? {
         let m = m?;
         if m.topic() == depth_topic {
-            let mut r = CdrReader::new(&m.data, &depth_topic)?;
-            let (sec, nsec, frame) = (r.i32()?, r.u32()?, r.string()?);
-            depth_stamps.push(sec as u64 * 1_000_000_000 + nsec as u64);
-            depth_frame = frame;
+            let h = header(&mut CdrReader::new(&m.data, &depth_topic)?)?;
+            depth_stamps.push(h.stamp_ns);
+            depth_frame = h.frame_id;
         }
     }
     depth_stamps.sort();
     let image_frame = {
         let mut f = String::new();
         if let Some(m) = bag.first_message(&walk.image_topic)? {
-            let mut r = CdrReader::new(&m.data, &walk.image_topic)?;
-            let _ = (r.i32()?, r.u32()?);
-            f = r.string()?;
+            f = header(&mut CdrReader::new(&m.data, &walk.image_topic)?)?.frame_id;
         }
         f
     };
@@ -480,9 +477,7 @@ pub fn run_bag(
                     pending_rgb.insert(h.stamp_ns, img);
                 }
             } else if m.topic() == depth_topic {
-                let mut r = CdrReader::new(&m.data, &what)?;
-                let (sec, nsec) = (r.i32()?, r.u32()?);
-                let t = sec as u64 * 1_000_000_000 + nsec as u64;
+                let t = header(&mut CdrReader::new(&m.data, &what)?)?.stamp_ns;
                 if depth_users.contains_key(&t) {
                     depths.insert(t, decode_depth(&m.data, &what)?);
                 }
