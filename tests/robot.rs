@@ -623,3 +623,63 @@ fn realtime_replay_drops_what_a_slow_engine_cannot_take() {
         assert_eq!(stamps.last(), walk.image_stamps.last());
     }
 }
+
+/// The synchroniser pairs each image with the nearest depth frame within the tolerance, in
+/// a single streaming pass: an image is decided only once depth past its stamp plus the
+/// tolerance has been seen (or the input ends), and unmatched images are counted.
+#[test]
+fn the_synchroniser_pairs_nearest_depth_while_streaming() {
+    use stepp::data::frames::Depth;
+    use stepp::robot::sync::Synchroniser;
+    let ms = 1_000_000u64;
+    let depth = |v: f32| Depth {
+        width: 1,
+        height: 1,
+        metres: vec![v],
+        header: stepp::data::messages::Header {
+            stamp_ns: 0,
+            frame_id: "d".into(),
+        },
+    };
+    let rgb = || stepp::features::preprocess::RgbImage {
+        width: 1,
+        height: 1,
+        data: vec![0; 3],
+    };
+    let mut s = Synchroniser::new(50 * ms);
+    s.push_depth(100 * ms, depth(1.0));
+    s.push_rgb(130 * ms, rgb()); // nearest: 100 (30 ms) or 150 (20 ms), once 150 is seen
+    assert!(
+        s.ready().is_empty(),
+        "decided before a nearer depth could arrive"
+    );
+    s.push_depth(150 * ms, depth(2.0));
+    assert!(
+        s.ready().is_empty(),
+        "150 < 130 + 50: a nearer depth may still come"
+    );
+    s.push_depth(200 * ms, depth(3.0));
+    let r = s.ready();
+    assert_eq!(r.len(), 1);
+    assert_eq!((r[0].stamp_ns, r[0].depth.metres[0]), (130 * ms, 2.0));
+    // two images share one depth frame; one image has none within 50 ms
+    s.push_rgb(205 * ms, rgb());
+    s.push_rgb(210 * ms, rgb());
+    s.push_rgb(400 * ms, rgb());
+    s.push_depth(500 * ms, depth(4.0));
+    let r = s.ready();
+    let got: Vec<(u64, f32)> = r
+        .iter()
+        .map(|p| (p.stamp_ns / ms, p.depth.metres[0]))
+        .collect();
+    assert_eq!(got, vec![(205, 3.0), (210, 3.0)]);
+    assert_eq!(
+        s.unmatched, 1,
+        "the image at 400 ms has no depth within 50 ms"
+    );
+    // the end of the input decides what is left
+    s.push_rgb(520 * ms, rgb());
+    assert!(s.ready().is_empty());
+    let r = s.finish();
+    assert_eq!((r.len(), r[0].depth.metres[0]), (1, 4.0));
+}

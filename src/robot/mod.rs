@@ -3,3 +3,6 @@
 
 pub mod cloud;
 pub mod runner;
+pub mod source;
+pub mod sync;
+pub mod writer;

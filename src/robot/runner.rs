@@ -4,18 +4,18 @@
 //! `--realtime` replays at the recorded rate like the live system: a queue of one, the
 //! newest frame wins, late frames are dropped and counted, latency from stamp to cloud.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-use super::cloud::{CloudConfig, CostPoint, TerrainMemory, depth_points, pointcloud2};
-use crate::data::bag::Bag;
-use crate::data::cdr::CdrReader;
-use crate::data::frames::{Depth, decode_depth, decode_rgb};
+use super::cloud::{CloudConfig, CostPoint, TerrainMemory, depth_points};
+use super::source::{BagSource, SourceStats};
+use super::writer::RunWriter;
+use crate::data::bag::BagMessage;
+use crate::data::frames::Depth;
 use crate::data::geometry::{Camera, Rigid};
-use crate::data::messages::{CompressedImage, Header, Image, header};
-use crate::data::schemas;
+use crate::data::messages::Header;
 use crate::data::walk::Walk;
 use crate::engine::{CostFrame, Stepp};
 use crate::error::{Error, Result};
@@ -214,55 +214,37 @@ pub struct RunOptions {
     pub keep_costs: bool,
 }
 
-/// The realtime replay's queue of one: (frame waiting with its arrival time, feeder done,
-/// frames dropped), and the worker's wake-up.
-type Slot = (Mutex<(Option<(Frame, Instant)>, bool, usize)>, Condvar);
+pub use super::writer::{CLOUD_TOPIC, COST_TOPIC, OVERLAY_TOPIC};
 
-pub const COST_TOPIC: &str = "/stepp/cost";
-pub const OVERLAY_TOPIC: &str = "/stepp/overlay";
-pub const CLOUD_TOPIC: &str = "/stepp/cloud";
-
-fn find_depth_topic(bag: &Bag, explicit: Option<&str>) -> Result<String> {
-    let topics = bag.topics()?;
-    if let Some(t) = explicit {
-        let t = bag
-            .find_topic(&topics, &[Image::SCHEMA], Some(t), "depth", "--depth-topic")?
-            .topic;
-        if let Some(m) = bag.first_message(&t)? {
-            // fails with the encoding named unless it is a depth encoding
-            decode_depth(
-                &m.data,
-                &format!("{}: {}", bag.path.display(), m.describe()),
-            )?;
-        }
-        return Ok(t);
-    }
-    let mut found = vec![];
-    for t in topics.iter().filter(|t| t.schema == Image::SCHEMA) {
-        if let Some(m) = bag.first_message(&t.topic)? {
-            let img = Image::decode(&mut CdrReader::new(&m.data, &m.describe())?)?;
-            if ["16UC1", "32FC1"].contains(&img.encoding.as_str()) {
-                found.push(t.topic.clone());
-            }
-        }
-    }
-    match found.as_slice() {
-        [one] => Ok(one.clone()),
-        [] => Err(Error::format(
-            &bag.path,
-            "has no depth topic (sensor_msgs/msg/Image in 16UC1 or 32FC1); name one with --depth-topic",
-        )),
-        many => Err(Error::format(
-            &bag.path,
-            format!(
-                "has several depth topics ({}); choose one with --depth-topic",
-                many.join(", ")
-            ),
-        )),
-    }
+/// The realtime replay's queue of one: the waiting frame (with its header and arrival time),
+/// whether the feeder has finished, frames dropped, whether the worker has stopped.
+struct Slot {
+    state: Mutex<SlotState>,
+    wake: Condvar,
 }
 
-/// Run a bag through the pipeline into `out` (written to a temporary file, then renamed).
+#[derive(Default)]
+struct SlotState {
+    waiting: Option<(Frame, Header, Instant)>,
+    feeder_done: bool,
+    dropped: usize,
+    worker_stopped: bool,
+}
+
+/// What the worker side of a run accumulates.
+#[derive(Default)]
+struct Results {
+    processed: usize,
+    latencies_ms: Vec<f64>,
+    costs: Vec<(u64, CostFrame)>,
+    stage_ms: BTreeMap<&'static str, f64>,
+}
+
+/// Run a bag through the pipeline into `out` (written to a temporary file, then renamed):
+/// the bag's `BagSource` yields synchronised frames in one streaming pass, the `Pipeline`
+/// turns each into a cost image and a cloud, and the `RunWriter` writes them (with the
+/// input copied through). `--realtime` puts a queue of one between the source, paced at
+/// the recorded rate on its own thread, and the pipeline: the newest frame wins.
 pub fn run_bag(
     input: &Path,
     out: &Path,
@@ -271,319 +253,66 @@ pub fn run_bag(
     opts: &RunOptions,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<RunSummary> {
-    let bag = Bag::open(input)?;
-    let depth_topic = find_depth_topic(&bag, opts.depth_topic.as_deref())?;
-    let tol = (pipeline.config.tolerance_ms * 1e6) as u64;
-    // Pair every RGB stamp with the nearest depth stamp.
-    let mut depth_stamps = vec![];
-    let mut depth_frame = String::new();
-    for m in bag.messages()? {
-        let m = m?;
-        if m.topic() == depth_topic {
-            let h = header(&mut CdrReader::new(&m.data, &depth_topic)?)?;
-            depth_stamps.push(h.stamp_ns);
-            depth_frame = h.frame_id;
-        }
-    }
-    depth_stamps.sort();
-    let image_frame = {
-        let mut f = String::new();
-        if let Some(m) = bag.first_message(&walk.image_topic)? {
-            f = header(&mut CdrReader::new(&m.data, &walk.image_topic)?)?.frame_id;
-        }
-        f
-    };
-    if !depth_frame.is_empty()
-        && !image_frame.is_empty()
-        && depth_frame != image_frame
-        && walk
-            .tf
-            .lookup(&image_frame, &depth_frame, walk.image_stamps[0])
-            .is_none()
-    {
-        return Err(Error::format(
-            input,
-            format!(
-                "depth frame '{depth_frame}' differs from the image frame '{image_frame}' and no TF connects them; the depth must be aligned to the colour camera"
-            ),
-        ));
-    }
-    let mut pairs: HashMap<u64, u64> = HashMap::new(); // rgb stamp -> depth stamp
-    let mut unmatched = 0;
-    for &t in walk.image_stamps.iter().skip(opts.skip_frames) {
-        let i = depth_stamps.partition_point(|&d| d < t);
-        let best = [i.checked_sub(1), Some(i)]
-            .into_iter()
-            .flatten()
-            .filter_map(|j| depth_stamps.get(j))
-            .min_by_key(|&&d| d.abs_diff(t));
-        match best {
-            Some(&d) if d.abs_diff(t) <= tol => {
-                pairs.insert(t, d);
-            }
-            _ => unmatched += 1,
-        }
-    }
-    // How many RGB frames use each depth frame: the last user takes it, earlier ones copy.
-    let mut depth_users: HashMap<u64, usize> = HashMap::new();
-    for &d in pairs.values() {
-        *depth_users.entry(d).or_default() += 1;
-    }
-    let total = pairs.len();
-
-    // Output MCAP.
+    let tolerance_ns = (pipeline.config.tolerance_ms * 1e6) as u64;
+    let source = BagSource::open(
+        input,
+        walk,
+        opts.depth_topic.as_deref(),
+        tolerance_ns,
+        opts.skip_frames,
+    )?;
+    let total = walk.image_stamps.len().saturating_sub(opts.skip_frames);
     let tmp = crate::io::temporary(out);
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let result = (|| -> Result<RunSummary> {
-        let mcap_err = |e: mcap::McapError| {
-            Error::Input(format!(
-                "writing {}: {}",
-                out.display(),
-                crate::error::with_causes(&e)
-            ))
-        };
-        let mut w = mcap::Writer::new(std::io::BufWriter::new(file)).map_err(mcap_err)?;
-        let meta = BTreeMap::new();
-        let img_s = w
-            .add_schema(Image::SCHEMA, "ros2msg", schemas::image().as_bytes())
-            .map_err(mcap_err)?;
-        let cimg_s = w
-            .add_schema(
-                CompressedImage::SCHEMA,
-                "ros2msg",
-                schemas::compressed_image().as_bytes(),
-            )
-            .map_err(mcap_err)?;
-        let pc_s = w
-            .add_schema(
-                "sensor_msgs/msg/PointCloud2",
-                "ros2msg",
-                schemas::pointcloud2().as_bytes(),
-            )
-            .map_err(mcap_err)?;
-        let cost_c = w
-            .add_channel(img_s, COST_TOPIC, "cdr", &meta)
-            .map_err(mcap_err)?;
-        let overlay_c = w
-            .add_channel(cimg_s, OVERLAY_TOPIC, "cdr", &meta)
-            .map_err(mcap_err)?;
-        let cloud_c = w
-            .add_channel(pc_s, CLOUD_TOPIC, "cdr", &meta)
-            .map_err(mcap_err)?;
-        let mut copied: HashMap<u16, u16> = HashMap::new();
-        let seq = std::cell::Cell::new(0u32);
-        let mut stage: BTreeMap<&'static str, f64> = BTreeMap::new();
-        let mut latencies = vec![];
-        let mut costs: Vec<(u64, CostFrame)> = vec![];
-        let mut processed = 0;
-        let mut dropped = 0;
-        let start = Instant::now();
-        let mut pending_rgb: BTreeMap<u64, RgbImage> = BTreeMap::new();
-        let mut depths: BTreeMap<u64, Depth> = BTreeMap::new();
-        let mut frames: Vec<Frame> = vec![];
-        let threshold = pipeline.engine.config.cost.threshold();
-
-        let write_outputs = |w: &mut mcap::Writer<_>,
-                             f: &Frame,
-                             cost: &CostFrame,
-                             cloud: &[CostPoint],
-                             stage: &mut BTreeMap<&'static str, f64>|
-         -> Result<()> {
-            let t0 = Instant::now();
-            let hdr = Header {
-                stamp_ns: f.stamp_ns,
-                frame_id: image_frame.clone(),
-            };
-            let data: Vec<u8> = cost.cost.iter().flat_map(|c| c.to_le_bytes()).collect();
-            let img = Image {
-                header: hdr.clone(),
-                height: cost.height as u32,
-                width: cost.width as u32,
-                encoding: "32FC1".into(),
-                is_bigendian: false,
-                step: cost.width as u32 * 4,
-                data,
-            };
-            let put = |w: &mut mcap::Writer<_>, c: u16, d: &[u8]| {
-                seq.set(seq.get() + 1);
-                w.write_to_known_channel(
-                    &mcap::records::MessageHeader {
-                        channel_id: c,
-                        sequence: seq.get(),
-                        log_time: f.stamp_ns,
-                        publish_time: f.stamp_ns,
-                    },
-                    d,
-                )
-            };
-            put(w, cost_c, &img.encode()).map_err(mcap_err)?;
-            if opts.overlay {
-                let pic = crate::pictures::cost_overlay(&f.rgb, &cost.cost, threshold);
-                let mut png = Vec::new();
-                image::write_buffer_with_format(
-                    &mut std::io::Cursor::new(&mut png),
-                    &pic.data,
-                    pic.width as u32,
-                    pic.height as u32,
-                    image::ExtendedColorType::Rgb8,
-                    image::ImageFormat::Png,
-                )
-                .map_err(|e| Error::Input(format!("overlay PNG: {e}")))?;
-                put(
-                    w,
-                    overlay_c,
-                    &CompressedImage {
-                        header: hdr.clone(),
-                        format: "png".into(),
-                        data: png,
-                    }
-                    .encode(),
-                )
-                .map_err(mcap_err)?;
+        let writer = Mutex::new(RunWriter::new(std::io::BufWriter::new(file), out)?);
+        let copy = |m: &BagMessage| -> Result<()> {
+            if opts.copy_input {
+                lock(&writer).copy(m)?;
             }
-            put(w, cloud_c, &pointcloud2(cloud, f.stamp_ns)).map_err(mcap_err)?;
-            *stage.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
             Ok(())
         };
-
-        for m in bag.messages()? {
-            let m = m?;
-            if opts.copy_input {
-                let ch = m.channel_id();
-                if let std::collections::hash_map::Entry::Vacant(e) = copied.entry(ch) {
-                    let (name, enc, data) = m.schema_parts();
-                    let s = w.add_schema(name, enc, data).map_err(mcap_err)?;
-                    let c = w
-                        .add_channel(s, m.topic(), m.message_encoding(), &meta)
-                        .map_err(mcap_err)?;
-                    e.insert(c);
-                }
-                seq.set(seq.get() + 1);
-                w.write_to_known_channel(
-                    &mcap::records::MessageHeader {
-                        channel_id: copied[&ch],
-                        sequence: seq.get(),
-                        log_time: m.log_time,
-                        publish_time: m.publish_time,
-                    },
-                    &m.data,
-                )
-                .map_err(mcap_err)?;
+        let threshold = pipeline.engine.config.cost.threshold();
+        let mut res = Results::default();
+        // The pipeline's side: one frame in, its outputs written.
+        let mut work = |f: Frame, h: Header, arrived: Instant, res: &mut Results| -> Result<()> {
+            let (cost, cloud) = if opts.realtime {
+                pipeline.process(&f)?
+            } else {
+                pipeline.process_timed(&f, &mut res.stage_ms)?
+            };
+            res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
+            let t0 = Instant::now();
+            let overlay = opts.overlay.then_some((&f.rgb, threshold));
+            lock(&writer).frame(&h, overlay, &cost, &cloud)?;
+            *res.stage_ms.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
+            if opts.keep_costs {
+                res.costs.push((f.stamp_ns, cost));
             }
-            let what = format!("{}: {}", input.display(), m.describe());
-            if m.topic() == walk.image_topic {
-                let (img, h) = decode_rgb(m.schema(), &m.data, &what)?;
-                if pairs.contains_key(&h.stamp_ns) {
-                    pending_rgb.insert(h.stamp_ns, img);
-                }
-            } else if m.topic() == depth_topic {
-                let t = header(&mut CdrReader::new(&m.data, &what)?)?.stamp_ns;
-                if depth_users.contains_key(&t) {
-                    depths.insert(t, decode_depth(&m.data, &what)?);
-                }
-            }
-            // Frames whose RGB and depth have both arrived are ready.
-            let ready: Vec<u64> = pending_rgb
-                .keys()
-                .copied()
-                .filter(|t| depths.contains_key(&pairs[t]))
-                .collect();
-            for t in ready {
-                let rgb = pending_rgb.remove(&t).unwrap();
-                let d = pairs[&t];
-                let users = depth_users.get_mut(&d).unwrap();
-                *users -= 1;
-                let depth = if *users > 0 {
-                    depths[&d].clone()
-                } else {
-                    depths.remove(&d).unwrap()
-                };
-                let (Some(base), Some(camera_pose)) = (walk.trajectory.at(t), walk.camera_pose(t))
-                else {
-                    continue;
-                };
-                frames.push(Frame {
-                    stamp_ns: t,
-                    rgb,
-                    depth,
-                    camera_pose,
-                    base_pose: base,
-                });
-            }
-            if !opts.realtime {
-                for f in frames.drain(..) {
-                    let t0 = Instant::now();
-                    let (cost, cloud) = pipeline.process_timed(&f, &mut stage)?;
-                    latencies.push(t0.elapsed().as_secs_f64() * 1e3);
-                    write_outputs(&mut w, &f, &cost, &cloud, &mut stage)?;
-                    if opts.keep_costs {
-                        costs.push((f.stamp_ns, cost));
-                    }
-                    processed += 1;
-                    progress(processed, total);
-                }
-            }
-        }
-        if opts.realtime {
-            // Replay at the recorded rate: a feeder thread offers each frame at its time; the
-            // slot holds one frame and a newer one replaces an unprocessed older one.
-            frames.sort_by_key(|f| f.stamp_ns);
-            let t_first = frames.first().map(|f| f.stamp_ns).unwrap_or(0);
-            let slot: Arc<Slot> = Arc::new((Mutex::new((None, false, 0)), Condvar::new()));
-            let feeder_slot = slot.clone();
-            let replay_start = Instant::now();
-            let feeder = std::thread::spawn(move || {
-                for f in frames {
-                    let due = replay_start + Duration::from_nanos(f.stamp_ns - t_first);
-                    if let Some(wait) = due.checked_duration_since(Instant::now()) {
-                        std::thread::sleep(wait);
-                    }
-                    let (lock, cv) = &*feeder_slot;
-                    let mut g = lock.lock().unwrap();
-                    if g.0.is_some() {
-                        g.2 += 1; // the worker is still busy: the older frame is dropped
-                    }
-                    g.0 = Some((f, due));
-                    cv.notify_one();
-                }
-                let (lock, cv) = &*feeder_slot;
-                lock.lock().unwrap().1 = true;
-                cv.notify_one();
-            });
-            loop {
-                let item = {
-                    let (lock, cv) = &*slot;
-                    let mut g = lock.lock().unwrap();
-                    while g.0.is_none() && !g.1 {
-                        g = cv.wait(g).unwrap();
-                    }
-                    g.0.take()
-                };
-                let Some((f, arrived)) = item else { break };
-                let (cost, cloud) = pipeline.process(&f)?;
-                latencies.push(arrived.elapsed().as_secs_f64() * 1e3);
-                write_outputs(&mut w, &f, &cost, &cloud, &mut stage)?;
-                if opts.keep_costs {
-                    costs.push((f.stamp_ns, cost));
-                }
-                processed += 1;
-                progress(processed, total);
-            }
-            feeder
-                .join()
-                .map_err(|_| Error::Input("the replay thread panicked".into()))?;
-            dropped = slot.0.lock().unwrap().2;
-        }
-        w.finish().map_err(mcap_err)?;
+            res.processed += 1;
+            progress(res.processed, total);
+            Ok(())
+        };
+        let start = Instant::now();
+        let (stats, dropped) = if opts.realtime {
+            realtime(&source, copy, |f, h, t| work(f, h, t, &mut res))?
+        } else {
+            let stats = source.stream(copy, |f, h| work(f, h, Instant::now(), &mut res))?;
+            (stats, 0)
+        };
+        writer
+            .into_inner()
+            .unwrap_or_else(|e| e.into_inner())
+            .finish()?;
         Ok(RunSummary {
             frames_in: walk.image_stamps.len() + walk.skipped,
-            processed,
-            unmatched,
+            processed: res.processed,
+            unmatched: stats.unmatched + stats.unplaced,
             dropped,
             wall_s: start.elapsed().as_secs_f64(),
-            latencies_ms: latencies,
-            stage_ms: stage,
-            costs,
+            latencies_ms: res.latencies_ms,
+            costs: res.costs,
+            stage_ms: res.stage_ms,
         })
     })();
     match result {
@@ -596,4 +325,74 @@ pub fn run_bag(
             Err(e)
         }
     }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// The source on a feeder thread, offering each frame at its recorded time (relative to
+/// the first) to a queue of one; `work` takes the newest on this thread. Returns the
+/// source's statistics and the frames dropped because the worker was still busy.
+fn realtime(
+    source: &BagSource,
+    copy: impl FnMut(&BagMessage) -> Result<()> + Send,
+    mut work: impl FnMut(Frame, Header, Instant) -> Result<()>,
+) -> Result<(SourceStats, usize)> {
+    let slot = Slot {
+        state: Mutex::new(SlotState::default()),
+        wake: Condvar::new(),
+    };
+    std::thread::scope(|scope| {
+        let feeder = scope.spawn(|| {
+            let replay_start = Instant::now();
+            let mut first: Option<u64> = None;
+            let stats = source.stream(copy, |f, h| {
+                let t0 = *first.get_or_insert(f.stamp_ns);
+                let due = replay_start + Duration::from_nanos(f.stamp_ns.saturating_sub(t0));
+                if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(wait);
+                }
+                let mut g = lock(&slot.state);
+                if g.worker_stopped {
+                    return Err(Error::Input("the pipeline stopped".into()));
+                }
+                if g.waiting.is_some() {
+                    g.dropped += 1; // the worker is still busy: the older frame is dropped
+                }
+                g.waiting = Some((f, h, due));
+                slot.wake.notify_one();
+                Ok(())
+            });
+            let mut g = lock(&slot.state);
+            g.feeder_done = true;
+            slot.wake.notify_one();
+            stats
+        });
+        let worked = (|| -> Result<()> {
+            loop {
+                let item = {
+                    let mut g = lock(&slot.state);
+                    while g.waiting.is_none() && !g.feeder_done {
+                        g = slot.wake.wait(g).unwrap_or_else(|e| e.into_inner());
+                    }
+                    g.waiting.take()
+                };
+                let Some((f, h, arrived)) = item else {
+                    return Ok(());
+                };
+                work(f, h, arrived)?;
+            }
+        })();
+        if worked.is_err() {
+            lock(&slot.state).worker_stopped = true;
+        }
+        let stats = feeder
+            .join()
+            .map_err(|_| Error::Input("the replay thread panicked".into()))?;
+        // The worker's error is the cause; the feeder's then only says it stopped.
+        worked?;
+        let dropped = lock(&slot.state).dropped;
+        Ok((stats?, dropped))
+    })
 }

@@ -1,0 +1,174 @@
+//! The planner's messages: each frame's cost image (`sensor_msgs/Image` 32FC1), optional
+//! overlay (`CompressedImage` PNG) and pointcloud (`PointCloud2`), stamped with the camera
+//! image's stamp, encoded here once for every way out (an MCAP file now, a ROS 2 network
+//! later), and `RunWriter`, which writes them and a byte-for-byte copy of the input to MCAP.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::{Seek, Write};
+use std::path::{Path, PathBuf};
+
+use super::cloud::{CostPoint, pointcloud2};
+use crate::data::bag::BagMessage;
+use crate::data::messages::{CompressedImage, Header, Image};
+use crate::data::schemas;
+use crate::engine::CostFrame;
+use crate::error::{Error, Result};
+use crate::features::preprocess::RgbImage;
+
+pub const COST_TOPIC: &str = "/stepp/cost";
+pub const OVERLAY_TOPIC: &str = "/stepp/overlay";
+pub const CLOUD_TOPIC: &str = "/stepp/cloud";
+pub const POINTCLOUD2_SCHEMA: &str = "sensor_msgs/msg/PointCloud2";
+
+/// The cost image as `sensor_msgs/Image` (32FC1, the camera's resolution).
+pub fn cost_message(header: &Header, cost: &CostFrame) -> Vec<u8> {
+    Image {
+        header: header.clone(),
+        height: cost.height as u32,
+        width: cost.width as u32,
+        encoding: "32FC1".into(),
+        is_bigendian: false,
+        step: cost.width as u32 * 4,
+        data: cost.cost.iter().flat_map(|c| c.to_le_bytes()).collect(),
+    }
+    .encode()
+}
+
+/// The cost blended over the camera image, as a PNG `CompressedImage`.
+pub fn overlay_message(
+    header: &Header,
+    rgb: &RgbImage,
+    cost: &CostFrame,
+    threshold: f32,
+) -> Result<Vec<u8>> {
+    let pic = crate::pictures::cost_overlay(rgb, &cost.cost, threshold);
+    let png = crate::pictures::png_bytes(pic.width as u32, pic.height as u32, &pic.data)
+        .map_err(|e| Error::Input(format!("overlay: {e}")))?;
+    Ok(CompressedImage {
+        header: header.clone(),
+        format: "png".into(),
+        data: png,
+    }
+    .encode())
+}
+
+/// The run's output MCAP: schemas embedded, the input copied through, our three topics.
+pub struct RunWriter<W: Write + Seek> {
+    w: mcap::Writer<W>,
+    out: PathBuf,
+    cost_c: u16,
+    overlay_c: u16,
+    cloud_c: u16,
+    /// input channel id -> output channel id
+    copied: HashMap<u16, u16>,
+    seq: u32,
+}
+
+impl<W: Write + Seek> RunWriter<W> {
+    /// `out` names the file in errors.
+    pub fn new(sink: W, out: &Path) -> Result<RunWriter<W>> {
+        let mut w = mcap::Writer::new(sink).map_err(|e| write_error(out, e))?;
+        let err = |e| write_error(out, e);
+        let meta = BTreeMap::new();
+        let img_s = w
+            .add_schema(Image::SCHEMA, "ros2msg", schemas::image().as_bytes())
+            .map_err(err)?;
+        let cimg_s = w
+            .add_schema(
+                CompressedImage::SCHEMA,
+                "ros2msg",
+                schemas::compressed_image().as_bytes(),
+            )
+            .map_err(err)?;
+        let pc_s = w
+            .add_schema(
+                POINTCLOUD2_SCHEMA,
+                "ros2msg",
+                schemas::pointcloud2().as_bytes(),
+            )
+            .map_err(err)?;
+        let cost_c = w
+            .add_channel(img_s, COST_TOPIC, "cdr", &meta)
+            .map_err(err)?;
+        let overlay_c = w
+            .add_channel(cimg_s, OVERLAY_TOPIC, "cdr", &meta)
+            .map_err(err)?;
+        let cloud_c = w
+            .add_channel(pc_s, CLOUD_TOPIC, "cdr", &meta)
+            .map_err(err)?;
+        Ok(RunWriter {
+            w,
+            out: out.to_path_buf(),
+            cost_c,
+            overlay_c,
+            cloud_c,
+            copied: HashMap::new(),
+            seq: 0,
+        })
+    }
+
+    fn put(&mut self, channel: u16, stamp_ns: u64, publish_ns: u64, data: &[u8]) -> Result<()> {
+        self.seq += 1;
+        self.w
+            .write_to_known_channel(
+                &mcap::records::MessageHeader {
+                    channel_id: channel,
+                    sequence: self.seq,
+                    log_time: stamp_ns,
+                    publish_time: publish_ns,
+                },
+                data,
+            )
+            .map_err(|e| write_error(&self.out, e))
+    }
+
+    /// An input message, byte for byte, on its own topic with its own schema.
+    pub fn copy(&mut self, m: &BagMessage) -> Result<()> {
+        let ch = m.channel_id();
+        if !self.copied.contains_key(&ch) {
+            let (name, enc, data) = m.schema_parts();
+            let err = |e| write_error(&self.out, e);
+            let s = self.w.add_schema(name, enc, data).map_err(err)?;
+            let c = self
+                .w
+                .add_channel(s, m.topic(), m.message_encoding(), &BTreeMap::new())
+                .map_err(err)?;
+            self.copied.insert(ch, c);
+        }
+        self.put(self.copied[&ch], m.log_time, m.publish_time, &m.data)
+    }
+
+    /// One frame's outputs, stamped with the camera image's stamp (never the wall clock).
+    pub fn frame(
+        &mut self,
+        header: &Header,
+        rgb: Option<(&RgbImage, f32)>,
+        cost: &CostFrame,
+        cloud: &[CostPoint],
+    ) -> Result<()> {
+        let t = header.stamp_ns;
+        self.put(self.cost_c, t, t, &cost_message(header, cost))?;
+        if let Some((rgb, threshold)) = rgb {
+            self.put(
+                self.overlay_c,
+                t,
+                t,
+                &overlay_message(header, rgb, cost, threshold)?,
+            )?;
+        }
+        self.put(self.cloud_c, t, t, &pointcloud2(cloud, t))
+    }
+
+    pub fn finish(mut self) -> Result<()> {
+        self.w.finish().map_err(|e| write_error(&self.out, e))?;
+        Ok(())
+    }
+}
+
+fn write_error(out: &Path, e: mcap::McapError) -> Error {
+    Error::Input(format!(
+        "writing {}: {}",
+        out.display(),
+        crate::error::with_causes(&e)
+    ))
+}
