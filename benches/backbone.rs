@@ -8,7 +8,15 @@ use stepp::bench::{BenchOptions, run};
 use stepp::features::VitWeights;
 use stepp::gpu::{Gpu, GpuOptions, Precision};
 
-fn list<T: std::str::FromStr>(var: &str, default: &str) -> Vec<T> {
+fn list<T: clap::ValueEnum>(var: &str, default: &str) -> Vec<T> {
+    std::env::var(var)
+        .unwrap_or_else(|_| default.to_string())
+        .split(',')
+        .filter_map(|s| T::from_str(s.trim(), true).ok())
+        .collect()
+}
+
+fn sizes(var: &str, default: &str) -> Vec<usize> {
     std::env::var(var)
         .unwrap_or_else(|_| default.to_string())
         .split(',')
@@ -30,7 +38,7 @@ fn main() {
         backends.retain(|b| *b != stepp::backend::BackendKind::Onnx);
     }
     let opts = BenchOptions {
-        sizes: list("STEPP_BENCH_SIZES", "112,224"),
+        sizes: sizes("STEPP_BENCH_SIZES", "112,224"),
         precisions: list::<Precision>("STEPP_BENCH_PRECISION", "f16,f32"),
         frames: 2,
         profile: true,

@@ -13,25 +13,11 @@ use crate::features::vit::{VitWeights, check_input_size};
 use crate::gpu::{Gpu, Precision};
 use crate::onnx::runtime::OrtBackbone;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum BackendKind {
     Wgpu,
     Onnx,
     Cpu,
-}
-
-impl std::str::FromStr for BackendKind {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "wgpu" => Ok(BackendKind::Wgpu),
-            "onnx" => Ok(BackendKind::Onnx),
-            "cpu" => Ok(BackendKind::Cpu),
-            o => Err(format!(
-                "unknown backend '{o}' (expected wgpu, onnx or cpu)"
-            )),
-        }
-    }
 }
 
 impl BackendKind {

@@ -11,7 +11,7 @@ use crate::cost::CostSettings;
 use crate::engine::{EngineConfig, StageTimes, Stepp};
 use crate::error::Result;
 use crate::features::VitWeights;
-use crate::features::ops::{self, MatmulKernel, MatmulShape};
+use crate::features::ops::{self, MatmulIo, MatmulKernel, MatmulOp, MatmulShape};
 use crate::features::preprocess::RgbImage;
 use crate::gpu::{Gpu, Precision};
 use crate::nn::Epilogue;
@@ -49,16 +49,20 @@ pub fn matmul_gflops(
     let c = gpu.storage_buffer("bench c", (m * n) as u64 * e.bytes());
     let step = ops::matmul(
         gpu,
-        kernel,
-        e,
-        e,
-        Epilogue::Bias,
-        MatmulShape::new(m, n, k),
-        &a,
-        &b,
-        &bias,
-        &bias,
-        &c,
+        MatmulOp {
+            kernel,
+            storage: e,
+            output: e,
+            epilogue: Epilogue::Bias,
+            shape: MatmulShape::new(m, n, k),
+        },
+        &MatmulIo {
+            a: &a,
+            b: &b,
+            bias: &bias,
+            gamma: &bias,
+            c: &c,
+        },
     )?;
     let steps = [step];
     gpu.run("matmul warm-up", &steps)?;

@@ -5,7 +5,7 @@ mod common;
 
 use common::*;
 use stepp::features::cpu;
-use stepp::features::ops::{self, MatmulKernel, MatmulShape};
+use stepp::features::ops::{self, MatmulIo, MatmulKernel, MatmulOp, MatmulShape};
 use stepp::gpu::{Elem, Gpu};
 use stepp::nn::Epilogue;
 
@@ -89,16 +89,20 @@ fn run_matmul(
     let gc = gpu.upload_elems("c", &c0, out_elem);
     let step = ops::matmul(
         gpu,
-        kernel,
-        elem,
-        out_elem,
-        epi,
-        MatmulShape::new(m, n, k).row_offset(off),
-        &ga,
-        &gb,
-        &gbias,
-        &ggamma,
-        &gc,
+        MatmulOp {
+            kernel,
+            storage: elem,
+            output: out_elem,
+            epilogue: epi,
+            shape: MatmulShape::new(m, n, k).row_offset(off),
+        },
+        &MatmulIo {
+            a: &ga,
+            b: &gb,
+            bias: &gbias,
+            gamma: &ggamma,
+            c: &gc,
+        },
     )
     .unwrap();
     gpu.run("matmul test", &[step]).unwrap();

@@ -7,7 +7,7 @@ use bytemuck::{Pod, Zeroable};
 
 use super::Autoencoder;
 use crate::error::{Error, Result};
-use crate::features::ops::{self, MatmulKernel, MatmulShape};
+use crate::features::ops::{self, MatmulIo, MatmulKernel, MatmulOp, MatmulShape};
 use crate::gpu::{Elem, Gpu, PipelineKey, Step};
 use crate::nn::Epilogue;
 
@@ -98,16 +98,20 @@ impl GpuAutoencoder {
             let src = if i == 0 { input } else { keep.last().unwrap() };
             let mut step = ops::matmul_capped(
                 gpu,
-                self.kernel,
-                Elem::F32,
-                Elem::F32,
-                epi,
-                MatmulShape::new(capacity, l.out_features, l.in_features),
-                src,
-                &l.weight,
-                &l.bias,
-                &l.bias,
-                &out,
+                MatmulOp {
+                    kernel: self.kernel,
+                    storage: Elem::F32,
+                    output: Elem::F32,
+                    epilogue: epi,
+                    shape: MatmulShape::new(capacity, l.out_features, l.in_features),
+                },
+                &MatmulIo {
+                    a: src,
+                    b: &l.weight,
+                    bias: &l.bias,
+                    gamma: &l.bias,
+                    c: &out,
+                },
                 rows,
             )?;
             step.label = "autoencoder";

@@ -33,7 +33,7 @@ pub struct ErrorStats {
 }
 
 /// How `calibrated` maps a reconstruction error to a cost.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Calibration {
     /// cost = 0.35 x error / p95, clamped to [0, 1]: the paper's threshold keeps 95% of
     /// held-out walked terrain traversable, and an error 2.9x that of typical walked terrain
@@ -41,20 +41,8 @@ pub enum Calibration {
     P95,
     /// cost = (error - mean) / (3 std): stepp checkpoints written before the P95 rule
     /// (their metadata names no rule) keep the meaning they were written with.
+    #[value(name = "mean+3std")]
     MeanThreeStd,
-}
-
-impl std::str::FromStr for Calibration {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Calibration, String> {
-        match s {
-            "p95" => Ok(Calibration::P95),
-            "mean+3std" => Ok(Calibration::MeanThreeStd),
-            o => Err(format!(
-                "unknown calibration '{o}' (expected p95 or mean+3std)"
-            )),
-        }
-    }
 }
 
 impl Calibration {

@@ -17,25 +17,11 @@ pub mod gpu;
 
 use crate::error::{Error, Result};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Normalize {
     Paper,
     Upstream,
     Calibrated,
-}
-
-impl std::str::FromStr for Normalize {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "paper" => Ok(Normalize::Paper),
-            "upstream" => Ok(Normalize::Upstream),
-            "calibrated" => Ok(Normalize::Calibrated),
-            o => Err(format!(
-                "unknown normalisation '{o}' (expected paper, upstream or calibrated)"
-            )),
-        }
-    }
 }
 
 #[derive(Clone, Debug, PartialEq)]

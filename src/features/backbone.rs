@@ -6,7 +6,9 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use super::ops::{self, AttentionKernel, MatmulKernel, MatmulShape, SplitScratch};
+use super::ops::{
+    self, AttentionKernel, MatmulIo, MatmulKernel, MatmulOp, MatmulShape, SplitScratch,
+};
 use super::vit::{LN_EPS, PATCH, VitConfig, VitWeights, check_input_size};
 use crate::error::{Error, Result};
 use crate::gpu::{Elem, Gpu, Precision, Step};
@@ -186,16 +188,20 @@ impl Backbone {
                   c: &wgpu::Buffer| {
             ops::matmul(
                 gpu,
-                self.matmul,
-                s,
-                o,
-                epi,
-                MatmulShape::new(m_, n_, k_).row_offset(off),
-                a,
-                &lw.weight,
-                &lw.bias,
-                gamma.unwrap_or(&self.dummy),
-                c,
+                MatmulOp {
+                    kernel: self.matmul,
+                    storage: s,
+                    output: o,
+                    epilogue: epi,
+                    shape: MatmulShape::new(m_, n_, k_).row_offset(off),
+                },
+                &MatmulIo {
+                    a,
+                    b: &lw.weight,
+                    bias: &lw.bias,
+                    gamma: gamma.unwrap_or(&self.dummy),
+                    c,
+                },
             )
         };
         let prefix = 1 + cfg.registers;

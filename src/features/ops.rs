@@ -117,53 +117,48 @@ impl MatmulShape {
     }
 }
 
-/// c = epilogue(a . b^T + bias); a, b, bias, gamma in `storage`, c in `output`.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul(
-    gpu: &Gpu,
-    kernel: MatmulKernel,
-    storage: Elem,
-    output: Elem,
-    epilogue: Epilogue,
-    shape: MatmulShape,
-    a: &wgpu::Buffer,
-    b: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    gamma: &wgpu::Buffer,
-    c: &wgpu::Buffer,
-) -> Result<Step> {
-    matmul_capped(
-        gpu,
+/// How one matmul runs: the kernel, the element types (a, b, bias, gamma in `storage`, c in
+/// `output`), the fused epilogue and the shape.
+#[derive(Clone, Debug)]
+pub struct MatmulOp {
+    pub kernel: MatmulKernel,
+    pub storage: Elem,
+    pub output: Elem,
+    pub epilogue: Epilogue,
+    pub shape: MatmulShape,
+}
+
+/// What one matmul reads and writes: c = epilogue(a . b^T + bias), gamma scaling the
+/// residual epilogue (any buffer where unused).
+pub struct MatmulIo<'a> {
+    pub a: &'a wgpu::Buffer,
+    pub b: &'a wgpu::Buffer,
+    pub bias: &'a wgpu::Buffer,
+    pub gamma: &'a wgpu::Buffer,
+    pub c: &'a wgpu::Buffer,
+}
+
+/// c = epilogue(a . b^T + bias).
+pub fn matmul(gpu: &Gpu, op: MatmulOp, io: &MatmulIo) -> Result<Step> {
+    matmul_capped(gpu, op, io, gpu.no_row_limit())
+}
+
+/// `matmul` whose M is further capped at run time by `rows[0]`, a GPU-side count.
+pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer) -> Result<Step> {
+    let MatmulOp {
         kernel,
         storage,
         output,
         epilogue,
         shape,
+    } = op;
+    let MatmulIo {
         a,
         b,
         bias,
         gamma,
         c,
-        gpu.no_row_limit(),
-    )
-}
-
-/// `matmul` whose M is further capped at run time by `rows[0]`, a GPU-side count.
-#[allow(clippy::too_many_arguments)]
-pub fn matmul_capped(
-    gpu: &Gpu,
-    kernel: MatmulKernel,
-    storage: Elem,
-    output: Elem,
-    epilogue: Epilogue,
-    shape: MatmulShape,
-    a: &wgpu::Buffer,
-    b: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    gamma: &wgpu::Buffer,
-    c: &wgpu::Buffer,
-    rows: &wgpu::Buffer,
-) -> Result<Step> {
+    } = *io;
     // The register kernel reads K as vec4; other shapes fall back to the tiled kernel.
     let kernel = if shape.vec4_aligned() {
         kernel
@@ -410,16 +405,20 @@ pub fn attention_split(
         };
         let mut s = matmul(
             gpu,
-            kernel,
-            storage,
-            Elem::F32,
-            Epilogue::Bias,
-            qk,
-            qkv,
-            qkv,
-            qkv,
-            qkv,
-            &scratch.scores,
+            MatmulOp {
+                kernel,
+                storage,
+                output: Elem::F32,
+                epilogue: Epilogue::Bias,
+                shape: qk,
+            },
+            &MatmulIo {
+                a: qkv,
+                b: qkv,
+                bias: qkv,
+                gamma: qkv,
+                c: &scratch.scores,
+            },
         )?;
         s.label = "attention";
         steps.push(s);
@@ -449,16 +448,20 @@ pub fn attention_split(
         };
         let mut s = matmul(
             gpu,
-            kernel,
-            storage,
-            storage,
-            Epilogue::Bias,
-            pv,
-            &scratch.probs,
-            &scratch.v_t,
-            qkv,
-            qkv,
-            out,
+            MatmulOp {
+                kernel,
+                storage,
+                output: storage,
+                epilogue: Epilogue::Bias,
+                shape: pv,
+            },
+            &MatmulIo {
+                a: &scratch.probs,
+                b: &scratch.v_t,
+                bias: qkv,
+                gamma: qkv,
+                c: out,
+            },
         )?;
         s.label = "attention";
         steps.push(s);

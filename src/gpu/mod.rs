@@ -13,7 +13,7 @@ use crate::error::{Error, Result};
 pub use shaders::{Elem, SHADERS};
 
 /// Storage precision of activations and weights. Accumulation is always f32.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, clap::ValueEnum)]
 pub enum Precision {
     F16,
     F32,
@@ -30,17 +30,6 @@ impl Precision {
         match self {
             Precision::F16 => "f16",
             Precision::F32 => "f32",
-        }
-    }
-}
-
-impl std::str::FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "f16" => Ok(Precision::F16),
-            "f32" => Ok(Precision::F32),
-            other => Err(format!("unknown precision '{other}' (expected f16 or f32)")),
         }
     }
 }

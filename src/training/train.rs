@@ -34,23 +34,12 @@ pub struct TrainConfig {
 }
 
 /// How rows are divided into training and validation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
 pub enum Split {
     /// Hold out the last frames of each recording (the default).
     Time,
     /// A seeded random split of rows (optimistic: kept for comparison).
     Rows,
-}
-
-impl std::str::FromStr for Split {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Split, String> {
-        match s {
-            "time" => Ok(Split::Time),
-            "rows" => Ok(Split::Rows),
-            o => Err(format!("unknown split '{o}' (expected time or rows)")),
-        }
-    }
 }
 
 impl Split {
