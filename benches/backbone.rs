@@ -47,7 +47,7 @@ fn main() {
     let w = VitWeights::seeded_vits14();
     if let Err(e) = run(
         gpu,
-        &w,
+        &std::sync::Arc::new(w),
         "seeded random ViT-S/14 (same cost as the real one)",
         &opts,
     ) {

@@ -80,7 +80,7 @@ pub fn matmul_gflops(
 /// interleaved, frame by frame, so drift in the machine's speed affects them alike.
 pub fn run(
     gpu: Arc<Gpu>,
-    weights: &VitWeights,
+    weights: &Arc<VitWeights>,
     weights_label: &str,
     opts: &BenchOptions,
 ) -> Result<serde_json::Value> {
@@ -135,7 +135,8 @@ pub fn run(
             };
             let mut engines = vec![];
             for &b in &opts.backends {
-                let e = Stepp::with_backend(gpu.clone(), weights, &ae, config.clone(), b)?;
+                let source = crate::engine::BackboneSource::of(b, weights);
+                let e = Stepp::with_backend(gpu.clone(), source, &ae, config.clone())?;
                 e.process_timed(&cam)?; // warm-up: plans, pipelines, sessions
                 engines.push((b, e, Vec::<StageTimes>::new()));
             }
@@ -159,7 +160,7 @@ pub fn run(
                 let (fr_min, fr_med) = min_median(times.iter().map(frame).collect());
                 let rate = gflop / (bb_min / 1e3);
                 let prec = match b {
-                    BackendKind::Wgpu => e.backbone.precision.name(),
+                    BackendKind::Wgpu => e.precision.name(),
                     _ => precision.name(),
                 };
                 let vs_onnx = onnx_ms.map(|o| o / bb_min);
@@ -169,17 +170,17 @@ pub fn run(
                     vs_onnx
                         .map(|r| format!("; {r:.2}x the speed of onnx"))
                         .unwrap_or_default(),
-                    match b {
-                        BackendKind::Wgpu => format!(
+                    match (b, &e.backbone) {
+                        (BackendKind::Wgpu, Some(bb)) => format!(
                             "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
                             100.0 * rate / best,
-                            e.backbone.matmul.name(),
-                            e.backbone.attention.name()
+                            bb.matmul.name(),
+                            bb.attention.name()
                         ),
-                        BackendKind::Onnx => onnx_provider(e, size)
+                        (BackendKind::Onnx, _) => onnx_provider(e, size)
                             .map(|p| format!("; {p} provider"))
                             .unwrap_or_default(),
-                        BackendKind::Cpu => String::new(),
+                        _ => String::new(),
                     }
                 );
                 let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
@@ -203,13 +204,13 @@ pub fn run(
                 if b == &BackendKind::Onnx {
                     row["provider"] = serde_json::json!(onnx_provider(e, size));
                 }
-                if b == &BackendKind::Wgpu {
+                if let Some(bb) = &e.backbone {
                     row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
-                    row["matmul_kernel"] = serde_json::json!(e.backbone.matmul.name());
-                    row["attention_kernel"] = serde_json::json!(e.backbone.attention.name());
+                    row["matmul_kernel"] = serde_json::json!(bb.matmul.name());
+                    row["attention_kernel"] = serde_json::json!(bb.attention.name());
                     if opts.profile {
                         let img = seeded::image_input(size, size, 1);
-                        if let Some(times) = e.backbone.profile(&img, size, size)? {
+                        if let Some(times) = bb.profile(&img, size, size)? {
                             let mut by: Vec<(&str, f64)> = vec![];
                             for (label, ms) in times {
                                 match by.iter_mut().find(|(l, _)| *l == label) {

@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use crate::autoencoder::Autoencoder;
-use crate::backend::BackendKind;
 use crate::cost::CostSettings;
 use crate::data::bag::Bag;
 use crate::data::cdr::CdrReader;
@@ -140,7 +139,11 @@ pub fn run(
                 ..Default::default()
             },
         )?;
-        let engine = Stepp::features_only(gpu.clone(), weights, cfg.clone(), BackendKind::Wgpu)?;
+        let engine = Stepp::features_only(
+            gpu.clone(),
+            crate::engine::BackboneSource::Wgpu(weights),
+            cfg.clone(),
+        )?;
         let t = std::time::Instant::now();
         let selected: Vec<u64> = walk
             .image_stamps

@@ -14,7 +14,7 @@ use crate::cost::gpu::{CostInputs, cost_pass};
 use crate::error::{Error, Result};
 use crate::features::backbone::{Backbone, Plan};
 use crate::features::preprocess::{RgbImage, normalize, resize_linear};
-use crate::features::vit::{PATCH, VitWeights, check_input_size};
+use crate::features::vit::{PATCH, VitConfig, VitWeights, check_input_size};
 use crate::gpu::{Gpu, Precision, Step};
 use crate::segments::SlicParams;
 use crate::segments::pooling::{pooling_pass, pooling_shader};
@@ -30,7 +30,11 @@ pub struct EngineConfig {
 }
 
 struct FramePlan {
-    backbone: Arc<Plan>,
+    /// The WGSL backbone's plan (None with a host backbone).
+    backbone: Option<Arc<Plan>>,
+    /// (grid cells x dim) f32 features: the backbone plan's, or the engine's own buffer
+    /// that a host backbone's features are written into.
+    features: wgpu::Buffer,
     slic: Arc<SlicPlan>,
     head: Vec<Step>,
     /// The first `pool_steps` of `head` are the pooling; the rest the autoencoder and cost.
@@ -92,11 +96,39 @@ pub struct SegmentDetails {
     pub cells: Vec<u32>,
 }
 
+/// Where an engine's backbone features come from: the WGSL kernels (the weights are
+/// uploaded and no host copy is kept) or a host backend (onnx, cpu) that holds the weights
+/// it runs, shared with the caller rather than copied.
+pub enum BackboneSource<'a> {
+    Wgpu(&'a VitWeights),
+    Host(BackendKind, Arc<VitWeights>),
+}
+
+impl<'a> BackboneSource<'a> {
+    pub fn of(kind: BackendKind, weights: &'a Arc<VitWeights>) -> BackboneSource<'a> {
+        match kind {
+            BackendKind::Wgpu => BackboneSource::Wgpu(weights),
+            other => BackboneSource::Host(other, weights.clone()),
+        }
+    }
+
+    fn weights(&self) -> &VitWeights {
+        match self {
+            BackboneSource::Wgpu(w) => w,
+            BackboneSource::Host(_, w) => w,
+        }
+    }
+}
+
 pub struct Stepp {
     pub gpu: Arc<Gpu>,
-    pub backbone: Backbone,
+    /// The WGSL backbone; None when a host backend computes the features.
+    pub backbone: Option<Backbone>,
     /// When set, this computes the features instead of the WGSL backbone (onnx, cpu).
     pub host_backbone: Option<HostBackbone>,
+    /// The backbone's architecture (width, depth, heads) and the precision it runs at.
+    pub vit: VitConfig,
+    pub precision: Precision,
     pub slic: GpuSlic,
     /// None for an engine that only extracts segment features (`stepp extract`).
     pub autoencoder: Option<GpuAutoencoder>,
@@ -115,35 +147,42 @@ pub struct StageTimes {
 }
 
 impl Stepp {
+    /// An engine on the WGSL backbone.
     pub fn new(
         gpu: Arc<Gpu>,
         weights: &VitWeights,
         autoencoder: &Autoencoder,
         config: EngineConfig,
     ) -> Result<Stepp> {
-        Self::with_backend(gpu, weights, autoencoder, config, BackendKind::Wgpu)
+        Self::with_backend(gpu, BackboneSource::Wgpu(weights), autoencoder, config)
     }
 
     /// An engine that stops after pooling: segment labels and mean features per frame,
     /// the training set's path (one code path with inference).
     pub fn features_only(
         gpu: Arc<Gpu>,
-        weights: &VitWeights,
+        source: BackboneSource,
         config: EngineConfig,
-        backend: BackendKind,
     ) -> Result<Stepp> {
         check_input_size(config.size, config.size)?;
-        let host_backbone = match backend {
-            BackendKind::Wgpu => None,
-            other => Some(HostBackbone::new(
-                other,
-                Arc::new(weights.clone()),
+        let vit = source.weights().config.clone();
+        let (backbone, host_backbone, precision) = match source {
+            BackboneSource::Wgpu(w) => {
+                let b = Backbone::new(gpu.clone(), w, config.precision)?;
+                let precision = b.precision;
+                (Some(b), None, precision)
+            }
+            BackboneSource::Host(kind, w) => (
+                None,
+                Some(HostBackbone::new(kind, w, config.precision)?),
                 config.precision,
-            )?),
+            ),
         };
         Ok(Stepp {
             host_backbone,
-            backbone: Backbone::new(gpu.clone(), weights, config.precision)?,
+            backbone,
+            vit,
+            precision,
             slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
             autoencoder: None,
             gpu,
@@ -152,14 +191,14 @@ impl Stepp {
         })
     }
 
-    /// An engine whose backbone features come from `backend`.
+    /// An engine whose backbone features come from `source`.
     pub fn with_backend(
         gpu: Arc<Gpu>,
-        weights: &VitWeights,
+        source: BackboneSource,
         autoencoder: &Autoencoder,
         config: EngineConfig,
-        backend: BackendKind,
     ) -> Result<Stepp> {
+        let weights = source.weights();
         if autoencoder.input_dim() != weights.config.embed_dim {
             return Err(Error::Input(format!(
                 "autoencoder {} takes {}-dim features but the backbone {} makes {}-dim ones",
@@ -169,7 +208,7 @@ impl Stepp {
                 weights.config.embed_dim
             )));
         }
-        let mut engine = Self::features_only(gpu.clone(), weights, config, backend)?;
+        let mut engine = Self::features_only(gpu.clone(), source, config)?;
         engine.autoencoder = Some(GpuAutoencoder::new(gpu, autoencoder)?);
         Ok(engine)
     }
@@ -180,9 +219,19 @@ impl Stepp {
         }
         let gpu = &*self.gpu;
         let s = self.config.size;
-        let backbone = self.backbone.plan(s, s)?;
+        let backbone = match &self.backbone {
+            Some(b) => Some(b.plan(s, s)?),
+            None => None,
+        };
         let slic = self.slic.plan(s, s)?;
-        let dim = self.backbone.config.embed_dim;
+        let dim = self.vit.embed_dim;
+        let features = match &backbone {
+            Some(p) => p.features.clone(),
+            None => gpu.storage_buffer(
+                "host backbone features",
+                ((s / PATCH) * (s / PATCH) * dim * 4) as u64,
+            ),
+        };
         let min_size = self.config.slic.min_size(s, s).max(1) as usize;
         let capacity = (s * s / min_size + 1).min(s * s);
         let pool = pooling_pass(
@@ -190,7 +239,7 @@ impl Stepp {
             pooling_shader(gpu),
             &slic.segments,
             (s, s),
-            &backbone.features,
+            &features,
             (s / PATCH, s / PATCH),
             dim,
             capacity,
@@ -235,6 +284,7 @@ impl Stepp {
         };
         let plan = Arc::new(FramePlan {
             backbone,
+            features,
             slic,
             head,
             pool_steps,
@@ -276,12 +326,11 @@ impl Stepp {
     }
 
     /// Locks for one frame's use of `plan`: its own, then the backbone's and SLIC's.
-    fn hold<'a>(plan: &'a FramePlan) -> [std::sync::MutexGuard<'a, ()>; 3] {
-        [
-            crate::gpu::hold(&plan.busy),
-            crate::gpu::hold(&plan.backbone.busy),
-            crate::gpu::hold(&plan.slic.busy),
-        ]
+    fn hold(plan: &FramePlan) -> Vec<std::sync::MutexGuard<'_, ()>> {
+        let mut held = vec![crate::gpu::hold(&plan.busy)];
+        held.extend(plan.backbone.as_ref().map(|b| crate::gpu::hold(&b.busy)));
+        held.push(crate::gpu::hold(&plan.slic.busy));
+        held
     }
 
     /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).
@@ -296,16 +345,17 @@ impl Stepp {
         self.slic.write_frame(&plan.slic, &frame.small.data)?;
         // A host backbone's features go straight into the features buffer; the WGSL
         // backbone's steps are skipped.
-        let backbone_steps: &[Step] = if frame.host_features {
-            self.gpu.queue.write_buffer(
-                &plan.backbone.features,
-                0,
-                bytemuck::cast_slice(&frame.input),
-            );
-            &[]
-        } else {
-            self.backbone.write_input(&plan.backbone, &frame.input)?;
-            &plan.backbone.steps
+        let backbone_steps: &[Step] = match (&self.backbone, &plan.backbone) {
+            (Some(b), Some(p)) if !frame.host_features => {
+                b.write_input(p, &frame.input)?;
+                &p.steps
+            }
+            _ => {
+                self.gpu
+                    .queue
+                    .write_buffer(&plan.features, 0, bytemuck::cast_slice(&frame.input));
+                &[]
+            }
         };
         let count_copy = |enc: &mut wgpu::CommandEncoder| {
             enc.copy_buffer_to_buffer(
@@ -386,7 +436,7 @@ impl Stepp {
         let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?
             [plan.slic.count_index] as usize;
         let count = count.min(plan.capacity);
-        let dim = self.backbone.config.embed_dim;
+        let dim = self.vit.embed_dim;
         let means =
             gpu.read::<f32>(&plan.means, (plan.capacity * dim * 4) as u64)?[..count * dim].to_vec();
         let cells = gpu.read::<u32>(&plan.counts, (plan.capacity * 4) as u64)?[..count].to_vec();

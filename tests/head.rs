@@ -361,3 +361,63 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     let want = cpu_frame(&vit, &ae, &cfg, &grey);
     assert!(f.cost.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-3));
 }
+
+/// A host backend (here the CPU reference) holds the caller's weights (shared, not copied)
+/// and uploads none of them to the GPU: the engine allocates fewer GPU buffers than the
+/// WGSL one and gives the same cost image.
+#[test]
+fn a_host_backbone_neither_uploads_nor_copies_the_weights() {
+    use stepp::backend::BackendKind;
+    use stepp::engine::BackboneSource;
+    if gpu().is_none() {
+        return;
+    }
+    let gpu = Arc::new(stepp::gpu::Gpu::new(Default::default()).unwrap());
+    let vit = Arc::new(VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap());
+    let ae = Autoencoder::seeded(&[64, 32, 64]);
+    let cfg = EngineConfig {
+        size: 56,
+        precision: Precision::F32,
+        slic: SlicParams {
+            segments: 12,
+            ..Default::default()
+        },
+        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
+    };
+    let img = resize_linear(
+        &RgbImage::open(&fixture("preprocess/src.png")).unwrap(),
+        80,
+        60,
+    );
+    let count = |source: BackboneSource| {
+        let before = gpu.buffers_created();
+        let e = Stepp::with_backend(gpu.clone(), source, &ae, cfg.clone()).unwrap();
+        let cost = e.process(&img).unwrap().cost;
+        (gpu.buffers_created() - before, e, cost)
+    };
+    let (wgpu_buffers, wgpu_engine, wgpu_cost) = count(BackboneSource::Wgpu(&vit));
+    assert!(wgpu_engine.backbone.is_some());
+    let (cpu_buffers, cpu_engine, cpu_cost) = count(BackboneSource::of(BackendKind::Cpu, &vit));
+    assert!(
+        cpu_engine.backbone.is_none(),
+        "the cpu backend built a WGSL backbone"
+    );
+    assert!(
+        cpu_buffers + 20 < wgpu_buffers,
+        "cpu backend: {cpu_buffers} GPU buffers, wgpu: {wgpu_buffers}"
+    );
+    assert_eq!(
+        Arc::strong_count(&vit),
+        2,
+        "the host backend copied the weights"
+    );
+    let off = wgpu_cost
+        .iter()
+        .zip(&cpu_cost)
+        .filter(|(a, b)| (*a - *b).abs() > 1e-3)
+        .count();
+    assert!(
+        off * 100 <= cpu_cost.len(),
+        "{off} pixels differ between backends"
+    );
+}

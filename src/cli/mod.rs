@@ -198,7 +198,11 @@ impl ModelArgs {
             slic,
             cost,
         };
-        let engine = Stepp::with_backend(gpu(adapter)?, &w, &ae, config, self.backend)?;
+        // The weights move into the engine: a host backend keeps them, the WGSL one uploads
+        // them and they are dropped here.
+        let w = Arc::new(w);
+        let source = stepp::engine::BackboneSource::of(self.backend, &w);
+        let engine = Stepp::with_backend(gpu(adapter)?, source, &ae, config)?;
         eprintln!(
             "weights: {label}; model: {} ({})",
             self.model.display(),

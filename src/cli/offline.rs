@@ -243,9 +243,11 @@ impl ExtractArgs {
             },
             cost: CostSettings::for_model(None, None)?,
         };
-        let engine = Stepp::features_only(gpu(adapter)?, &w, config, backend)?;
+        let w = std::sync::Arc::new(w);
+        let source = stepp::engine::BackboneSource::of(backend, &w);
+        let engine = Stepp::features_only(gpu(adapter)?, source, config)?;
         let extractor = serde_json::json!({
-            "backbone": label, "size": size, "precision": engine.backbone.precision.name(),
+            "backbone": label, "size": size, "precision": engine.precision.name(),
             "segments": segments, "compactness": compactness,
         });
         let mut ds = Dataset::open_or_create(&out, w.config.embed_dim, extractor)?;

@@ -61,7 +61,7 @@ impl BenchArgs {
         }
         let report = bench::run(
             gpu(adapter)?,
-            &w,
+            &std::sync::Arc::new(w),
             &label,
             &bench::BenchOptions {
                 sizes,
