@@ -1,6 +1,7 @@
-// From reconstructions to the cost image: per-segment mean squared error, its
-// normalisation into a cost (modes: 0 paper, 1 upstream, 2 calibrated; see src/cost), and
-// painting the segment costs onto the camera-resolution image (nearest or bilinear).
+// From reconstruction errors (the autoencoder's, shaders/reconstruction_error.wgsl) to the
+// cost image: their normalisation into a cost per segment (modes: 0 paper, 1 upstream,
+// 2 calibrated; see src/cost), and painting the segment costs onto the camera-resolution
+// image (nearest or bilinear).
 
 struct Params {
     dim: u32,
@@ -22,34 +23,15 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> means: array<f32>;
-@group(0) @binding(2) var<storage, read> recon: array<f32>;
 @group(0) @binding(3) var<storage, read> counts: array<u32>;
 @group(0) @binding(4) var<storage, read> seg_count: array<u32>;
-@group(0) @binding(5) var<storage, read_write> errors: array<f32>;
+@group(0) @binding(5) var<storage, read> errors: array<f32>;
 @group(0) @binding(6) var<storage, read_write> seg_cost: array<f32>;
 @group(0) @binding(7) var<storage, read> segments: array<u32>;
 @group(0) @binding(8) var<storage, read_write> cost_image: array<f32>;
 
 fn segment_total() -> u32 {
     return min(seg_count[p.count_index], p.capacity);
-}
-
-// One invocation per segment: mean over the feature dimensions of (x - x')^2. No
-// workgroup barriers, so the many idle invocations past the frame's segment count (the
-// buffers are sized for the most segments a frame can have) cost nothing.
-@compute @workgroup_size(64, 1, 1)
-fn reconstruction_error(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let s = flat_id(gid, nwg);
-    if s >= segment_total() {
-        return;
-    }
-    var acc = 0.0;
-    for (var d = 0u; d < p.dim; d++) {
-        let e = means[s * p.dim + d] - recon[s * p.dim + d];
-        acc += e * e;
-    }
-    errors[s] = acc / f32(p.dim);
 }
 
 var<workgroup> lo: array<f32, 256>;

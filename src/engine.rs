@@ -258,14 +258,12 @@ impl Stepp {
                     gpu,
                     &self.config.cost,
                     &CostInputs {
-                        means: &pool.means,
-                        reconstruction: &ae.reconstruction,
+                        errors: &ae.errors,
                         counts: &pool.counts,
                         seg_count: &slic.count,
                         count_index: slic.count_index,
                         segments: &slic.segments,
                         label_size: (s, s),
-                        dim,
                         capacity,
                     },
                     (cam_w, cam_h),
@@ -275,7 +273,7 @@ impl Stepp {
                 keep.extend(ae.keep);
                 keep.extend(cost.keep);
                 keep.extend([ae.reconstruction, cost.seg_cost]);
-                (cost.cost_image, cost.errors)
+                (cost.cost_image, ae.errors)
             }
             None => (
                 gpu.storage_buffer("no cost image", 4),

@@ -213,6 +213,27 @@ fn cost_normalisation_and_painting_match_cpu() {
         gpu.upload("s", &labels),
     );
     let gn = gpu.upload("n", &[7u32, n]);
+    // The autoencoder's reconstruction-error kernel against its twin, then the cost kernels
+    // on its output.
+    let gerr = gpu.storage_buffer("errors", (capacity * 4) as u64);
+    let step = stepp::autoencoder::gpu::reconstruction_error_step(
+        &gpu,
+        (dim, capacity),
+        &gm,
+        &gr,
+        (&gn, 1),
+        &gerr,
+    )
+    .unwrap();
+    gpu.run("reconstruction error test", &[step]).unwrap();
+    let got_err = gpu.read::<f32>(&gerr, (capacity * 4) as u64).unwrap();
+    // rows past the frame's count (n of capacity) are not computed
+    assert_close_f32(
+        "errors",
+        &got_err[..n as usize],
+        &errors[..n as usize],
+        1e-5,
+    );
     // Calibrated twice: the p95 rule and the older mean+3std one (old checkpoints keep it).
     let p95 = ErrorStats {
         rule: stepp::autoencoder::Calibration::P95,
@@ -230,22 +251,16 @@ fn cost_normalisation_and_painting_match_cpu() {
             let want_seg = cost::segment_costs(&errors, &counts, &settings);
             let want_img = cost::paint(&labels, w, h, &want_seg, 57, 23, bilinear);
             let inputs = CostInputs {
-                means: &gm,
-                reconstruction: &gr,
+                errors: &gerr,
                 counts: &gc,
                 seg_count: &gn,
                 count_index: 1,
                 segments: &gs,
                 label_size: (w, h),
-                dim,
                 capacity,
             };
             let pass = cost_pass(&gpu, &settings, &inputs, (57, 23)).unwrap();
             gpu.run("cost test", &pass.steps).unwrap();
-            let got_err = gpu
-                .read::<f32>(&pass.errors, (capacity * 4) as u64)
-                .unwrap();
-            assert_close_f32("errors", &got_err, &errors, 1e-5);
             let got_seg = gpu
                 .read::<f32>(&pass.seg_cost, (capacity * 4) as u64)
                 .unwrap();

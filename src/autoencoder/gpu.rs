@@ -1,5 +1,6 @@
 //! The autoencoder on the GPU: its Linear layers as matmuls with a ReLU epilogue (the
-//! backbone's kernels), and the per-row reconstruction error.
+//! backbone's kernels), and the per-row reconstruction error (the paper's traversability
+//! signal, which `cost` then normalises).
 
 use std::sync::Arc;
 
@@ -25,32 +26,53 @@ pub struct GpuAutoencoder {
     kernel: MatmulKernel,
 }
 
-/// The uniform block of `shaders/cost.wgsl` (shared by the error, cost and paint kernels).
+/// The uniform block of `shaders/reconstruction_error.wgsl`.
 #[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable, Default)]
-pub struct CostUniform {
-    pub dim: u32,
-    pub capacity: u32,
-    pub count_index: u32,
-    pub mode: u32,
-    pub cap: f32,
-    pub cutoff: f32,
-    pub clamp_max: f32,
-    pub absent_cost: f32,
-    pub mean: f32,
-    pub spread: f32,
-    pub width: u32,
-    pub height: u32,
-    pub out_w: u32,
-    pub out_h: u32,
-    pub bilinear: u32,
-    pub _pad: u32,
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct ErrorParams {
+    dim: u32,
+    capacity: u32,
+    count_index: u32,
+    _pad: u32,
+}
+
+/// The reconstruction error of up to `capacity` rows of `dim` values: `errors[i]` = mean
+/// over dimensions of (x - recon)^2, for the first `rows[count_index]` rows (a GPU-side count).
+pub fn reconstruction_error_step(
+    gpu: &Gpu,
+    (dim, capacity): (usize, usize),
+    x: &wgpu::Buffer,
+    recon: &wgpu::Buffer,
+    (rows, count_index): (&wgpu::Buffer, usize),
+    errors: &wgpu::Buffer,
+) -> Result<Step> {
+    let params = gpu.uniform(
+        "reconstruction error params",
+        &ErrorParams {
+            dim: dim as u32,
+            capacity: capacity as u32,
+            count_index: count_index as u32,
+            _pad: 0,
+        },
+    );
+    let pipeline = gpu.pipeline(
+        &PipelineKey::new("reconstruction_error", Elem::F32, Elem::F32)
+            .entry("reconstruction_error"),
+    )?;
+    Ok(gpu.step(
+        "reconstruction error",
+        pipeline,
+        &[&params, x, recon, rows, errors],
+        gpu.groups_1d(capacity as u64, 64),
+    ))
 }
 
 /// Buffers and steps of one autoencoder pass over up to `capacity` rows.
 pub struct AutoencoderPass {
     pub steps: Vec<Step>,
     pub reconstruction: wgpu::Buffer,
+    /// Reconstruction error per row: the traversability cost's input.
+    pub errors: wgpu::Buffer,
     pub keep: Vec<wgpu::Buffer>,
 }
 
@@ -119,9 +141,19 @@ impl GpuAutoencoder {
             keep.push(out);
         }
         let reconstruction = keep.pop().unwrap();
+        let errors = gpu.storage_buffer("reconstruction errors", (capacity * 4) as u64);
+        steps.push(reconstruction_error_step(
+            gpu,
+            (self.dim, capacity),
+            input,
+            &reconstruction,
+            (rows, 0),
+            &errors,
+        )?);
         Ok(AutoencoderPass {
             steps,
             reconstruction,
+            errors,
             keep,
         })
     }
@@ -147,34 +179,8 @@ impl GpuAutoencoder {
         let gpu = &*self.gpu;
         let input = gpu.upload("features", features);
         let pass = self.pass(&input, rows, gpu.no_row_limit())?;
-        let errors = gpu.storage_buffer("errors", (rows * 4) as u64);
-        let count = gpu.upload("row count", &[rows as u32]);
-        let uniform = gpu.uniform(
-            "cost params",
-            &CostUniform {
-                dim: self.dim as u32,
-                capacity: rows as u32,
-                ..Default::default()
-            },
-        );
-        let pipeline = gpu.pipeline(
-            &PipelineKey::new("cost", Elem::F32, Elem::F32).entry("reconstruction_error"),
-        )?;
-        let groups = gpu.groups_1d(rows as u64, 64);
-        let mut steps = pass.steps;
-        steps.push(gpu.step_with(
-            "reconstruction error",
-            pipeline,
-            &[
-                (0, &uniform),
-                (1, &input),
-                (2, &pass.reconstruction),
-                (4, &count),
-                (5, &errors),
-            ],
-            groups,
-        ));
+        let steps = pass.steps;
         gpu.run("autoencoder", &steps)?;
-        gpu.read::<f32>(&errors, (rows * 4) as u64)
+        gpu.read::<f32>(&pass.errors, (rows * 4) as u64)
     }
 }

@@ -1,28 +1,50 @@
-//! The cost kernels on the GPU: reconstruction error per segment, normalisation, painting.
+//! The cost kernels on the GPU: the autoencoder's reconstruction error per segment
+//! normalised into a cost, and painted at the camera's resolution.
+
+use bytemuck::{Pod, Zeroable};
 
 use super::{CostSettings, Normalize};
-use crate::autoencoder::gpu::CostUniform;
 use crate::error::Result;
 use crate::gpu::{Elem, Gpu, PipelineKey, Step};
 
+/// The uniform block of `shaders/cost.wgsl` (the cost and paint kernels).
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable, Default)]
+pub struct CostUniform {
+    pub dim: u32,
+    pub capacity: u32,
+    pub count_index: u32,
+    pub mode: u32,
+    pub cap: f32,
+    pub cutoff: f32,
+    pub clamp_max: f32,
+    pub absent_cost: f32,
+    pub mean: f32,
+    pub spread: f32,
+    pub width: u32,
+    pub height: u32,
+    pub out_w: u32,
+    pub out_h: u32,
+    pub bilinear: u32,
+    pub _pad: u32,
+}
+
 pub struct CostPass {
     pub steps: Vec<Step>,
-    pub errors: wgpu::Buffer,
     pub seg_cost: wgpu::Buffer,
     pub cost_image: wgpu::Buffer,
     pub keep: Vec<wgpu::Buffer>,
 }
 
 pub struct CostInputs<'a> {
-    pub means: &'a wgpu::Buffer,
-    pub reconstruction: &'a wgpu::Buffer,
+    /// Reconstruction error per segment (the autoencoder pass's `errors`).
+    pub errors: &'a wgpu::Buffer,
     pub counts: &'a wgpu::Buffer,
     /// The segment count lives at `count_index` of this buffer.
     pub seg_count: &'a wgpu::Buffer,
     pub count_index: usize,
     pub segments: &'a wgpu::Buffer,
     pub label_size: (usize, usize),
-    pub dim: usize,
     pub capacity: usize,
 }
 
@@ -36,7 +58,7 @@ pub fn cost_pass(
     let uniform = gpu.uniform(
         "cost params",
         &CostUniform {
-            dim: inp.dim as u32,
+            dim: 0,
             capacity: inp.capacity as u32,
             count_index: inp.count_index as u32,
             mode: match s.normalize {
@@ -58,23 +80,9 @@ pub fn cost_pass(
             _pad: 0,
         },
     );
-    let errors = gpu.storage_buffer("segment errors", (inp.capacity * 4) as u64);
     let seg_cost = gpu.storage_buffer("segment costs", (inp.capacity * 4) as u64);
     let cost_image = gpu.storage_buffer("cost image", (out_w * out_h * 4) as u64);
-    let seg_groups = gpu.groups_1d(inp.capacity as u64, 64);
     let steps = vec![
-        gpu.step_with(
-            "reconstruction error",
-            gpu.pipeline(&key("reconstruction_error"))?,
-            &[
-                (0, &uniform),
-                (1, inp.means),
-                (2, inp.reconstruction),
-                (4, inp.seg_count),
-                (5, &errors),
-            ],
-            seg_groups,
-        ),
         gpu.step_with(
             "segment cost",
             gpu.pipeline(&key("segment_cost"))?,
@@ -82,7 +90,7 @@ pub fn cost_pass(
                 (0, &uniform),
                 (3, inp.counts),
                 (4, inp.seg_count),
-                (5, &errors),
+                (5, inp.errors),
                 (6, &seg_cost),
             ],
             [1, 1, 1],
@@ -101,7 +109,6 @@ pub fn cost_pass(
     ];
     Ok(CostPass {
         steps,
-        errors,
         seg_cost,
         cost_image,
         keep: vec![uniform],

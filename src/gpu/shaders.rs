@@ -79,6 +79,10 @@ pub const SHADERS: &[(&str, &str)] = &[
             include_str!("../../shaders/pooling.wgsl")
         ),
     ),
+    (
+        "reconstruction_error",
+        include_str!("../../shaders/reconstruction_error.wgsl"),
+    ),
     ("cost", include_str!("../../shaders/cost.wgsl")),
 ];
 
