@@ -17,7 +17,7 @@ use crate::features::preprocess::{RgbImage, normalize, resize_linear};
 use crate::features::vit::{PATCH, VitConfig, VitWeights, check_input_size};
 use crate::gpu::{Gpu, Precision, Step};
 use crate::segments::SlicParams;
-use crate::segments::pooling::{pooling_pass, pooling_shader};
+use crate::segments::pooling::{PoolingInputs, pooling_pass, pooling_shader};
 use crate::segments::slic::{GpuSlic, SlicPlan};
 
 #[derive(Clone, Debug)]
@@ -237,13 +237,15 @@ impl Stepp {
         let pool = pooling_pass(
             gpu,
             pooling_shader(gpu),
-            &slic.segments,
-            (s, s),
-            &features,
-            (s / PATCH, s / PATCH),
-            dim,
+            &PoolingInputs {
+                segments: &slic.segments,
+                label_size: (s, s),
+                features: &features,
+                grid: (s / PATCH, s / PATCH),
+                dim,
+                seg_count: (&slic.count, slic.count_index),
+            },
             capacity,
-            (&slic.count, slic.count_index),
         )?;
         // The segment count sits at `count_index` of the SLIC prefix-sum buffer; the matmul
         // kernels read their cap at index 0, so each frame copies it there on the GPU.

@@ -153,13 +153,15 @@ fn pooling_matches_cpu_with_native_and_cas_atomics_and_absent_segments() {
         let pass = pooling_pass(
             &gpu,
             shader,
-            &gl,
-            (w, h),
-            &gf,
-            (gw, gh),
-            dim,
+            &pooling::PoolingInputs {
+                segments: &gl,
+                label_size: (w, h),
+                features: &gf,
+                grid: (gw, gh),
+                dim,
+                seg_count: (&count, 0),
+            },
             capacity,
-            (&count, 0),
         )
         .unwrap();
         gpu.run("pooling test", &pass.steps).unwrap();

@@ -82,7 +82,15 @@ fn run_matmul(
     } else {
         c0.clone()
     };
-    cpu::matmul(&a, &b, &bias, &gamma, &mut want, m, n, k, off, epi);
+    cpu::matmul(
+        &a,
+        &b,
+        &bias,
+        &gamma,
+        &mut want,
+        &MatmulShape::new(m, n, k).row_offset(off),
+        epi,
+    );
 
     let up = |v: &[f32]| gpu.upload_elems("t", v, elem);
     let (ga, gb, gbias, ggamma) = (up(&a), up(&b), up(&bias), up(&gamma));
@@ -146,15 +154,16 @@ fn layernorm_matches_cpu() {
             let gy = gpu.storage_buffer("y", ((rows - skip) * dim * 4) as u64);
             let step = ops::layernorm(
                 &gpu,
-                elem,
-                elem,
-                rows - skip,
-                dim,
-                skip,
-                1e-6,
+                ops::LayerNormOp {
+                    storage: elem,
+                    output: elem,
+                    rows: rows - skip,
+                    dim,
+                    in_row_offset: skip,
+                    eps: 1e-6,
+                },
                 &gx,
-                &gw,
-                &gb,
+                (&gw, &gb),
                 &gy,
             )
             .unwrap();

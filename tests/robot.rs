@@ -93,13 +93,17 @@ fn flat_ground_back_projects_to_z_zero_through_a_rolled_and_pitched_camera() {
     };
     // depth at half the RGB resolution: intrinsics scale, the cost is sampled accordingly
     let depth = ground_depth(&cam, &pose, 80, 60);
-    let cost: Vec<f32> = (0..160 * 120).map(|i| (i % 160) as f32 / 160.0).collect();
+    let cost = stepp::engine::CostFrame {
+        width: 160,
+        height: 120,
+        cost: (0..160 * 120).map(|i| (i % 160) as f32 / 160.0).collect(),
+    };
     let cfg = CloudConfig {
         min_range: 0.0,
         max_range: 100.0,
         ..Default::default()
     };
-    let pts = depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &cfg, 1).unwrap();
+    let pts = depth_points(&depth, &cam, &cost, &pose, &base, &cfg, 1).unwrap();
     assert!(pts.len() > 1000, "{}", pts.len());
     let worst = pts.iter().map(|p| p.p.z.abs()).fold(0.0, f64::max);
     assert!(
@@ -110,7 +114,7 @@ fn flat_ground_back_projects_to_z_zero_through_a_rolled_and_pitched_camera() {
     assert!(pts.iter().all(|p| (0.0..1.0).contains(&p.cost)));
     // filters: range ring and height
     let cfg = CloudConfig::default();
-    let pts = depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &cfg, 1).unwrap();
+    let pts = depth_points(&depth, &cam, &cost, &pose, &base, &cfg, 1).unwrap();
     assert!(!pts.is_empty());
     for p in &pts {
         let r = (p.p - base.translation).truncate().length();
@@ -121,12 +125,16 @@ fn flat_ground_back_projects_to_z_zero_through_a_rolled_and_pitched_camera() {
         ..Default::default()
     };
     assert!(
-        depth_points(&depth, &cam, &cost, (160, 120), &pose, &base, &low, 1)
+        depth_points(&depth, &cam, &cost, &pose, &base, &low, 1)
             .unwrap()
             .is_empty(),
         "ground is above base - 0.5"
     );
-    let err = depth_points(&depth, &cam, &cost[..10], (160, 120), &pose, &base, &cfg, 1)
+    let short = stepp::engine::CostFrame {
+        cost: cost.cost[..10].to_vec(),
+        ..cost
+    };
+    let err = depth_points(&depth, &cam, &short, &pose, &base, &cfg, 1)
         .unwrap_err()
         .to_string();
     assert!(err.contains("160x120"), "{err}");

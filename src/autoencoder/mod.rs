@@ -332,10 +332,7 @@ impl Autoencoder {
                 &l.bias,
                 &[],
                 &mut out,
-                rows,
-                l.out_features,
-                l.in_features,
-                0,
+                &crate::features::ops::MatmulShape::new(rows, l.out_features, l.in_features),
                 epi,
             );
             h = out;

@@ -22,6 +22,20 @@ pub struct WalkOptions {
     pub intrinsics: Option<Camera>,
 }
 
+/// What a walk is assembled from, read from a bag or an image folder.
+struct Recording {
+    image_topic: String,
+    stamps: Vec<u64>,
+    camera: Camera,
+    trajectory: Trajectory,
+    /// The odometry's child frame and the image's frame (empty for an image folder).
+    child_frame: String,
+    image_frame: String,
+    tf: TfTree,
+    bag: Option<Bag>,
+    folder_images: Vec<(u64, PathBuf)>,
+}
+
 pub struct Walk {
     pub source: PathBuf,
     pub image_topic: String,
@@ -164,33 +178,34 @@ impl Walk {
         };
         Self::assemble(
             path,
-            image.topic,
-            stamps,
-            camera,
-            trajectory,
-            &child_frame,
-            &image_frame,
-            tf,
+            Recording {
+                image_topic: image.topic,
+                stamps,
+                camera,
+                trajectory,
+                child_frame,
+                image_frame,
+                tf,
+                bag: Some(bag),
+                folder_images: vec![],
+            },
             opts,
-            Some(bag),
-            vec![],
         )
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn assemble(
-        path: &Path,
-        image_topic: String,
-        mut stamps: Vec<u64>,
-        camera: Camera,
-        trajectory: Trajectory,
-        child_frame: &str,
-        image_frame: &str,
-        tf: TfTree,
-        opts: &WalkOptions,
-        bag: Option<Bag>,
-        folder_images: Vec<(u64, PathBuf)>,
-    ) -> Result<Walk> {
+    fn assemble(path: &Path, rec: Recording, opts: &WalkOptions) -> Result<Walk> {
+        let Recording {
+            image_topic,
+            mut stamps,
+            camera,
+            trajectory,
+            child_frame,
+            image_frame,
+            tf,
+            bag,
+            folder_images,
+        } = rec;
+        let (child_frame, image_frame) = (child_frame.as_str(), image_frame.as_str());
         let Some((t0, t1)) = trajectory.range() else {
             return Err(Error::format(path, "the odometry holds no poses"));
         };
@@ -299,16 +314,18 @@ impl Walk {
         o.extrinsic.get_or_insert(Rigid::IDENTITY);
         Self::assemble(
             dir,
-            "(image folder)".into(),
-            stamps,
-            camera,
-            trajectory,
-            "",
-            "",
-            TfTree::default(),
+            Recording {
+                image_topic: "(image folder)".into(),
+                stamps,
+                camera,
+                trajectory,
+                child_frame: String::new(),
+                image_frame: String::new(),
+                tf: TfTree::default(),
+                bag: None,
+                folder_images: images,
+            },
             &o,
-            None,
-            images,
         )
     }
 

@@ -228,9 +228,7 @@ impl Backbone {
             ),
             ops::embed_tokens(
                 gpu,
-                t,
-                d,
-                cfg.registers,
+                (t, d, cfg.registers),
                 &self.cls,
                 &self.registers,
                 pos_ref,
@@ -239,7 +237,18 @@ impl Backbone {
         ];
         for b in &self.blocks {
             steps.push(ops::layernorm(
-                gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm1.0, &b.norm1.1, &xn,
+                gpu,
+                ops::LayerNormOp {
+                    storage: s,
+                    output: s,
+                    rows: t,
+                    dim: d,
+                    in_row_offset: 0,
+                    eps: LN_EPS,
+                },
+                &x,
+                (&b.norm1.0, &b.norm1.1),
+                &xn,
             )?);
             steps.push(labelled(
                 mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?,
@@ -250,8 +259,7 @@ impl Backbone {
                     gpu,
                     self.matmul,
                     s,
-                    t,
-                    d,
+                    (t, d),
                     &qkv,
                     &att,
                     scratch,
@@ -274,7 +282,18 @@ impl Backbone {
                 "proj",
             ));
             steps.push(ops::layernorm(
-                gpu, s, s, t, d, 0, LN_EPS, &x, &b.norm2.0, &b.norm2.1, &xn,
+                gpu,
+                ops::LayerNormOp {
+                    storage: s,
+                    output: s,
+                    rows: t,
+                    dim: d,
+                    in_row_offset: 0,
+                    eps: LN_EPS,
+                },
+                &x,
+                (&b.norm2.0, &b.norm2.1),
+                &xn,
             )?);
             steps.push(labelled(
                 mm(
@@ -310,15 +329,16 @@ impl Backbone {
         // Final norm straight into f32 features, skipping the class and register tokens.
         steps.push(ops::layernorm(
             gpu,
-            s,
-            Elem::F32,
-            n,
-            d,
-            prefix,
-            LN_EPS,
+            ops::LayerNormOp {
+                storage: s,
+                output: Elem::F32,
+                rows: n,
+                dim: d,
+                in_row_offset: prefix,
+                eps: LN_EPS,
+            },
             &x,
-            &self.norm.0,
-            &self.norm.1,
+            (&self.norm.0, &self.norm.1),
             &features,
         )?);
         let mut keep = vec![cols, x, xn, qkv, att, hidden];

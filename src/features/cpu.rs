@@ -2,6 +2,7 @@
 //! They are the reference every WGSL kernel is tested against, and the `cpu` path of the
 //! backbone for machines without an adapter.
 
+use super::ops::MatmulShape;
 use super::vit::{HEAD_DIM, LN_EPS, PATCH, VitWeights};
 use crate::nn::Epilogue;
 
@@ -38,19 +39,18 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// c[(row + c_row_offset) * n + col] = epilogue(sum_k a[row, k] * b[col, k] + bias[col]).
-#[allow(clippy::too_many_arguments)]
+/// The twin of `ops::matmul` for dense operands: it reads `m`, `n`, `k` and
+/// `c_row_offset` of the shape (the strided fields are the GPU kernel's business).
 pub fn matmul(
     a: &[f32],
     b: &[f32],
     bias: &[f32],
     gamma: &[f32],
     c: &mut [f32],
-    m: usize,
-    n: usize,
-    k: usize,
-    c_row_offset: usize,
+    shape: &MatmulShape,
     epilogue: Epilogue,
 ) {
+    let (m, n, k, c_row_offset) = (shape.m, shape.n, shape.k, shape.c_row_offset);
     for row in 0..m {
         let ar = &a[row * k..(row + 1) * k];
         for col in 0..n {
@@ -230,10 +230,7 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
         &pe.bias,
         &[],
         &mut patches,
-        n,
-        d,
-        pe.in_features,
-        0,
+        &MatmulShape::new(n, d, pe.in_features),
         Epilogue::Bias,
     );
     let pos = resize_pos_embed(&w.pos_embed, cfg.pos_grid, d, gh, gw);
@@ -247,10 +244,7 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
             &b.qkv.bias,
             &[],
             &mut qkv,
-            t,
-            3 * d,
-            d,
-            0,
+            &MatmulShape::new(t, 3 * d, d),
             Epilogue::Bias,
         );
         let att = attention(&qkv, t, d);
@@ -260,10 +254,7 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
             &b.proj.bias,
             &b.ls1,
             &mut x,
-            t,
-            d,
-            d,
-            0,
+            &MatmulShape::new(t, d, d),
             Epilogue::Residual,
         );
         let xn = layernorm(&x, &b.norm2.weight, &b.norm2.bias, t, d, LN_EPS);
@@ -275,10 +266,7 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
             &b.fc1.bias,
             &[],
             &mut hidden,
-            t,
-            hid,
-            d,
-            0,
+            &MatmulShape::new(t, hid, d),
             Epilogue::BiasGelu,
         );
         matmul(
@@ -287,10 +275,7 @@ pub fn forward(w: &VitWeights, image: &[f32], h: usize, wd: usize) -> Vec<f32> {
             &b.fc2.bias,
             &b.ls2,
             &mut x,
-            t,
-            d,
-            hid,
-            0,
+            &MatmulShape::new(t, d, hid),
             Epilogue::Residual,
         );
     }

@@ -214,20 +214,33 @@ struct LayerNormParams {
     _pad: [u32; 3],
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One LayerNorm: `rows` rows of `dim` values from row `in_row_offset` of x, in `storage`,
+/// normalised into `output`.
+#[derive(Clone, Copy, Debug)]
+pub struct LayerNormOp {
+    pub storage: Elem,
+    pub output: Elem,
+    pub rows: usize,
+    pub dim: usize,
+    pub in_row_offset: usize,
+    pub eps: f32,
+}
+
 pub fn layernorm(
     gpu: &Gpu,
-    storage: Elem,
-    output: Elem,
-    rows: usize,
-    dim: usize,
-    in_row_offset: usize,
-    eps: f32,
+    op: LayerNormOp,
     x: &wgpu::Buffer,
-    weight: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
+    (weight, bias): (&wgpu::Buffer, &wgpu::Buffer),
     y: &wgpu::Buffer,
 ) -> Result<Step> {
+    let LayerNormOp {
+        storage,
+        output,
+        rows,
+        dim,
+        in_row_offset,
+        eps,
+    } = op;
     let pipeline = gpu.pipeline(&PipelineKey::new("layernorm", storage, output))?;
     let params = gpu.uniform(
         "layernorm params",
@@ -358,13 +371,11 @@ struct SplitParams {
 }
 
 /// Split attention: the steps for every head, writing heads side by side into `out`.
-#[allow(clippy::too_many_arguments)]
 pub fn attention_split(
     gpu: &Gpu,
     kernel: MatmulKernel,
     storage: Elem,
-    tokens: usize,
-    dim: usize,
+    (tokens, dim): (usize, usize),
     qkv: &wgpu::Buffer,
     out: &wgpu::Buffer,
     scratch: &SplitScratch,
@@ -515,12 +526,11 @@ struct EmbedParams {
     _pad: u32,
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The token sequence: class token, register tokens, then the patch tokens, each with its
+/// position embedding, for (tokens, dim, registers).
 pub fn embed_tokens(
     gpu: &Gpu,
-    tokens: usize,
-    dim: usize,
-    registers: usize,
+    (tokens, dim, registers): (usize, usize, usize),
     cls: &wgpu::Buffer,
     reg: &wgpu::Buffer,
     pos: &wgpu::Buffer,
@@ -557,7 +567,6 @@ struct PosParams {
     _pad: [u32; 2],
 }
 
-#[allow(clippy::too_many_arguments)]
 pub fn resize_pos_embed(
     gpu: &Gpu,
     dim: usize,

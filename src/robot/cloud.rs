@@ -9,6 +9,7 @@ use glam::DVec3;
 
 use crate::data::frames::Depth;
 use crate::data::geometry::{Camera, Rigid};
+use crate::engine::CostFrame;
 use crate::error::{Error, Result};
 
 /// Filters and memory, from the TOML config (`[cloud]`); defaults documented in the README.
@@ -69,17 +70,17 @@ pub fn scale_camera(cam: &Camera, w: usize, h: usize) -> Camera {
 
 /// Back-project every depth pixel with a return into `odom`, with its cost, filtered.
 /// `cost` is (cost_h, cost_w) at the RGB camera's resolution; `base` is odom_T_base.
-#[allow(clippy::too_many_arguments)]
 pub fn depth_points(
     depth: &Depth,
     rgb_camera: &Camera,
-    cost: &[f32],
-    (cost_w, cost_h): (usize, usize),
+    cost: &CostFrame,
     odom_t_camera: &Rigid,
     base: &Rigid,
     cfg: &CloudConfig,
     stamp_ns: u64,
 ) -> Result<Vec<CostPoint>> {
+    let (cost_w, cost_h) = (cost.width, cost.height);
+    let cost = &cost.cost;
     if cost.len() != cost_w * cost_h {
         return Err(Error::Input(format!(
             "cost image holds {} values, expected {cost_w}x{cost_h}",

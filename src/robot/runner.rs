@@ -157,8 +157,7 @@ impl Pipeline {
         let points = depth_points(
             &f.depth,
             &self.camera,
-            &cost.cost,
-            (cost.width, cost.height),
+            &cost,
             &f.camera_pose,
             &f.base_pose,
             cfg,

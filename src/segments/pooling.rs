@@ -101,18 +101,31 @@ pub fn pooling_shader(gpu: &Gpu) -> &'static str {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
+/// What the GPU pooling reads: the segment labels (w x h), the backbone features on their
+/// grid (gw x gh cells of `dim`), and the frame's segment count at `count_index`.
+pub struct PoolingInputs<'a> {
+    pub segments: &'a wgpu::Buffer,
+    pub label_size: (usize, usize),
+    pub features: &'a wgpu::Buffer,
+    pub grid: (usize, usize),
+    pub dim: usize,
+    pub seg_count: (&'a wgpu::Buffer, usize),
+}
+
 pub fn pooling_pass(
     gpu: &Gpu,
     shader: &'static str,
-    segments: &wgpu::Buffer,
-    (w, h): (usize, usize),
-    features: &wgpu::Buffer,
-    (gw, gh): (usize, usize),
-    dim: usize,
+    inputs: &PoolingInputs,
     capacity: usize,
-    (seg_count, count_index): (&wgpu::Buffer, usize),
 ) -> Result<PoolingPass> {
+    let PoolingInputs {
+        segments,
+        label_size: (w, h),
+        features,
+        grid: (gw, gh),
+        dim,
+        seg_count: (seg_count, count_index),
+    } = *inputs;
     let key = |e: &'static str| PipelineKey::new(shader, Elem::F32, Elem::F32).entry(e);
     let uniform = gpu.uniform(
         "pooling params",

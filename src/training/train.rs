@@ -235,10 +235,7 @@ fn forward_layer(l: &Linear, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
         &l.bias,
         &[],
         &mut y,
-        rows,
-        l.out_features,
-        l.in_features,
-        0,
+        &crate::features::ops::MatmulShape::new(rows, l.out_features, l.in_features),
         if relu {
             crate::nn::Epilogue::BiasRelu
         } else {
