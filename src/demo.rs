@@ -17,7 +17,7 @@ use crate::data::messages::Image;
 use crate::data::path::{PathConfig, walk_paths};
 use crate::data::synth::{CLASS_TOPIC, Class, SynthConfig, write_walk};
 use crate::data::walk::{Walk, WalkOptions};
-use crate::engine::{EngineConfig, Stepp};
+use crate::engine::{CostFrame, EngineConfig, Stepp};
 use crate::error::{Error, Result};
 use crate::features::VitWeights;
 use crate::gpu::{Gpu, Precision};
@@ -128,47 +128,25 @@ pub fn run(
 
     // 2: the training set from the first two thirds.
     let extractor = serde_json::json!({"backbone": label, "size": size, "segments": segments});
-    let ds_dir = out.join("dataset");
-    let _ = std::fs::remove_dir_all(&ds_dir);
-    let mut ds = Dataset::open_or_create(&ds_dir, weights.config.embed_dim, extractor.clone())?;
-    {
-        let paths = walk_paths(
-            &walk,
-            &PathConfig {
-                camera_height: walk.camera_height,
-                ..Default::default()
-            },
-        )?;
-        let engine = Stepp::features_only(
-            gpu.clone(),
-            crate::engine::BackboneSource::Wgpu(weights),
-            cfg.clone(),
-        )?;
-        let t = std::time::Instant::now();
-        let selected: Vec<u64> = walk
-            .image_stamps
-            .iter()
-            .take(train_frames)
-            .copied()
-            .collect();
-        extract_walk(
-            &engine,
-            &walk,
-            &paths,
-            &mut ds,
-            "walk.mcap",
-            &selected,
-            |done, total, _| {
-                if done % 16 == 0 || done == total {
-                    let fps = done as f64 / t.elapsed().as_secs_f64();
-                    eprintln!(
-                        "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
-                        (total - done) as f64 / fps
-                    );
-                }
-            },
-        )?;
-    }
+    let engine = Stepp::features_only(
+        gpu.clone(),
+        crate::engine::BackboneSource::Wgpu(weights),
+        cfg.clone(),
+    )?;
+    let selected: Vec<u64> = walk
+        .image_stamps
+        .iter()
+        .take(train_frames)
+        .copied()
+        .collect();
+    let ds = training_set(
+        &engine,
+        &walk,
+        &selected,
+        &out.join("dataset"),
+        extractor.clone(),
+    )?;
+    drop(engine);
     log(&format!(
         "2/4 extracted {} walked-segment rows from the first {train_frames} frames",
         ds.rows.len()
@@ -257,89 +235,21 @@ pub fn run(
         },
     )?;
 
-    // Judge the held-out costs against the walk's ground truth.
+    // Judge the held-out costs against the walk's ground truth, then draw them.
     let classes = ground_truth(&bag)?;
     let fixed = cost_settings.threshold();
     let calibrated = cost_settings.calibrated_threshold();
-    let mut grid = parse_thresholds("0:1:0.05").map_err(Error::Input)?;
-    grid.push(fixed);
-    grid.extend(calibrated);
-    let mut ev = Evaluation::new(grid);
-    let mut per_class: HashMap<u8, (u64, f64, u64)> = HashMap::new();
-    let mut trail_cost_per_frame = vec![];
-    let costs: HashMap<u64, &[f32]> = s
-        .costs
-        .iter()
-        .map(|(t, c)| (*t, c.cost.as_slice()))
-        .collect();
-    for (stamp, cost) in &s.costs {
-        let class = classes.get(stamp).ok_or_else(|| {
-            Error::format(
-                &bag,
-                format!("no ground-truth class image at stamp {stamp}"),
-            )
-        })?;
-        let traversable: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
-        ev.add(&cost.cost, &traversable);
-        let (mut trail_sum, mut trail_n) = (0.0, 0u64);
-        for (&c, &v) in class.iter().zip(&cost.cost) {
-            let e = per_class.entry(c).or_default();
-            e.0 += 1;
-            e.1 += v as f64;
-            e.2 += (v < fixed) as u64;
-            if c == Class::Trail as u8 {
-                trail_sum += v as f64;
-                trail_n += 1;
-            }
-        }
-        trail_cost_per_frame.push(trail_sum / trail_n.max(1) as f64);
-    }
-    let classes_report = per_class
-        .iter()
-        .filter_map(|(&c, &(n, sum, below))| {
-            Some((
-                Class::from_u8(c)?.name(),
-                ClassCost {
-                    pixels: n,
-                    mean_cost: sum / n.max(1) as f64,
-                    traversable_at_fixed: below as f64 / n.max(1) as f64,
-                },
-            ))
-        })
-        .collect();
-
-    // Pictures: every held-out overlay with the ground-truth trail outlined, and one strip.
+    let judged = judge(&bag, &classes, &s.costs, fixed, calibrated)?;
     let overlays = out.join("overlays");
-    let _ = std::fs::remove_dir_all(&overlays);
-    std::fs::create_dir_all(&overlays).map_err(|e| Error::io(&overlays, e))?;
-    let mut strip_rows = vec![];
-    let pick: Vec<u64> = {
-        let stamps: Vec<u64> = s.costs.iter().map(|c| c.0).collect();
-        let n = stamps.len().min(6);
-        (0..n)
-            .map(|i| stamps[i * stamps.len() / n.max(1)])
-            .collect()
-    };
-    walk.for_each_image(1, |_, t, rgb| {
-        let (Some(cost), Some(class)) = (costs.get(&t), classes.get(&t)) else {
-            return Ok(());
-        };
-        let trail: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
-        let overlay = crate::pictures::outline(
-            &crate::pictures::cost_overlay(&rgb, cost, fixed),
-            &trail,
-            [0, 230, 0],
-        );
-        crate::pictures::save_png(&overlays.join(format!("{t}.png")), &overlay)?;
-        if pick.contains(&t) {
-            let camera = crate::pictures::outline(&rgb, &trail, [0, 230, 0]);
-            strip_rows.push(crate::pictures::side_by_side(&[&camera, &overlay], 4));
-        }
-        Ok(())
-    })?;
-    let strip = crate::pictures::stacked(&strip_rows.iter().collect::<Vec<_>>(), 4);
-    crate::pictures::save_png(&out.join("heldout.png"), &strip)?;
-
+    pictures(
+        &walk,
+        &classes,
+        &s.costs,
+        fixed,
+        &overlays,
+        &out.join("heldout.png"),
+    )?;
+    let ev = &judged.evaluation;
     let best = ev
         .best()
         .ok_or_else(|| Error::Input("no held-out frames".into()))?;
@@ -380,8 +290,8 @@ pub fn run(
         best,
         fixed: fixed_r,
         calibrated: calibrated_r,
-        classes: classes_report,
-        trail_cost_per_frame,
+        classes: judged.classes,
+        trail_cost_per_frame: judged.trail_cost_per_frame,
     };
     crate::io::write_atomic(
         &out.join("summary.json"),
@@ -390,6 +300,150 @@ pub fn run(
             .as_bytes(),
     )?;
     Ok(report)
+}
+
+/// The held-out costs against the ground truth: the evaluation over thresholds (the grid,
+/// the fixed and the calibrated one), each class's cost, the trail's cost per frame.
+struct Judged {
+    evaluation: Evaluation,
+    classes: std::collections::BTreeMap<&'static str, ClassCost>,
+    trail_cost_per_frame: Vec<f64>,
+}
+
+fn judge(
+    bag: &Path,
+    classes: &HashMap<u64, Vec<u8>>,
+    costs: &[(u64, CostFrame)],
+    fixed: f32,
+    calibrated: Option<f32>,
+) -> Result<Judged> {
+    let mut grid = parse_thresholds("0:1:0.05").map_err(Error::Input)?;
+    grid.push(fixed);
+    grid.extend(calibrated);
+    let mut ev = Evaluation::new(grid);
+    let mut per_class: HashMap<u8, (u64, f64, u64)> = HashMap::new();
+    let mut trail_cost_per_frame = vec![];
+    for (stamp, cost) in costs {
+        let class = classes.get(stamp).ok_or_else(|| {
+            Error::format(bag, format!("no ground-truth class image at stamp {stamp}"))
+        })?;
+        let traversable: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
+        ev.add(&cost.cost, &traversable);
+        let (mut trail_sum, mut trail_n) = (0.0, 0u64);
+        for (&c, &v) in class.iter().zip(&cost.cost) {
+            let e = per_class.entry(c).or_default();
+            e.0 += 1;
+            e.1 += v as f64;
+            e.2 += (v < fixed) as u64;
+            if c == Class::Trail as u8 {
+                trail_sum += v as f64;
+                trail_n += 1;
+            }
+        }
+        trail_cost_per_frame.push(trail_sum / trail_n.max(1) as f64);
+    }
+    let classes = per_class
+        .iter()
+        .filter_map(|(&c, &(n, sum, below))| {
+            Some((
+                Class::from_u8(c)?.name(),
+                ClassCost {
+                    pixels: n,
+                    mean_cost: sum / n.max(1) as f64,
+                    traversable_at_fixed: below as f64 / n.max(1) as f64,
+                },
+            ))
+        })
+        .collect();
+    Ok(Judged {
+        evaluation: ev,
+        classes,
+        trail_cost_per_frame,
+    })
+}
+
+/// Every held-out overlay with the ground-truth trail outlined in green (`overlays/`), and
+/// one strip of six of them beside their camera images (`strip`).
+fn pictures(
+    walk: &Walk,
+    classes: &HashMap<u64, Vec<u8>>,
+    costs: &[(u64, CostFrame)],
+    threshold: f32,
+    overlays: &Path,
+    strip: &Path,
+) -> Result<()> {
+    let _ = std::fs::remove_dir_all(overlays);
+    std::fs::create_dir_all(overlays).map_err(|e| Error::io(overlays, e))?;
+    let by_stamp: HashMap<u64, &[f32]> =
+        costs.iter().map(|(t, c)| (*t, c.cost.as_slice())).collect();
+    let pick: Vec<u64> = {
+        let n = costs.len().min(6);
+        (0..n)
+            .map(|i| costs[i * costs.len() / n.max(1)].0)
+            .collect()
+    };
+    let mut rows = vec![];
+    walk.for_each_image(1, |_, t, rgb| {
+        let (Some(cost), Some(class)) = (by_stamp.get(&t), classes.get(&t)) else {
+            return Ok(());
+        };
+        let trail: Vec<bool> = class.iter().map(|&c| c == Class::Trail as u8).collect();
+        let green = [0, 230, 0];
+        let overlay = crate::pictures::outline(
+            &crate::pictures::cost_overlay(&rgb, cost, threshold),
+            &trail,
+            green,
+        );
+        crate::pictures::save_png(&overlays.join(format!("{t}.png")), &overlay)?;
+        if pick.contains(&t) {
+            let camera = crate::pictures::outline(&rgb, &trail, green);
+            rows.push(crate::pictures::side_by_side(&[&camera, &overlay], 4));
+        }
+        Ok(())
+    })?;
+    crate::pictures::save_png(
+        strip,
+        &crate::pictures::stacked(&rows.iter().collect::<Vec<_>>(), 4),
+    )
+}
+
+/// The training set (`dir`, made afresh): features of the superpixels the future path of
+/// each `selected` frame touches, through the engine's own feature path.
+fn training_set(
+    engine: &Stepp,
+    walk: &Walk,
+    selected: &[u64],
+    dir: &Path,
+    extractor: serde_json::Value,
+) -> Result<Dataset> {
+    let _ = std::fs::remove_dir_all(dir);
+    let mut ds = Dataset::open_or_create(dir, engine.vit.embed_dim, extractor)?;
+    let paths = walk_paths(
+        walk,
+        &PathConfig {
+            camera_height: walk.camera_height,
+            ..Default::default()
+        },
+    )?;
+    let t = std::time::Instant::now();
+    extract_walk(
+        engine,
+        walk,
+        &paths,
+        &mut ds,
+        "walk.mcap",
+        selected,
+        |done, total, _| {
+            if done % 16 == 0 || done == total {
+                let fps = done as f64 / t.elapsed().as_secs_f64();
+                eprintln!(
+                    "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
+                    (total - done) as f64 / fps
+                );
+            }
+        },
+    )?;
+    Ok(ds)
 }
 
 /// The paper's architecture with the backbone's width at both ends.
