@@ -96,6 +96,12 @@ pub fn targets() -> Vec<Target> {
             },
         },
         Target {
+            name: "dataset",
+            what: "dataset folders (stepp train --dataset, extract resuming): meta.json, rows.jsonl, features.f32",
+            seeds: dataset_seeds,
+            run: run_dataset,
+        },
+        Target {
             name: "tum",
             what: "TUM trajectories (trajectory.txt of an image folder)",
             seeds: || {
@@ -133,6 +139,54 @@ fn run_checkpoint(b: &[u8]) -> Result<()> {
     let _ = VitWeights::from_tensors(&map, None);
     let _ = Autoencoder::parse(path, b);
     Ok(())
+}
+
+/// The three files of a dataset folder, in one input: separated by `DATASET_SEP`.
+const DATASET_SEP: &[u8] = b"\n\0--stepp-dataset-file--\0\n";
+
+fn run_dataset(b: &[u8]) -> Result<()> {
+    thread_local! {
+        static DIR: std::path::PathBuf = {
+            let d = std::env::temp_dir().join(format!("stepp-fuzz-dataset-{}", std::process::id()));
+            let _ = std::fs::create_dir_all(&d);
+            d
+        };
+    }
+    let mut parts = vec![];
+    let mut rest = b;
+    while let Some(i) = rest
+        .windows(DATASET_SEP.len())
+        .position(|w| w == DATASET_SEP)
+    {
+        parts.push(&rest[..i]);
+        rest = &rest[i + DATASET_SEP.len()..];
+    }
+    parts.push(rest);
+    DIR.with(|dir| {
+        for (name, part) in ["meta.json", "rows.jsonl", "features.f32"]
+            .iter()
+            .zip(&parts)
+        {
+            std::fs::write(dir.join(name), part)
+                .map_err(|e| crate::Error::io(dir.join(name), e))?;
+        }
+        for name in ["meta.json", "rows.jsonl", "features.f32"]
+            .iter()
+            .skip(parts.len())
+        {
+            let _ = std::fs::remove_file(dir.join(name));
+        }
+        crate::training::dataset::Dataset::open(dir).map(|_| ())
+    })
+}
+
+fn dataset_seeds() -> Vec<Vec<u8>> {
+    let meta = br#"{"format": "stepp-dataset-v1", "dim": 4, "extractor": {"size": 56}, "rows": 2, "frames_done": {"walk.mcap": [10, 20]}}"#;
+    let rows = b"{\"bag\":\"walk.mcap\",\"stamp_ns\":10,\"segment\":1,\"segment_pixels\":9,\"path_pixels\":3}\n{\"bag\":\"walk.mcap\",\"stamp_ns\":20,\"segment\":4,\"segment_pixels\":7,\"path_pixels\":2}\n";
+    let features: Vec<u8> = (0..8)
+        .flat_map(|i| (i as f32 * 0.5).to_le_bytes())
+        .collect();
+    vec![[&meta[..], DATASET_SEP, rows, DATASET_SEP, &features].concat()]
 }
 
 fn run_mcap(b: &[u8]) -> Result<()> {

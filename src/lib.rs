@@ -1,7 +1,13 @@
 //! stepp: STEPP (Semantic Traversability Estimation using Pose Projected Features) as a
-//! wgpu compute engine. The modules follow the paper's pipeline:
-//! `features` (DINOv2 ViT-S/14 backbone and its preprocessing) on the shared `gpu`
-//! machinery, with `weights` readers for the checkpoints it needs.
+//! wgpu compute engine. The modules follow the paper's pipeline, on shared machinery:
+//! - `features` (preprocessing, the DINOv2 backbone), `segments` (SLIC, pooling),
+//!   `autoencoder` (the MLP and its reconstruction error), `cost` (normalisation, painting),
+//!   joined per frame by `engine`;
+//! - the offline half: `data` (bags, messages, geometry, future-path projection, synthetic
+//!   walks) and `training` (the training set, training, evaluation);
+//! - the online half: `robot` (synchronised frames, the pipeline, pointclouds, the writer);
+//! - machinery: `gpu`, `nn`, `weights`, `backend` and `onnx`, `io`, `pictures`;
+//! - around it: `demo` (the main job), `bench`, `fuzz`.
 
 pub mod autoencoder;
 pub mod backend;

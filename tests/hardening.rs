@@ -375,6 +375,7 @@ fn fuzz_every_reader_with_a_fixed_budget() {
             "mcap",
             "cdr",
             "image",
+            "dataset",
             "tum",
             "config"
         ]

@@ -83,7 +83,7 @@ impl BenchArgs {
 
 #[derive(clap::Args)]
 pub struct FuzzArgs {
-    /// Comma-separated targets, or "all": pth, pickle, safetensors, npy, mcap, cdr, image, tum, config.
+    /// Comma-separated targets, or "all": pth, pickle, safetensors, npy, mcap, cdr, image, dataset, tum, config.
     #[arg(long, value_delimiter = ',', default_value = "all")]
     pub targets: Vec<String>,
     /// Executions per target.
@@ -175,7 +175,7 @@ pub fn fuzz(a: FuzzArgs) -> Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|");
     for r in &reports {
         println!(
-            "| {} | {} | {} | {} | {} | {} | {:.1} | {:.0} | {:.0} |",
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {:.0} | {} |",
             r.target,
             r.execs,
             r.refused,
@@ -184,7 +184,11 @@ pub fn fuzz(a: FuzzArgs) -> Result<()> {
             r.died.as_deref().unwrap_or("0"),
             r.max_exec_ms,
             r.peak_rss_kib as f64 / 1024.0,
-            r.execs as f64 / r.seconds.max(1e-9)
+            if r.seconds > 0.0 {
+                format!("{:.0}", r.execs as f64 / r.seconds)
+            } else {
+                "-".into()
+            }
         );
         for (i, m) in r.panics.iter().take(3) {
             println!("  panic at input {i}: {m}");

@@ -80,7 +80,9 @@ impl Dataset {
                 .map_err(|e| Error::format(&mp, format!("not JSON: {e}")))?;
         let dim = meta["dim"]
             .as_u64()
-            .ok_or_else(|| Error::format(&mp, "no 'dim'"))? as usize;
+            .filter(|d| (1..=65_536).contains(d))
+            .ok_or_else(|| Error::format(&mp, "no feature width 'dim' between 1 and 65536"))?
+            as usize;
         let mut done: BTreeMap<String, BTreeSet<u64>> = BTreeMap::new();
         if let Some(d) = meta["frames_done"].as_object() {
             for (bag, stamps) in d {
