@@ -452,44 +452,20 @@ impl Stepp {
 
     /// The cost image of one camera frame, at the camera's resolution.
     pub fn process(&self, img: &RgbImage) -> Result<CostFrame> {
-        self.need_autoencoder()?;
-        Self::check_image(img)?;
-        let plan = self.plan(img.width, img.height)?;
-        let frame = self.prepare(img)?;
-        let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head, &frame, None)?;
-        let cost = self
-            .gpu
-            .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
-        Ok(CostFrame {
-            width: img.width,
-            height: img.height,
-            cost,
-        })
+        Ok(self.frame(img, None, false)?.0)
     }
 
     /// `process` with stage timings.
     pub fn process_timed(&self, img: &RgbImage) -> Result<(CostFrame, StageTimes)> {
-        self.need_autoencoder()?;
-        Self::check_image(img)?;
-        let plan = self.plan(img.width, img.height)?;
         let mut t = StageTimes::default();
-        let frame = self.prepare(img)?;
-        let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head, &frame, Some(&mut t))?;
-        let r = Instant::now();
-        let cost = self
-            .gpu
-            .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
-        t.readback = r.elapsed().as_secs_f64() * 1e3;
-        Ok((
-            CostFrame {
-                width: img.width,
-                height: img.height,
-                cost,
-            },
-            t,
-        ))
+        let (cost, _) = self.frame(img, Some(&mut t), false)?;
+        Ok((cost, t))
+    }
+
+    /// `process` and that frame's segments, read under the same hold.
+    pub fn process_with_segments(&self, img: &RgbImage) -> Result<(CostFrame, SegmentDetails)> {
+        let (cost, segments) = self.frame(img, None, true)?;
+        Ok((cost, segments.expect("segments were asked for")))
     }
 
     /// Segments, per-segment errors and cell counts of the last processed frame of this size
@@ -500,26 +476,38 @@ impl Stepp {
         self.read_segments(&plan)
     }
 
-    /// `process` and that frame's segments, read under the same hold.
-    pub fn process_with_segments(&self, img: &RgbImage) -> Result<(CostFrame, SegmentDetails)> {
+    /// One frame through the whole head: the cost image (and its segments if asked), all
+    /// read back under the plan's hold.
+    fn frame(
+        &self,
+        img: &RgbImage,
+        mut times: Option<&mut StageTimes>,
+        with_segments: bool,
+    ) -> Result<(CostFrame, Option<SegmentDetails>)> {
         self.need_autoencoder()?;
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
         let frame = self.prepare(img)?;
         let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head, &frame, None)?;
+        self.submit(&plan, &plan.head, &frame, times.as_deref_mut())?;
+        let r = Instant::now();
         let cost = self
             .gpu
             .read::<f32>(&plan.cost_image, (img.width * img.height * 4) as u64)?;
-        let segments = self.read_segments(&plan)?;
-        Ok((
-            CostFrame {
-                width: img.width,
-                height: img.height,
-                cost,
-            },
-            segments,
-        ))
+        if let Some(t) = times {
+            t.readback = r.elapsed().as_secs_f64() * 1e3;
+        }
+        let segments = if with_segments {
+            Some(self.read_segments(&plan)?)
+        } else {
+            None
+        };
+        let cost = CostFrame {
+            width: img.width,
+            height: img.height,
+            cost,
+        };
+        Ok((cost, segments))
     }
 
     fn read_segments(&self, plan: &FramePlan) -> Result<SegmentDetails> {

@@ -2,7 +2,7 @@
 //! training set, training and evaluation.
 
 use super::{ModelArgs, WalkArgs, WeightsArgs, gpu};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use stepp::autoencoder::{Autoencoder, Calibration};
 use stepp::backend::BackendKind;
 use stepp::cost::CostSettings;
@@ -507,75 +507,10 @@ impl EvalArgs {
             ev.add(&f.cost, mask);
             Ok(())
         };
+        let range = (skip, limit.unwrap_or(usize::MAX));
         match (&images, &labels, &bag) {
-            (Some(idir), Some(ldir), _) => {
-                let mut files: Vec<PathBuf> = std::fs::read_dir(idir)
-                    .map_err(|e| Error::io(idir, e))?
-                    .filter_map(|e| e.ok().map(|e| e.path()))
-                    .filter(|p| p.is_file())
-                    .collect();
-                files.sort();
-                for f in files.iter().skip(skip).take(limit.unwrap_or(usize::MAX)) {
-                    let img = RgbImage::open(f)?;
-                    let stem = f
-                        .file_stem()
-                        .unwrap_or_default()
-                        .to_string_lossy()
-                        .to_string();
-                    let lp = ldir.join(format!("{stem}.png"));
-                    let lab = RgbImage::open(&lp)?;
-                    if (lab.width, lab.height) != (img.width, img.height) {
-                        return Err(Error::format(
-                            &lp,
-                            format!(
-                                "mask is {}x{}, its image {}x{}",
-                                lab.width, lab.height, img.width, img.height
-                            ),
-                        ));
-                    }
-                    let mask: Vec<bool> = lab
-                        .data
-                        .chunks_exact(3)
-                        .map(|p| p.iter().any(|&v| v > 0))
-                        .collect();
-                    add(&img, &mask)?;
-                }
-            }
-            (_, _, Some(b)) => {
-                let wk = Walk::open(b, &walk.options()?)?;
-                let bagf = Bag::open(b)?;
-                let mut masks = std::collections::HashMap::new();
-                for m in bagf.messages()? {
-                    let m = m?;
-                    if m.topic() == mask_topic {
-                        let what = format!("{}: {}", b.display(), m.describe());
-                        let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, &what)?;
-                        masks.insert(
-                            h.stamp_ns,
-                            img.data
-                                .chunks_exact(3)
-                                .map(|p| p[0] > 0)
-                                .collect::<Vec<bool>>(),
-                        );
-                    }
-                }
-                if masks.is_empty() {
-                    return Err(Error::format(b, format!("has no masks on {mask_topic}")));
-                }
-                let keep: std::collections::HashSet<u64> = wk
-                    .image_stamps
-                    .iter()
-                    .skip(skip)
-                    .take(limit.unwrap_or(usize::MAX))
-                    .copied()
-                    .collect();
-                wk.for_each_image(1, |_, t, img| {
-                    if let (true, Some(mask)) = (keep.contains(&t), masks.get(&t)) {
-                        add(&img, mask)?;
-                    }
-                    Ok(())
-                })?;
-            }
+            (Some(idir), Some(ldir), _) => labelled_folder(idir, ldir, range, &mut add)?,
+            (_, _, Some(b)) => labelled_bag(b, &walk, &mask_topic, range, &mut add)?,
             _ => return Err(Error::Input("give --images and --labels, or --bag".into())),
         }
         let results = ev.results();
@@ -639,4 +574,83 @@ impl EvalArgs {
         }
         Ok(())
     }
+}
+
+/// Image files of `idir` (sorted, `(skip, limit)`) and their masks `ldir/<stem>.png` (any
+/// non-zero channel = traversable), to `add`.
+fn labelled_folder(
+    idir: &Path,
+    ldir: &Path,
+    (skip, limit): (usize, usize),
+    add: &mut dyn FnMut(&RgbImage, &[bool]) -> Result<()>,
+) -> Result<()> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(idir)
+        .map_err(|e| Error::io(idir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_file())
+        .collect();
+    files.sort();
+    for f in files.iter().skip(skip).take(limit) {
+        let img = RgbImage::open(f)?;
+        let stem = f
+            .file_stem()
+            .unwrap_or_default()
+            .to_string_lossy()
+            .to_string();
+        let lp = ldir.join(format!("{stem}.png"));
+        let lab = RgbImage::open(&lp)?;
+        if (lab.width, lab.height) != (img.width, img.height) {
+            return Err(Error::format(
+                &lp,
+                format!(
+                    "mask is {}x{}, its image {}x{}",
+                    lab.width, lab.height, img.width, img.height
+                ),
+            ));
+        }
+        let mask: Vec<bool> = lab
+            .data
+            .chunks_exact(3)
+            .map(|p| p.iter().any(|&v| v > 0))
+            .collect();
+        add(&img, &mask)?;
+    }
+    Ok(())
+}
+
+/// A bag's images (`(skip, limit)`) and the masks on `mask_topic` with the same stamps.
+fn labelled_bag(
+    b: &Path,
+    walk: &WalkArgs,
+    mask_topic: &str,
+    (skip, limit): (usize, usize),
+    add: &mut dyn FnMut(&RgbImage, &[bool]) -> Result<()>,
+) -> Result<()> {
+    let wk = Walk::open(b, &walk.options()?)?;
+    let mut masks = std::collections::HashMap::new();
+    for m in Bag::open(b)?.messages()? {
+        let m = m?;
+        if m.topic() == mask_topic {
+            let what = format!("{}: {}", b.display(), m.describe());
+            let (img, h) = stepp::data::frames::decode_rgb(m.schema(), &m.data, &what)?;
+            let mask: Vec<bool> = img.data.chunks_exact(3).map(|p| p[0] > 0).collect();
+            masks.insert(h.stamp_ns, mask);
+        }
+    }
+    if masks.is_empty() {
+        return Err(Error::format(b, format!("has no masks on {mask_topic}")));
+    }
+    let keep: std::collections::HashSet<u64> = wk
+        .image_stamps
+        .iter()
+        .skip(skip)
+        .take(limit)
+        .copied()
+        .collect();
+    wk.for_each_image(1, |_, t, img| {
+        if let (true, Some(mask)) = (keep.contains(&t), masks.get(&t)) {
+            add(&img, mask)?;
+        }
+        Ok(())
+    })
 }

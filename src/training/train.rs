@@ -278,6 +278,84 @@ fn init(widths: &[usize], rng: &mut Rng) -> Vec<Linear> {
         .collect()
 }
 
+/// One Adam step on a batch `x` (rows x dim) of the MSE reconstruction loss; returns the
+/// batch's summed per-row loss.
+fn adam_step(
+    layers: &mut [Linear],
+    opt: &mut [(Adam, Adam)],
+    x: &[f32],
+    lr: f32,
+    step: i32,
+) -> f64 {
+    let dim = layers[0].in_features;
+    let b = x.len() / dim;
+    // forward, keeping every activation
+    let mut acts = vec![x.to_vec()];
+    for (i, l) in layers.iter().enumerate() {
+        let y = forward_layer(l, acts.last().unwrap(), b, i + 1 < layers.len());
+        acts.push(y);
+    }
+    let out = acts.last().unwrap();
+    // d(mean over batch and dims of squared error)
+    let scale = 2.0 / (b * dim) as f32;
+    let mut grad: Vec<f32> = out.iter().zip(x).map(|(o, t)| scale * (o - t)).collect();
+    let loss = out
+        .iter()
+        .zip(x)
+        .map(|(o, t)| ((o - t) as f64).powi(2))
+        .sum::<f64>()
+        / dim as f64;
+    for li in (0..layers.len()).rev() {
+        let (gw, gb, mut gx) = layer_gradients(&layers[li], &acts[li], &grad, b);
+        if li > 0 {
+            // through the ReLU of the layer below
+            for (g, a) in gx.iter_mut().zip(&acts[li]) {
+                if *a <= 0.0 {
+                    *g = 0.0;
+                }
+            }
+        }
+        let (ow, ob) = &mut opt[li];
+        let l = &mut layers[li];
+        ow.step(&mut l.weight, &gw, lr, step);
+        ob.step(&mut l.bias, &gb, lr, step);
+        grad = gx;
+    }
+    loss
+}
+
+/// Gradients of a linear layer y = x W^T + b given dL/dy: (dL/dW, dL/db, dL/dx).
+fn layer_gradients(
+    l: &Linear,
+    input: &[f32],
+    grad: &[f32],
+    b: usize,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let (fi, fo) = (l.in_features, l.out_features);
+    let mut gw = vec![0.0f32; fo * fi];
+    let mut gb = vec![0.0f32; fo];
+    let mut gx = vec![0.0f32; b * fi];
+    for r in 0..b {
+        let gr = &grad[r * fo..(r + 1) * fo];
+        let xr = &input[r * fi..(r + 1) * fi];
+        let gxr = &mut gx[r * fi..(r + 1) * fi];
+        for o in 0..fo {
+            let g = gr[o];
+            if g == 0.0 {
+                continue;
+            }
+            gb[o] += g;
+            let wrow = &l.weight[o * fi..(o + 1) * fi];
+            let gwrow = &mut gw[o * fi..(o + 1) * fi];
+            for i in 0..fi {
+                gwrow[i] += g * xr[i];
+                gxr[i] += g * wrow[i];
+            }
+        }
+    }
+    (gw, gb, gx)
+}
+
 /// Train on `features` (rows x dim); `frames[i]` is where row i came from.
 pub fn train(
     features: &[f32],
@@ -340,64 +418,8 @@ pub fn train(
         rng.shuffle(&mut train_ids);
         let mut epoch_loss = 0.0f64;
         for chunk in train_ids.chunks(cfg.batch) {
-            let b = chunk.len();
-            let x = gather(chunk);
-            // forward, keeping every activation
-            let mut acts = vec![x.clone()];
-            for (i, l) in layers.iter().enumerate() {
-                let y = forward_layer(l, acts.last().unwrap(), b, i + 1 < layers.len());
-                acts.push(y);
-            }
-            let out = acts.last().unwrap();
-            // d(mean over batch and dims of squared error)
-            let scale = 2.0 / (b * dim) as f32;
-            let mut grad: Vec<f32> = out.iter().zip(&x).map(|(o, t)| scale * (o - t)).collect();
-            epoch_loss += out
-                .iter()
-                .zip(&x)
-                .map(|(o, t)| ((o - t) as f64).powi(2))
-                .sum::<f64>()
-                / dim as f64;
             step += 1;
-            for li in (0..layers.len()).rev() {
-                let l = &layers[li];
-                let input = &acts[li];
-                let (fi, fo) = (l.in_features, l.out_features);
-                let mut gw = vec![0.0f32; fo * fi];
-                let mut gb = vec![0.0f32; fo];
-                let mut gx = vec![0.0f32; b * fi];
-                for r in 0..b {
-                    let gr = &grad[r * fo..(r + 1) * fo];
-                    let xr = &input[r * fi..(r + 1) * fi];
-                    let gxr = &mut gx[r * fi..(r + 1) * fi];
-                    for o in 0..fo {
-                        let g = gr[o];
-                        if g == 0.0 {
-                            continue;
-                        }
-                        gb[o] += g;
-                        let wrow = &l.weight[o * fi..(o + 1) * fi];
-                        let gwrow = &mut gw[o * fi..(o + 1) * fi];
-                        for i in 0..fi {
-                            gwrow[i] += g * xr[i];
-                            gxr[i] += g * wrow[i];
-                        }
-                    }
-                }
-                if li > 0 {
-                    // through the ReLU of the layer below
-                    for (g, a) in gx.iter_mut().zip(&acts[li]) {
-                        if *a <= 0.0 {
-                            *g = 0.0;
-                        }
-                    }
-                }
-                let (ow, ob) = &mut opt[li];
-                let l = &mut layers[li];
-                ow.step(&mut l.weight, &gw, cfg.lr, step);
-                ob.step(&mut l.bias, &gb, cfg.lr, step);
-                grad = gx;
-            }
+            epoch_loss += adam_step(&mut layers, &mut opt, &gather(chunk), cfg.lr, step);
         }
         let train_loss = epoch_loss / train_ids.len() as f64;
         let val_loss = (epoch % cfg.val_every == 0 || epoch == cfg.epochs).then(|| {
