@@ -30,6 +30,16 @@ struct GpuBlock {
     ls2: wgpu::Buffer,
 }
 
+/// The residual stream and the scratch buffers every block reuses.
+struct Stream<'a> {
+    x: &'a wgpu::Buffer,
+    xn: &'a wgpu::Buffer,
+    qkv: &'a wgpu::Buffer,
+    att: &'a wgpu::Buffer,
+    hidden: &'a wgpu::Buffer,
+    tokens: usize,
+}
+
 /// Every buffer and dispatch of one forward pass at one input size.
 pub struct Plan {
     pub height: usize,
@@ -172,60 +182,22 @@ impl Backbone {
         };
         let pos_ref = pos.as_ref().unwrap_or(&self.pos_embed);
 
-        let labelled = |mut step: Step, label: &'static str| {
-            step.label = label;
-            step
-        };
-        let mm = |epi: Epilogue,
-                  o: Elem,
-                  m_: usize,
-                  n_: usize,
-                  k_: usize,
-                  off: usize,
-                  a: &wgpu::Buffer,
-                  lw: &GpuLinear,
-                  gamma: Option<&wgpu::Buffer>,
-                  c: &wgpu::Buffer| {
-            ops::matmul(
-                gpu,
-                MatmulOp {
-                    kernel: self.matmul,
-                    storage: s,
-                    output: o,
-                    epilogue: epi,
-                    shape: MatmulShape::new(m_, n_, k_).row_offset(off),
-                },
-                &MatmulIo {
-                    a,
-                    b: &lw.weight,
-                    bias: &lw.bias,
-                    gamma: gamma.unwrap_or(&self.dummy),
-                    c,
-                },
-            )
-        };
         let prefix = 1 + cfg.registers;
         // Split attention needs one head's T x T scores in one binding; else flash.
         let split = (self.attention == AttentionKernel::Split
             && SplitScratch::score_bytes(t) <= binding_limit)
             .then(|| SplitScratch::new(gpu, s, t));
+        let patch = MatmulShape::new(n, d, k_patch).row_offset(prefix);
         let mut steps = vec![
             ops::patch_columns(gpu, s, h, w, &input, &cols)?,
-            labelled(
-                mm(
-                    Epilogue::Bias,
-                    Elem::F32,
-                    n,
-                    d,
-                    k_patch,
-                    prefix,
-                    &cols,
-                    &self.patch,
-                    None,
-                    &x,
-                )?,
+            self.linear(
+                (Epilogue::Bias, Elem::F32),
+                patch,
+                (&cols, &x),
+                &self.patch,
+                None,
                 "patch matmul",
-            ),
+            )?,
             ops::embed_tokens(
                 gpu,
                 (t, d, cfg.registers),
@@ -235,96 +207,16 @@ impl Backbone {
                 &x,
             )?,
         ];
+        let stream = Stream {
+            x: &x,
+            xn: &xn,
+            qkv: &qkv,
+            att: &att,
+            hidden: &hidden,
+            tokens: t,
+        };
         for b in &self.blocks {
-            steps.push(ops::layernorm(
-                gpu,
-                ops::LayerNormOp {
-                    storage: s,
-                    output: s,
-                    rows: t,
-                    dim: d,
-                    in_row_offset: 0,
-                    eps: LN_EPS,
-                },
-                &x,
-                (&b.norm1.0, &b.norm1.1),
-                &xn,
-            )?);
-            steps.push(labelled(
-                mm(Epilogue::Bias, s, t, 3 * d, d, 0, &xn, &b.qkv, None, &qkv)?,
-                "qkv",
-            ));
-            match &split {
-                Some(scratch) => steps.extend(ops::attention_split(
-                    gpu,
-                    self.matmul,
-                    s,
-                    (t, d),
-                    &qkv,
-                    &att,
-                    scratch,
-                )?),
-                None => steps.push(ops::attention(gpu, s, t, d, &qkv, &att)?),
-            }
-            steps.push(labelled(
-                mm(
-                    Epilogue::Residual,
-                    Elem::F32,
-                    t,
-                    d,
-                    d,
-                    0,
-                    &att,
-                    &b.proj,
-                    Some(&b.ls1),
-                    &x,
-                )?,
-                "proj",
-            ));
-            steps.push(ops::layernorm(
-                gpu,
-                ops::LayerNormOp {
-                    storage: s,
-                    output: s,
-                    rows: t,
-                    dim: d,
-                    in_row_offset: 0,
-                    eps: LN_EPS,
-                },
-                &x,
-                (&b.norm2.0, &b.norm2.1),
-                &xn,
-            )?);
-            steps.push(labelled(
-                mm(
-                    Epilogue::BiasGelu,
-                    s,
-                    t,
-                    hid,
-                    d,
-                    0,
-                    &xn,
-                    &b.fc1,
-                    None,
-                    &hidden,
-                )?,
-                "fc1 + gelu",
-            ));
-            steps.push(labelled(
-                mm(
-                    Epilogue::Residual,
-                    Elem::F32,
-                    t,
-                    d,
-                    hid,
-                    0,
-                    &hidden,
-                    &b.fc2,
-                    Some(&b.ls2),
-                    &x,
-                )?,
-                "fc2",
-            ));
+            steps.extend(self.block_steps(b, &stream, split.as_ref())?);
         }
         // Final norm straight into f32 features, skipping the class and register tokens.
         steps.push(ops::layernorm(
@@ -360,6 +252,116 @@ impl Backbone {
             busy: Mutex::new(()),
             _keep: keep,
         })
+    }
+
+    /// One pre-norm transformer block: x += ls1 * proj(attention(norm1(x))), then
+    /// x += ls2 * fc2(gelu(fc1(norm2(x)))), LayerScale and the residual fused in the epilogues.
+    fn block_steps(
+        &self,
+        b: &GpuBlock,
+        st: &Stream,
+        split: Option<&SplitScratch>,
+    ) -> Result<Vec<Step>> {
+        let gpu = &*self.gpu;
+        let s = self.precision.elem();
+        let (t, d, hid) = (st.tokens, self.config.embed_dim, self.config.mlp_hidden);
+        let norm = |(w, bias): &(wgpu::Buffer, wgpu::Buffer)| {
+            let op = ops::LayerNormOp {
+                storage: s,
+                output: s,
+                rows: t,
+                dim: d,
+                in_row_offset: 0,
+                eps: LN_EPS,
+            };
+            ops::layernorm(gpu, op, st.x, (w, bias), st.xn)
+        };
+        let mut steps = vec![
+            norm(&b.norm1)?,
+            self.linear(
+                (Epilogue::Bias, s),
+                MatmulShape::new(t, 3 * d, d),
+                (st.xn, st.qkv),
+                &b.qkv,
+                None,
+                "qkv",
+            )?,
+        ];
+        match split {
+            Some(scratch) => steps.extend(ops::attention_split(
+                gpu,
+                self.matmul,
+                s,
+                (t, d),
+                st.qkv,
+                st.att,
+                scratch,
+            )?),
+            None => steps.push(ops::attention(gpu, s, t, d, st.qkv, st.att)?),
+        }
+        let (td, thd, tdh) = (
+            MatmulShape::new(t, d, d),
+            MatmulShape::new(t, hid, d),
+            MatmulShape::new(t, d, hid),
+        );
+        steps.extend([
+            self.linear(
+                (Epilogue::Residual, Elem::F32),
+                td,
+                (st.att, st.x),
+                &b.proj,
+                Some(&b.ls1),
+                "proj",
+            )?,
+            norm(&b.norm2)?,
+            self.linear(
+                (Epilogue::BiasGelu, s),
+                thd,
+                (st.xn, st.hidden),
+                &b.fc1,
+                None,
+                "fc1 + gelu",
+            )?,
+            self.linear(
+                (Epilogue::Residual, Elem::F32),
+                tdh,
+                (st.hidden, st.x),
+                &b.fc2,
+                Some(&b.ls2),
+                "fc2",
+            )?,
+        ]);
+        Ok(steps)
+    }
+
+    /// c = epilogue(a . W^T + bias) for one of the model's linear layers, labelled for
+    /// the profile; `gamma` scales the residual epilogue (LayerScale).
+    fn linear(
+        &self,
+        (epilogue, output): (Epilogue, Elem),
+        shape: MatmulShape,
+        (a, c): (&wgpu::Buffer, &wgpu::Buffer),
+        layer: &GpuLinear,
+        gamma: Option<&wgpu::Buffer>,
+        label: &'static str,
+    ) -> Result<Step> {
+        let op = MatmulOp {
+            kernel: self.matmul,
+            storage: self.precision.elem(),
+            output,
+            epilogue,
+            shape,
+        };
+        let io = MatmulIo {
+            a,
+            b: &layer.weight,
+            bias: &layer.bias,
+            gamma: gamma.unwrap_or(&self.dummy),
+            c,
+        };
+        let mut step = ops::matmul(&self.gpu, op, &io)?;
+        step.label = label;
+        Ok(step)
     }
 
     /// Write a normalised (3, h, w) image into the plan's input buffer.
