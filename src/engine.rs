@@ -430,12 +430,9 @@ impl Stepp {
         let frame = self.prepare(img)?;
         let _held = Self::hold(&plan);
         self.submit(&plan, &plan.head[..plan.pool_steps], &frame, None)?;
-        let s = self.config.size;
+        let (labels, count) = self.read_labels(&plan)?;
         let gpu = &*self.gpu;
-        let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
-        let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?
-            [plan.slic.count_index] as usize;
-        let count = count.min(plan.capacity);
+        let s = self.config.size;
         let dim = self.vit.embed_dim;
         let means =
             gpu.read::<f32>(&plan.means, (plan.capacity * dim * 4) as u64)?[..count * dim].to_vec();
@@ -510,13 +507,19 @@ impl Stepp {
         Ok((cost, segments))
     }
 
-    fn read_segments(&self, plan: &FramePlan) -> Result<SegmentDetails> {
+    /// The frame's segment labels (size x size) and segment count.
+    fn read_labels(&self, plan: &FramePlan) -> Result<(Vec<u32>, usize)> {
         let s = self.config.size;
         let gpu = &*self.gpu;
         let labels = gpu.read::<u32>(&plan.slic.segments, (s * s * 4) as u64)?;
         let count = gpu.read::<u32>(&plan.slic.count, ((plan.slic.count_index + 1) * 4) as u64)?
             [plan.slic.count_index] as usize;
-        let count = count.min(plan.capacity);
+        Ok((labels, count.min(plan.capacity)))
+    }
+
+    fn read_segments(&self, plan: &FramePlan) -> Result<SegmentDetails> {
+        let (labels, count) = self.read_labels(plan)?;
+        let gpu = &*self.gpu;
         let errors = gpu.read::<f32>(&plan.errors, (plan.capacity * 4) as u64)?[..count].to_vec();
         let cells = gpu.read::<u32>(&plan.counts, (plan.capacity * 4) as u64)?[..count].to_vec();
         Ok(SegmentDetails {

@@ -58,6 +58,15 @@ pub struct SlicPlan {
     _keep: Vec<wgpu::Buffer>,
 }
 
+/// The connectivity steps and what they leave: labels 0..n-1 and the count n.
+struct Connectivity {
+    steps: Vec<Step>,
+    segments: wgpu::Buffer,
+    count: wgpu::Buffer,
+    count_index: usize,
+    keep: Vec<wgpu::Buffer>,
+}
+
 pub struct GpuSlic {
     pub gpu: Arc<Gpu>,
     pub params: SlicParams,
@@ -119,11 +128,6 @@ impl GpuSlic {
         let k = self.params.segments;
         let s = self.params.step(h, w);
         let key = |entry: &'static str| PipelineKey::new("slic", Elem::F32, Elem::F32).entry(entry);
-        let cc_key = |entry: &'static str| {
-            PipelineKey::new("connectivity", Elem::F32, Elem::F32).entry(entry)
-        };
-        let scan_key =
-            |entry: &'static str| PipelineKey::new("scan", Elem::F32, Elem::F32).entry(entry);
         let bytes = |count: usize| (count * 4) as u64;
 
         let uniform = gpu.uniform(
@@ -218,7 +222,40 @@ impl GpuSlic {
             pixels,
         )?);
 
-        // Connectivity.
+        let conn = self.connectivity(h, w, &raw)?;
+        steps.extend(conn.steps);
+        gpu.check("building the SLIC plan")?;
+
+        let lab_dummy = vec![0u32; n];
+        Ok(SlicPlan {
+            width: w,
+            height: h,
+            rgb,
+            segments: conn.segments,
+            count: conn.count,
+            count_index: conn.count_index,
+            raw,
+            seeds: cpu::initial_centers(h, w, k, &lab_dummy),
+            centers,
+            steps,
+            busy: Mutex::new(()),
+            _keep: [vec![uniform, lab, spatial, best, sums], conn.keep].concat(),
+        })
+    }
+
+    /// fast_slic's connectivity on the raw labels: union-find components, small ones joined
+    /// to a neighbour, kept segments numbered in raster order by a prefix sum.
+    fn connectivity(&self, h: usize, w: usize, raw: &wgpu::Buffer) -> Result<Connectivity> {
+        let gpu = &*self.gpu;
+        let n = h * w;
+        let bytes = |count: usize| (count * 4) as u64;
+        let pixels = gpu.groups_1d(n as u64, 64);
+        let cc_key = |entry: &'static str| {
+            PipelineKey::new("connectivity", Elem::F32, Elem::F32).entry(entry)
+        };
+        let scan_key =
+            |entry: &'static str| PipelineKey::new("scan", Elem::F32, Elem::F32).entry(entry);
+        let mut steps = vec![];
         let ccu = gpu.uniform(
             "connectivity params",
             &CcUniform {
@@ -238,7 +275,7 @@ impl GpuSlic {
             Ok(gpu.step_with(entry, gpu.pipeline(&cc_key(entry))?, b, pixels))
         };
         steps.push(cc("init", &[(0, &ccu), (2, &parent), (3, &size)])?);
-        steps.push(cc("merge", &[(0, &ccu), (1, &raw), (2, &parent)])?);
+        steps.push(cc("merge", &[(0, &ccu), (1, raw), (2, &parent)])?);
         steps.push(cc("flatten", &[(0, &ccu), (2, &parent), (3, &size)])?);
         steps.push(cc(
             "resolve",
@@ -287,25 +324,12 @@ impl GpuSlic {
             "relabel",
             &[(0, &ccu), (4, &kept_root), (6, &rank), (7, &segments)],
         )?);
-        gpu.check("building the SLIC plan")?;
-
-        let lab_dummy = vec![0u32; n];
-        Ok(SlicPlan {
-            width: w,
-            height: h,
-            rgb,
+        Ok(Connectivity {
+            steps,
             segments,
             count: block_sums,
             count_index: blocks,
-            raw,
-            seeds: cpu::initial_centers(h, w, k, &lab_dummy),
-            centers,
-            steps,
-            busy: Mutex::new(()),
-            _keep: vec![
-                uniform, lab, spatial, best, sums, ccu, parent, size, kept_root, kept_flag, rank,
-                scu,
-            ],
+            keep: vec![ccu, parent, size, kept_root, kept_flag, rank, scu],
         })
     }
 
