@@ -263,65 +263,21 @@ impl VitWeights {
             mlp_hidden: hidden,
             pos_grid: m,
         };
-        let vec = |name: String, n: usize| -> Result<Vec<f32>> {
-            Ok(map.expect(&name, &[n])?.data.clone())
-        };
-        let linear = |w: String, b: String, out: usize, inp: usize| -> Result<Linear> {
-            Ok(Linear {
-                weight: map.expect(&w, &[out, inp])?.data.clone(),
-                bias: vec(b, out)?,
-                out_features: out,
-                in_features: inp,
-            })
-        };
-        let ln = |w: String, b: String| -> Result<LayerNorm> {
-            Ok(LayerNorm {
-                weight: vec(w, d)?,
-                bias: vec(b, d)?,
-            })
+        let r = TensorReader {
+            map,
+            names: &names,
+            d,
         };
         let pw = names.top("patch_embed.proj.weight");
         let patch_embed = Linear {
             weight: map.expect(&pw, &[d, 3, PATCH, PATCH])?.data.clone(),
-            bias: vec(names.top("patch_embed.proj.bias"), d)?,
+            bias: r.vec(names.top("patch_embed.proj.bias"), d)?,
             out_features: d,
             in_features: 3 * PATCH * PATCH,
         };
-        let mut blocks = Vec::with_capacity(depth);
-        for i in 0..depth {
-            let b = |s: &str| names.block(i, s);
-            let qkv = if names.hf {
-                // Hugging Face splits the fused qkv projection; Meta's order is [q | k | v].
-                let mut weight = Vec::with_capacity(3 * d * d);
-                let mut bias = Vec::with_capacity(3 * d);
-                for part in ["query", "key", "value"] {
-                    let base = format!(
-                        "{}encoder.layer.{i}.attention.attention.{part}",
-                        names.prefix
-                    );
-                    weight.extend_from_slice(&map.expect(&format!("{base}.weight"), &[d, d])?.data);
-                    bias.extend_from_slice(&map.expect(&format!("{base}.bias"), &[d])?.data);
-                }
-                Linear {
-                    weight,
-                    bias,
-                    out_features: 3 * d,
-                    in_features: d,
-                }
-            } else {
-                linear(b("attn.qkv.weight"), b("attn.qkv.bias"), 3 * d, d)?
-            };
-            blocks.push(Block {
-                norm1: ln(b("norm1.weight"), b("norm1.bias"))?,
-                qkv,
-                proj: linear(b("attn.proj.weight"), b("attn.proj.bias"), d, d)?,
-                ls1: vec(b("ls1.gamma"), d)?,
-                norm2: ln(b("norm2.weight"), b("norm2.bias"))?,
-                fc1: linear(b("mlp.fc1.weight"), b("mlp.fc1.bias"), hidden, d)?,
-                fc2: linear(b("mlp.fc2.weight"), b("mlp.fc2.bias"), d, hidden)?,
-                ls2: vec(b("ls2.gamma"), d)?,
-            });
-        }
+        let blocks = (0..depth)
+            .map(|i| r.block(i, hidden))
+            .collect::<Result<Vec<_>>>()?;
         Ok(VitWeights {
             config,
             source: map.path.clone(),
@@ -330,7 +286,73 @@ impl VitWeights {
             pos_embed: pos.data.clone(),
             patch_embed,
             blocks,
-            norm: ln(names.top("norm.weight"), names.top("norm.bias"))?,
+            norm: r.ln(names.top("norm.weight"), names.top("norm.bias"))?,
+        })
+    }
+}
+
+/// Reads typed, shape-checked parameters of one checkpoint (width `d`).
+struct TensorReader<'a> {
+    map: &'a TensorMap,
+    names: &'a Names,
+    d: usize,
+}
+
+impl TensorReader<'_> {
+    fn vec(&self, name: String, n: usize) -> Result<Vec<f32>> {
+        Ok(self.map.expect(&name, &[n])?.data.clone())
+    }
+
+    fn linear(&self, w: String, b: String, out: usize, inp: usize) -> Result<Linear> {
+        Ok(Linear {
+            weight: self.map.expect(&w, &[out, inp])?.data.clone(),
+            bias: self.vec(b, out)?,
+            out_features: out,
+            in_features: inp,
+        })
+    }
+
+    fn ln(&self, w: String, b: String) -> Result<LayerNorm> {
+        Ok(LayerNorm {
+            weight: self.vec(w, self.d)?,
+            bias: self.vec(b, self.d)?,
+        })
+    }
+
+    /// Transformer block `i` (MLP width `hidden`).
+    fn block(&self, i: usize, hidden: usize) -> Result<Block> {
+        let (d, names, map) = (self.d, self.names, self.map);
+        let b = |s: &str| names.block(i, s);
+        let qkv = if names.hf {
+            // Hugging Face splits the fused qkv projection; Meta's order is [q | k | v].
+            let mut weight = Vec::with_capacity(3 * d * d);
+            let mut bias = Vec::with_capacity(3 * d);
+            for part in ["query", "key", "value"] {
+                let base = format!(
+                    "{}encoder.layer.{i}.attention.attention.{part}",
+                    names.prefix
+                );
+                weight.extend_from_slice(&map.expect(&format!("{base}.weight"), &[d, d])?.data);
+                bias.extend_from_slice(&map.expect(&format!("{base}.bias"), &[d])?.data);
+            }
+            Linear {
+                weight,
+                bias,
+                out_features: 3 * d,
+                in_features: d,
+            }
+        } else {
+            self.linear(b("attn.qkv.weight"), b("attn.qkv.bias"), 3 * d, d)?
+        };
+        Ok(Block {
+            norm1: self.ln(b("norm1.weight"), b("norm1.bias"))?,
+            qkv,
+            proj: self.linear(b("attn.proj.weight"), b("attn.proj.bias"), d, d)?,
+            ls1: self.vec(b("ls1.gamma"), d)?,
+            norm2: self.ln(b("norm2.weight"), b("norm2.bias"))?,
+            fc1: self.linear(b("mlp.fc1.weight"), b("mlp.fc1.bias"), hidden, d)?,
+            fc2: self.linear(b("mlp.fc2.weight"), b("mlp.fc2.bias"), d, hidden)?,
+            ls2: self.vec(b("ls2.gamma"), d)?,
         })
     }
 }
