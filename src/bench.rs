@@ -153,89 +153,16 @@ pub fn run(
                 .iter()
                 .find(|(b, _, _)| *b == BackendKind::Onnx)
                 .map(|(_, _, t)| stat(t, |t| t.backbone).0);
+            let ctx = RowContext {
+                size,
+                precision,
+                gflop,
+                best,
+                onnx_ms,
+                profile: opts.profile,
+            };
             for (b, e, times) in &engines {
-                let (bb_min, bb_med) = stat(times, |t| t.backbone);
-                let frame =
-                    |t: &StageTimes| t.preprocess + t.backbone + t.slic + t.head + t.readback;
-                let (fr_min, fr_med) = min_median(times.iter().map(frame).collect());
-                let rate = gflop / (bb_min / 1e3);
-                let prec = match b {
-                    BackendKind::Wgpu => e.precision.name(),
-                    _ => precision.name(),
-                };
-                let vs_onnx = onnx_ms.map(|o| o / bb_min);
-                println!(
-                    "{:<4} {size}x{size} {prec}: backbone min {bb_min:8.1} ms (median {bb_med:8.1}), {rate:6.1} GFLOP/s; frame min {fr_min:8.1} ms (median {fr_med:8.1}){}{}",
-                    b.name(),
-                    vs_onnx
-                        .map(|r| format!("; {r:.2}x the speed of onnx"))
-                        .unwrap_or_default(),
-                    match (b, &e.backbone) {
-                        (BackendKind::Wgpu, Some(bb)) => format!(
-                            "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
-                            100.0 * rate / best,
-                            bb.matmul.name(),
-                            bb.attention.name()
-                        ),
-                        (BackendKind::Onnx, _) => onnx_provider(e, size)
-                            .map(|p| format!("; {p} provider"))
-                            .unwrap_or_default(),
-                        _ => String::new(),
-                    }
-                );
-                let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
-                let rest = med(|t| t.slic) + med(|t| t.head) + med(|t| t.readback);
-                println!(
-                    "     stages (median ms): preprocess {:.1}, backbone {:.1}, SLIC {:.1}, pooling+autoencoder+cost {:.1}, readback {:.1}; after the backbone: {:.1}% of the frame",
-                    med(|t| t.preprocess),
-                    bb_med,
-                    med(|t| t.slic),
-                    med(|t| t.head),
-                    med(|t| t.readback),
-                    100.0 * rest / fr_med
-                );
-                let mut row = serde_json::json!({
-                    "backend": b.name(), "size": size, "precision": prec, "gflop": gflop,
-                    "backbone_min_ms": bb_min, "backbone_median_ms": bb_med, "backbone_gflops": rate,
-                    "frame_min_ms": fr_min, "frame_median_ms": fr_med, "speed_vs_onnx": vs_onnx,
-                    "stages_median_ms": {"preprocess": med(|t| t.preprocess), "backbone": bb_med, "slic": med(|t| t.slic),
-                        "pooling_autoencoder_cost": med(|t| t.head), "readback": med(|t| t.readback)},
-                });
-                if b == &BackendKind::Onnx {
-                    row["provider"] = serde_json::json!(onnx_provider(e, size));
-                }
-                if let Some(bb) = &e.backbone {
-                    row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
-                    row["matmul_kernel"] = serde_json::json!(bb.matmul.name());
-                    row["attention_kernel"] = serde_json::json!(bb.attention.name());
-                    if opts.profile {
-                        let img = seeded::image_input(size, size, 1);
-                        if let Some(times) = bb.profile(&img, size, size)? {
-                            let mut by: Vec<(&str, f64)> = vec![];
-                            for (label, ms) in times {
-                                match by.iter_mut().find(|(l, _)| *l == label) {
-                                    Some(x) => x.1 += ms,
-                                    None => by.push((label, ms)),
-                                }
-                            }
-                            let total: f64 = by.iter().map(|(_, t)| t).sum();
-                            let parts: Vec<String> = by
-                                .iter()
-                                .map(|(l, t)| format!("{l} {:.0}%", 100.0 * t / total))
-                                .collect();
-                            println!(
-                                "     GPU time by kernel ({total:.1} ms): {}",
-                                parts.join(", ")
-                            );
-                            row["kernels_ms"] = serde_json::json!(
-                                by.iter()
-                                    .map(|(l, t)| (l.to_string(), *t))
-                                    .collect::<std::collections::BTreeMap<_, _>>()
-                            );
-                        }
-                    }
-                }
-                rows.push(row);
+                rows.push(report(*b, e, times, &ctx)?);
             }
         }
     }
@@ -245,6 +172,118 @@ pub fn run(
         "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
         "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "results": rows,
     }))
+}
+
+/// What one engine's row is reported against.
+struct RowContext {
+    size: usize,
+    precision: Precision,
+    gflop: f64,
+    /// The best matmul GFLOP/s of the run.
+    best: f64,
+    /// ONNX Runtime's backbone ms, when it ran.
+    onnx_ms: Option<f64>,
+    profile: bool,
+}
+
+/// Print one engine's backbone and frame times, stages and kernels; return its JSON row.
+fn report(
+    b: BackendKind,
+    e: &Stepp,
+    times: &[StageTimes],
+    ctx: &RowContext,
+) -> Result<serde_json::Value> {
+    let RowContext {
+        size,
+        precision,
+        gflop,
+        best,
+        onnx_ms,
+        ..
+    } = *ctx;
+    let stat =
+        |times: &[StageTimes], f: fn(&StageTimes) -> f64| min_median(times.iter().map(f).collect());
+    let (bb_min, bb_med) = stat(times, |t| t.backbone);
+    let frame = |t: &StageTimes| t.preprocess + t.backbone + t.slic + t.head + t.readback;
+    let (fr_min, fr_med) = min_median(times.iter().map(frame).collect());
+    let rate = gflop / (bb_min / 1e3);
+    let prec = match b {
+        BackendKind::Wgpu => e.precision.name(),
+        _ => precision.name(),
+    };
+    let vs_onnx = onnx_ms.map(|o| o / bb_min);
+    println!(
+        "{:<4} {size}x{size} {prec}: backbone min {bb_min:8.1} ms (median {bb_med:8.1}), {rate:6.1} GFLOP/s; frame min {fr_min:8.1} ms (median {fr_med:8.1}){}{}",
+        b.name(),
+        vs_onnx
+            .map(|r| format!("; {r:.2}x the speed of onnx"))
+            .unwrap_or_default(),
+        match (&b, &e.backbone) {
+            (BackendKind::Wgpu, Some(bb)) => format!(
+                "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
+                100.0 * rate / best,
+                bb.matmul.name(),
+                bb.attention.name()
+            ),
+            (BackendKind::Onnx, _) => onnx_provider(e, size)
+                .map(|p| format!("; {p} provider"))
+                .unwrap_or_default(),
+            _ => String::new(),
+        }
+    );
+    let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
+    let rest = med(|t| t.slic) + med(|t| t.head) + med(|t| t.readback);
+    println!(
+        "     stages (median ms): preprocess {:.1}, backbone {:.1}, SLIC {:.1}, pooling+autoencoder+cost {:.1}, readback {:.1}; after the backbone: {:.1}% of the frame",
+        med(|t| t.preprocess),
+        bb_med,
+        med(|t| t.slic),
+        med(|t| t.head),
+        med(|t| t.readback),
+        100.0 * rest / fr_med
+    );
+    let mut row = serde_json::json!({
+        "backend": b.name(), "size": size, "precision": prec, "gflop": gflop,
+        "backbone_min_ms": bb_min, "backbone_median_ms": bb_med, "backbone_gflops": rate,
+        "frame_min_ms": fr_min, "frame_median_ms": fr_med, "speed_vs_onnx": vs_onnx,
+        "stages_median_ms": {"preprocess": med(|t| t.preprocess), "backbone": bb_med, "slic": med(|t| t.slic),
+            "pooling_autoencoder_cost": med(|t| t.head), "readback": med(|t| t.readback)},
+    });
+    if b == BackendKind::Onnx {
+        row["provider"] = serde_json::json!(onnx_provider(e, size));
+    }
+    if let Some(bb) = &e.backbone {
+        row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
+        row["matmul_kernel"] = serde_json::json!(bb.matmul.name());
+        row["attention_kernel"] = serde_json::json!(bb.attention.name());
+        if ctx.profile {
+            let img = seeded::image_input(size, size, 1);
+            if let Some(times) = bb.profile(&img, size, size)? {
+                let mut by: Vec<(&str, f64)> = vec![];
+                for (label, ms) in times {
+                    match by.iter_mut().find(|(l, _)| *l == label) {
+                        Some(x) => x.1 += ms,
+                        None => by.push((label, ms)),
+                    }
+                }
+                let total: f64 = by.iter().map(|(_, t)| t).sum();
+                let parts: Vec<String> = by
+                    .iter()
+                    .map(|(l, t)| format!("{l} {:.0}%", 100.0 * t / total))
+                    .collect();
+                println!(
+                    "     GPU time by kernel ({total:.1} ms): {}",
+                    parts.join(", ")
+                );
+                row["kernels_ms"] = serde_json::json!(
+                    by.iter()
+                        .map(|(l, t)| (l.to_string(), *t))
+                        .collect::<std::collections::BTreeMap<_, _>>()
+                );
+            }
+        }
+    }
+    Ok(row)
 }
 
 /// The ONNX Runtime execution provider an engine's onnx backbone runs on.
