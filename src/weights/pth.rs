@@ -214,210 +214,243 @@ impl<'a> Machine<'a> {
     fn run(&mut self) -> Result<Value> {
         loop {
             let op = self.u8()?;
-            match op {
-                0x80 => {
-                    self.u8()?; // PROTO
-                }
-                0x95 => {
-                    self.take(8)?; // FRAME
-                }
-                b'.' => return self.pop(),
-                b'(' => self.push(Value::Mark)?,
-                b')' => self.push(Value::Tuple(vec![]))?,
-                b']' => self.push(Value::List(vec![]))?,
-                b'}' => self.push(Value::Dict(vec![]))?,
-                b'N' => self.push(Value::None)?,
-                0x88 => self.push(Value::Bool(true))?,
-                0x89 => self.push(Value::Bool(false))?,
-                b'K' => {
-                    let v = self.u8()? as i64;
-                    self.push(Value::Int(v))?
-                }
-                b'M' => {
-                    let v = self.u16()? as i64;
-                    self.push(Value::Int(v))?
-                }
-                b'J' => {
-                    let v = self.u32()? as i32 as i64;
-                    self.push(Value::Int(v))?
-                }
-                0x8a => {
-                    // LONG1: little-endian two's complement of n bytes
-                    let n = self.u8()? as usize;
-                    let b = self.take(n)?;
-                    if n > 8 {
-                        return Err(self.err("integer too large"));
-                    }
-                    let mut v: i64 = 0;
-                    for (i, &x) in b.iter().enumerate() {
-                        v |= (x as i64) << (8 * i);
-                    }
-                    if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
-                        v -= 1i64 << (8 * n);
-                    }
-                    self.push(Value::Int(v))?
-                }
-                b'G' => {
-                    let b = self.take(8)?;
-                    self.stack
-                        .push(Value::Float(f64::from_be_bytes(b.try_into().unwrap())))
-                }
-                b'X' => {
-                    let n = self.u32()? as usize;
-                    let s = self.string(n)?;
-                    self.push(s)?
-                }
-                0x8c => {
-                    let n = self.u8()? as usize;
-                    let s = self.string(n)?;
-                    self.push(s)?
-                }
-                b'U' => {
-                    let n = self.u8()? as usize;
-                    let s = self.string(n)?;
-                    self.push(s)?
-                }
-                b'T' => {
-                    let n = self.u32()? as usize;
-                    let s = self.string(n)?;
-                    self.push(s)?
-                }
-                b'C' => {
-                    let n = self.u8()? as usize;
-                    let b = self.take(n)?.to_vec();
-                    self.push(Value::Bytes(b))?
-                }
-                b'B' => {
-                    let n = self.u32()? as usize;
-                    let b = self.take(n)?.to_vec();
-                    self.push(Value::Bytes(b))?
-                }
-                b't' => {
-                    let items = self.pop_mark()?;
-                    self.push(Value::Tuple(items))?
-                }
-                0x85 => {
-                    let a = self.pop()?;
-                    self.push(Value::Tuple(vec![a]))?
-                }
-                0x86 => {
-                    let b = self.pop()?;
-                    let a = self.pop()?;
-                    self.push(Value::Tuple(vec![a, b]))?
-                }
-                0x87 => {
-                    let c = self.pop()?;
-                    let b = self.pop()?;
-                    let a = self.pop()?;
-                    self.push(Value::Tuple(vec![a, b, c]))?
-                }
-                b'q' => {
-                    let i = self.u8()? as u32;
-                    self.put(i)?
-                }
-                b'r' => {
-                    let i = self.u32()?;
-                    self.put(i)?
-                }
-                0x94 => {
-                    let i = self.memo.len() as u32;
-                    self.put(i)?
-                }
-                b'h' => {
-                    let i = self.u8()? as u32;
-                    self.get(i)?
-                }
-                b'j' => {
-                    let i = self.u32()?;
-                    self.get(i)?
-                }
-                b'0' => {
-                    self.pop()?;
-                }
-                b'2' => {
-                    let v = self.copy_top("DUP")?;
-                    self.push(v)?
-                }
-                b'c' => {
-                    let module = self.line()?;
-                    let name = self.line()?;
-                    let g = self.global(&module, &name)?;
-                    self.push(g)?
-                }
-                0x93 => {
-                    let name = self.pop()?;
-                    let module = self.pop()?;
-                    match (module, name) {
-                        (Value::Str(m), Value::Str(n)) => {
-                            let g = self.global(&m, &n)?;
-                            self.push(g)?
-                        }
-                        _ => return Err(self.err("STACK_GLOBAL needs two strings")),
-                    }
-                }
-                b'Q' => {
-                    let pid = self.pop()?;
-                    let v = self.persistent(pid)?;
-                    self.push(v)?
-                }
-                b'R' => {
-                    let args = self.pop()?;
-                    let func = self.pop()?;
-                    let v = self.reduce(func, args)?;
-                    self.push(v)?
-                }
-                b'b' => {
-                    // BUILD: state for an OrderedDict or a tensor; tensors carry none we need.
-                    let _state = self.pop()?;
-                }
-                b's' => {
-                    let v = self.pop()?;
-                    let k = self.pop()?;
-                    self.check_nesting(&[&k, &v])?;
-                    match self.stack.last_mut() {
-                        Some(Value::Dict(d)) => d.push((k, v)),
-                        _ => return Err(self.err("SETITEM on a non-dict")),
-                    }
-                }
-                b'u' => {
-                    let items = self.pop_mark()?;
-                    if items.len() % 2 != 0 {
-                        return Err(self.err("SETITEMS with an odd number of items"));
-                    }
-                    self.check_nesting(&items.iter().collect::<Vec<_>>())?;
-                    let mut it = items.into_iter();
-                    let mut pairs = vec![];
-                    while let (Some(k), Some(v)) = (it.next(), it.next()) {
-                        pairs.push((k, v));
-                    }
-                    match self.stack.last_mut() {
-                        Some(Value::Dict(d)) => d.extend(pairs),
-                        _ => return Err(self.err("SETITEMS on a non-dict")),
-                    }
-                }
-                b'a' => {
-                    let v = self.pop()?;
-                    self.check_nesting(&[&v])?;
-                    match self.stack.last_mut() {
-                        Some(Value::List(l)) => l.push(v),
-                        _ => return Err(self.err("APPEND on a non-list")),
-                    }
-                }
-                b'e' => {
-                    let items = self.pop_mark()?;
-                    self.check_nesting(&items.iter().collect::<Vec<_>>())?;
-                    match self.stack.last_mut() {
-                        Some(Value::List(l)) => l.extend(items),
-                        _ => return Err(self.err("APPENDS on a non-list")),
-                    }
-                }
-                other => {
-                    return Err(self.err(format!(
-                        "pickle opcode 0x{other:02x} is not one a tensor state dict uses"
-                    )));
-                }
+            if op == b'.' {
+                return self.pop(); // STOP
+            }
+            if !(self.scalar(op)? || self.structure(op)? || self.memo(op)? || self.call(op)?) {
+                return Err(self.err(format!(
+                    "pickle opcode 0x{op:02x} is not one a tensor state dict uses"
+                )));
             }
         }
+    }
+
+    /// Framing and literal values: ints, floats, strings, bytes, None, booleans. Whether `op` was one of them.
+    fn scalar(&mut self, op: u8) -> Result<bool> {
+        match op {
+            0x80 => {
+                self.u8()?; // PROTO
+            }
+            0x95 => {
+                self.take(8)?; // FRAME
+            }
+            b'N' => self.push(Value::None)?,
+            0x88 => self.push(Value::Bool(true))?,
+            0x89 => self.push(Value::Bool(false))?,
+            b'K' => {
+                let v = self.u8()? as i64;
+                self.push(Value::Int(v))?
+            }
+            b'M' => {
+                let v = self.u16()? as i64;
+                self.push(Value::Int(v))?
+            }
+            b'J' => {
+                let v = self.u32()? as i32 as i64;
+                self.push(Value::Int(v))?
+            }
+            0x8a => {
+                // LONG1: little-endian two's complement of n bytes
+                let n = self.u8()? as usize;
+                let b = self.take(n)?;
+                if n > 8 {
+                    return Err(self.err("integer too large"));
+                }
+                let mut v: i64 = 0;
+                for (i, &x) in b.iter().enumerate() {
+                    v |= (x as i64) << (8 * i);
+                }
+                if n > 0 && n < 8 && b[n - 1] & 0x80 != 0 {
+                    v -= 1i64 << (8 * n);
+                }
+                self.push(Value::Int(v))?
+            }
+            b'G' => {
+                let b = self.take(8)?;
+                self.stack
+                    .push(Value::Float(f64::from_be_bytes(b.try_into().unwrap())))
+            }
+            b'X' => {
+                let n = self.u32()? as usize;
+                let s = self.string(n)?;
+                self.push(s)?
+            }
+            0x8c => {
+                let n = self.u8()? as usize;
+                let s = self.string(n)?;
+                self.push(s)?
+            }
+            b'U' => {
+                let n = self.u8()? as usize;
+                let s = self.string(n)?;
+                self.push(s)?
+            }
+            b'T' => {
+                let n = self.u32()? as usize;
+                let s = self.string(n)?;
+                self.push(s)?
+            }
+            b'C' => {
+                let n = self.u8()? as usize;
+                let b = self.take(n)?.to_vec();
+                self.push(Value::Bytes(b))?
+            }
+            b'B' => {
+                let n = self.u32()? as usize;
+                let b = self.take(n)?.to_vec();
+                self.push(Value::Bytes(b))?
+            }
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+
+    /// Marks, tuples, lists and dicts, and the stack's own DUP and POP. Whether `op` was one of them.
+    fn structure(&mut self, op: u8) -> Result<bool> {
+        match op {
+            b'(' => self.push(Value::Mark)?,
+            b')' => self.push(Value::Tuple(vec![]))?,
+            b']' => self.push(Value::List(vec![]))?,
+            b'}' => self.push(Value::Dict(vec![]))?,
+            b't' => {
+                let items = self.pop_mark()?;
+                self.push(Value::Tuple(items))?
+            }
+            0x85 => {
+                let a = self.pop()?;
+                self.push(Value::Tuple(vec![a]))?
+            }
+            0x86 => {
+                let b = self.pop()?;
+                let a = self.pop()?;
+                self.push(Value::Tuple(vec![a, b]))?
+            }
+            0x87 => {
+                let c = self.pop()?;
+                let b = self.pop()?;
+                let a = self.pop()?;
+                self.push(Value::Tuple(vec![a, b, c]))?
+            }
+            b'0' => {
+                self.pop()?;
+            }
+            b'2' => {
+                let v = self.copy_top("DUP")?;
+                self.push(v)?
+            }
+            b'b' => {
+                // BUILD: state for an OrderedDict or a tensor; tensors carry none we need.
+                let _state = self.pop()?;
+            }
+            b's' => {
+                let v = self.pop()?;
+                let k = self.pop()?;
+                self.check_nesting(&[&k, &v])?;
+                match self.stack.last_mut() {
+                    Some(Value::Dict(d)) => d.push((k, v)),
+                    _ => return Err(self.err("SETITEM on a non-dict")),
+                }
+            }
+            b'u' => {
+                let items = self.pop_mark()?;
+                if items.len() % 2 != 0 {
+                    return Err(self.err("SETITEMS with an odd number of items"));
+                }
+                self.check_nesting(&items.iter().collect::<Vec<_>>())?;
+                let mut it = items.into_iter();
+                let mut pairs = vec![];
+                while let (Some(k), Some(v)) = (it.next(), it.next()) {
+                    pairs.push((k, v));
+                }
+                match self.stack.last_mut() {
+                    Some(Value::Dict(d)) => d.extend(pairs),
+                    _ => return Err(self.err("SETITEMS on a non-dict")),
+                }
+            }
+            b'a' => {
+                let v = self.pop()?;
+                self.check_nesting(&[&v])?;
+                match self.stack.last_mut() {
+                    Some(Value::List(l)) => l.push(v),
+                    _ => return Err(self.err("APPEND on a non-list")),
+                }
+            }
+            b'e' => {
+                let items = self.pop_mark()?;
+                self.check_nesting(&items.iter().collect::<Vec<_>>())?;
+                match self.stack.last_mut() {
+                    Some(Value::List(l)) => l.extend(items),
+                    _ => return Err(self.err("APPENDS on a non-list")),
+                }
+            }
+
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+
+    /// The memo: PUT and GET (each copy paid for from the budget). Whether `op` was one of them.
+    fn memo(&mut self, op: u8) -> Result<bool> {
+        match op {
+            b'q' => {
+                let i = self.u8()? as u32;
+                self.put(i)?
+            }
+            b'r' => {
+                let i = self.u32()?;
+                self.put(i)?
+            }
+            0x94 => {
+                let i = self.memo.len() as u32;
+                self.put(i)?
+            }
+            b'h' => {
+                let i = self.u8()? as u32;
+                self.get(i)?
+            }
+            b'j' => {
+                let i = self.u32()?;
+                self.get(i)?
+            }
+            _ => return Ok(false),
+        }
+        Ok(true)
+    }
+
+    /// Globals (the allow-list), persistent storage ids, and REDUCE. Whether `op` was one of them.
+    fn call(&mut self, op: u8) -> Result<bool> {
+        match op {
+            b'c' => {
+                let module = self.line()?;
+                let name = self.line()?;
+                let g = self.global(&module, &name)?;
+                self.push(g)?
+            }
+            0x93 => {
+                let name = self.pop()?;
+                let module = self.pop()?;
+                match (module, name) {
+                    (Value::Str(m), Value::Str(n)) => {
+                        let g = self.global(&m, &n)?;
+                        self.push(g)?
+                    }
+                    _ => return Err(self.err("STACK_GLOBAL needs two strings")),
+                }
+            }
+            b'Q' => {
+                let pid = self.pop()?;
+                let v = self.persistent(pid)?;
+                self.push(v)?
+            }
+            b'R' => {
+                let args = self.pop()?;
+                let func = self.pop()?;
+                let v = self.reduce(func, args)?;
+                self.push(v)?
+            }
+            _ => return Ok(false),
+        }
+        Ok(true)
     }
 
     fn put(&mut self, i: u32) -> Result<()> {
