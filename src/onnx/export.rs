@@ -94,6 +94,79 @@ impl Graph {
 }
 
 /// The ONNX model bytes for an input of h x w pixels.
+/// The constants every block's nodes share (initializers made once).
+struct BlockConstants {
+    scale: String,
+    half: String,
+    one: String,
+    sqrt2: String,
+    qkv_shape: String,
+    out_shape: String,
+    index: [String; 3],
+}
+
+impl BlockConstants {
+    fn new(g: &mut Graph, t: usize, heads: usize, d: usize) -> BlockConstants {
+        BlockConstants {
+            scale: g.scalar(1.0 / (HEAD_DIM as f32).sqrt()),
+            half: g.scalar(0.5),
+            one: g.scalar(1.0),
+            sqrt2: g.scalar(std::f32::consts::SQRT_2),
+            qkv_shape: g.ints("shape", &[1, t as i64, 3, heads as i64, HEAD_DIM as i64]),
+            out_shape: g.ints("shape", &[1, t as i64, d as i64]),
+            index: [g.scalar_index(0), g.scalar_index(1), g.scalar_index(2)],
+        }
+    }
+}
+
+impl Graph {
+    /// One pre-norm block: x + ls1 * proj(attention(norm1(x))), then the MLP likewise.
+    fn block(
+        &mut self,
+        x: &str,
+        b: &crate::features::vit::Block,
+        k: &BlockConstants,
+        (d, hidden): (usize, usize),
+    ) -> String {
+        let g = self;
+        let xn = g.layernorm(x, &b.norm1.weight, &b.norm1.bias);
+        let qkv = g.linear(&xn, &b.qkv.weight, &b.qkv.bias, 3 * d, d);
+        let qkv = g.op("Reshape", &[&qkv, &k.qkv_shape], &[]);
+        let qkv = g.op(
+            "Transpose",
+            &[&qkv],
+            &[Attr::Ints("perm", &[2, 0, 3, 1, 4])],
+        );
+        let [q, kk, v] = k
+            .index
+            .each_ref()
+            .map(|i| g.op("Gather", &[&qkv, i], &[Attr::Int("axis", 0)]));
+        let kt = g.op("Transpose", &[&kk], &[Attr::Ints("perm", &[0, 1, 3, 2])]);
+        let s = g.op("MatMul", &[&q, &kt], &[]);
+        let s = g.op("Mul", &[&s, &k.scale], &[]);
+        let p = g.op("Softmax", &[&s], &[Attr::Int("axis", -1)]);
+        let o = g.op("MatMul", &[&p, &v], &[]);
+        let o = g.op("Transpose", &[&o], &[Attr::Ints("perm", &[0, 2, 1, 3])]);
+        let o = g.op("Reshape", &[&o, &k.out_shape], &[]);
+        let o = g.linear(&o, &b.proj.weight, &b.proj.bias, d, d);
+        let ls1 = g.float("ls1", &[d], &b.ls1);
+        let o = g.op("Mul", &[&o, &ls1], &[]);
+        let x = g.op("Add", &[x, &o], &[]);
+        let xn = g.layernorm(&x, &b.norm2.weight, &b.norm2.bias);
+        let hdn = g.linear(&xn, &b.fc1.weight, &b.fc1.bias, hidden, d);
+        // exact GELU: 0.5 x (1 + erf(x / sqrt 2))
+        let e = g.op("Div", &[&hdn, &k.sqrt2], &[]);
+        let e = g.op("Erf", &[&e], &[]);
+        let e = g.op("Add", &[&e, &k.one], &[]);
+        let hh = g.op("Mul", &[&hdn, &k.half], &[]);
+        let gelu = g.op("Mul", &[&hh, &e], &[]);
+        let f = g.linear(&gelu, &b.fc2.weight, &b.fc2.bias, d, hidden);
+        let ls2 = g.float("ls2", &[d], &b.ls2);
+        let f = g.op("Mul", &[&f, &ls2], &[]);
+        g.op("Add", &[&x, &f], &[])
+    }
+}
+
 pub fn backbone_model(
     wts: &VitWeights,
     h: usize,
@@ -150,50 +223,9 @@ pub fn backbone_model(
     let refs: Vec<&str> = parts.iter().map(|s| s.as_str()).collect();
     let mut x = g.op("Concat", &refs, &[Attr::Int("axis", 1)]);
 
-    let scale = g.scalar(1.0 / (HEAD_DIM as f32).sqrt());
-    let (half, one, sqrt2) = (
-        g.scalar(0.5),
-        g.scalar(1.0),
-        g.scalar(std::f32::consts::SQRT_2),
-    );
-    let qkv_shape = g.ints("shape", &[1, t as i64, 3, heads as i64, HEAD_DIM as i64]);
-    let out_shape = g.ints("shape", &[1, t as i64, d as i64]);
-    let (i0, i1, i2) = (g.scalar_index(0), g.scalar_index(1), g.scalar_index(2));
+    let k = BlockConstants::new(&mut g, t, heads, d);
     for b in &wts.blocks {
-        let xn = g.layernorm(&x, &b.norm1.weight, &b.norm1.bias);
-        let qkv = g.linear(&xn, &b.qkv.weight, &b.qkv.bias, 3 * d, d);
-        let qkv = g.op("Reshape", &[&qkv, &qkv_shape], &[]);
-        let qkv = g.op(
-            "Transpose",
-            &[&qkv],
-            &[Attr::Ints("perm", &[2, 0, 3, 1, 4])],
-        );
-        let q = g.op("Gather", &[&qkv, &i0], &[Attr::Int("axis", 0)]);
-        let k = g.op("Gather", &[&qkv, &i1], &[Attr::Int("axis", 0)]);
-        let v = g.op("Gather", &[&qkv, &i2], &[Attr::Int("axis", 0)]);
-        let kt = g.op("Transpose", &[&k], &[Attr::Ints("perm", &[0, 1, 3, 2])]);
-        let s = g.op("MatMul", &[&q, &kt], &[]);
-        let s = g.op("Mul", &[&s, &scale], &[]);
-        let p = g.op("Softmax", &[&s], &[Attr::Int("axis", -1)]);
-        let o = g.op("MatMul", &[&p, &v], &[]);
-        let o = g.op("Transpose", &[&o], &[Attr::Ints("perm", &[0, 2, 1, 3])]);
-        let o = g.op("Reshape", &[&o, &out_shape], &[]);
-        let o = g.linear(&o, &b.proj.weight, &b.proj.bias, d, d);
-        let ls1 = g.float("ls1", &[d], &b.ls1);
-        let o = g.op("Mul", &[&o, &ls1], &[]);
-        x = g.op("Add", &[&x, &o], &[]);
-        let xn = g.layernorm(&x, &b.norm2.weight, &b.norm2.bias);
-        let hdn = g.linear(&xn, &b.fc1.weight, &b.fc1.bias, c.mlp_hidden, d);
-        // exact GELU: 0.5 x (1 + erf(x / sqrt 2))
-        let e = g.op("Div", &[&hdn, &sqrt2], &[]);
-        let e = g.op("Erf", &[&e], &[]);
-        let e = g.op("Add", &[&e, &one], &[]);
-        let hh = g.op("Mul", &[&hdn, &half], &[]);
-        let gelu = g.op("Mul", &[&hh, &e], &[]);
-        let f = g.linear(&gelu, &b.fc2.weight, &b.fc2.bias, d, c.mlp_hidden);
-        let ls2 = g.float("ls2", &[d], &b.ls2);
-        let f = g.op("Mul", &[&f, &ls2], &[]);
-        x = g.op("Add", &[&x, &f], &[]);
+        x = g.block(&x, b, &k, (d, c.mlp_hidden));
     }
     let xn = g.layernorm(&x, &wts.norm.weight, &wts.norm.bias);
     let (starts, ends, axes) = (
