@@ -396,6 +396,59 @@ pub fn write_walk(path: &Path, cfg: &SynthConfig, mut progress: impl FnMut(usize
     }
 }
 
+/// One frame's camera messages, encoded: colour, depth (16UC1 mm), the traversability
+/// mask, the class image and the CameraInfo.
+struct CameraMessages {
+    rgb: Vec<u8>,
+    depth: Vec<u8>,
+    mask: Vec<u8>,
+    class: Vec<u8>,
+    info: Vec<u8>,
+}
+
+fn camera_messages(scene: &Scene, cfg: &SynthConfig, t: f64, stamp: u64) -> CameraMessages {
+    let r = render_in(scene, cfg, t);
+    let (w, h) = (cfg.width, cfg.height);
+    let header = Header {
+        stamp_ns: stamp,
+        frame_id: "camera_optical".into(),
+    };
+    let img = |enc: &str, step: u32, data: Vec<u8>| {
+        Image {
+            header: header.clone(),
+            height: h,
+            width: w,
+            encoding: enc.into(),
+            is_bigendian: false,
+            step,
+            data,
+        }
+        .encode()
+    };
+    let (fx, fy, cx, cy) = intrinsics(cfg);
+    CameraMessages {
+        rgb: img("rgb8", w * 3, r.rgb),
+        depth: img(
+            "16UC1",
+            w * 2,
+            r.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect(),
+        ),
+        mask: img("mono8", w, r.mask),
+        class: img("mono8", w, r.class),
+        info: CameraInfo {
+            header: header.clone(),
+            height: h,
+            width: w,
+            distortion_model: "plumb_bob".into(),
+            d: vec![0.0; 5],
+            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        }
+        .encode(),
+    }
+}
+
 /// A synthetic walk as MCAP bytes in memory, written with `options` (chunking, compression).
 pub fn walk_bytes(cfg: &SynthConfig, options: mcap::WriteOptions) -> Result<Vec<u8>> {
     let mut buf = std::io::Cursor::new(Vec::new());
@@ -464,7 +517,6 @@ fn write_to<W: Write + Seek>(
         }
         .encode(),
     )?;
-    let (fx, fy, cx, cy) = intrinsics(cfg);
     let length = cfg.speed * (cfg.frames as f64 + 45.0) / cfg.rate;
     let scene = Scene::new(cfg.seed, length);
     let odom_dt = 1.0 / (3.0 * cfg.rate);
@@ -501,47 +553,16 @@ fn write_to<W: Write + Seek>(
             next_odom += 1;
         }
         let stamp = t0 + (t * 1e9).round() as u64;
-        let r = render_in(&scene, cfg, t);
-        let (w, h) = (cfg.width, cfg.height);
-        let img = |enc: &str, step: u32, data: Vec<u8>| Image {
-            header: hdr(stamp, "camera_optical"),
-            height: h,
-            width: w,
-            encoding: enc.into(),
-            is_bigendian: false,
-            step,
-            data,
-        };
-        put(
-            &mut out,
-            image_c,
-            stamp,
-            &img("rgb8", w * 3, r.rgb).encode(),
-        )?;
-        put(
-            &mut out,
-            depth_c,
-            stamp,
-            &img(
-                "16UC1",
-                w * 2,
-                r.depth_mm.iter().flat_map(|d| d.to_le_bytes()).collect(),
-            )
-            .encode(),
-        )?;
-        put(&mut out, mask_c, stamp, &img("mono8", w, r.mask).encode())?;
-        put(&mut out, class_c, stamp, &img("mono8", w, r.class).encode())?;
-        let info = CameraInfo {
-            header: hdr(stamp, "camera_optical"),
-            height: h,
-            width: w,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
-            r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0],
-        };
-        put(&mut out, info_c, stamp, &info.encode())?;
+        let m = camera_messages(&scene, cfg, t, stamp);
+        for (c, data) in [
+            (image_c, m.rgb),
+            (depth_c, m.depth),
+            (mask_c, m.mask),
+            (class_c, m.class),
+            (info_c, m.info),
+        ] {
+            put(&mut out, c, stamp, &data)?;
+        }
         progress(f + 1);
     }
     // the rest of the odometry (future poses of the last frames)
