@@ -153,27 +153,7 @@ pub fn run(
     ));
 
     // 3: train, validating on the last frames of the training part.
-    let row_frames: Vec<RowFrame> = ds
-        .rows
-        .iter()
-        .map(|r| RowFrame {
-            recording: r.bag.clone(),
-            stamp_ns: r.stamp_ns,
-        })
-        .collect();
-    let mut trained = train(
-        &ds.features,
-        ds.dim,
-        &row_frames,
-        &TrainConfig {
-            epochs: opts.epochs,
-            split: opts.split,
-            calibration: opts.calibration,
-            widths: widths_for(ds.dim),
-            ..Default::default()
-        },
-        |_, _| {},
-    )?;
+    let mut trained = train_model(&ds, opts)?;
     trained.model.extractor = Some(extractor);
     let model_path = out.join("model.safetensors");
     trained.model.save(&model_path)?;
@@ -211,29 +191,7 @@ pub fn run(
         RunConfig::default(),
     ));
     let run_out = out.join("run.mcap");
-    let t = std::time::Instant::now();
-    let s = run_bag(
-        &bag,
-        &run_out,
-        pipeline,
-        &walk,
-        &RunOptions {
-            depth_topic: None,
-            copy_input: true,
-            overlay: true,
-            realtime: false,
-            skip_frames: train_frames,
-            keep_costs: true,
-        },
-        |done, total| {
-            if done % 8 == 0 || done == total {
-                eprintln!(
-                    "   run: frame {done}/{total}, {:.2} frames/s",
-                    done as f64 / t.elapsed().as_secs_f64()
-                );
-            }
-        },
-    )?;
+    let s = run_heldout(&bag, &run_out, pipeline, &walk, train_frames)?;
 
     // Judge the held-out costs against the walk's ground truth, then draw them.
     let classes = ground_truth(&bag)?;
@@ -405,6 +363,54 @@ fn pictures(
         strip,
         &crate::pictures::stacked(&rows.iter().collect::<Vec<_>>(), 4),
     )
+}
+
+/// The autoencoder (paper widths) trained on a dataset with the demo's split and rule.
+fn train_model(ds: &Dataset, opts: &DemoOptions) -> Result<crate::training::train::Trained> {
+    let row_frames: Vec<RowFrame> = ds
+        .rows
+        .iter()
+        .map(|r| RowFrame {
+            recording: r.bag.clone(),
+            stamp_ns: r.stamp_ns,
+        })
+        .collect();
+    let cfg = TrainConfig {
+        epochs: opts.epochs,
+        split: opts.split,
+        calibration: opts.calibration,
+        widths: widths_for(ds.dim),
+        ..Default::default()
+    };
+    train(&ds.features, ds.dim, &row_frames, &cfg, |_, _| {})
+}
+
+/// The robot pipeline on the frames after the first `skip`, with the input copied through
+/// and overlays, the cost images kept for judging.
+fn run_heldout(
+    bag: &Path,
+    out: &Path,
+    pipeline: Arc<Pipeline>,
+    walk: &Walk,
+    skip: usize,
+) -> Result<crate::robot::runner::RunSummary> {
+    let t = std::time::Instant::now();
+    let opts = RunOptions {
+        depth_topic: None,
+        copy_input: true,
+        overlay: true,
+        realtime: false,
+        skip_frames: skip,
+        keep_costs: true,
+    };
+    run_bag(bag, out, pipeline, walk, &opts, |done, total| {
+        if done % 8 == 0 || done == total {
+            eprintln!(
+                "   run: frame {done}/{total}, {:.2} frames/s",
+                done as f64 / t.elapsed().as_secs_f64()
+            );
+        }
+    })
 }
 
 /// The training set (`dir`, made afresh): features of the superpixels the future path of
