@@ -53,15 +53,34 @@ pub struct Walk {
     folder_images: Vec<(u64, PathBuf)>,
 }
 
-fn header_stamp(data: &[u8], what: &str) -> Result<(u64, String)> {
-    let mut r = CdrReader::new(data, what)?;
-    let sec = r.i32()?;
-    let nsec = r.u32()?;
-    let frame = r.string()?;
-    if sec < 0 {
-        return Err(Error::Input(format!("{what}: negative header stamp")));
+/// Camera image topics: compressed ones, and raw ones whose first message is in colour
+/// (depth and mask images share the Image schema), plus the one `--image-topic` names.
+fn colour_topics(bag: &Bag, topics: &[TopicInfo], opts: &WalkOptions) -> Result<Vec<TopicInfo>> {
+    let mut rgb = vec![];
+    for t in topics {
+        let colour = match t.schema.as_str() {
+            CompressedImage::SCHEMA => true,
+            Image::SCHEMA => match bag.first_message(&t.topic)? {
+                Some(m) => {
+                    let what = format!("{}: {}", bag.path.display(), m.describe());
+                    let img = Image::decode(&mut CdrReader::new(&m.data, &what)?)?;
+                    ["rgb8", "bgr8", "rgba8", "bgra8"].contains(&img.encoding.as_str())
+                }
+                None => false,
+            },
+            _ => false,
+        };
+        if colour || opts.image_topic.as_deref() == Some(t.topic.as_str()) {
+            rgb.push(t.clone());
+        }
     }
-    Ok((sec as u64 * 1_000_000_000 + nsec as u64, frame))
+    Ok(rgb)
+}
+
+/// An image message's (stamp, frame), by the one header decoder.
+fn header_stamp(data: &[u8], what: &str) -> Result<(u64, String)> {
+    let h = super::messages::header(&mut CdrReader::new(data, what)?)?;
+    Ok((h.stamp_ns, h.frame_id))
 }
 
 impl Walk {
@@ -75,26 +94,7 @@ impl Walk {
         }
         let bag = Bag::open(path)?;
         let topics = bag.topics()?;
-        // Camera images: compressed ones, and raw ones whose first message is in colour
-        // (depth and mask images share the Image schema).
-        let mut rgb: Vec<TopicInfo> = vec![];
-        for t in &topics {
-            let colour = match t.schema.as_str() {
-                CompressedImage::SCHEMA => true,
-                Image::SCHEMA => match bag.first_message(&t.topic)? {
-                    Some(m) => {
-                        let what = format!("{}: {}", path.display(), m.describe());
-                        let img = Image::decode(&mut CdrReader::new(&m.data, &what)?)?;
-                        ["rgb8", "bgr8", "rgba8", "bgra8"].contains(&img.encoding.as_str())
-                    }
-                    None => false,
-                },
-                _ => false,
-            };
-            if colour || opts.image_topic.as_deref() == Some(t.topic.as_str()) {
-                rgb.push(t.clone());
-            }
-        }
+        let rgb = colour_topics(&bag, &topics, opts)?;
         let image = bag.find_topic(
             &rgb,
             &[Image::SCHEMA, CompressedImage::SCHEMA],
