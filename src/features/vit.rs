@@ -84,6 +84,35 @@ struct Names {
 }
 
 impl Names {
+    /// The layout of a checkpoint, by where its class token is.
+    fn of(map: &TensorMap) -> Result<Names> {
+        Ok(if map.tensors.contains_key("cls_token") {
+            Names {
+                prefix: String::new(),
+                hf: false,
+            }
+        } else if map.tensors.contains_key("embeddings.cls_token") {
+            Names {
+                prefix: String::new(),
+                hf: true,
+            }
+        } else if map.tensors.contains_key("dinov2.embeddings.cls_token") {
+            Names {
+                prefix: "dinov2.".into(),
+                hf: true,
+            }
+        } else {
+            let some: Vec<&String> = map.tensors.keys().take(5).collect();
+            return Err(Error::format(
+                &map.path,
+                format!(
+                    "not a DINOv2 checkpoint: no 'cls_token' (Meta layout) or 'embeddings.cls_token' \
+                 (Hugging Face layout); first tensors are {some:?}"
+                ),
+            ));
+        })
+    }
+
     fn top(&self, meta: &str) -> String {
         if !self.hf {
             return meta.to_string();
@@ -153,31 +182,7 @@ impl VitWeights {
     }
 
     pub fn from_tensors(map: &TensorMap, hf_config: Option<&Path>) -> Result<VitWeights> {
-        let names = if map.tensors.contains_key("cls_token") {
-            Names {
-                prefix: String::new(),
-                hf: false,
-            }
-        } else if map.tensors.contains_key("embeddings.cls_token") {
-            Names {
-                prefix: String::new(),
-                hf: true,
-            }
-        } else if map.tensors.contains_key("dinov2.embeddings.cls_token") {
-            Names {
-                prefix: "dinov2.".into(),
-                hf: true,
-            }
-        } else {
-            let some: Vec<&String> = map.tensors.keys().take(5).collect();
-            return Err(Error::format(
-                &map.path,
-                format!(
-                    "not a DINOv2 checkpoint: no 'cls_token' (Meta layout) or 'embeddings.cls_token' \
-                     (Hugging Face layout); first tensors are {some:?}"
-                ),
-            ));
-        };
+        let names = Names::of(map)?;
         let cls = map.get(&names.top("cls_token"))?;
         let d = *cls.shape.last().unwrap_or(&0);
         let cls = map.expect(&names.top("cls_token"), &[1, 1, d])?;
@@ -188,34 +193,10 @@ impl VitWeights {
                 format!("has width {d}, expected a multiple of the {HEAD_DIM}-wide DINOv2 heads"),
             ));
         }
-        let mut heads = d / HEAD_DIM;
-        if let Some(cfg) = hf_config.filter(|_| names.hf) {
-            let text = std::fs::read_to_string(cfg).map_err(|e| Error::io(cfg, e))?;
-            let v: serde_json::Value = serde_json::from_str(&text)
-                .map_err(|e| Error::format(cfg, format!("config.json is not JSON: {e}")))?;
-            let get = |k: &str| v.get(k).and_then(|x| x.as_u64()).map(|x| x as usize);
-            if let Some(h) = get("num_attention_heads") {
-                if h == 0 || d % h != 0 {
-                    return Err(Error::format(
-                        cfg,
-                        format!("num_attention_heads {h} does not divide the width {d}"),
-                    ));
-                }
-                heads = h;
-            }
-            if let Some(hs) = get("hidden_size").filter(|&hs| hs != d) {
-                return Err(Error::format(
-                    cfg,
-                    format!("hidden_size {hs} disagrees with the weights' width {d}"),
-                ));
-            }
-            if v.get("use_swiglu_ffn").and_then(|x| x.as_bool()) == Some(true) {
-                return Err(Error::format(
-                    cfg,
-                    "SwiGLU feed-forward (ViT-g) is not supported",
-                ));
-            }
-        }
+        let heads = match hf_config.filter(|_| names.hf) {
+            Some(cfg) => heads_from_config(cfg, d)?,
+            None => d / HEAD_DIM,
+        };
         if heads * HEAD_DIM != d {
             return Err(Error::format(
                 &map.path,
@@ -289,6 +270,37 @@ impl VitWeights {
             norm: r.ln(names.top("norm.weight"), names.top("norm.bias"))?,
         })
     }
+}
+
+/// The heads of a Hugging Face checkpoint, from its config.json (width `d`).
+fn heads_from_config(cfg: &Path, d: usize) -> Result<usize> {
+    let mut heads = d / HEAD_DIM;
+    let text = std::fs::read_to_string(cfg).map_err(|e| Error::io(cfg, e))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| Error::format(cfg, format!("config.json is not JSON: {e}")))?;
+    let get = |k: &str| v.get(k).and_then(|x| x.as_u64()).map(|x| x as usize);
+    if let Some(h) = get("num_attention_heads") {
+        if h == 0 || !d.is_multiple_of(h) {
+            return Err(Error::format(
+                cfg,
+                format!("num_attention_heads {h} does not divide the width {d}"),
+            ));
+        }
+        heads = h;
+    }
+    if let Some(hs) = get("hidden_size").filter(|&hs| hs != d) {
+        return Err(Error::format(
+            cfg,
+            format!("hidden_size {hs} disagrees with the weights' width {d}"),
+        ));
+    }
+    if v.get("use_swiglu_ffn").and_then(|x| x.as_bool()) == Some(true) {
+        return Err(Error::format(
+            cfg,
+            "SwiGLU feed-forward (ViT-g) is not supported",
+        ));
+    }
+    Ok(heads)
 }
 
 /// Reads typed, shape-checked parameters of one checkpoint (width `d`).
