@@ -285,23 +285,15 @@ pub fn pth_bytes(tensors: &[(&str, &[usize], &[f32])]) -> Vec<u8> {
         pkl.extend_from_slice(b"t\x89ccollections\nOrderedDict\n)RtR");
     }
     pkl.extend_from_slice(b"u.");
-    let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
-    let opts =
-        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    let mut put = |name: &str, bytes: &[u8]| {
-        z.start_file(name, opts).expect("in-memory zip");
-        z.write_all(bytes).expect("in-memory zip");
-    };
-    put("archive/data.pkl", &pkl);
-    put("archive/byteorder", b"little");
-    for (i, (_, _, data)) in tensors.iter().enumerate() {
-        put(&format!("archive/data/{i}"), bytemuck::cast_slice(data));
-    }
-    z.finish().expect("in-memory zip").into_inner()
+    let storages: Vec<&[u8]> = tensors
+        .iter()
+        .map(|(_, _, data)| bytemuck::cast_slice(data))
+        .collect();
+    torch_zip(&pkl, &storages)
 }
 
-/// A torch zip around `pickle`, with storages '0'..'3' of 64 floats each.
-pub fn zip_with_pickle(pickle: &[u8]) -> Vec<u8> {
+/// The zip torch.save writes: `archive/data.pkl`, `archive/byteorder`, `archive/data/<i>`.
+fn torch_zip(pickle: &[u8], storages: &[&[u8]]) -> Vec<u8> {
     let mut z = zip::ZipWriter::new(std::io::Cursor::new(Vec::new()));
     let opts =
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
@@ -311,11 +303,16 @@ pub fn zip_with_pickle(pickle: &[u8]) -> Vec<u8> {
     };
     put("archive/data.pkl", pickle);
     put("archive/byteorder", b"little");
-    let storage = [0x3fu8; 256];
-    for i in 0..4 {
-        put(&format!("archive/data/{i}"), &storage);
+    for (i, data) in storages.iter().enumerate() {
+        put(&format!("archive/data/{i}"), data);
     }
     z.finish().expect("in-memory zip").into_inner()
+}
+
+/// A torch zip around `pickle`, with storages '0'..'3' of 64 floats each.
+pub fn zip_with_pickle(pickle: &[u8]) -> Vec<u8> {
+    let storage = [0x3fu8; 256];
+    torch_zip(pickle, &[&storage[..]; 4])
 }
 
 fn ramp(n: usize) -> Vec<f32> {

@@ -11,13 +11,9 @@ use std::sync::Arc;
 use common::{fixture, gpu};
 use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
-use stepp::cost::{CostSettings, Normalize};
-use stepp::engine::{EngineConfig, Stepp};
-use stepp::features::VitWeights;
+use stepp::engine::Stepp;
 use stepp::features::preprocess::{RgbImage, resize_linear};
 use stepp::fuzz::pth_bytes;
-use stepp::gpu::Precision;
-use stepp::segments::SlicParams;
 use stepp::weights::TensorMap;
 
 /// The error of reading `bytes` as a checkpoint named `name`; it must name the file.
@@ -390,17 +386,9 @@ fn fuzz_every_reader_with_a_fixed_budget() {
 }
 
 fn tiny_engine(gpu: Arc<stepp::gpu::Gpu>) -> (Stepp, Autoencoder) {
-    let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let vit = common::tiny_vit();
     let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
-    let cfg = EngineConfig {
-        size: 56,
-        precision: Precision::F32,
-        slic: SlicParams {
-            segments: 12,
-            ..Default::default()
-        },
-        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
-    };
+    let cfg = common::tiny_engine_config();
     (Stepp::new(gpu, &vit, &ae, cfg).unwrap(), ae)
 }
 

@@ -390,17 +390,9 @@ fn a_host_backbone_neither_uploads_nor_copies_the_weights() {
         return;
     }
     let gpu = Arc::new(stepp::gpu::Gpu::new(Default::default()).unwrap());
-    let vit = Arc::new(VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap());
+    let vit = Arc::new(tiny_vit());
     let ae = Autoencoder::seeded(&[64, 32, 64]);
-    let cfg = EngineConfig {
-        size: 56,
-        precision: Precision::F32,
-        slic: SlicParams {
-            segments: 12,
-            ..Default::default()
-        },
-        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
-    };
+    let cfg = tiny_engine_config();
     let img = resize_linear(
         &RgbImage::open(&fixture("preprocess/src.png")).unwrap(),
         80,

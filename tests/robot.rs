@@ -8,7 +8,6 @@ use std::sync::Arc;
 
 use common::*;
 use glam::{DQuat, DVec3};
-use stepp::cost::{CostSettings, Normalize};
 use stepp::data::bag::Bag;
 use stepp::data::cdr::CdrReader;
 use stepp::data::frames::Depth;
@@ -16,14 +15,11 @@ use stepp::data::geometry::{Camera, Distortion, Rigid, optical_in_body};
 use stepp::data::messages::{Header, Image};
 use stepp::data::synth::{self, SynthConfig};
 use stepp::data::walk::{Walk, WalkOptions};
-use stepp::engine::{EngineConfig, Stepp};
-use stepp::features::vit::VitWeights;
-use stepp::gpu::Precision;
+use stepp::engine::Stepp;
 use stepp::robot::cloud::{
     CloudConfig, CostPoint, TerrainMemory, decode_pointcloud2, depth_points, scale_camera,
 };
 use stepp::robot::runner::{self, Frame, Pipeline, RunConfig, RunOptions};
-use stepp::segments::SlicParams;
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stepp-robot-{}", std::process::id()));
@@ -198,17 +194,9 @@ fn voxels_keep_the_newest_observation_and_memory_decays() {
 }
 
 fn tiny_pipeline(gpu: Arc<stepp::gpu::Gpu>, cam: Camera) -> Pipeline {
-    let vit = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let vit = common::tiny_vit();
     let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
-    let cfg = EngineConfig {
-        size: 56,
-        precision: Precision::F32,
-        slic: SlicParams {
-            segments: 12,
-            ..Default::default()
-        },
-        cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
-    };
+    let cfg = common::tiny_engine_config();
     Pipeline::new(
         Stepp::new(gpu, &vit, &ae, cfg).unwrap(),
         cam,

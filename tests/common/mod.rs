@@ -145,3 +145,22 @@ pub fn upstream_checkpoint(name: &str) -> Option<std::path::PathBuf> {
             .unwrap_or_else(|| panic!("the authors' {name} is missing")),
     )
 }
+
+/// The tiny 2-block register ViT of the fixtures, at 56 px with 12 superpixels, f32, and
+/// the paper's cost: the small engine the runner, hardening and head tests share.
+pub fn tiny_engine_config() -> stepp::engine::EngineConfig {
+    stepp::engine::EngineConfig {
+        size: 56,
+        precision: stepp::gpu::Precision::F32,
+        slic: stepp::segments::SlicParams {
+            segments: 12,
+            ..Default::default()
+        },
+        cost: stepp::cost::CostSettings::for_model(None, Some(stepp::cost::Normalize::Paper))
+            .unwrap(),
+    }
+}
+
+pub fn tiny_vit() -> stepp::features::VitWeights {
+    stepp::features::VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap()
+}
