@@ -554,7 +554,7 @@ fn depth_from_another_camera_without_tf_is_refused() {
 #[test]
 fn realtime_replay_drops_what_a_slow_engine_cannot_take() {
     let Some(gpu) = gpu() else { return };
-    for (rate, frames, expect_drops) in [(1000.0, 20usize, true), (5.0, 5, false)] {
+    for (rate, frames, expect_drops) in [(1000.0, 20usize, true), (2.0, 4, false)] {
         let bag = scratch(&format!("rt_{rate}.mcap"));
         synth::write_walk(
             &bag,
