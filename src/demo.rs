@@ -427,7 +427,7 @@ fn training_set(
     let paths = walk_paths(
         walk,
         &PathConfig {
-            camera_height: walk.camera_height,
+            camera_height: walk.require_camera_height()?,
             ..Default::default()
         },
     )?;

@@ -341,9 +341,10 @@ fn a_synthetic_walk_reads_back_and_its_future_path_lies_on_the_trail() {
     assert!((rate - 10.0).abs() < 0.01, "{rate}");
     let walk = Walk::open(&p, &WalkOptions::default()).unwrap();
     assert_eq!(walk.image_stamps.len(), 48);
+    let (h, from) = walk.camera_height.unwrap();
     assert!(
-        (walk.camera_height - 1.6).abs() < 1e-9,
-        "camera height from TF"
+        (h - 1.6).abs() < 1e-9,
+        "camera height from TF: {h} ({from})"
     );
     // The walker walks on the trail, so its projected footprint must land on trail pixels.
     let mut on = 0;
@@ -357,7 +358,7 @@ fn a_synthetic_walk_reads_back_and_its_future_path_lies_on_the_trail() {
         }
     }
     let cfg = PathConfig {
-        camera_height: walk.camera_height,
+        camera_height: h,
         footprint: 0.3,
         ..Default::default()
     };
@@ -678,4 +679,43 @@ fn the_authors_folder_format_matches_images_to_poses_by_time_stamp() {
         .unwrap()
         .to_string();
     assert!(err.contains("--intrinsics"), "{err}");
+}
+
+/// A walk whose odometry frame is the camera (no TF, the extrinsic the identity) opens for
+/// everything that does not project paths: its camera height comes from the odometry's own
+/// height when that is off the ground, and only the path projection asks for it otherwise.
+#[test]
+fn the_camera_height_comes_from_the_odometry_and_only_paths_need_it() {
+    let q = [0.0, 0.0, 0.0, 1.0];
+    // the camera rides 1.6 m above the odometry frame's origin
+    let p = custom_bag(
+        "high.mcap",
+        &[10, 20],
+        &[(5, [0.0, 0.0, 1.6], q), (25, [1.0, 0.0, 1.6], q)],
+        "rgb8",
+    );
+    let opts = WalkOptions {
+        extrinsic: Some(stepp::data::geometry::Rigid::IDENTITY),
+        ..Default::default()
+    };
+    let w = Walk::open(&p, &opts).unwrap();
+    let (h, from) = w.camera_height.unwrap();
+    assert!(
+        (h - 1.6).abs() < 1e-9 && from.contains("odometry"),
+        "{h} ({from})"
+    );
+    // at the odometry frame's height: the walk still opens; the path projection asks
+    let p = custom_bag(
+        "flat.mcap",
+        &[10, 20],
+        &[(5, [0.0; 3], q), (25, [1.0, 0.0, 0.0], q)],
+        "rgb8",
+    );
+    let w = Walk::open(&p, &opts).unwrap();
+    assert!(w.camera_height.is_none());
+    let e = w.require_camera_height().unwrap_err().to_string();
+    assert!(
+        e.contains("--camera-height") && e.contains("flat.mcap"),
+        "{e}"
+    );
 }

@@ -144,7 +144,7 @@ impl PathArgs {
             horizon: horizon_m
                 .map(Horizon::Metres)
                 .unwrap_or(Horizon::Frames(horizon_frames)),
-            camera_height: w.camera_height,
+            camera_height: w.require_camera_height()?,
             footprint,
             ..Default::default()
         };
@@ -163,11 +163,11 @@ impl PathArgs {
             "frames": paths.iter().map(|p| serde_json::json!({"stamp_ns": p.stamp_ns, "points": p.points, "pixels": p.pixels})).collect::<Vec<_>>()
         });
         stepp::io::write_atomic(&out, json.to_string().as_bytes())?;
+        let (h, from) = w.camera_height.expect("required above");
         eprintln!(
-            "{} frames ({} outside the odometry's time range skipped), camera height {:.2} m -> {}",
+            "{} frames ({} outside the odometry's time range skipped), camera height {h:.2} m ({from}) -> {}",
             paths.len(),
             w.skipped,
-            w.camera_height,
             out.display()
         );
         Ok(())
@@ -258,7 +258,7 @@ impl ExtractArgs {
                 horizon: horizon_m
                     .map(Horizon::Metres)
                     .unwrap_or(Horizon::Frames(horizon_frames)),
-                camera_height: walk.camera_height,
+                camera_height: walk.require_camera_height()?,
                 footprint,
                 ..Default::default()
             };

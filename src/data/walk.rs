@@ -47,7 +47,9 @@ pub struct Walk {
     /// odom_T_child over time.
     pub trajectory: Trajectory,
     pub extrinsic: Rigid,
-    pub camera_height: f64,
+    /// The camera's height above the ground for the future-path projection, and where it
+    /// came from; None when nothing says (only the path projection needs it).
+    pub camera_height: Option<(f64, &'static str)>,
     pub tf: TfTree,
     bag: Option<Bag>,
     folder_images: Vec<(u64, PathBuf)>,
@@ -84,6 +86,16 @@ fn header_stamp(data: &[u8], what: &str) -> Result<(u64, String)> {
 }
 
 impl Walk {
+    /// The camera height the future-path projection needs, or an error saying how to give it.
+    pub fn require_camera_height(&self) -> Result<f64> {
+        self.camera_height.map(|(h, _)| h).ok_or_else(|| {
+            Error::format(
+                &self.source,
+                "the camera height above the ground is unknown (the camera sits at the odometry frame's height); give --camera-height",
+            )
+        })
+    }
+
     pub fn camera_pose(&self, t: u64) -> Option<Rigid> {
         self.trajectory.at(t).map(|p| p.then_after(&self.extrinsic))
     }
@@ -251,16 +263,20 @@ impl Walk {
                 ));
             }
         };
-        // The camera's height above the odometry frame, which is taken to be on the ground.
+        // The camera's height above the ground: given, or its mean height in the odometry
+        // frame (taken to lie on the ground) at the image stamps, the odometry pose composed
+        // with the extrinsic (a base riding at the camera's height still puts it high).
+        let in_odom: Vec<f64> = stamps
+            .iter()
+            .filter_map(|&t| Some(trajectory.at(t)?.then_after(&extrinsic).translation.z))
+            .collect();
+        let mean_z = in_odom.iter().sum::<f64>() / in_odom.len().max(1) as f64;
         let camera_height = match opts.camera_height {
-            Some(h) => h,
-            None if extrinsic.translation.z > 0.05 => extrinsic.translation.z,
-            None => {
-                return Err(Error::format(
-                    path,
-                    "the camera height above the ground is unknown (the odometry frame is the camera); give --camera-height",
-                ));
+            Some(h) => Some((h, "--camera-height")),
+            None if !in_odom.is_empty() && mean_z > 0.05 => {
+                Some((mean_z, "the camera's mean height in the odometry frame"))
             }
+            None => None,
         };
         Ok(Walk {
             source: path.to_path_buf(),
