@@ -461,6 +461,23 @@ fn custom_bag(
     let img_c = w.add_channel(img_s, "/cam", "cdr", &meta).unwrap();
     let info_c = w.add_channel(info_s, "/cam_info", "cdr", &meta).unwrap();
     let odom_c = w.add_channel(odom_s, "/odom", "cdr", &meta).unwrap();
+    // "<encoding>+twin": also image_transport's compressed twin, /cam/compressed (PNG)
+    let (encoding, twin) = match encoding.strip_suffix("+twin") {
+        Some(e) => {
+            let s = w
+                .add_schema(
+                    stepp::data::messages::CompressedImage::SCHEMA,
+                    "ros2msg",
+                    schemas::compressed_image().as_bytes(),
+                )
+                .unwrap();
+            (
+                e,
+                Some(w.add_channel(s, "/cam/compressed", "cdr", &meta).unwrap()),
+            )
+        }
+        None => (encoding, None),
+    };
     let hdr = |t: u64, f: &str| Header {
         stamp_ns: t,
         frame_id: f.into(),
@@ -501,6 +518,15 @@ fn custom_bag(
             data: vec![100; 144],
         };
         put(&mut w, img_c, t, &img.encode());
+        if let Some(c) = twin {
+            let png = stepp::pictures::png_bytes(8, 6, &[100; 144]).unwrap();
+            let m = stepp::data::messages::CompressedImage {
+                header: hdr(t, "cam"),
+                format: "png".into(),
+                data: png,
+            };
+            put(&mut w, c, t, &m.encode());
+        }
     }
     for &(t, pos, q) in odom {
         let o = Odometry {
@@ -717,5 +743,33 @@ fn the_camera_height_comes_from_the_odometry_and_only_paths_need_it() {
     assert!(
         e.contains("--camera-height") && e.contains("flat.mcap"),
         "{e}"
+    );
+}
+
+/// image_transport's `X` and `X/compressed` are one camera: the raw topic is read, the
+/// compressed one only when --image-topic names it.
+#[test]
+fn a_camera_and_its_compressed_twin_are_one_camera() {
+    let q = [0.0, 0.0, 0.0, 1.0];
+    let p = custom_bag(
+        "twin.mcap",
+        &[10, 20],
+        &[(5, [0.0; 3], q), (25, [1.0, 0.0, 0.0], q)],
+        "rgb8+twin",
+    );
+    let opts = WalkOptions {
+        camera_height: Some(1.5),
+        ..Default::default()
+    };
+    let w = Walk::open(&p, &opts).unwrap();
+    assert_eq!(w.image_topic, "/cam");
+    assert_eq!(w.image_stamps, vec![10, 20]);
+    let named = WalkOptions {
+        image_topic: Some("/cam/compressed".into()),
+        ..opts
+    };
+    assert_eq!(
+        Walk::open(&p, &named).unwrap().image_topic,
+        "/cam/compressed"
     );
 }

@@ -76,6 +76,24 @@ fn colour_topics(bag: &Bag, topics: &[TopicInfo], opts: &WalkOptions) -> Result<
             rgb.push(t.clone());
         }
     }
+    // image_transport records a camera `X` and its compressed twin `X/compressed`: one
+    // camera, not two. The raw one is taken (lossless), unless --image-topic names one.
+    if opts.image_topic.is_none() {
+        let raw: Vec<String> = rgb.iter().map(|t| t.topic.clone()).collect();
+        rgb.retain(|t| {
+            let twin = t
+                .topic
+                .strip_suffix("/compressed")
+                .filter(|x| raw.iter().any(|r| r == x));
+            if let Some(x) = twin {
+                eprintln!(
+                    "note: {} is the compressed twin of {x}: one camera; reading the raw {x} (--image-topic picks the other)",
+                    t.topic
+                );
+            }
+            twin.is_none()
+        });
+    }
     Ok(rgb)
 }
 
