@@ -24,6 +24,7 @@ use crate::error::Result;
 use crate::features::VitWeights;
 use crate::features::preprocess::RgbImage;
 use crate::weights::TensorMap;
+use crate::weights::seeded::{Rng, fnv1a64};
 
 /// One reader under test.
 pub struct Target {
@@ -517,35 +518,6 @@ fn image_seeds() -> Vec<Vec<u8>> {
 
 // ---- mutation -------------------------------------------------------------------------
 
-/// splitmix64: small, fast, and the same everywhere.
-pub struct Rng(u64);
-
-impl Rng {
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^ (z >> 31)
-    }
-    pub fn below(&mut self, n: usize) -> usize {
-        if n == 0 {
-            0
-        } else {
-            (self.next_u64() % n as u64) as usize
-        }
-    }
-}
-
-fn name_hash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
-    })
-}
-
 /// Lengths and counts that break readers which trust them.
 const HUGE: [u64; 10] = [
     0xffff_ffff,
@@ -562,7 +534,7 @@ const HUGE: [u64; 10] = [
 
 /// Input `i` of the campaign `seed` on `target`: a seed (or two spliced) with 1-4 mutations.
 pub fn input(target: &str, seeds: &[Vec<u8>], seed: u64, i: u64) -> Vec<u8> {
-    let mut r = Rng::new(seed ^ name_hash(target) ^ i.wrapping_mul(0x2545_f491_4f6c_dd1d));
+    let mut r = Rng::new(seed ^ fnv1a64(target) ^ i.wrapping_mul(0x2545_f491_4f6c_dd1d));
     let mut b = seeds[r.below(seeds.len())].clone();
     if i == 0 {
         return b; // the seed itself must read

@@ -14,6 +14,7 @@
 use crate::autoencoder::{Autoencoder, Calibration, ErrorStats};
 use crate::error::{Error, Result};
 use crate::nn::Linear;
+use crate::weights::seeded::Rng;
 
 #[derive(Clone, Debug)]
 pub struct TrainConfig {
@@ -75,7 +76,7 @@ pub fn split_rows(frames: &[RowFrame], cfg: &TrainConfig) -> Result<RowSplit> {
     let n = frames.len();
     match cfg.split {
         Split::Rows => {
-            let mut rng = Rng(cfg.seed ^ 0x5354_4550_5000);
+            let mut rng = Rng::new(cfg.seed ^ 0x5354_4550_5000);
             let mut idx: Vec<usize> = (0..n).collect();
             rng.shuffle(&mut idx);
             let n_val = ((n as f64 * cfg.val_fraction).round() as usize).clamp(1, n - 1);
@@ -180,27 +181,6 @@ pub struct Trained {
     pub train_rows: usize,
     pub val_rows: usize,
     pub split: RowSplit,
-}
-
-/// splitmix64: a seeded, portable random stream.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
-        z ^ (z >> 31)
-    }
-    fn uniform(&mut self) -> f32 {
-        (self.next() >> 40) as f32 / (1u64 << 24) as f32
-    }
-    fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            let j = (self.next() % (i as u64 + 1)) as usize;
-            v.swap(i, j);
-        }
-    }
 }
 
 struct Adam {
@@ -389,7 +369,7 @@ pub fn train(
         )));
     }
     let split = split_rows(frames, cfg)?;
-    let mut rng = Rng(cfg.seed ^ 0x5354_4550_5000);
+    let mut rng = Rng::new(cfg.seed ^ 0x5354_4550_5000);
     let (val_idx, train_idx) = (split.val.as_slice(), split.train.as_slice());
     let gather = |ids: &[usize]| -> Vec<f32> {
         ids.iter()

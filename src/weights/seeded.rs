@@ -7,7 +7,8 @@ use std::path::PathBuf;
 
 use super::{DType, Tensor, TensorMap};
 
-fn fnv1a64(s: &str) -> u64 {
+/// FNV-1a of a string: names to seeds.
+pub fn fnv1a64(s: &str) -> u64 {
     let mut h: u64 = 0xCBF29CE484222325;
     for b in s.bytes() {
         h ^= b as u64;
@@ -21,6 +22,43 @@ fn splitmix64(z: u64) -> u64 {
     let z = (z ^ (z >> 30)).wrapping_mul(0xBF58476D1CE4E5B9);
     let z = (z ^ (z >> 27)).wrapping_mul(0x94D049BB133111EB);
     z ^ (z >> 31)
+}
+
+/// A seeded, portable random stream (splitmix64): training's split and initialisation,
+/// the fuzzer's mutations.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        let z = splitmix64(self.0);
+        self.0 = self.0.wrapping_add(0x9E3779B97F4A7C15);
+        z
+    }
+
+    /// Uniform in 0..n (0 when n is 0).
+    pub fn below(&mut self, n: usize) -> usize {
+        if n == 0 {
+            0
+        } else {
+            (self.next_u64() % n as u64) as usize
+        }
+    }
+
+    /// Uniform in [0, 1), 24 bits.
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    pub fn shuffle<T>(&mut self, v: &mut [T]) {
+        for i in (1..v.len()).rev() {
+            let j = (self.next_u64() % (i as u64 + 1)) as usize;
+            v.swap(i, j);
+        }
+    }
 }
 
 /// `n` f32 values in [-1, 1), a pure function of (name, seed, index).
