@@ -32,6 +32,11 @@ fn min_median(mut v: Vec<f64>) -> (f64, f64) {
     (v[0], v[v.len() / 2])
 }
 
+/// (min, median) of one stage's times.
+fn stat(times: &[StageTimes], f: fn(&StageTimes) -> f64) -> (f64, f64) {
+    min_median(times.iter().map(f).collect())
+}
+
 /// GFLOP/s of one matmul kernel on an (m x k) . (n x k)^T product, min over `reps`.
 pub fn matmul_gflops(
     gpu: &Gpu,
@@ -146,9 +151,6 @@ pub fn run(
                 }
             }
             let gflop = weights.config.flops(size, size) / 1e9;
-            let stat = |times: &[StageTimes], f: fn(&StageTimes) -> f64| {
-                min_median(times.iter().map(f).collect())
-            };
             let onnx_ms = engines
                 .iter()
                 .find(|(b, _, _)| *b == BackendKind::Onnx)
@@ -201,8 +203,6 @@ fn report(
         onnx_ms,
         ..
     } = *ctx;
-    let stat =
-        |times: &[StageTimes], f: fn(&StageTimes) -> f64| min_median(times.iter().map(f).collect());
     let (bb_min, bb_med) = stat(times, |t| t.backbone);
     let frame = |t: &StageTimes| t.preprocess + t.backbone + t.slic + t.head + t.readback;
     let (fr_min, fr_med) = min_median(times.iter().map(frame).collect());

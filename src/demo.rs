@@ -379,7 +379,7 @@ fn train_model(ds: &Dataset, opts: &DemoOptions) -> Result<crate::training::trai
         epochs: opts.epochs,
         split: opts.split,
         calibration: opts.calibration,
-        widths: widths_for(ds.dim),
+        widths: Autoencoder::paper_widths(ds.dim),
         ..Default::default()
     };
     train(&ds.features, ds.dim, &row_frames, &cfg, |_, _| {})
@@ -450,15 +450,6 @@ fn training_set(
         },
     )?;
     Ok(ds)
-}
-
-/// The paper's architecture with the backbone's width at both ends.
-fn widths_for(dim: usize) -> Vec<usize> {
-    let mut w = Autoencoder::PAPER_WIDTHS.to_vec();
-    let n = w.len();
-    w[0] = dim;
-    w[n - 1] = dim;
-    w
 }
 
 /// Ground-truth class images of a synthetic walk, by stamp.

@@ -54,6 +54,13 @@ struct FramePlan {
     _keep: Vec<wgpu::Buffer>,
 }
 
+/// The locks one frame holds: its plan's, the backbone's (when it has one), SLIC's.
+type Held<'a> = (
+    std::sync::MutexGuard<'a, ()>,
+    Option<std::sync::MutexGuard<'a, ()>>,
+    std::sync::MutexGuard<'a, ()>,
+);
+
 /// A frame made ready on the host, before any shared GPU buffer is touched.
 struct Prepared {
     small: RgbImage,
@@ -326,11 +333,12 @@ impl Stepp {
     }
 
     /// Locks for one frame's use of `plan`: its own, then the backbone's and SLIC's.
-    fn hold(plan: &FramePlan) -> Vec<std::sync::MutexGuard<'_, ()>> {
-        let mut held = vec![crate::gpu::hold(&plan.busy)];
-        held.extend(plan.backbone.as_ref().map(|b| crate::gpu::hold(&b.busy)));
-        held.push(crate::gpu::hold(&plan.slic.busy));
-        held
+    fn hold(plan: &FramePlan) -> Held<'_> {
+        (
+            crate::gpu::hold(&plan.busy),
+            plan.backbone.as_ref().map(|b| crate::gpu::hold(&b.busy)),
+            crate::gpu::hold(&plan.slic.busy),
+        )
     }
 
     /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).

@@ -145,10 +145,16 @@ fn run_checkpoint(b: &[u8]) -> Result<()> {
 /// The three files of a dataset folder, in one input: separated by `DATASET_SEP`.
 const DATASET_SEP: &[u8] = b"\n\0--stepp-dataset-file--\0\n";
 
+/// The folder the dataset target writes its three files into (one per process; removed
+/// when the campaign ends).
+fn dataset_dir() -> std::path::PathBuf {
+    std::env::temp_dir().join(format!("stepp-fuzz-dataset-{}", std::process::id()))
+}
+
 fn run_dataset(b: &[u8]) -> Result<()> {
     thread_local! {
         static DIR: std::path::PathBuf = {
-            let d = std::env::temp_dir().join(format!("stepp-fuzz-dataset-{}", std::process::id()));
+            let d = dataset_dir();
             let _ = std::fs::create_dir_all(&d);
             d
         };
@@ -893,6 +899,7 @@ pub fn child(
         },
     );
     started.store(0, std::sync::atomic::Ordering::Relaxed);
+    let _ = std::fs::remove_dir_all(dataset_dir());
     println!(
         "{}",
         serde_json::to_string(&rep).expect("report serialises")

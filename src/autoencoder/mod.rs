@@ -101,6 +101,15 @@ impl Autoencoder {
     /// The paper's architecture with given weights: 384-256-128-64-32-64-128-256-384.
     pub const PAPER_WIDTHS: [usize; 9] = [384, 256, 128, 64, 32, 64, 128, 256, 384];
 
+    /// The paper's architecture with `dim`-wide features at both ends.
+    pub fn paper_widths(dim: usize) -> Vec<usize> {
+        let mut w = Self::PAPER_WIDTHS.to_vec();
+        let n = w.len();
+        w[0] = dim;
+        w[n - 1] = dim;
+        w
+    }
+
     /// Seeded weights of any architecture (tests, benchmarks, examples).
     pub fn seeded(widths: &[usize]) -> Autoencoder {
         let layers = widths
@@ -357,11 +366,6 @@ impl Autoencoder {
 }
 
 /// safetensors `__metadata__` as a map.
-pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    metadata(path, &bytes)
-}
-
 fn metadata(path: &Path, bytes: &[u8]) -> Result<BTreeMap<String, String>> {
     let header = safetensors::header_json(path, bytes)?;
     Ok(header

@@ -388,13 +388,7 @@ impl TrainArgs {
                 .map_err(|_| {
                     Error::Input(format!("--arch {a}: expected widths like 384-256-384"))
                 })?,
-            None => {
-                let mut w = Autoencoder::PAPER_WIDTHS.to_vec();
-                let n = w.len();
-                w[0] = dim;
-                w[n - 1] = dim;
-                w
-            }
+            None => Autoencoder::paper_widths(dim),
         };
         let cfg = TrainConfig {
             widths,

@@ -113,9 +113,9 @@ pub struct Gpu {
     fault_at_wait: Option<(u64, bool)>,
 }
 
-/// Lock a plan's `busy` mutex. A panic in another holder leaves no state behind that a later
-/// frame depends on (every frame rewrites its inputs), so a poisoned lock is taken as is.
-pub fn hold(m: &Mutex<()>) -> std::sync::MutexGuard<'_, ()> {
+/// Lock a mutex whose holders leave no half-made state behind for the next one (a plan's
+/// `busy` lock: every frame rewrites its inputs), so a poisoned lock is taken as is.
+pub fn hold<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|e| e.into_inner())
 }
 

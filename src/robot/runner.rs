@@ -20,6 +20,7 @@ use crate::data::walk::Walk;
 use crate::engine::{CostFrame, Stepp};
 use crate::error::{Error, Result};
 use crate::features::preprocess::RgbImage;
+use crate::gpu::hold;
 
 /// `--config C.toml`: pairing tolerance and the cloud's filters (all optional).
 #[derive(Clone, Debug, PartialEq, serde::Deserialize)]
@@ -267,7 +268,7 @@ pub fn run_bag(
         let writer = Mutex::new(RunWriter::new(std::io::BufWriter::new(file), out)?);
         let copy = |m: &BagMessage| -> Result<()> {
             if opts.copy_input {
-                lock(&writer).copy(m)?;
+                hold(&writer).copy(m)?;
             }
             Ok(())
         };
@@ -283,7 +284,7 @@ pub fn run_bag(
             res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
-            lock(&writer).frame(&h, overlay, &cost, &cloud)?;
+            hold(&writer).frame(&h, overlay, &cost, &cloud)?;
             *res.stage_ms.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
             if opts.keep_costs {
                 res.costs.push((f.stamp_ns, cost));
@@ -326,10 +327,6 @@ pub fn run_bag(
     }
 }
 
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|e| e.into_inner())
-}
-
 /// The source on a feeder thread, offering each frame at its recorded time (relative to
 /// the first) to a queue of one; `work` takes the newest on this thread. Returns the
 /// source's statistics and the frames dropped because the worker was still busy.
@@ -352,7 +349,7 @@ fn realtime(
                 if let Some(wait) = due.checked_duration_since(Instant::now()) {
                     std::thread::sleep(wait);
                 }
-                let mut g = lock(&slot.state);
+                let mut g = hold(&slot.state);
                 if g.worker_stopped {
                     return Err(Error::Input("the pipeline stopped".into()));
                 }
@@ -363,7 +360,7 @@ fn realtime(
                 slot.wake.notify_one();
                 Ok(())
             });
-            let mut g = lock(&slot.state);
+            let mut g = hold(&slot.state);
             g.feeder_done = true;
             slot.wake.notify_one();
             stats
@@ -371,7 +368,7 @@ fn realtime(
         let worked = (|| -> Result<()> {
             loop {
                 let item = {
-                    let mut g = lock(&slot.state);
+                    let mut g = hold(&slot.state);
                     while g.waiting.is_none() && !g.feeder_done {
                         g = slot.wake.wait(g).unwrap_or_else(|e| e.into_inner());
                     }
@@ -384,14 +381,14 @@ fn realtime(
             }
         })();
         if worked.is_err() {
-            lock(&slot.state).worker_stopped = true;
+            hold(&slot.state).worker_stopped = true;
         }
         let stats = feeder
             .join()
             .map_err(|_| Error::Input("the replay thread panicked".into()))?;
         // The worker's error is the cause; the feeder's then only says it stopped.
         worked?;
-        let dropped = lock(&slot.state).dropped;
+        let dropped = hold(&slot.state).dropped;
         Ok((stats?, dropped))
     })
 }

@@ -63,7 +63,7 @@ impl<'a> BagSource<'a> {
     ) -> Result<SourceStats> {
         let mut sync = Synchroniser::new(self.tolerance_ns);
         let mut stats = SourceStats::default();
-        let mut frame_ids: Option<(String, String)> = None; // (image, depth)
+        let mut frames = FrameCheck::default();
         let mut image_headers = std::collections::BTreeMap::new();
         let mut place = |pairs: Vec<super::sync::Paired>,
                          image_headers: &mut std::collections::BTreeMap<u64, Header>,
@@ -96,54 +96,59 @@ impl<'a> BagSource<'a> {
         for m in self.bag.messages()? {
             let m = m?;
             on_message(&m)?;
+            let (is_image, is_depth) = (
+                m.topic() == self.walk.image_topic,
+                m.topic() == self.depth_topic,
+            );
+            if !is_image && !is_depth {
+                continue; // only copied
+            }
             let what = format!("{}: {}", self.bag.path.display(), m.describe());
-            if m.topic() == self.walk.image_topic {
+            if is_image {
                 let (img, h) = decode_rgb(m.schema(), &m.data, &what)?;
                 if self.wanted.contains(&h.stamp_ns) {
-                    self.check_frames(&mut frame_ids, Some(&h.frame_id), None)?;
+                    frames.image.get_or_insert_with(|| h.frame_id.clone());
                     sync.push_rgb(h.stamp_ns, img);
                     image_headers.insert(h.stamp_ns, h);
                 }
-            } else if m.topic() == self.depth_topic {
+            } else {
                 let h = header(&mut CdrReader::new(&m.data, &what)?)?;
                 if sync.wants_depth(h.stamp_ns) {
-                    self.check_frames(&mut frame_ids, None, Some(&h.frame_id))?;
+                    frames.depth.get_or_insert_with(|| h.frame_id.clone());
                     sync.push_depth(h.stamp_ns, decode_depth(&m.data, &what)?);
                 }
             }
+            frames.check(self)?;
             place(sync.ready(), &mut image_headers, &mut stats)?;
         }
         place(sync.finish(), &mut image_headers, &mut stats)?;
         stats.unmatched = sync.unmatched;
         Ok(stats)
     }
+}
 
-    /// The depth must be aligned to the colour camera: the same frame, or one TF connects.
-    fn check_frames(
-        &self,
-        seen: &mut Option<(String, String)>,
-        image: Option<&str>,
-        depth: Option<&str>,
-    ) -> Result<()> {
-        let ids = seen.get_or_insert_with(Default::default);
-        if let Some(i) = image.filter(|_| ids.0.is_empty()) {
-            ids.0 = i.to_string();
+/// The image and depth frames a pass has seen, checked once both are known: the depth
+/// must be aligned to the colour camera, in the same frame or one TF connects.
+#[derive(Default)]
+struct FrameCheck {
+    image: Option<String>,
+    depth: Option<String>,
+    done: bool,
+}
+
+impl FrameCheck {
+    fn check(&mut self, source: &BagSource) -> Result<()> {
+        let (Some(img), Some(dep)) = (&self.image, &self.depth) else {
+            return Ok(());
+        };
+        if self.done {
+            return Ok(());
         }
-        if let Some(d) = depth.filter(|_| ids.1.is_empty()) {
-            ids.1 = d.to_string();
-        }
-        let (img, dep) = (&ids.0, &ids.1);
-        if !img.is_empty()
-            && !dep.is_empty()
-            && img != dep
-            && self
-                .walk
-                .tf
-                .lookup(img, dep, self.walk.image_stamps[0])
-                .is_none()
-        {
+        self.done = true;
+        let walk = source.walk;
+        if img != dep && walk.tf.lookup(img, dep, walk.image_stamps[0]).is_none() {
             return Err(Error::format(
-                &self.bag.path,
+                &source.bag.path,
                 format!(
                     "depth frame '{dep}' differs from the image frame '{img}' and no TF connects them; the depth must be aligned to the colour camera"
                 ),
