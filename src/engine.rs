@@ -66,8 +66,8 @@ struct Prepared {
     small: RgbImage,
     /// The backbone's normalised input (WGSL backbone) or its features (host backbone).
     input: Vec<f32>,
-    host_features: bool,
     preprocess_ms: f64,
+    /// Time in the host backbone (0 with the WGSL one).
     host_backbone_ms: f64,
 }
 
@@ -319,16 +319,19 @@ impl Stepp {
         let small = resize_linear(img, s, s);
         let input = normalize(&small);
         let t1 = Instant::now();
-        let (input, host_features) = match &self.host_backbone {
-            Some(host) => (host.features(&input, s, s)?, true),
-            None => (input, false),
+        let input = match &self.host_backbone {
+            Some(host) => host.features(&input, s, s)?,
+            None => input,
         };
         Ok(Prepared {
             small,
             input,
-            host_features,
             preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
-            host_backbone_ms: t1.elapsed().as_secs_f64() * 1e3,
+            host_backbone_ms: if self.host_backbone.is_some() {
+                t1.elapsed().as_secs_f64() * 1e3
+            } else {
+                0.0
+            },
         })
     }
 
@@ -354,7 +357,7 @@ impl Stepp {
         // A host backbone's features go straight into the features buffer; the WGSL
         // backbone's steps are skipped.
         let backbone_steps: &[Step] = match (&self.backbone, &plan.backbone) {
-            (Some(b), Some(p)) if !frame.host_features => {
+            (Some(b), Some(p)) => {
                 b.write_input(p, &frame.input)?;
                 &p.steps
             }
@@ -397,11 +400,7 @@ impl Stepp {
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
                 let d = Instant::now();
-                let host = if frame.host_features {
-                    frame.host_backbone_ms
-                } else {
-                    0.0
-                };
+                let host = frame.host_backbone_ms;
                 t.backbone = (b - a).as_secs_f64() * 1e3 + host;
                 t.slic = (c - b).as_secs_f64() * 1e3;
                 t.head = (d - c).as_secs_f64() * 1e3;
