@@ -52,6 +52,11 @@ enum Command {
     Eval(offline::EvalArgs),
     /// A recorded walk in, cost images and pointclouds for the planner out (ROS 2 MCAP).
     Run(robot::RunArgs),
+    /// The live system on a ROS 2 network: camera, depth, odometry and TF in; cost images and
+    /// pointclouds for the planner out (no ROS installation needed).
+    Node(robot::NodeArgs),
+    /// Publish a bag's messages onto the ROS 2 network at the recorded rate (`ros2 bag play`).
+    Play(robot::PlayArgs),
     /// The whole story on a fresh machine: synthesise a walk, train on its first part, run
     /// on the rest, and report.
     Demo(robot::DemoArgs),
@@ -76,6 +81,8 @@ fn main() {
         Command::Train(a) => a.run(&cli.adapter),
         Command::Eval(a) => a.run(&cli.adapter),
         Command::Run(a) => a.run(&cli.adapter),
+        Command::Node(a) => a.run(&cli.adapter),
+        Command::Play(a) => a.run(),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
     };

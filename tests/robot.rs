@@ -621,8 +621,9 @@ fn realtime_replay_drops_what_a_slow_engine_cannot_take() {
 }
 
 /// The synchroniser pairs each image with the nearest depth frame within the tolerance, in
-/// a single streaming pass: an image is decided only once depth past its stamp plus the
-/// tolerance has been seen (or the input ends), and unmatched images are counted.
+/// a single streaming pass: an image is decided only once depth at or past its stamp has
+/// been seen (depth arrives in stamp order, so later ones are farther), or the input ends;
+/// unmatched images are counted; a depth frame with the image's own stamp decides at once.
 #[test]
 fn the_synchroniser_pairs_nearest_depth_while_streaming() {
     use stepp::data::frames::Depth;
@@ -650,15 +651,22 @@ fn the_synchroniser_pairs_nearest_depth_while_streaming() {
         "decided before a nearer depth could arrive"
     );
     s.push_depth(150 * ms, depth(2.0));
-    assert!(
-        s.ready().is_empty(),
-        "150 < 130 + 50: a nearer depth may still come"
-    );
-    s.push_depth(200 * ms, depth(3.0));
     let r = s.ready();
-    assert_eq!(r.len(), 1);
+    assert_eq!(
+        r.len(),
+        1,
+        "depth past 130 was seen: every later one is farther"
+    );
     assert_eq!((r[0].stamp_ns, r[0].depth.metres[0]), (130 * ms, 2.0));
+    s.push_depth(200 * ms, depth(3.0));
+    // aligned depth with the image's own stamp: decided with no wait
+    s.push_rgb(300 * ms, rgb());
+    s.push_depth(300 * ms, depth(3.5));
+    let r = s.ready();
+    assert_eq!((r.len(), r[0].depth.metres[0]), (1, 3.5));
     // two images share one depth frame; one image has none within 50 ms
+    let mut s = Synchroniser::new(50 * ms);
+    s.push_depth(200 * ms, depth(3.0));
     s.push_rgb(205 * ms, rgb());
     s.push_rgb(210 * ms, rgb());
     s.push_rgb(400 * ms, rgb());
@@ -678,4 +686,15 @@ fn the_synchroniser_pairs_nearest_depth_while_streaming() {
     assert!(s.ready().is_empty());
     let r = s.finish();
     assert_eq!((r.len(), r[0].depth.metres[0]), (1, 4.0));
+    // a stalled depth stream: at most `keep` images wait, the oldest are decided
+    for t in [600, 610, 620] {
+        s.push_rgb(t * ms, rgb());
+    }
+    assert!(s.ready().is_empty() && s.holds(600 * ms));
+    assert!(
+        s.expire(1).is_empty(),
+        "nothing within 50 ms of 600 and 610"
+    );
+    assert_eq!((s.holds(610 * ms), s.holds(620 * ms)), (false, true));
+    assert_eq!(s.unmatched, 3);
 }

@@ -54,7 +54,7 @@ impl WeightsArgs {
     }
 }
 
-#[derive(clap::Args, Clone)]
+#[derive(clap::Args, Clone, Default)]
 pub struct WalkArgs {
     #[arg(long)]
     pub image_topic: Option<String>,

@@ -6,7 +6,11 @@ use std::sync::Arc;
 use stepp::autoencoder::Calibration;
 use stepp::data::walk::Walk;
 use stepp::features::VitWeights;
+use stepp::robot::live::{NodeOptions, run_node, stop_on_signals};
+use stepp::robot::network::NetworkOptions;
+use stepp::robot::play::{PlayOptions, play};
 use stepp::robot::runner::{Pipeline, RunConfig, RunOptions, run_bag};
+use stepp::robot::writer::{CLOUD_TOPIC, COST_TOPIC, OVERLAY_TOPIC};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -72,6 +76,199 @@ impl RunArgs {
             }
         })?;
         print_run_summary(&s, &out);
+        Ok(())
+    }
+}
+
+/// Where on the ROS 2 network: ROS_DOMAIN_ID, ROS_LOCALHOST_ONLY=1 (Humble) and
+/// ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (Jazzy) are honoured, `--localhost` forces it.
+#[derive(clap::Args)]
+pub struct Ros2Args {
+    /// The node's name.
+    #[arg(long, default_value = "stepp")]
+    pub node_name: String,
+    /// The node's namespace (relative topic names resolve in it).
+    #[arg(long, default_value = "/")]
+    pub namespace: String,
+    /// Discover and talk on 127.0.0.1 only (as ROS_LOCALHOST_ONLY=1).
+    #[arg(long)]
+    pub localhost: bool,
+}
+
+impl Ros2Args {
+    fn options(&self, default_name: &str) -> Result<NetworkOptions> {
+        let name = if self.node_name == "stepp" {
+            default_name
+        } else {
+            &self.node_name
+        };
+        let mut o = NetworkOptions::from_env(name, &self.namespace)?;
+        o.localhost_only |= self.localhost;
+        Ok(o)
+    }
+}
+
+#[derive(clap::Args)]
+pub struct NodeArgs {
+    #[command(flatten)]
+    pub m: ModelArgs,
+    /// Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage).
+    #[arg(long)]
+    pub image_topic: String,
+    /// Depth image aligned to the camera (16UC1 mm or 32FC1 m).
+    #[arg(long)]
+    pub depth_topic: String,
+    /// CameraInfo (default: camera_info beside the image topic, image_transport's way).
+    #[arg(long)]
+    pub camera_info_topic: Option<String>,
+    /// Odometry (nav_msgs/Odometry) of the base.
+    #[arg(long)]
+    pub odom_topic: String,
+    /// Camera optical frame in the odometry's child frame: "x y z qx qy qz qw" (default: TF).
+    #[arg(long)]
+    pub extrinsic: Option<String>,
+    /// Pinhole intrinsics instead of CameraInfo: "fx fy cx cy width height".
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    #[arg(long, default_value = COST_TOPIC)]
+    pub cost_topic: String,
+    #[arg(long, default_value = CLOUD_TOPIC)]
+    pub cloud_topic: String,
+    #[arg(long, default_value = OVERLAY_TOPIC)]
+    pub overlay_topic: String,
+    /// Also publish the cost blended over the camera image (PNG CompressedImage).
+    #[arg(long)]
+    pub overlay: bool,
+    /// TOML: tolerance_ms and a [cloud] table, as for `stepp run`.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Frames waiting for the engine at most: 1 (default) means the newest frame wins;
+    /// larger loses nothing while the engine keeps up on average (more latency).
+    #[arg(long, default_value_t = 1)]
+    pub queue: usize,
+    /// How long a paired image may wait for odometry/TF to reach its stamp, ms.
+    #[arg(long, default_value_t = 500.0)]
+    pub wait_ms: f64,
+    /// Seconds between status lines.
+    #[arg(long, default_value_t = 5.0)]
+    pub status_s: f64,
+    /// Exit after publishing this many frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Serve a live view to Foxglove (camera, cost, overlay, cloud) on this address, e.g.
+    /// 127.0.0.1:8765 (port 0: any free port, printed).
+    #[arg(long)]
+    pub foxglove: Option<std::net::SocketAddr>,
+    #[command(flatten)]
+    pub ros: Ros2Args,
+}
+
+impl NodeArgs {
+    pub fn run(self, adapter: &Option<String>) -> Result<()> {
+        let run_cfg = match &self.config {
+            Some(p) => RunConfig::load(p)?,
+            None => RunConfig::default(),
+        };
+        let walk = WalkArgs {
+            extrinsic: self.extrinsic.clone(),
+            intrinsics: self.intrinsics.clone(),
+            ..Default::default()
+        }
+        .options()?;
+        if !(self.status_s.is_finite() && self.status_s > 0.0) {
+            return Err(stepp::Error::Input(format!(
+                "--status-s {} must be a positive number of seconds",
+                self.status_s
+            )));
+        }
+        let net = self.ros.options("stepp")?;
+        let stop = stop_on_signals();
+        let (engine, _, _) = self.m.engine(adapter, |_| {})?;
+        let opts = NodeOptions {
+            camera_info_topic: self
+                .camera_info_topic
+                .clone()
+                .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.image_topic)),
+            cost_topic: self.cost_topic,
+            cloud_topic: self.cloud_topic,
+            overlay_topic: self.overlay_topic,
+            overlay: self.overlay,
+            queue_depth: self.queue,
+            wait_ms: self.wait_ms,
+            status_every: std::time::Duration::from_secs_f64(self.status_s),
+            intrinsics: walk.intrinsics,
+            extrinsic: walk.extrinsic,
+            max_frames: self.frames,
+            foxglove: self.foxglove,
+            ..NodeOptions::with_topics(&self.image_topic, &self.depth_topic, &self.odom_topic)
+        };
+        let s = run_node(engine, run_cfg, net, opts, stop, &|line: &str| {
+            eprintln!("{line}")
+        })?;
+        println!(
+            "stopped: {} images in, {} frames published, {} dropped (engine busy); latency p50 {:.0} ms, p95 {:.0} ms, p99 {:.0} ms",
+            s.images_in,
+            s.published,
+            s.dropped,
+            s.percentile(0.5),
+            s.percentile(0.95),
+            s.percentile(0.99)
+        );
+        for (reason, n) in &s.skipped {
+            println!("skipped {n}: {reason}");
+        }
+        for (topic, n) in &s.bad_messages {
+            println!("{n} undecodable messages on {topic}");
+        }
+        Ok(())
+    }
+}
+
+#[derive(clap::Args)]
+pub struct PlayArgs {
+    pub bag: PathBuf,
+    /// Playback speed (1: the recorded rate).
+    #[arg(long, default_value_t = 1.0)]
+    pub rate: f64,
+    /// Start again at the end, until interrupted.
+    #[arg(long = "loop")]
+    pub looped: bool,
+    /// Only these topics (comma-separated; default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub topics: Vec<String>,
+    /// Seconds for discovery before the first message.
+    #[arg(long, default_value_t = 1.0)]
+    pub delay_s: f64,
+    #[command(flatten)]
+    pub ros: Ros2Args,
+}
+
+impl PlayArgs {
+    pub fn run(self) -> Result<()> {
+        if !(self.delay_s.is_finite() && self.delay_s >= 0.0) {
+            return Err(stepp::Error::Input(format!(
+                "--delay-s {} must be >= 0",
+                self.delay_s
+            )));
+        }
+        let stop = stop_on_signals();
+        let s = play(
+            &self.bag,
+            self.ros.options("stepp_play")?,
+            &PlayOptions {
+                rate: self.rate,
+                looped: self.looped,
+                topics: self.topics,
+                delay: std::time::Duration::from_secs_f64(self.delay_s),
+            },
+            stop,
+            &|line: &str| eprintln!("{line}"),
+        )?;
+        let total: usize = s.published.values().sum();
+        println!("published {total} messages on {} topics", s.published.len());
+        for (reason, n) in &s.skipped {
+            println!("not published {n}: {reason}");
+        }
         Ok(())
     }
 }

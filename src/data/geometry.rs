@@ -82,6 +82,22 @@ impl Trajectory {
     pub fn range(&self) -> Option<(u64, u64)> {
         Some((self.samples.first()?.0, self.samples.last()?.0))
     }
+    /// A sample arriving live: kept sorted (late ones are put in place, repeats replaced).
+    pub fn insert(&mut self, stamp: u64, pose: Rigid) {
+        let i = self.samples.partition_point(|s| s.0 < stamp);
+        match self.samples.get_mut(i) {
+            Some(s) if s.0 == stamp => s.1 = pose,
+            _ => self.samples.insert(i, (stamp, pose)),
+        }
+    }
+    /// Drop the samples before `t`, keeping the one at or just before it (interpolation
+    /// at `t` still works): a live buffer stays bounded.
+    pub fn forget_before(&mut self, t: u64) {
+        let i = self.samples.partition_point(|s| s.0 <= t);
+        if i > 1 {
+            self.samples.drain(..i - 1);
+        }
+    }
     /// The pose at `t`, or None outside the recorded range.
     pub fn at(&self, t: u64) -> Option<Rigid> {
         let (first, last) = self.range()?;
@@ -111,6 +127,24 @@ pub struct TfTree {
 
 impl TfTree {
     pub fn add(&mut self, parent: &str, child: &str, stamp: u64, t: Rigid, is_static: bool) {
+        if let Some(tr) = self.edge(parent, child, t, is_static) {
+            tr.push(stamp, t);
+        }
+    }
+    /// A transform arriving live (kept sorted: no `finish` needed).
+    pub fn insert(&mut self, parent: &str, child: &str, stamp: u64, t: Rigid, is_static: bool) {
+        if let Some(tr) = self.edge(parent, child, t, is_static) {
+            tr.insert(stamp, t);
+        }
+    }
+    /// Records a static edge, or returns the time-varying edge's trajectory.
+    fn edge(
+        &mut self,
+        parent: &str,
+        child: &str,
+        t: Rigid,
+        is_static: bool,
+    ) -> Option<&mut Trajectory> {
         let (parent, child) = (
             parent.trim_start_matches('/'),
             child.trim_start_matches('/'),
@@ -118,13 +152,13 @@ impl TfTree {
         if is_static {
             self.statics
                 .insert(child.to_string(), (parent.to_string(), t));
-        } else {
-            self.dynamics
-                .entry(child.to_string())
-                .or_insert_with(|| (parent.to_string(), Trajectory::default()))
-                .1
-                .push(stamp, t);
+            return None;
         }
+        let e = self
+            .dynamics
+            .entry(child.to_string())
+            .or_insert_with(|| (parent.to_string(), Trajectory::default()));
+        Some(&mut e.1)
     }
     pub fn finish(&mut self) {
         for (_, tr) in self.dynamics.values_mut() {
@@ -133,6 +167,12 @@ impl TfTree {
     }
     pub fn is_empty(&self) -> bool {
         self.statics.is_empty() && self.dynamics.is_empty()
+    }
+    /// Forget time-varying transforms before `t` (a live buffer stays bounded, as tf2's).
+    pub fn forget_before(&mut self, t: u64) {
+        for (_, tr) in self.dynamics.values_mut() {
+            tr.forget_before(t);
+        }
     }
     /// root_T_frame and the root's name, walking up the tree at time `t`.
     fn to_root(&self, frame: &str, t: u64) -> Option<(String, Rigid)> {

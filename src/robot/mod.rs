@@ -1,7 +1,13 @@
 //! The paper's online half: cost images and pointclouds for the local planner, and the
-//! bag-to-bag runner that behaves like the live system.
+//! bag-to-bag runner that behaves like the live system, the live ROS 2 node (`live`) and
+//! bag playback onto the network (`play`).
 
 pub mod cloud;
+pub mod foxglove;
+pub mod live;
+pub mod network;
+pub mod play;
+pub mod queue;
 pub mod runner;
 pub mod source;
 pub mod sync;

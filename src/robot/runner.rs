@@ -6,15 +6,17 @@
 
 use std::collections::BTreeMap;
 use std::path::Path;
-use std::sync::{Arc, Condvar, Mutex};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::cloud::{CloudConfig, CostPoint, TerrainMemory, depth_points};
+use super::queue::{FrameQueue, Offer};
 use super::source::{BagSource, SourceStats};
-use super::writer::RunWriter;
+use super::sync::Paired;
+use super::writer::{FrameMessages, RunWriter};
 use crate::data::bag::BagMessage;
 use crate::data::frames::Depth;
-use crate::data::geometry::{Camera, Rigid};
+use crate::data::geometry::{Camera, Rigid, Trajectory};
 use crate::data::messages::Header;
 use crate::data::walk::Walk;
 use crate::engine::{CostFrame, Stepp};
@@ -107,6 +109,22 @@ pub struct Frame {
     pub base_pose: Rigid,
 }
 
+impl Frame {
+    /// A paired image placed at its stamp: the base pose is the odometry interpolated there,
+    /// the camera's is that composed with the camera's extrinsic (child_T_camera). One rule
+    /// for the bag and the live node; None when the odometry does not cover the stamp.
+    pub fn place(p: Paired, trajectory: &Trajectory, extrinsic: &Rigid) -> Option<Frame> {
+        let base_pose = trajectory.at(p.stamp_ns)?;
+        Some(Frame {
+            stamp_ns: p.stamp_ns,
+            rgb: p.rgb,
+            depth: p.depth,
+            camera_pose: base_pose.then_after(extrinsic),
+            base_pose,
+        })
+    }
+}
+
 /// The embeddable per-frame pipeline: cost image and the remembered pointcloud.
 pub struct Pipeline {
     pub engine: Stepp,
@@ -193,13 +211,17 @@ pub struct RunSummary {
 
 impl RunSummary {
     pub fn percentile(&self, q: f64) -> f64 {
-        let mut v = self.latencies_ms.clone();
-        if v.is_empty() {
-            return 0.0;
-        }
-        v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        v[((v.len() - 1) as f64 * q).round() as usize]
+        percentile(&self.latencies_ms, q).unwrap_or(0.0)
     }
+}
+
+/// The `q` quantile (0..=1, nearest rank) of `v`; None when it is empty. The bag runner's
+/// and the live node's latency figures both come from here.
+pub fn percentile(v: &[f64], q: f64) -> Option<f64> {
+    let mut v = v.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len().checked_sub(1)?) as f64 * q.clamp(0.0, 1.0)).round() as usize;
+    Some(v[i])
 }
 
 pub struct RunOptions {
@@ -215,21 +237,6 @@ pub struct RunOptions {
 }
 
 pub use super::writer::{CLOUD_TOPIC, COST_TOPIC, OVERLAY_TOPIC};
-
-/// The realtime replay's queue of one: the waiting frame (with its header and arrival time),
-/// whether the feeder has finished, frames dropped, whether the worker has stopped.
-struct Slot {
-    state: Mutex<SlotState>,
-    wake: Condvar,
-}
-
-#[derive(Default)]
-struct SlotState {
-    waiting: Option<(Frame, Header, Instant)>,
-    feeder_done: bool,
-    dropped: usize,
-    worker_stopped: bool,
-}
 
 /// What the worker side of a run accumulates.
 #[derive(Default)]
@@ -284,7 +291,8 @@ pub fn run_bag(
             res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
-            hold(&writer).frame(&h, overlay, &cost, &cloud)?;
+            let messages = FrameMessages::encode(&h, overlay, &cost, &cloud)?;
+            hold(&writer).frame(&messages)?;
             *res.stage_ms.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
             if opts.keep_costs {
                 res.costs.push((f.stamp_ns, cost));
@@ -335,10 +343,7 @@ fn realtime(
     copy: impl FnMut(&BagMessage) -> Result<()> + Send,
     mut work: impl FnMut(Frame, Header, Instant) -> Result<()>,
 ) -> Result<(SourceStats, usize)> {
-    let slot = Slot {
-        state: Mutex::new(SlotState::default()),
-        wake: Condvar::new(),
-    };
+    let queue = FrameQueue::new(1);
     std::thread::scope(|scope| {
         let feeder = scope.spawn(|| {
             let replay_start = Instant::now();
@@ -349,46 +354,28 @@ fn realtime(
                 if let Some(wait) = due.checked_duration_since(Instant::now()) {
                     std::thread::sleep(wait);
                 }
-                let mut g = hold(&slot.state);
-                if g.worker_stopped {
-                    return Err(Error::Input("the pipeline stopped".into()));
+                match queue.offer((f, h, due)) {
+                    Offer::Refused => Err(Error::Input("the pipeline stopped".into())),
+                    _ => Ok(()),
                 }
-                if g.waiting.is_some() {
-                    g.dropped += 1; // the worker is still busy: the older frame is dropped
-                }
-                g.waiting = Some((f, h, due));
-                slot.wake.notify_one();
-                Ok(())
             });
-            let mut g = hold(&slot.state);
-            g.feeder_done = true;
-            slot.wake.notify_one();
+            queue.close();
             stats
         });
         let worked = (|| -> Result<()> {
-            loop {
-                let item = {
-                    let mut g = hold(&slot.state);
-                    while g.waiting.is_none() && !g.feeder_done {
-                        g = slot.wake.wait(g).unwrap_or_else(|e| e.into_inner());
-                    }
-                    g.waiting.take()
-                };
-                let Some((f, h, arrived)) = item else {
-                    return Ok(());
-                };
+            while let Some((f, h, arrived)) = queue.take(None) {
                 work(f, h, arrived)?;
             }
+            Ok(())
         })();
         if worked.is_err() {
-            hold(&slot.state).worker_stopped = true;
+            queue.stop();
         }
         let stats = feeder
             .join()
             .map_err(|_| Error::Input("the replay thread panicked".into()))?;
         // The worker's error is the cause; the feeder's then only says it stopped.
         worked?;
-        let dropped = hold(&slot.state).dropped;
-        Ok((stats?, dropped))
+        Ok((stats?, queue.dropped()))
     })
 }

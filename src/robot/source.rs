@@ -73,23 +73,12 @@ impl<'a> BagSource<'a> {
                 let Some(h) = image_headers.remove(&p.stamp_ns) else {
                     continue;
                 };
-                let (Some(base_pose), Some(camera_pose)) = (
-                    self.walk.trajectory.at(p.stamp_ns),
-                    self.walk.camera_pose(p.stamp_ns),
-                ) else {
+                let Some(frame) = Frame::place(p, &self.walk.trajectory, &self.walk.extrinsic)
+                else {
                     stats.unplaced += 1;
                     continue;
                 };
-                on_frame(
-                    Frame {
-                        stamp_ns: p.stamp_ns,
-                        rgb: p.rgb,
-                        depth: p.depth,
-                        camera_pose,
-                        base_pose,
-                    },
-                    h,
-                )?;
+                on_frame(frame, h)?;
             }
             Ok(())
         };

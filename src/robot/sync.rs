@@ -1,7 +1,9 @@
 //! Pairing each camera image with the nearest depth image, in one streaming pass (as ROS's
 //! `message_filters` do): images and depth frames are pushed as they arrive, from a bag or a
-//! network, and an image is decided once no nearer depth frame can still come, that is
-//! once depth stamps past its stamp plus the tolerance have been seen (or the input ended).
+//! network, and an image is decided once no nearer depth frame can still come: a depth
+//! stream arrives in stamp order, so once a depth stamp at or past the image's has been
+//! seen, every later one is farther (or the input ended). An aligned depth frame with the
+//! image's own stamp decides it at once: pairing adds no latency on a live robot.
 
 use std::collections::BTreeMap;
 
@@ -45,6 +47,11 @@ impl Synchroniser {
         self.depth.insert(stamp_ns, depth);
     }
 
+    /// Whether the image with this stamp still waits to be decided.
+    pub fn holds(&self, stamp_ns: u64) -> bool {
+        self.rgb.contains_key(&stamp_ns)
+    }
+
     /// Whether a depth frame with this stamp could still be paired with an image.
     pub fn wants_depth(&self, stamp_ns: u64) -> bool {
         match self.rgb.keys().next() {
@@ -59,15 +66,18 @@ impl Synchroniser {
         let Some(w) = self.watermark else {
             return vec![];
         };
-        let decided: Vec<u64> = self
-            .rgb
-            .keys()
-            .copied()
-            .take_while(|&t| t.saturating_add(self.tolerance_ns) <= w)
-            .collect();
+        let decided: Vec<u64> = self.rgb.keys().copied().take_while(|&t| t <= w).collect();
         let out = decided.into_iter().filter_map(|t| self.decide(t)).collect();
         self.forget_old_depth();
         out
+    }
+
+    /// Decide the oldest images until at most `keep` wait: a live depth stream that
+    /// stalls must not hold images (and their memory) forever.
+    pub fn expire(&mut self, keep: usize) -> Vec<Paired> {
+        let over = self.rgb.len().saturating_sub(keep);
+        let oldest: Vec<u64> = self.rgb.keys().copied().take(over).collect();
+        oldest.into_iter().filter_map(|t| self.decide(t)).collect()
     }
 
     /// The input ended: decide every image left.

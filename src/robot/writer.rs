@@ -1,7 +1,8 @@
 //! The planner's messages: each frame's cost image (`sensor_msgs/Image` 32FC1), optional
 //! overlay (`CompressedImage` PNG) and pointcloud (`PointCloud2`), stamped with the camera
-//! image's stamp, encoded here once for every way out (an MCAP file now, a ROS 2 network
-//! later), and `RunWriter`, which writes them and a byte-for-byte copy of the input to MCAP.
+//! image's stamp, encoded here once for every way out (`stepp run`'s MCAP file and the
+//! live node's network), and `RunWriter`, which writes them and a byte-for-byte copy of
+//! the input to MCAP.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::{Seek, Write};
@@ -50,6 +51,35 @@ pub fn overlay_message(
         data: png,
     }
     .encode())
+}
+
+/// One frame's outgoing messages, CDR-encoded once for every way out (MCAP or network),
+/// each stamped with the camera image's stamp.
+pub struct FrameMessages {
+    pub stamp_ns: u64,
+    pub cost: Vec<u8>,
+    pub overlay: Option<Vec<u8>>,
+    pub cloud: Vec<u8>,
+}
+
+impl FrameMessages {
+    /// `overlay`: the camera image and the cost threshold, when an overlay is wanted.
+    pub fn encode(
+        header: &Header,
+        overlay: Option<(&RgbImage, f32)>,
+        cost: &CostFrame,
+        cloud: &[CostPoint],
+    ) -> Result<FrameMessages> {
+        Ok(FrameMessages {
+            stamp_ns: header.stamp_ns,
+            cost: cost_message(header, cost),
+            overlay: match overlay {
+                Some((rgb, threshold)) => Some(overlay_message(header, rgb, cost, threshold)?),
+                None => None,
+            },
+            cloud: pointcloud2(cloud, header.stamp_ns),
+        })
+    }
 }
 
 /// The run's output MCAP: schemas embedded, the input copied through, our three topics.
@@ -139,24 +169,13 @@ impl<W: Write + Seek> RunWriter<W> {
     }
 
     /// One frame's outputs, stamped with the camera image's stamp (never the wall clock).
-    pub fn frame(
-        &mut self,
-        header: &Header,
-        rgb: Option<(&RgbImage, f32)>,
-        cost: &CostFrame,
-        cloud: &[CostPoint],
-    ) -> Result<()> {
-        let t = header.stamp_ns;
-        self.put(self.cost_c, t, t, &cost_message(header, cost))?;
-        if let Some((rgb, threshold)) = rgb {
-            self.put(
-                self.overlay_c,
-                t,
-                t,
-                &overlay_message(header, rgb, cost, threshold)?,
-            )?;
+    pub fn frame(&mut self, m: &FrameMessages) -> Result<()> {
+        let t = m.stamp_ns;
+        self.put(self.cost_c, t, t, &m.cost)?;
+        if let Some(o) = &m.overlay {
+            self.put(self.overlay_c, t, t, o)?;
         }
-        self.put(self.cloud_c, t, t, &pointcloud2(cloud, t))
+        self.put(self.cloud_c, t, t, &m.cloud)
     }
 
     pub fn finish(mut self) -> Result<()> {

@@ -1,0 +1,726 @@
+//! The live node on a ROS 2 network, as separate processes: `stepp play` -> `stepp node`
+//! -> a subscriber, and Cyclone DDS (an independent implementation, from pip) on the other
+//! side. Nothing leaves the machine: each test re-runs itself inside a fresh network
+//! namespace that holds only loopback (`unshare -n`), so DDS's multicast discovery cannot
+//! reach any other host; each uses its own ROS domain and every wait is bounded.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::*;
+use stepp::data::bag::Bag;
+use stepp::data::messages::Image;
+use stepp::robot::cloud::decode_pointcloud2;
+use stepp::robot::network::{Network, NetworkOptions, Qos, RawReader, publish, take_all};
+use stepp::robot::writer::{CLOUD_TOPIC, POINTCLOUD2_SCHEMA};
+
+fn exe() -> &'static str {
+    env!("CARGO_BIN_EXE_stepp")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("stepp-live-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// True inside the namespace; outside, re-runs test `name` in a fresh loopback-only
+/// network namespace and asserts that it passed (false: the caller returns).
+fn in_loopback_namespace(name: &str) -> bool {
+    if std::env::var_os("STEPP_IN_NETNS").is_some() {
+        return true;
+    }
+    if gpu().is_none() {
+        return false;
+    }
+    let root = Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| o.stdout.starts_with(b"0"));
+    let unshare = Command::new("unshare")
+        .args(["-n", "true"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !(root && unshare) {
+        if root {
+            panic!("running as root but `unshare -n` fails: the network tests cannot run");
+        }
+        eprintln!("skipping {name}: it needs root and `unshare -n` for a private network");
+        return false;
+    }
+    let test = std::env::current_exe().unwrap();
+    let out = Command::new("timeout")
+        .args(["300", "unshare", "-n", "sh", "-c"])
+        .arg("ip link set lo up && exec \"$0\" --exact \"$1\" --nocapture --test-threads 1")
+        .arg(&test)
+        .arg(name)
+        .env("STEPP_IN_NETNS", "1")
+        .output()
+        .unwrap();
+    let log =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{name} in a private network:\n{log}");
+    assert!(
+        log.contains("1 passed"),
+        "{name} did not run in the namespace:\n{log}"
+    );
+    false
+}
+
+/// A domain of its own per test (the namespace already isolates; this keeps it so when
+/// someone runs the inner test directly on a shared network).
+fn domain(salt: u16) -> String {
+    ((std::process::id() as u16)
+        .wrapping_mul(31)
+        .wrapping_add(salt)
+        % 200
+        + 10)
+        .to_string()
+}
+
+/// A child process whose stderr lines are collected as they come.
+struct Proc {
+    child: Child,
+    err: Arc<Mutex<String>>,
+}
+
+impl Proc {
+    fn start(args: &[&str], domain: &str) -> Proc {
+        let mut child = Command::new(exe())
+            .args(args)
+            .env("ROS_DOMAIN_ID", domain)
+            .env("ROS_LOCALHOST_ONLY", "1")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let err = Arc::new(Mutex::new(String::new()));
+        let (e, stderr) = (err.clone(), child.stderr.take().unwrap());
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
+                let mut g = e.lock().unwrap();
+                g.push_str(&line);
+                g.push('\n');
+            }
+        });
+        Proc { child, err }
+    }
+
+    fn stderr(&self) -> String {
+        self.err.lock().unwrap().clone()
+    }
+
+    fn wait_for_line(&self, needle: &str, limit: Duration) -> bool {
+        let t = Instant::now();
+        while t.elapsed() < limit {
+            if self.stderr().contains(needle) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        false
+    }
+
+    /// Exit status within `limit`, else it is killed and the test fails.
+    fn wait(&mut self, limit: Duration, what: &str) -> (std::process::ExitStatus, String) {
+        let t = Instant::now();
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                let mut out = String::new();
+                if let Some(mut o) = self.child.stdout.take() {
+                    use std::io::Read;
+                    o.read_to_string(&mut out).unwrap();
+                }
+                std::thread::sleep(Duration::from_millis(50));
+                return (s, out + &self.stderr());
+            }
+            if t.elapsed() > limit {
+                let _ = self.child.kill();
+                panic!("{what} did not exit within {limit:?}:\n{}", self.stderr());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    fn interrupt(&self) {
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGINT) };
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+struct Fixture {
+    walk: PathBuf,
+    model: PathBuf,
+    weights: PathBuf,
+}
+
+/// A 30-frame synthetic walk and an autoencoder for the tiny test backbone.
+fn fixture(d: &Path) -> Fixture {
+    let walk = d.join("walk.mcap");
+    let o = Command::new(exe())
+        .args(["synth", "--frames", "30", "--size", "64x48", "--out"])
+        .arg(&walk)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let model = d.join("model.safetensors");
+    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
+        .save(&model)
+        .unwrap();
+    Fixture {
+        walk,
+        model,
+        weights: common::fixture("backbone/tiny_reg/model.pth"),
+    }
+}
+
+fn model_args(f: &Fixture) -> Vec<String> {
+    [
+        "--model",
+        f.model.to_str().unwrap(),
+        "--weights",
+        f.weights.to_str().unwrap(),
+        "--size",
+        "56",
+        "--segments",
+        "12",
+        "--precision",
+        "f32",
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+fn node_args(f: &Fixture, extra: &[&str]) -> Vec<String> {
+    let mut a = vec!["node".to_string()];
+    a.extend(model_args(f));
+    a.extend(
+        [
+            "--image-topic",
+            "/camera/image_raw",
+            "--depth-topic",
+            "/camera/depth/image_raw",
+            "--odom-topic",
+            "/odom",
+            "--status-s",
+            "1",
+        ]
+        .map(String::from),
+    );
+    a.extend(extra.iter().map(|s| s.to_string()));
+    a
+}
+
+fn strs(v: &[String]) -> Vec<&str> {
+    v.iter().map(|s| s.as_str()).collect()
+}
+
+/// (stamp, points) of every /stepp/cloud message `stepp run` writes for the walk.
+fn run_clouds(f: &Fixture, d: &Path) -> Vec<(u64, Vec<[f32; 4]>)> {
+    let out = d.join("run.mcap");
+    let mut a = vec![
+        "run".to_string(),
+        "--bag".into(),
+        f.walk.to_str().unwrap().into(),
+    ];
+    a.extend(model_args(f));
+    a.extend(["--out".to_string(), out.to_str().unwrap().into()]);
+    let o = Command::new(exe()).args(&a).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bag = Bag::open(&out).unwrap();
+    bag.messages()
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.topic() == CLOUD_TOPIC)
+        .map(|m| (m.log_time, decode_pointcloud2(&m.data).unwrap()))
+        .collect()
+}
+
+fn subscriber(domain: &str) -> (Network, RawReader) {
+    let net = Network::join(NetworkOptions {
+        domain_id: domain.parse().unwrap(),
+        localhost_only: true,
+        node_name: "stepp_test".into(),
+        namespace: "/".into(),
+    })
+    .unwrap();
+    let r = net
+        .reader(CLOUD_TOPIC, POINTCLOUD2_SCHEMA, Qos::Reliable(1000))
+        .unwrap();
+    (net, r)
+}
+
+fn cloud_stamp(data: &[u8]) -> u64 {
+    let mut r = stepp::data::cdr::CdrReader::new(data, "cloud").unwrap();
+    stepp::data::messages::header(&mut r).unwrap().stamp_ns
+}
+
+/// Lossless mode (a deep queue, half the recorded rate): every frame's cloud on the network
+/// equals what `stepp run` writes for the same bag, same stamps, points within 1e-6.
+#[test]
+fn play_to_node_to_subscriber_equals_the_bag_runner() {
+    if !in_loopback_namespace("play_to_node_to_subscriber_equals_the_bag_runner") {
+        return;
+    }
+    let d = scratch("equal");
+    let f = fixture(&d);
+    let want = run_clouds(&f, &d);
+    assert_eq!(want.len(), 30, "the bag runner processes every frame");
+    let dom = domain(1);
+    let (_net, reader) = subscriber(&dom);
+    let frames = want.len().to_string();
+    let mut node = Proc::start(
+        &strs(&node_args(&f, &["--queue", "1000", "--frames", &frames])),
+        &dom,
+    );
+    assert!(
+        node.wait_for_line("stepp node", Duration::from_secs(30)),
+        "{}",
+        node.stderr()
+    );
+    let mut play = Proc::start(
+        &[
+            "play",
+            f.walk.to_str().unwrap(),
+            "--rate",
+            "0.5",
+            "--delay-s",
+            "1.5",
+        ],
+        &dom,
+    );
+    let mut got: Vec<(u64, Vec<[f32; 4]>)> = vec![];
+    let t = Instant::now();
+    while got.len() < want.len() && t.elapsed() < Duration::from_secs(60) {
+        for m in take_all(&reader, CLOUD_TOPIC).unwrap() {
+            got.push((cloud_stamp(&m), decode_pointcloud2(&m).unwrap()));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let (ps, plog) = play.wait(Duration::from_secs(30), "stepp play");
+    assert!(ps.success(), "play: {plog}");
+    let (ns, nlog) = node.wait(Duration::from_secs(10), "stepp node");
+    assert!(ns.success(), "node: {nlog}");
+    assert!(
+        nlog.contains("30 frames published"),
+        "the node says what it did:\n{nlog}"
+    );
+    assert_eq!(
+        got.iter().map(|g| g.0).collect::<Vec<_>>(),
+        want.iter().map(|w| w.0).collect::<Vec<_>>(),
+        "the same frames, stamped with their images' stamps, in order\nnode: {nlog}"
+    );
+    for ((t, g), (_, w)) in got.iter().zip(&want) {
+        assert_eq!(g.len(), w.len(), "points in the cloud at {t}");
+        for (a, b) in g.iter().zip(w) {
+            for k in 0..4 {
+                assert!((a[k] - b[k]).abs() <= 1e-6, "cloud at {t}: {a:?} vs {b:?}");
+            }
+        }
+    }
+}
+
+/// A node whose camera topic has no publisher says so (once, naming the topic and what the
+/// network has), keeps running, and stops cleanly on SIGINT within 2 s with exit 0.
+#[test]
+fn a_missing_topic_is_said_and_sigint_stops_the_node_cleanly() {
+    if !in_loopback_namespace("a_missing_topic_is_said_and_sigint_stops_the_node_cleanly") {
+        return;
+    }
+    let d = scratch("sigint");
+    let f = fixture(&d);
+    let dom = domain(2);
+    let mut a = node_args(&f, &[]);
+    let i = a.iter().position(|x| x == "/camera/image_raw").unwrap();
+    a[i] = "/nobody/image_raw".into();
+    let mut node = Proc::start(&strs(&a), &dom);
+    // something else on the network for the node to name
+    let mut play = Proc::start(
+        &[
+            "play",
+            f.walk.to_str().unwrap(),
+            "--loop",
+            "--topics",
+            "/odom",
+        ],
+        &dom,
+    );
+    assert!(
+        node.wait_for_line(
+            "waiting: no messages on /nobody/image_raw yet",
+            Duration::from_secs(30)
+        ),
+        "{}",
+        node.stderr()
+    );
+    assert!(
+        node.wait_for_line("/odom (nav_msgs/msg/Odometry)", Duration::from_secs(10)),
+        "the waiting line names the topics seen:\n{}",
+        node.stderr()
+    );
+    std::thread::sleep(Duration::from_millis(1500));
+    let log = node.stderr();
+    assert_eq!(
+        log.matches("waiting: no messages on /nobody/image_raw")
+            .count(),
+        1,
+        "said once:\n{log}"
+    );
+    node.interrupt();
+    let t = Instant::now();
+    let (s, log) = node.wait(Duration::from_secs(5), "stepp node after SIGINT");
+    assert!(
+        t.elapsed() < Duration::from_secs(2),
+        "took {:?}",
+        t.elapsed()
+    );
+    assert!(s.success() && !log.contains("panicked"), "{log}");
+    assert!(log.contains("stopped: 0 images in"), "{log}");
+    play.interrupt();
+    let (s, log) = play.wait(Duration::from_secs(5), "stepp play after SIGINT");
+    assert!(s.success(), "{log}");
+}
+
+/// 1280x720 rgb8 images (2.7 MB, many DDS fragments) cross the network byte for byte.
+#[test]
+fn hd_frames_arrive_intact() {
+    if !in_loopback_namespace("hd_frames_arrive_intact") {
+        return;
+    }
+    let dom: u16 = domain(3).parse().unwrap();
+    let join = |name: &str| {
+        Network::join(NetworkOptions {
+            domain_id: dom,
+            localhost_only: true,
+            node_name: name.into(),
+            namespace: "/".into(),
+        })
+        .unwrap()
+    };
+    let (a, b) = (join("hd_pub"), join("hd_sub"));
+    let reader = b
+        .reader("/hd/image", Image::SCHEMA, Qos::Reliable(10))
+        .unwrap();
+    let writer = a
+        .writer("/hd/image", Image::SCHEMA, Qos::Reliable(10))
+        .unwrap();
+    let frame = |k: u32| {
+        Image {
+            header: stepp::data::messages::Header {
+                stamp_ns: 1_700_000_000_000_000_000 + k as u64,
+                frame_id: "camera".into(),
+            },
+            height: 720,
+            width: 1280,
+            encoding: "rgb8".into(),
+            is_bigendian: false,
+            step: 1280 * 3,
+            data: (0..1280 * 720 * 3u32)
+                .map(|i| (i.wrapping_mul(7) ^ k) as u8)
+                .collect(),
+        }
+        .encode()
+    };
+    std::thread::sleep(Duration::from_secs(2)); // discovery
+    let sent: Vec<Vec<u8>> = (0..3).map(frame).collect();
+    let mut got = vec![];
+    let t = Instant::now();
+    for m in &sent {
+        publish(&writer, m.clone(), "/hd/image").unwrap();
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    while got.len() < sent.len() && t.elapsed() < Duration::from_secs(20) {
+        got.extend(take_all(&reader, "/hd/image").unwrap());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(got.len(), 3, "all three frames arrive");
+    for (g, s) in got.iter().zip(&sent) {
+        assert!(
+            g == s,
+            "a frame changed on the way ({} vs {} bytes)",
+            g.len(),
+            s.len()
+        );
+        let img = stepp::data::frames::decode_rgb(Image::SCHEMA, g, "hd")
+            .unwrap()
+            .0;
+        assert_eq!((img.width, img.height), (1280, 720));
+    }
+}
+
+/// Cyclone DDS (pip `cyclonedds`, its C library bundled) publishes the walk with its own
+/// CDR encoder (camera best-effort, as drivers do) and subscribes to the node's cloud with
+/// its own decoder; it also sends HD frames that RustDDS must receive intact.
+#[test]
+fn cyclone_dds_publishes_the_walk_and_reads_the_cloud() {
+    if !in_loopback_namespace("cyclone_dds_publishes_the_walk_and_reads_the_cloud") {
+        return;
+    }
+    let has_cyclone = Command::new("python3")
+        .args(["-c", "import cyclonedds.domain"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has_cyclone {
+        assert!(
+            std::env::var_os("STEPP_REQUIRE_CYCLONE").is_none(),
+            "STEPP_REQUIRE_CYCLONE is set but python3 cannot import cyclonedds"
+        );
+        eprintln!("skipping: python3 cannot import cyclonedds (pip install cyclonedds)");
+        return;
+    }
+    let d = scratch("cyclone");
+    let f = fixture(&d);
+    // the walk's messages as the Python peer reads them: topic, type, time, CDR bytes
+    let dump = d.join("walk.jsonl");
+    let mut lines = String::new();
+    let bag = Bag::open(&f.walk).unwrap();
+    for m in bag.messages().unwrap() {
+        let m = m.unwrap();
+        if m.topic().starts_with("/ground_truth") {
+            continue;
+        }
+        let hex: String = m.data.iter().map(|b| format!("{b:02x}")).collect();
+        lines.push_str(&format!(
+            "{{\"topic\":\"{}\",\"type\":\"{}\",\"t\":{},\"cdr\":\"{hex}\"}}\n",
+            m.topic(),
+            m.schema(),
+            m.log_time
+        ));
+    }
+    std::fs::write(&dump, lines).unwrap();
+    let want = run_clouds(&f, &d);
+    let dom = domain(4);
+    let (net, _cloud) = subscriber(&dom);
+    let hd = net
+        .reader("/hd/image", Image::SCHEMA, Qos::Reliable(10))
+        .unwrap();
+    let mut node = Proc::start(&strs(&node_args(&f, &["--queue", "1000"])), &dom);
+    assert!(node.wait_for_line("stepp node", Duration::from_secs(30)));
+    let mut peer = Command::new("timeout")
+        .args(["120", "python3"])
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/cyclone_peer.py"))
+        .arg(&dump)
+        .arg(want.len().to_string())
+        .env("ROS_DOMAIN_ID", &dom)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut hd_got = vec![];
+    let t = Instant::now();
+    while peer.try_wait().unwrap().is_none() && t.elapsed() < Duration::from_secs(130) {
+        hd_got.extend(take_all(&hd, "/hd/image").unwrap());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = peer.wait_with_output().unwrap();
+    let log =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    node.interrupt();
+    let (ns, nlog) = node.wait(Duration::from_secs(5), "stepp node");
+    assert!(out.status.success(), "cyclone peer:\n{log}\nnode:\n{nlog}");
+    assert!(ns.success(), "{nlog}");
+    // The peer checked fields, frame and point count; the stamps must be the images'.
+    let stamps: Vec<u64> = log
+        .lines()
+        .filter_map(|l| l.strip_prefix("cloud "))
+        .map(|l| l.split_whitespace().next().unwrap().parse().unwrap())
+        .collect();
+    let want_stamps: Vec<u64> = want.iter().map(|w| w.0).collect();
+    assert!(
+        stamps.len() * 10 >= want.len() * 9,
+        "the peer got {} of {} clouds:\n{log}",
+        stamps.len(),
+        want.len()
+    );
+    for s in &stamps {
+        assert!(
+            want_stamps.contains(s),
+            "cloud stamped {s}, not an image's stamp"
+        );
+    }
+    assert_eq!(hd_got.len(), 3, "HD frames from Cyclone:\n{log}");
+    for (k, g) in hd_got.iter().enumerate() {
+        let img = stepp::data::frames::decode_rgb(Image::SCHEMA, g, "hd")
+            .unwrap()
+            .0;
+        assert_eq!((img.width, img.height), (1280, 720));
+        let ok = img
+            .data
+            .iter()
+            .enumerate()
+            .all(|(i, &v)| v == ((i as u32).wrapping_mul(7) ^ k as u32) as u8);
+        assert!(ok, "HD frame {k} changed on the way");
+    }
+}
+
+/// `--foxglove`: a Foxglove WebSocket client sees the channels advertised with their ROS 2
+/// schemas and receives the node's cost image (CDR) while a walk plays.
+#[test]
+fn a_foxglove_client_receives_the_cost_image() {
+    if !in_loopback_namespace("a_foxglove_client_receives_the_cost_image") {
+        return;
+    }
+    use tungstenite::Message;
+    use tungstenite::client::IntoClientRequest;
+    let d = scratch("foxglove");
+    let f = fixture(&d);
+    let dom = domain(5);
+    let node = Proc::start(
+        &strs(&node_args(
+            &f,
+            &["--foxglove", "127.0.0.1:0", "--queue", "100"],
+        )),
+        &dom,
+    );
+    assert!(
+        node.wait_for_line("live view for Foxglove on ws://", Duration::from_secs(30)),
+        "{}",
+        node.stderr()
+    );
+    let log = node.stderr();
+    let url = log
+        .lines()
+        .find_map(|l| l.split_whitespace().find(|w| w.starts_with("ws://")))
+        .unwrap()
+        .to_string();
+    let mut req = url.as_str().into_client_request().unwrap();
+    req.headers_mut()
+        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+    let (mut ws, _) = tungstenite::connect(req).unwrap();
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    }
+    let _play = Proc::start(&["play", f.walk.to_str().unwrap()], &dom);
+    let t = Instant::now();
+    let mut cost_channel = None;
+    let mut got = None;
+    while got.is_none() && t.elapsed() < Duration::from_secs(40) {
+        let msg = match ws.read() {
+            Ok(m) => m,
+            Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                continue;
+            }
+            Err(tungstenite::Error::Io(e)) if e.kind() == std::io::ErrorKind::TimedOut => {
+                continue;
+            }
+            Err(e) => panic!("websocket: {e}"),
+        };
+        match msg {
+            Message::Text(t) => {
+                let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap();
+                if v["op"] == "advertise" {
+                    for c in v["channels"].as_array().unwrap() {
+                        if c["topic"] == "/stepp/cost" {
+                            assert_eq!(c["encoding"], "cdr");
+                            assert_eq!(c["schemaName"], "sensor_msgs/msg/Image");
+                            assert!(c["schema"].as_str().unwrap().contains("uint32 height"));
+                            let id = c["id"].as_u64().unwrap();
+                            cost_channel = Some(id);
+                            let sub = serde_json::json!({"op": "subscribe",
+                                "subscriptions": [{"id": 7, "channelId": id}]});
+                            ws.send(Message::text(sub.to_string())).unwrap();
+                        }
+                    }
+                }
+            }
+            Message::Binary(b) if b.first() == Some(&1) => {
+                assert_eq!(u32::from_le_bytes(b[1..5].try_into().unwrap()), 7);
+                let stamp = u64::from_le_bytes(b[5..13].try_into().unwrap());
+                let img = Image::decode(
+                    &mut stepp::data::cdr::CdrReader::new(&b[13..], "foxglove").unwrap(),
+                )
+                .unwrap();
+                got = Some((stamp, img));
+            }
+            _ => {}
+        }
+    }
+    assert!(cost_channel.is_some(), "no /stepp/cost channel advertised");
+    let (stamp, img) = got.expect("no cost message within 40 s");
+    assert_eq!(
+        (img.width, img.height, img.encoding.as_str()),
+        (64, 48, "32FC1")
+    );
+    assert_eq!(stamp, img.header.stamp_ns, "logged at the image's stamp");
+}
+
+/// Bad settings fail before anything joins the network, naming what was wrong.
+#[test]
+fn bad_network_settings_fail_clearly() {
+    let d = scratch("bad");
+    let f = fixture(&d);
+    let run = |args: &[&str], env: &[(&str, &str)]| {
+        let mut c = Command::new(exe());
+        c.args(args);
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let o = c.output().unwrap();
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let walk = f.walk.to_str().unwrap();
+    let (code, err) = run(&["play", walk], &[("ROS_DOMAIN_ID", "999")]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("ROS_DOMAIN_ID='999' must be a whole number from 0 to 232"),
+        "{err}"
+    );
+    let (code, err) = run(&["play", walk, "--topics", "/nope"], &[]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("has no topic /nope (it has: /camera/camera_info"),
+        "{err}"
+    );
+    let (code, err) = run(&["play", walk, "--rate", "0"], &[]);
+    assert_eq!(code, Some(1));
+    assert!(err.contains("--rate 0 must be a positive number"), "{err}");
+    let mut a = node_args(&f, &[]);
+    a.push("--namespace".into());
+    a.push("no slash".into());
+    let (code, err) = run(&strs(&a), &[("ROS_LOCALHOST_ONLY", "1")]);
+    assert_eq!(code, Some(1));
+    assert!(
+        err.contains("node name 'stepp' in namespace 'no slash'"),
+        "{err}"
+    );
+}
+
+/// ROS 2 type names on DDS, both ways, and camera_info beside an image topic.
+#[test]
+fn ros_names_map_to_dds_and_back() {
+    use stepp::robot::live::NodeOptions;
+    use stepp::robot::network::{dds_type, ros_type};
+    assert_eq!(
+        dds_type("sensor_msgs/msg/Image").unwrap(),
+        "sensor_msgs::msg::dds_::Image_"
+    );
+    assert_eq!(
+        ros_type("nav_msgs::msg::dds_::Odometry_"),
+        "nav_msgs/msg/Odometry"
+    );
+    assert!(dds_type("Image").is_err() && dds_type("a/srv/b/c").is_err());
+    assert_eq!(
+        NodeOptions::camera_info_beside("/camera/color/image_raw/compressed"),
+        "/camera/color/camera_info"
+    );
+    assert_eq!(
+        NodeOptions::camera_info_beside("/cam/image"),
+        "/cam/camera_info"
+    );
+}
