@@ -25,6 +25,7 @@ pub mod nn;
 pub mod npy;
 pub mod onnx;
 pub mod pictures;
+pub mod progress;
 pub mod robot;
 pub mod segments;
 pub mod training;

@@ -60,6 +60,9 @@ enum Command {
     /// The whole story on a fresh machine: synthesise a walk, train on its first part, run
     /// on the rest, and report.
     Demo(robot::DemoArgs),
+    /// Weight files: `list` what the manifest knows, `fetch` downloads them.
+    #[command(subcommand)]
+    Weights(tools::WeightsCommand),
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench(tools::BenchArgs),
 }
@@ -85,6 +88,7 @@ fn main() {
         Command::Play(a) => a.run(),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
+        Command::Weights(c) => tools::weights(c),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

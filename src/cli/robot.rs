@@ -281,7 +281,7 @@ pub fn demo(adapter: &Option<String>, a: &DemoArgs) -> Result<()> {
         || (weights.weights.is_none() && weights::manifest::backbone_path(None).is_err());
     let (w, label) = if seeded {
         println!(
-            "No DINOv2 weights found in weights/: using seeded random ViT-S/14 weights. The engine runs exactly as with real ones (same shapes, same cost), but the features carry no learned meaning, so the accuracy below says little about STEPP; put dinov2_vits14_pretrain.pth in weights/ for real numbers."
+            "No DINOv2 weights found in weights/: using seeded random ViT-S/14 weights. The engine runs exactly as with real ones (same shapes, same cost), but the features carry no learned meaning, so the accuracy below says little about STEPP; `stepp weights fetch` downloads the real ones (84 MiB) into weights/."
         );
         (
             VitWeights::seeded_vits14(),

@@ -217,3 +217,133 @@ pub fn fuzz(a: FuzzArgs) -> Result<()> {
     }
     Ok(())
 }
+
+#[derive(clap::Subcommand)]
+pub enum WeightsCommand {
+    /// The weight files the manifest knows: kind, files, where present, sha256 pinned.
+    List,
+    /// Download weights (default: dinov2_vits14 and stepp-all) over HTTPS, resumable, checked
+    /// (size, the loader's shape checks, sha256 where pinned), into --dir.
+    Fetch(FetchArgs),
+}
+
+#[derive(clap::Args)]
+pub struct FetchArgs {
+    /// Manifest names (see `stepp weights list`).
+    pub names: Vec<String>,
+    /// Destination folder (default: $STEPP_WEIGHTS_DIR, else weights/).
+    #[arg(long)]
+    pub dir: Option<PathBuf>,
+    /// Replace each URL's scheme and host, keeping its path (default: $STEPP_WEIGHTS_MIRROR).
+    #[arg(long)]
+    pub mirror: Option<String>,
+    /// Seconds to wait for a connection or a response.
+    #[arg(long, default_value_t = 20.0)]
+    pub timeout_s: f64,
+    /// No progress output.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn weights(cmd: WeightsCommand) -> Result<()> {
+    use stepp::weights::manifest;
+    match cmd {
+        WeightsCommand::List => {
+            println!(
+                "{:<24} {:<12} {:<9} {:<7} files",
+                "name", "kind", "present", "sha256"
+            );
+            for e in manifest::entries() {
+                let kind = match e.kind {
+                    manifest::Kind::Backbone => "backbone",
+                    manifest::Kind::Autoencoder => "autoencoder",
+                };
+                let here = manifest::present(&e);
+                let files: Vec<&str> = e.download.iter().map(|d| d.file.as_str()).collect();
+                println!(
+                    "{:<24} {:<12} {:<9} {:<7} {}{}",
+                    e.name,
+                    kind,
+                    if here.is_some() { "yes" } else { "missing" },
+                    if e.sha256.is_some() { "pinned" } else { "-" },
+                    files.join(", "),
+                    here.map_or(String::new(), |d| format!("  (in {})", d.display()))
+                );
+            }
+            println!("`stepp weights fetch NAME...` downloads them into weights/ (or --dir).");
+            Ok(())
+        }
+        WeightsCommand::Fetch(a) => {
+            if !(a.timeout_s.is_finite() && a.timeout_s > 0.0) {
+                return Err(Error::Input(format!(
+                    "--timeout-s {} must be a positive number of seconds",
+                    a.timeout_s
+                )));
+            }
+            let names: Vec<String> = if a.names.is_empty() {
+                manifest::DEFAULT_FETCH
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect()
+            } else {
+                a.names.clone()
+            };
+            let entries = manifest::find(&names)?;
+            let opts = stepp::weights::fetch::FetchOptions {
+                dir: manifest::fetch_dir(a.dir.as_deref()),
+                mirror: a.mirror.clone().or_else(|| {
+                    std::env::var("STEPP_WEIGHTS_MIRROR")
+                        .ok()
+                        .filter(|m| !m.is_empty())
+                }),
+                timeout: std::time::Duration::from_secs_f64(a.timeout_s),
+                attempts: 3,
+            };
+            for e in &entries {
+                let mut bar: Option<(String, stepp::progress::Progress)> = None;
+                let quiet = a.quiet;
+                let got = stepp::weights::fetch::fetch(
+                    e,
+                    &opts,
+                    &mut |line| {
+                        if !quiet {
+                            eprintln!("{line}");
+                        }
+                    },
+                    &mut |file, done, total| {
+                        if bar.as_ref().is_none_or(|(f, _)| f != file) {
+                            bar = Some((
+                                file.to_string(),
+                                stepp::progress::Progress::new(file, total, true, quiet),
+                            ));
+                        }
+                        if let Some((_, p)) = &mut bar {
+                            p.set(done, total);
+                        }
+                    },
+                )?;
+                if let Some((_, p)) = bar {
+                    p.finish();
+                }
+                for (path, len, sha) in &got.files {
+                    println!(
+                        "{}: {} ({len} bytes{}) sha256 {sha}{}",
+                        got.name,
+                        path.display(),
+                        if got.resumed_bytes > 0 {
+                            format!(", {} resumed", got.resumed_bytes)
+                        } else {
+                            String::new()
+                        },
+                        if got.already_present {
+                            " (already present, checked)"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+            }
+            Ok(())
+        }
+    }
+}

@@ -1,7 +1,9 @@
 //! Readers for the checkpoint formats the pipeline meets: PyTorch `.pth` (zip + pickle,
 //! read without executing anything) and safetensors. Both give a `TensorMap` of f32 data
-//! that remembers each tensor's stored dtype and the file it came from.
+//! that remembers each tensor's stored dtype and the file it came from; the manifest of
+//! known files and `fetch`, which downloads them.
 
+pub mod fetch;
 pub mod manifest;
 pub mod pth;
 pub mod safetensors;
