@@ -20,6 +20,7 @@ use crate::data::walk::{Walk, WalkOptions};
 use crate::engine::{CostFrame, EngineConfig, Stepp};
 use crate::error::{Error, Result};
 use crate::features::VitWeights;
+use crate::features::preprocess::RgbImage;
 use crate::gpu::{Gpu, Precision};
 use crate::robot::runner::{Pipeline, RunConfig, RunOptions, run_bag};
 use crate::segments::SlicParams;
@@ -81,6 +82,8 @@ pub struct DemoReport {
     pub classes: std::collections::BTreeMap<&'static str, ClassCost>,
     /// Mean cost of the trail per held-out frame.
     pub trail_cost_per_frame: Vec<f64>,
+    /// The last frame's costmap: (cells seen, mean cell cost 0-100) per ground-truth class.
+    pub costmap_classes: std::collections::BTreeMap<&'static str, (usize, f64)>,
 }
 
 /// Run the demo into `opts.out`; `log` gets one line per step.
@@ -99,15 +102,12 @@ pub fn run(
     let segments = (cells / 6).clamp(16, 400);
     let bag = out.join("walk.mcap");
     let t = std::time::Instant::now();
-    write_walk(
-        &bag,
-        &SynthConfig {
-            frames,
-            seed: opts.seed,
-            ..Default::default()
-        },
-        |_| {},
-    )?;
+    let synth = SynthConfig {
+        frames,
+        seed: opts.seed,
+        ..Default::default()
+    };
+    write_walk(&bag, &synth, |_| {})?;
     log(&format!(
         "1/4 synthesised {frames} frames (scene seed {}) -> {} ({:.1} s)",
         opts.seed,
@@ -207,6 +207,10 @@ pub fn run(
         &overlays,
         &out.join("heldout.png"),
     )?;
+    let costmap = match &s.last_costmap {
+        Some((grid, base)) => costmap_picture(grid, *base, &synth, &out.join("costmap.png"))?,
+        None => Default::default(),
+    };
     let ev = &judged.evaluation;
     let best = ev
         .best()
@@ -250,6 +254,7 @@ pub fn run(
         calibrated: calibrated_r,
         classes: judged.classes,
         trail_cost_per_frame: judged.trail_cost_per_frame,
+        costmap_classes: costmap,
     };
     crate::io::write_atomic(
         &out.join("summary.json"),
@@ -385,6 +390,69 @@ fn train_model(ds: &Dataset, opts: &DemoOptions) -> Result<crate::training::trai
     train(&ds.features, ds.dim, &row_frames, &cfg, |_, _| {})
 }
 
+/// `costmap.png`: the last frame's costmap beside the scene's ground truth for the same
+/// window (trail tan, grass green, water blue, box grey, post and tree brown; the base in
+/// black), three pixels per cell; returns each class's cells seen and mean cell cost.
+fn costmap_picture(
+    grid: &crate::robot::costmap::Grid,
+    base: glam::DVec3,
+    synth: &SynthConfig,
+    path: &Path,
+) -> Result<std::collections::BTreeMap<&'static str, (usize, f64)>> {
+    let truth = crate::data::synth::ground_class(synth);
+    let cost = grid.picture(Some(base));
+    let (w, h) = (cost.width, cost.height);
+    let mut classes: std::collections::BTreeMap<&'static str, (usize, f64)> = Default::default();
+    let mut gt = vec![0u8; w * h * 3];
+    for j in 0..grid.height {
+        for i in 0..grid.width {
+            let (x, y) = grid.centre(i, j);
+            let c = truth(x, y);
+            let colour = match c {
+                Class::Trail => [200, 160, 100],
+                Class::Grass => [60, 140, 50],
+                Class::Water => [40, 80, 200],
+                Class::Box => [150, 150, 160],
+                _ => [110, 70, 30],
+            };
+            let row = h - 1 - j as usize;
+            let k = (row * w + i as usize) * 3;
+            gt[k..k + 3].copy_from_slice(&colour);
+            let v = grid.data[(j * grid.width + i) as usize];
+            if v >= 0 {
+                let e = classes.entry(c.name()).or_default();
+                e.1 += v as f64;
+                e.0 += 1;
+            }
+        }
+    }
+    for e in classes.values_mut() {
+        e.1 /= e.0.max(1) as f64;
+    }
+    // side by side with a white gap, each cell 3x3 pixels
+    let (s, gap) = (3usize, 6usize);
+    let (pw, ph) = (2 * w * s + gap, h * s);
+    let mut pic = vec![255u8; pw * ph * 3];
+    for y in 0..ph {
+        for x in 0..w * s {
+            let src = ((y / s) * w + x / s) * 3;
+            let a = (y * pw + x) * 3;
+            pic[a..a + 3].copy_from_slice(&cost.data[src..src + 3]);
+            let b = (y * pw + w * s + gap + x) * 3;
+            pic[b..b + 3].copy_from_slice(&gt[src..src + 3]);
+        }
+    }
+    crate::pictures::save_png(
+        path,
+        &RgbImage {
+            width: pw,
+            height: ph,
+            data: pic,
+        },
+    )?;
+    Ok(classes)
+}
+
 /// The robot pipeline on the frames after the first `skip`, with the input copied through
 /// and overlays, the cost images kept for judging.
 fn run_heldout(
@@ -504,6 +572,16 @@ impl DemoReport {
                     c.mean_cost,
                     100.0 * c.traversable_at_fixed
                 ))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+        let mut cells: Vec<_> = self.costmap_classes.iter().collect();
+        cells.sort_by(|a, b| a.1.1.total_cmp(&b.1.1));
+        v.push(format!(
+            "last costmap (/stepp/costmap, costmap.png), mean cell cost 0-100 by ground-truth class (cells seen): {}",
+            cells
+                .iter()
+                .map(|(n, (k, c))| format!("{n} {c:.0} ({k})"))
                 .collect::<Vec<_>>()
                 .join(", ")
         ));

@@ -337,3 +337,92 @@ fn the_demo_runs_end_to_end_and_says_it_uses_seeded_weights() {
         stepp::features::preprocess::RgbImage::open(&p).unwrap();
     }
 }
+
+/// The costmap (`/stepp/costmap`, beyond the paper) on a synthetic walk whose ground truth is
+/// known everywhere: over every held-out frame, trail cells cost less than box and tree
+/// cells; cells nothing was seen in are unknown (-1); each grid is stamped with its frame
+/// and lies in `odom`; the demo draws it beside the ground truth (`costmap.png`).
+#[test]
+fn the_costmap_puts_the_trail_below_boxes_and_trees() {
+    if gpu().is_none() {
+        return;
+    }
+    let out = scratch("costmap");
+    let (ok, log) = stepp(&[
+        "demo",
+        "--out",
+        out.to_str().unwrap(),
+        "--frames",
+        "40",
+        "--size",
+        "112",
+        "--seeded-weights",
+    ]);
+    assert!(ok, "{log}");
+    let truth = stepp::data::synth::ground_class(&stepp::data::synth::SynthConfig {
+        frames: 40,
+        seed: 1,
+        ..Default::default()
+    });
+    let run = stepp::data::bag::Bag::open(&out.join("run.mcap")).unwrap();
+    let mut sums: std::collections::BTreeMap<&str, (f64, usize)> = Default::default();
+    let (mut grids, mut cloud_stamps, mut grid_stamps) = (0, vec![], vec![]);
+    for m in run.messages().unwrap() {
+        let m = m.unwrap();
+        if m.topic() == "/stepp/cloud" {
+            cloud_stamps.push(m.log_time);
+        }
+        if m.topic() != "/stepp/costmap" {
+            continue;
+        }
+        assert_eq!(m.schema(), "nav_msgs/msg/OccupancyGrid");
+        let (g, h) = stepp::robot::costmap::Grid::decode(&m.data, "costmap").unwrap();
+        assert_eq!((h.frame_id.as_str(), g.width, g.height), ("odom", 200, 200));
+        assert!((g.resolution - 0.1).abs() < 1e-6);
+        grid_stamps.push(h.stamp_ns);
+        let unknown = g.data.iter().filter(|&&v| v == -1).count();
+        assert!(
+            unknown > g.data.len() / 2,
+            "most of a 20 m window is unseen"
+        );
+        assert!(unknown < g.data.len(), "something was seen");
+        for j in 0..g.height {
+            for i in 0..g.width {
+                let v = g.data[(j * g.width + i) as usize];
+                if v >= 0 {
+                    let (x, y) = g.centre(i, j);
+                    let e = sums.entry(truth(x, y).name()).or_default();
+                    e.0 += v as f64;
+                    e.1 += 1;
+                }
+            }
+        }
+        grids += 1;
+    }
+    assert_eq!(grids, 14, "one grid per held-out frame");
+    assert_eq!(
+        grid_stamps, cloud_stamps,
+        "each grid stamped with its frame"
+    );
+    let mean = |c: &str| sums.get(c).map(|(s, n)| (s / *n as f64, *n));
+    let (trail, _) = mean("trail").expect("trail cells seen");
+    let (box_, nb) = mean("box").expect("box cells seen");
+    eprintln!("cell cost by class: {sums:?}");
+    assert!(nb >= 10, "too few box cells to judge: {sums:?}");
+    assert!(
+        trail + 5.0 < box_,
+        "trail {trail:.1} vs box {box_:.1}: {sums:?}"
+    );
+    if let Some((tree, nt)) = mean("tree") {
+        assert!(
+            nt < 3 || trail < tree,
+            "trail {trail:.1} vs tree {tree:.1}: {sums:?}"
+        );
+    }
+    assert!(
+        log.contains("last costmap (/stepp/costmap, costmap.png)"),
+        "{log}"
+    );
+    let pic = stepp::features::preprocess::RgbImage::open(&out.join("costmap.png")).unwrap();
+    assert_eq!((pic.width, pic.height), (2 * 600 + 6, 600));
+}

@@ -698,3 +698,52 @@ fn the_synchroniser_pairs_nearest_depth_while_streaming() {
     assert_eq!((s.holds(610 * ms), s.holds(620 * ms)), (false, true));
     assert_eq!(s.unmatched, 3);
 }
+
+/// The rolling grid: each cell the highest cost of its points (0-100), unknown (-1) where
+/// none fell, the origin snapped to the cells (a cell keeps its place as the window rolls),
+/// and the OccupancyGrid message reads back to the same grid.
+#[test]
+fn the_costmap_grid_takes_the_worst_point_per_cell_and_rolls_with_the_base() {
+    use stepp::robot::costmap::{CostmapConfig, Grid};
+    let cfg = CostmapConfig {
+        resolution: 0.5,
+        size_m: 4.0,
+    };
+    let pt = |x: f64, y: f64, cost: f32| CostPoint {
+        p: glam::DVec3::new(x, y, 0.0),
+        cost,
+        stamp_ns: 0,
+    };
+    let points = [
+        pt(10.1, 5.1, 0.2),
+        pt(10.2, 5.2, 0.7), // same cell: the worse wins
+        pt(11.3, 4.2, 1.5), // clamped to 100
+        pt(30.0, 5.0, 0.0), // outside the window
+    ];
+    let base = glam::DVec3::new(10.26, 5.01, 0.0);
+    let g = Grid::from_points(&points, base, &cfg);
+    assert_eq!((g.width, g.height), (8, 8));
+    assert_eq!((g.origin_x, g.origin_y), (8.0, 3.0), "snapped to 0.5 m");
+    let at = |x: f64, y: f64| {
+        let (i, j) = (
+            ((x - g.origin_x) / 0.5) as u32,
+            ((y - g.origin_y) / 0.5) as u32,
+        );
+        g.data[(j * g.width + i) as usize]
+    };
+    assert_eq!(at(10.1, 5.1), 70);
+    assert_eq!(at(11.3, 4.2), 100);
+    assert_eq!(g.data.iter().filter(|&&v| v >= 0).count(), 2);
+    assert_eq!(g.data.iter().filter(|&&v| v == -1).count(), 62);
+    // the base moves less than a cell: the same cells, the same origin
+    let g2 = Grid::from_points(&points, base + glam::DVec3::new(0.2, 0.1, 0.0), &cfg);
+    assert_eq!(g2, g);
+    let (back, h) = Grid::decode(&g.encode(1_700_000_000_123_456_789), "grid").unwrap();
+    assert_eq!(back, g);
+    assert_eq!(
+        (h.stamp_ns, h.frame_id.as_str()),
+        (1_700_000_000_123_456_789, "odom")
+    );
+    let pic = g.picture(Some(base));
+    assert_eq!((pic.width, pic.height, pic.data.len()), (8, 8, 8 * 8 * 3));
+}

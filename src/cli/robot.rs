@@ -10,7 +10,7 @@ use stepp::robot::live::{NodeOptions, run_node, stop_on_signals};
 use stepp::robot::network::NetworkOptions;
 use stepp::robot::play::{PlayOptions, play};
 use stepp::robot::runner::{Pipeline, RunConfig, RunOptions, run_bag};
-use stepp::robot::writer::{CLOUD_TOPIC, COST_TOPIC, OVERLAY_TOPIC};
+use stepp::robot::writer::{CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, OVERLAY_TOPIC};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -134,6 +134,8 @@ pub struct NodeArgs {
     pub cost_topic: String,
     #[arg(long, default_value = CLOUD_TOPIC)]
     pub cloud_topic: String,
+    #[arg(long, default_value = COSTMAP_TOPIC)]
+    pub costmap_topic: String,
     #[arg(long, default_value = OVERLAY_TOPIC)]
     pub overlay_topic: String,
     /// Also publish the cost blended over the camera image (PNG CompressedImage).
@@ -191,6 +193,7 @@ impl NodeArgs {
                 .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.image_topic)),
             cost_topic: self.cost_topic,
             cloud_topic: self.cloud_topic,
+            costmap_topic: self.costmap_topic,
             overlay_topic: self.overlay_topic,
             overlay: self.overlay,
             queue_depth: self.queue,

@@ -167,6 +167,11 @@ impl CdrWriter {
         self.buf.extend_from_slice(&v.to_le_bytes());
         self
     }
+    pub fn f32(&mut self, v: f32) -> &mut Self {
+        self.align(4);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
     pub fn f64(&mut self, v: f64) -> &mut Self {
         self.align(8);
         self.buf.extend_from_slice(&v.to_le_bytes());

@@ -88,3 +88,17 @@ pub fn pointcloud2() -> String {
         ],
     )
 }
+
+pub fn occupancy_grid() -> String {
+    with(
+        "std_msgs/Header header\nnav_msgs/MapMetaData info\nint8[] data\n",
+        &[
+            HEADER,
+            TIME,
+            "MSG: nav_msgs/MapMetaData\nbuiltin_interfaces/Time map_load_time\nfloat32 resolution\nuint32 width\nuint32 height\ngeometry_msgs/Pose origin\n",
+            POSE,
+            POINT,
+            QUAT,
+        ],
+    )
+}

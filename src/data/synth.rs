@@ -219,6 +219,36 @@ impl Scene {
         }
     }
 
+    /// What stands on the ground at (x, y): an object's footprint, else water, trail or
+    /// grass (tree canopies overhang: their footprint is the trunk).
+    fn ground_class(&self, x: f64, y: f64) -> Class {
+        for ob in &self.objects {
+            let inside = match ob.shape {
+                Shape::Box { min, max } => {
+                    (min.x..=max.x).contains(&x) && (min.y..=max.y).contains(&y)
+                }
+                Shape::Cylinder {
+                    x: cx, y: cy, r, ..
+                } => (x - cx).powi(2) + (y - cy).powi(2) <= r * r,
+                Shape::Sphere { .. } => false,
+            };
+            if inside {
+                return ob.class;
+            }
+        }
+        if self
+            .pools
+            .iter()
+            .any(|&(px, py, r)| (x - px).powi(2) + (y - py).powi(2) < r * r)
+        {
+            Class::Water
+        } else if (y - trail(x).0).abs() < TRAIL_HALF_WIDTH {
+            Class::Trail
+        } else {
+            Class::Grass
+        }
+    }
+
     /// (colour, hit distance along the ray, class)
     fn trace(&self, o: DVec3, d: DVec3) -> ([f64; 3], f64, Class) {
         let mut best = (f64::INFINITY, [0.0; 3], Class::Sky);
@@ -298,6 +328,18 @@ impl Scene {
         }
         (best.1, best.0, best.2)
     }
+}
+
+/// The scene's ground-truth map: what stands at (x, y) in `odom` of the walk `cfg` makes
+/// (for checking costmaps and drawing their pictures).
+pub fn ground_class(cfg: &SynthConfig) -> impl Fn(f64, f64) -> Class + use<> {
+    let scene = Scene::new(cfg.seed, scene_length(cfg));
+    move |x, y| scene.ground_class(x, y)
+}
+
+/// How far the scene reaches: the walk and the future path of its last frame.
+fn scene_length(cfg: &SynthConfig) -> f64 {
+    cfg.speed * (cfg.frames as f64 + 45.0) / cfg.rate
 }
 
 /// Pose of the walker's base (on the ground, facing along the trail) at time t.
@@ -517,8 +559,7 @@ fn write_to<W: Write + Seek>(
         }
         .encode(),
     )?;
-    let length = cfg.speed * (cfg.frames as f64 + 45.0) / cfg.rate;
-    let scene = Scene::new(cfg.seed, length);
+    let scene = Scene::new(cfg.seed, scene_length(cfg));
     let odom_dt = 1.0 / (3.0 * cfg.rate);
     // odometry covers the frames and the 40 future frames of the last one
     let odom_n = ((cfg.frames + 41) as f64 / cfg.rate / odom_dt) as usize;

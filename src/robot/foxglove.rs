@@ -1,4 +1,4 @@
-//! The live view: the node's input camera, cost image, overlay and cloud served over the
+//! The live view: the node's input camera, cost image, overlay, cloud and costmap served over the
 //! Foxglove WebSocket protocol (the `foxglove` crate), as CDR with the ros2msg schemas the
 //! MCAP output embeds, so Foxglove shows the robot's traversability as it is computed.
 
@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use foxglove::{ChannelBuilder, Context, RawChannel, Schema, WebSocketServer};
 
+use super::costmap::OCCUPANCY_GRID_SCHEMA;
 use super::writer::{FrameMessages, POINTCLOUD2_SCHEMA};
 use crate::data::cdr::CdrReader;
 use crate::data::messages::{CompressedImage, Image, header};
@@ -19,6 +20,7 @@ pub struct LiveView {
     cost: Arc<RawChannel>,
     overlay: Arc<RawChannel>,
     cloud: Arc<RawChannel>,
+    costmap: Arc<RawChannel>,
     pub port: u16,
     /// The server and channels hold only weak references to it.
     _context: Arc<Context>,
@@ -35,15 +37,15 @@ fn channel(ctx: &Arc<Context>, topic: &str, schema: &str, text: String) -> Resul
 
 impl LiveView {
     /// Serve on `addr` (port 0: any free port; `port` says which). `topics`: the camera,
-    /// cost, overlay and cloud topics as the node names them on the network.
-    pub fn start(addr: SocketAddr, topics: [&str; 4], camera_schema: &str) -> Result<LiveView> {
+    /// cost, overlay, cloud and costmap topics as the node names them on the network.
+    pub fn start(addr: SocketAddr, topics: [&str; 5], camera_schema: &str) -> Result<LiveView> {
         let ctx = Context::new();
         let camera_text = if camera_schema == CompressedImage::SCHEMA {
             schemas::compressed_image()
         } else {
             schemas::image()
         };
-        let [cam_t, cost_t, overlay_t, cloud_t] = topics;
+        let [cam_t, cost_t, overlay_t, cloud_t, costmap_t] = topics;
         let camera = channel(&ctx, cam_t, camera_schema, camera_text)?;
         let cost = channel(&ctx, cost_t, Image::SCHEMA, schemas::image())?;
         let overlay = channel(
@@ -53,6 +55,12 @@ impl LiveView {
             schemas::compressed_image(),
         )?;
         let cloud = channel(&ctx, cloud_t, POINTCLOUD2_SCHEMA, schemas::pointcloud2())?;
+        let costmap = channel(
+            &ctx,
+            costmap_t,
+            OCCUPANCY_GRID_SCHEMA,
+            schemas::occupancy_grid(),
+        )?;
         let server = WebSocketServer::new()
             .name("stepp")
             .context(&ctx)
@@ -66,6 +74,7 @@ impl LiveView {
             cost,
             overlay,
             cloud,
+            costmap,
             port,
             _context: ctx,
         })
@@ -89,6 +98,7 @@ impl LiveView {
             log(&self.overlay, o, m.stamp_ns);
         }
         log(&self.cloud, &m.cloud, m.stamp_ns);
+        log(&self.costmap, &m.costmap, m.stamp_ns);
     }
 }
 

@@ -12,12 +12,15 @@ use std::time::{Duration, Instant};
 
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 
+use super::costmap::OCCUPANCY_GRID_SCHEMA;
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::queue::FrameQueue;
 use super::runner::{Frame, Pipeline, RunConfig, percentile};
 use super::sync::{Paired, Synchroniser};
-use super::writer::{CLOUD_TOPIC, COST_TOPIC, FrameMessages, OVERLAY_TOPIC, POINTCLOUD2_SCHEMA};
+use super::writer::{
+    CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, FrameMessages, OVERLAY_TOPIC, POINTCLOUD2_SCHEMA,
+};
 use crate::data::cdr::CdrReader;
 use crate::data::frames::{decode_depth, decode_rgb};
 use crate::data::geometry::{Camera, Rigid, TfTree, Trajectory};
@@ -36,6 +39,7 @@ pub struct NodeOptions {
     pub odom_topic: String,
     pub cost_topic: String,
     pub cloud_topic: String,
+    pub costmap_topic: String,
     pub overlay_topic: String,
     pub overlay: bool,
     /// Frames waiting for the engine at most (1: the newest frame wins).
@@ -73,6 +77,7 @@ impl NodeOptions {
             odom_topic: odom.into(),
             cost_topic: COST_TOPIC.into(),
             cloud_topic: CLOUD_TOPIC.into(),
+            costmap_topic: COSTMAP_TOPIC.into(),
             overlay_topic: OVERLAY_TOPIC.into(),
             overlay: false,
             queue_depth: 1,
@@ -338,18 +343,20 @@ impl World {
 struct Outputs {
     cost: RawWriter,
     cloud: RawWriter,
+    costmap: RawWriter,
     overlay: Option<RawWriter>,
-    topics: [String; 3],
+    topics: [String; 4],
 }
 
 impl Outputs {
     fn publish(&self, m: FrameMessages) -> Result<()> {
-        let [cost_t, cloud_t, overlay_t] = &self.topics;
+        let [cost_t, cloud_t, costmap_t, overlay_t] = &self.topics;
         publish(&self.cost, m.cost, cost_t)?;
         if let (Some(w), Some(o)) = (&self.overlay, m.overlay) {
             publish(w, o, overlay_t)?;
         }
-        publish(&self.cloud, m.cloud, cloud_t)
+        publish(&self.cloud, m.cloud, cloud_t)?;
+        publish(&self.costmap, m.costmap, costmap_t)
     }
 }
 
@@ -410,6 +417,11 @@ pub fn run_node(
     let outputs = Outputs {
         cost: net.writer(&opts.cost_topic, Image::SCHEMA, Qos::Reliable(10))?,
         cloud: net.writer(&opts.cloud_topic, POINTCLOUD2_SCHEMA, Qos::Reliable(10))?,
+        costmap: net.writer(
+            &opts.costmap_topic,
+            OCCUPANCY_GRID_SCHEMA,
+            Qos::Reliable(10),
+        )?,
         overlay: match opts.overlay {
             true => Some(net.writer(
                 &opts.overlay_topic,
@@ -421,6 +433,7 @@ pub fn run_node(
         topics: [
             opts.cost_topic.clone(),
             opts.cloud_topic.clone(),
+            opts.costmap_topic.clone(),
             opts.overlay_topic.clone(),
         ],
     };
@@ -433,6 +446,7 @@ pub fn run_node(
                     &opts.cost_topic,
                     &opts.overlay_topic,
                     &opts.cloud_topic,
+                    &opts.costmap_topic,
                 ],
                 opts.image_schema(),
             )?;
@@ -648,7 +662,14 @@ fn work(
 ) -> Result<()> {
     while let Some((f, h, arrived)) = queue.take(None) {
         let (cost, cloud) = pipeline.process(&f)?;
-        let m = FrameMessages::encode(&h, overlay.then_some((&f.rgb, threshold)), &cost, &cloud)?;
+        let grid = pipeline.costmap(&f, &cloud);
+        let m = FrameMessages::encode(
+            &h,
+            overlay.then_some((&f.rgb, threshold)),
+            &cost,
+            &cloud,
+            &grid,
+        )?;
         if let Some(v) = sinks.view {
             v.frame(&m);
         }

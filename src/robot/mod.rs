@@ -3,6 +3,7 @@
 //! bag playback onto the network (`play`).
 
 pub mod cloud;
+pub mod costmap;
 pub mod foxglove;
 pub mod live;
 pub mod network;

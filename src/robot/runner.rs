@@ -10,6 +10,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::cloud::{CloudConfig, CostPoint, TerrainMemory, depth_points};
+use super::costmap::{CostmapConfig, Grid};
 use super::queue::{FrameQueue, Offer};
 use super::source::{BagSource, SourceStats};
 use super::sync::Paired;
@@ -31,6 +32,8 @@ pub struct RunConfig {
     /// Largest RGB-to-depth (and odometry range) stamp difference, ms.
     pub tolerance_ms: f64,
     pub cloud: CloudConfig,
+    /// The robot-centred rolling grid (`/stepp/costmap`).
+    pub costmap: CostmapConfig,
 }
 
 impl Default for RunConfig {
@@ -38,6 +41,7 @@ impl Default for RunConfig {
         RunConfig {
             tolerance_ms: 50.0,
             cloud: CloudConfig::default(),
+            costmap: CostmapConfig::default(),
         }
     }
 }
@@ -76,6 +80,19 @@ impl RunConfig {
                 "> 0",
             ),
             ("cloud.max_height", cl.max_height, true, "finite"),
+            (
+                "costmap.resolution",
+                c.costmap.resolution,
+                c.costmap.resolution > 0.0,
+                "> 0",
+            ),
+            (
+                "costmap.size_m",
+                c.costmap.size_m,
+                c.costmap.size_m >= c.costmap.resolution
+                    && c.costmap.size_m / c.costmap.resolution <= 4000.0,
+                "between resolution and 4000 cells",
+            ),
         ];
         for (key, v, ok, want) in checks {
             if !v.is_finite() || !ok {
@@ -171,6 +188,11 @@ impl Pipeline {
         Ok(r)
     }
 
+    /// The rolling costmap around the frame's base, from the cloud `process` returned.
+    pub fn costmap(&self, f: &Frame, cloud: &[CostPoint]) -> Grid {
+        Grid::from_points(cloud, f.base_pose.translation, &self.config.costmap)
+    }
+
     fn cloud(&self, f: &Frame, cost: CostFrame) -> Result<(CostFrame, Vec<CostPoint>)> {
         let cfg = &self.config.cloud;
         let points = depth_points(
@@ -207,6 +229,8 @@ pub struct RunSummary {
     /// (stamp, cost image) of each processed frame, with `RunOptions::keep_costs`.
     pub costs: Vec<(u64, CostFrame)>,
     pub stage_ms: BTreeMap<&'static str, f64>,
+    /// The last frame's costmap and base position (for pictures).
+    pub last_costmap: Option<(Grid, glam::DVec3)>,
 }
 
 impl RunSummary {
@@ -236,7 +260,7 @@ pub struct RunOptions {
     pub keep_costs: bool,
 }
 
-pub use super::writer::{CLOUD_TOPIC, COST_TOPIC, OVERLAY_TOPIC};
+pub use super::writer::{CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, OVERLAY_TOPIC};
 
 /// What the worker side of a run accumulates.
 #[derive(Default)]
@@ -245,6 +269,7 @@ struct Results {
     latencies_ms: Vec<f64>,
     costs: Vec<(u64, CostFrame)>,
     stage_ms: BTreeMap<&'static str, f64>,
+    last_costmap: Option<(Grid, glam::DVec3)>,
 }
 
 /// Run a bag through the pipeline into `out` (written to a temporary file, then renamed):
@@ -291,8 +316,10 @@ pub fn run_bag(
             res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
-            let messages = FrameMessages::encode(&h, overlay, &cost, &cloud)?;
+            let grid = pipeline.costmap(&f, &cloud);
+            let messages = FrameMessages::encode(&h, overlay, &cost, &cloud, &grid)?;
             hold(&writer).frame(&messages)?;
+            res.last_costmap = Some((grid, f.base_pose.translation));
             *res.stage_ms.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
             if opts.keep_costs {
                 res.costs.push((f.stamp_ns, cost));
@@ -321,6 +348,7 @@ pub fn run_bag(
             latencies_ms: res.latencies_ms,
             costs: res.costs,
             stage_ms: res.stage_ms,
+            last_costmap: res.last_costmap,
         })
     })();
     match result {

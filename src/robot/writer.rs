@@ -1,5 +1,6 @@
 //! The planner's messages: each frame's cost image (`sensor_msgs/Image` 32FC1), optional
-//! overlay (`CompressedImage` PNG) and pointcloud (`PointCloud2`), stamped with the camera
+//! overlay (`CompressedImage` PNG), pointcloud (`PointCloud2`) and costmap
+//! (`OccupancyGrid`), stamped with the camera
 //! image's stamp, encoded here once for every way out (`stepp run`'s MCAP file and the
 //! live node's network), and `RunWriter`, which writes them and a byte-for-byte copy of
 //! the input to MCAP.
@@ -9,6 +10,7 @@ use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 
 use super::cloud::{CostPoint, pointcloud2};
+use super::costmap::{Grid, OCCUPANCY_GRID_SCHEMA};
 use crate::data::bag::BagMessage;
 use crate::data::messages::{CompressedImage, Header, Image};
 use crate::data::schemas;
@@ -19,6 +21,7 @@ use crate::features::preprocess::RgbImage;
 pub const COST_TOPIC: &str = "/stepp/cost";
 pub const OVERLAY_TOPIC: &str = "/stepp/overlay";
 pub const CLOUD_TOPIC: &str = "/stepp/cloud";
+pub const COSTMAP_TOPIC: &str = "/stepp/costmap";
 pub const POINTCLOUD2_SCHEMA: &str = "sensor_msgs/msg/PointCloud2";
 
 /// The cost image as `sensor_msgs/Image` (32FC1, the camera's resolution).
@@ -60,6 +63,8 @@ pub struct FrameMessages {
     pub cost: Vec<u8>,
     pub overlay: Option<Vec<u8>>,
     pub cloud: Vec<u8>,
+    /// `nav_msgs/OccupancyGrid` around the base.
+    pub costmap: Vec<u8>,
 }
 
 impl FrameMessages {
@@ -69,6 +74,7 @@ impl FrameMessages {
         overlay: Option<(&RgbImage, f32)>,
         cost: &CostFrame,
         cloud: &[CostPoint],
+        costmap: &Grid,
     ) -> Result<FrameMessages> {
         Ok(FrameMessages {
             stamp_ns: header.stamp_ns,
@@ -78,6 +84,7 @@ impl FrameMessages {
                 None => None,
             },
             cloud: pointcloud2(cloud, header.stamp_ns),
+            costmap: costmap.encode(header.stamp_ns),
         })
     }
 }
@@ -89,6 +96,7 @@ pub struct RunWriter<W: Write + Seek> {
     cost_c: u16,
     overlay_c: u16,
     cloud_c: u16,
+    costmap_c: u16,
     /// input channel id -> output channel id
     copied: HashMap<u16, u16>,
     seq: u32,
@@ -117,6 +125,16 @@ impl<W: Write + Seek> RunWriter<W> {
                 schemas::pointcloud2().as_bytes(),
             )
             .map_err(err)?;
+        let grid_s = w
+            .add_schema(
+                OCCUPANCY_GRID_SCHEMA,
+                "ros2msg",
+                schemas::occupancy_grid().as_bytes(),
+            )
+            .map_err(err)?;
+        let costmap_c = w
+            .add_channel(grid_s, COSTMAP_TOPIC, "cdr", &meta)
+            .map_err(err)?;
         let cost_c = w
             .add_channel(img_s, COST_TOPIC, "cdr", &meta)
             .map_err(err)?;
@@ -132,6 +150,7 @@ impl<W: Write + Seek> RunWriter<W> {
             cost_c,
             overlay_c,
             cloud_c,
+            costmap_c,
             copied: HashMap::new(),
             seq: 0,
         })
@@ -175,7 +194,8 @@ impl<W: Write + Seek> RunWriter<W> {
         if let Some(o) = &m.overlay {
             self.put(self.overlay_c, t, t, o)?;
         }
-        self.put(self.cloud_c, t, t, &m.cloud)
+        self.put(self.cloud_c, t, t, &m.cloud)?;
+        self.put(self.costmap_c, t, t, &m.costmap)
     }
 
     pub fn finish(mut self) -> Result<()> {
