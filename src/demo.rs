@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 use crate::features::VitWeights;
 use crate::features::preprocess::RgbImage;
 use crate::gpu::{Gpu, Precision};
+use crate::progress::Progress;
 use crate::robot::runner::{Pipeline, RunConfig, RunOptions, run_bag};
 use crate::segments::SlicParams;
 use crate::training::dataset::{Dataset, extract_walk};
@@ -462,7 +463,6 @@ fn run_heldout(
     walk: &Walk,
     skip: usize,
 ) -> Result<crate::robot::runner::RunSummary> {
-    let t = std::time::Instant::now();
     let opts = RunOptions {
         depth_topic: None,
         copy_input: true,
@@ -471,14 +471,17 @@ fn run_heldout(
         skip_frames: skip,
         keep_costs: true,
     };
-    run_bag(bag, out, pipeline, walk, &opts, |done, total| {
-        if done % 8 == 0 || done == total {
-            eprintln!(
-                "   run: frame {done}/{total}, {:.2} frames/s",
-                done as f64 / t.elapsed().as_secs_f64()
-            );
-        }
-    })
+    let mut bar: Option<Progress> = None;
+    let s = run_bag(bag, out, pipeline, walk, &opts, |done, total| {
+        bar.get_or_insert_with(|| {
+            Progress::new("   run: frames", Some(total as u64), false, false)
+        })
+        .set(done as u64, Some(total as u64));
+    })?;
+    if let Some(b) = bar {
+        b.finish();
+    }
+    Ok(s)
 }
 
 /// The training set (`dir`, made afresh): features of the superpixels the future path of
@@ -499,7 +502,7 @@ fn training_set(
             ..Default::default()
         },
     )?;
-    let t = std::time::Instant::now();
+    let mut bar: Option<Progress> = None;
     extract_walk(
         engine,
         walk,
@@ -508,15 +511,15 @@ fn training_set(
         "walk.mcap",
         selected,
         |done, total, _| {
-            if done % 16 == 0 || done == total {
-                let fps = done as f64 / t.elapsed().as_secs_f64();
-                eprintln!(
-                    "   extract: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s",
-                    (total - done) as f64 / fps
-                );
-            }
+            bar.get_or_insert_with(|| {
+                Progress::new("   extract: frames", Some(total as u64), false, false)
+            })
+            .set(done as u64, Some(total as u64));
         },
     )?;
+    if let Some(b) = bar {
+        b.finish();
+    }
     Ok(ds)
 }
 

@@ -17,6 +17,9 @@ struct Cli {
     /// Adapter to use (substring of its name; also STEPP_ADAPTER).
     #[arg(long, global = true)]
     adapter: Option<String>,
+    /// No progress bars or progress lines (results and errors are still printed).
+    #[arg(long, global = true)]
+    quiet: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -69,6 +72,7 @@ enum Command {
 
 fn main() {
     let cli = Cli::parse();
+    stepp::progress::set_quiet(cli.quiet);
     let result = match cli.command {
         Command::Adapters => tools::adapters(&cli.adapter),
         Command::Fuzz(a) => tools::fuzz(a),

@@ -2,7 +2,19 @@
 //! every few seconds when it is not (CI logs), nothing with `--quiet`.
 
 use std::io::IsTerminal;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
+
+static QUIET: AtomicBool = AtomicBool::new(false);
+
+/// `--quiet`: no progress from here on, in this process.
+pub fn set_quiet(quiet: bool) {
+    QUIET.store(quiet, Ordering::Relaxed);
+}
+
+pub fn is_quiet() -> bool {
+    QUIET.load(Ordering::Relaxed)
+}
 
 pub struct Progress {
     bar: Option<indicatif::ProgressBar>,
@@ -20,9 +32,10 @@ struct Plain {
 const PLAIN_EVERY: Duration = Duration::from_secs(5);
 
 impl Progress {
-    /// `total`: known length (bytes when `bytes`, else items); `quiet`: nothing at all.
+    /// `total`: known length (bytes when `bytes`, else items); nothing at all with `quiet`
+    /// or after `set_quiet(true)`.
     pub fn new(label: &str, total: Option<u64>, bytes: bool, quiet: bool) -> Progress {
-        if quiet {
+        if quiet || is_quiet() {
             return Progress {
                 bar: None,
                 plain: None,
@@ -75,22 +88,34 @@ impl Progress {
             p.last = Instant::now();
             let secs = p.start.elapsed().as_secs_f64().max(1e-9);
             let rate = done as f64 / secs;
-            let (unit, scale) = if self.bytes { ("MB", 1e6) } else { ("", 1.0) };
+            let (unit, scale, digits) = if self.bytes {
+                (" MB", 1e6, 1)
+            } else {
+                ("", 1.0, 0)
+            };
             let eta = match total {
                 Some(t) if rate > 0.0 && t >= done => {
                     format!(", ETA {:.0} s", (t - done) as f64 / rate)
                 }
                 _ => String::new(),
             };
-            let of = total.map_or(String::new(), |t| {
-                format!(" of {:.1}{unit}", t as f64 / scale)
-            });
+            let n = |v: f64| format!("{:.*}", digits, v / scale);
+            let of = total.map_or(String::new(), |t| format!(" of {}", n(t as f64)));
             eprintln!(
-                "{}: {:.1}{unit}{of} ({:.1}{unit}/s{eta})",
+                "{}: {}{of}{unit} ({:.1}{unit}/s{eta})",
                 p.label,
-                done as f64 / scale,
+                n(done as f64),
                 rate / scale
             );
+        }
+    }
+
+    /// A line of its own (above the bar on a terminal; silenced with the progress).
+    pub fn note(&self, line: &str) {
+        match (&self.bar, &self.plain) {
+            (Some(b), _) => b.println(line),
+            (None, Some(_)) => eprintln!("{line}"),
+            (None, None) => {}
         }
     }
 

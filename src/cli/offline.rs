@@ -13,6 +13,7 @@ use stepp::data::walk::Walk;
 use stepp::engine::{EngineConfig, Stepp};
 use stepp::features::preprocess::RgbImage;
 use stepp::gpu::Precision;
+use stepp::progress::Progress;
 use stepp::segments::SlicParams;
 use stepp::training::dataset::{Dataset, extract_walk};
 use stepp::training::eval::{Evaluation, parse_thresholds};
@@ -52,11 +53,9 @@ impl SynthArgs {
             ..Default::default()
         };
         let t = std::time::Instant::now();
-        stepp::data::synth::write_walk(&out, &cfg, |f| {
-            if f % 8 == 0 || f == frames {
-                eprintln!("rendered frame {f}/{frames}");
-            }
-        })?;
+        let mut bar = Progress::new("synth: frames", Some(frames as u64), false, false);
+        stepp::data::synth::write_walk(&out, &cfg, |f| bar.set(f as u64, Some(frames as u64)))?;
+        bar.finish();
         eprintln!(
             "wrote {} ({frames} frames {w}x{h} in {:.1} s)",
             out.display(),
@@ -272,8 +271,8 @@ impl ExtractArgs {
                 .take(limit.unwrap_or(usize::MAX))
                 .copied()
                 .collect();
-            let start = std::time::Instant::now();
-            let mut last_report = -1.0f64;
+            let mut bar: Option<Progress> = None;
+            let mut last_rows = 0;
             extract_walk(
                 &engine,
                 &walk,
@@ -282,17 +281,17 @@ impl ExtractArgs {
                 &name,
                 &selected,
                 |done, total, rows| {
-                    let el = start.elapsed().as_secs_f64();
-                    if el - last_report >= 1.0 || done == total {
-                        last_report = el;
-                        let fps = done as f64 / el.max(1e-9);
-                        eprintln!(
-                            "{name}: frame {done}/{total}, {fps:.2} frames/s, ETA {:.0} s, {rows} rows",
-                            (total - done) as f64 / fps.max(1e-9)
-                        );
-                    }
+                    let bar = bar.get_or_insert_with(|| {
+                        Progress::new(&format!("{name}: frames"), Some(total as u64), false, false)
+                    });
+                    bar.set(done as u64, Some(total as u64));
+                    last_rows = rows;
                 },
             )?;
+            if let Some(b) = bar.take() {
+                b.finish();
+            }
+            eprintln!("{name}: {last_rows} rows");
             if walk.skipped > 0 {
                 eprintln!(
                     "{name}: {} images outside the odometry's time range skipped",
@@ -409,14 +408,17 @@ impl TrainArgs {
                 .collect::<Vec<_>>()
                 .join("-")
         );
-        let mut trained = train(&feats, dim, &frames, &cfg, |e, eta| {
+        let mut bar = Progress::new("train: epochs", Some(epochs as u64), false, false);
+        let mut trained = train(&feats, dim, &frames, &cfg, |e, _eta| {
+            bar.set(e.epoch as u64, Some(epochs as u64));
             if let Some(v) = e.val_loss {
-                eprintln!(
-                    "epoch {}/{epochs}: train {:.5}, validation {v:.5}, ETA {eta:.0} s",
+                bar.note(&format!(
+                    "epoch {}/{epochs}: train {:.5}, validation {v:.5}",
                     e.epoch, e.train_loss
-                );
+                ));
             }
         })?;
+        bar.finish();
         trained.model.extractor = Some(extractor);
         trained.model.save(&out)?;
         let plot = out.with_extension("loss.png");

@@ -68,13 +68,16 @@ impl RunArgs {
             skip_frames: 0,
             keep_costs: false,
         };
-        let mut last = std::time::Instant::now();
+        let mut bar: Option<stepp::progress::Progress> = None;
         let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
-            if last.elapsed().as_secs_f64() >= 1.0 || done == total {
-                last = std::time::Instant::now();
-                eprintln!("frame {done}/{total}");
-            }
+            bar.get_or_insert_with(|| {
+                stepp::progress::Progress::new("run: frames", Some(total as u64), false, false)
+            })
+            .set(done as u64, Some(total as u64));
         })?;
+        if let Some(b) = bar {
+            b.finish();
+        }
         print_run_summary(&s, &out);
         Ok(())
     }

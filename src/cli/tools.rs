@@ -240,9 +240,6 @@ pub struct FetchArgs {
     /// Seconds to wait for a connection or a response.
     #[arg(long, default_value_t = 20.0)]
     pub timeout_s: f64,
-    /// No progress output.
-    #[arg(long)]
-    pub quiet: bool,
 }
 
 pub fn weights(cmd: WeightsCommand) -> Result<()> {
@@ -301,7 +298,7 @@ pub fn weights(cmd: WeightsCommand) -> Result<()> {
             };
             for e in &entries {
                 let mut bar: Option<(String, stepp::progress::Progress)> = None;
-                let quiet = a.quiet;
+                let quiet = stepp::progress::is_quiet();
                 let got = stepp::weights::fetch::fetch(
                     e,
                     &opts,
