@@ -130,6 +130,12 @@ pub fn run(
         data: (0..cw * ch * 3).map(|i| ((i * 7919) % 251) as u8).collect(),
     };
     let mut rows = vec![];
+    // every measured frame of every backend, size and precision (warm-ups not counted)
+    let total =
+        (opts.sizes.len() * opts.precisions.len() * opts.backends.len() * opts.frames.max(1))
+            as u64;
+    let mut bar = crate::progress::Progress::new("bench: frames", Some(total), false, false);
+    let mut done = 0u64;
     for &size in &opts.sizes {
         for &precision in &opts.precisions {
             let config = EngineConfig {
@@ -148,6 +154,8 @@ pub fn run(
             for _ in 0..opts.frames.max(1) {
                 for (_, e, times) in engines.iter_mut() {
                     times.push(e.process_timed(&cam)?.1);
+                    done += 1;
+                    bar.set(done, Some(total));
                 }
             }
             let gflop = weights.config.flops(size, size) / 1e9;
@@ -168,6 +176,7 @@ pub fn run(
             }
         }
     }
+    bar.finish();
     Ok(serde_json::json!({
         "adapter": gpu.info.name, "backend": format!("{:?}", gpu.info.backend),
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),

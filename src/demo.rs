@@ -158,7 +158,7 @@ pub fn run(
     trained.model.extractor = Some(extractor);
     let model_path = out.join("model.safetensors");
     trained.model.save(&model_path)?;
-    crate::pictures::save_png(&out.join("loss.png"), &loss_plot(&trained.log))?;
+    crate::pictures::save_png(&out.join("loss.png"), &loss_plot(&trained.log)?)?;
     let train_loss_at_best = trained
         .log
         .iter()

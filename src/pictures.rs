@@ -109,150 +109,130 @@ pub fn path_preview(img: &RgbImage, points: &[[f64; 2]], pixels: &[[u32; 2]]) ->
     out
 }
 
-/// 3x5 glyphs for the characters a plot's tick labels need.
-fn glyph(c: char) -> [u8; 5] {
-    match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 7, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 1, 1],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '.' => [0, 0, 0, 0, 2],
-        '-' => [0, 0, 7, 0, 0],
-        'e' => [0, 7, 7, 4, 7],
-        _ => [0; 5],
-    }
+/// A line plot: a title, axis labels, one named and coloured series per line.
+pub struct Plot<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    /// log10 y axis (values <= 0 are left out).
+    pub log_y: bool,
+    pub series: Vec<Series<'a>>,
 }
 
-struct Canvas {
-    img: RgbImage,
+/// One line of a plot: its name (for the legend), its (x, y) points and its colour.
+pub type Series<'a> = (&'a str, &'a [(f64, f64)], [u8; 3]);
+
+/// The font the plots are labelled with, bundled (DejaVu Sans, its licence beside it in
+/// `assets/`) so that drawing needs no fontconfig.
+fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let font: &'static [u8] = include_bytes!("../assets/DejaVuSans.ttf");
+        let _ =
+            plotters::style::register_font("sans-serif", plotters::style::FontStyle::Normal, font);
+    });
 }
 
-impl Canvas {
-    fn new(w: usize, h: usize) -> Canvas {
-        Canvas {
-            img: RgbImage {
-                width: w,
-                height: h,
-                data: vec![255; w * h * 3],
-            },
-        }
-    }
-    fn put(&mut self, x: i64, y: i64, c: [u8; 3]) {
-        if x >= 0 && y >= 0 && (x as usize) < self.img.width && (y as usize) < self.img.height {
-            let i = (y as usize * self.img.width + x as usize) * 3;
-            self.img.data[i..i + 3].copy_from_slice(&c);
-        }
-    }
-    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3], thick: i64) {
-        let n = ((x1 - x0).abs().max((y1 - y0).abs()) as usize).max(1);
-        for i in 0..=n {
-            let t = i as f64 / n as f64;
-            let (x, y) = ((x0 + (x1 - x0) * t) as i64, (y0 + (y1 - y0) * t) as i64);
-            for d in 0..thick {
-                self.put(x, y + d, c);
-            }
-        }
-    }
-    fn text(&mut self, x: i64, y: i64, s: &str, scale: i64) {
-        for (k, ch) in s.chars().enumerate() {
-            let g = glyph(ch);
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..3 {
-                    if bits & (4 >> col) != 0 {
-                        for dy in 0..scale {
-                            for dx in 0..scale {
-                                self.put(
-                                    x + (k as i64 * 4 + col) * scale + dx,
-                                    y + row as i64 * scale + dy,
-                                    [40, 40, 40],
-                                );
-                            }
-                        }
-                    }
-                }
-            }
-        }
-    }
-}
-
-fn tick_label(v: f64) -> String {
-    if v == 0.0 {
-        "0".into()
-    } else if v.abs() >= 0.01 && v.abs() < 1000.0 {
-        let s = format!("{v:.3}");
-        s.trim_end_matches('0').trim_end_matches('.').to_string()
-    } else {
-        format!("{v:.1e}")
-    }
-}
-
-/// A line plot of several series over shared x: axes with tick labels, one colour each.
-/// One line of a plot: its (x, y) points and colour.
-pub type Series<'a> = (&'a [(f64, f64)], [u8; 3]);
-
-pub fn line_plot(series: &[Series], log_y: bool) -> RgbImage {
-    let (w, h, left, bottom, pad) = (720usize, 420usize, 70.0, 40.0, 20.0);
-    let mut cv = Canvas::new(w, h);
-    let pts = series
-        .iter()
-        .flat_map(|(s, _)| s.iter())
-        .filter(|p| p.1.is_finite() && (!log_y || p.1 > 0.0));
+/// `p` drawn with plotters into a 760x440 picture: axes with ticks and labels, a legend.
+pub fn line_plot(p: &Plot) -> Result<RgbImage> {
+    use plotters::prelude::*;
+    register_font();
+    let (w, h) = (760usize, 440usize);
+    let keep = |y: f64| y.is_finite() && (!p.log_y || y > 0.0);
+    let map = |y: f64| if p.log_y { y.log10() } else { y };
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for &(x, y) in pts {
-        let y = if log_y { y.log10() } else { y };
-        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    for &(x, y) in p
+        .series
+        .iter()
+        .flat_map(|s| s.1.iter())
+        .filter(|q| keep(q.1))
+    {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(map(y)), y1.max(map(y)));
     }
     if x0 > x1 {
-        return cv.img;
+        (x0, x1, y0, y1) = (0.0, 1.0, 0.0, 1.0);
     }
-    if x1 == x0 {
+    if x1 - x0 < 1e-12 {
         x1 = x0 + 1.0;
     }
-    if y1 - y0 < 1e-12 {
-        y1 = y0 + 1.0;
-    }
-    let (pw, ph) = (w as f64 - left - pad, h as f64 - bottom - pad);
-    let px = |x: f64| left + (x - x0) / (x1 - x0) * pw;
-    let py = |y: f64| pad + (1.0 - (y - y0) / (y1 - y0)) * ph;
-    for i in 0..=4 {
-        let fy = y0 + (y1 - y0) * i as f64 / 4.0;
-        cv.line((left, py(fy)), (left + pw, py(fy)), [225, 225, 225], 1);
-        let v = if log_y { 10f64.powf(fy) } else { fy };
-        cv.text(4, py(fy) as i64 - 5, &tick_label(v), 2);
-        let fx = x0 + (x1 - x0) * i as f64 / 4.0;
-        cv.line((px(fx), pad), (px(fx), pad + ph), [225, 225, 225], 1);
-        cv.text(
-            px(fx) as i64 - 10,
-            (pad + ph + 10.0) as i64,
-            &tick_label(fx),
-            2,
-        );
-    }
-    cv.line((left, pad + ph), (left + pw, pad + ph), [0, 0, 0], 2);
-    cv.line((left, pad), (left, pad + ph), [0, 0, 0], 2);
-    for (s, c) in series {
-        let mapped: Vec<(f64, f64)> = s
-            .iter()
-            .filter(|p| p.1.is_finite() && (!log_y || p.1 > 0.0))
-            .map(|&(x, y)| (px(x), py(if log_y { y.log10() } else { y })))
-            .collect();
-        for seg in mapped.windows(2) {
-            cv.line(seg[0], seg[1], *c, 2);
-        }
-        for &(x, y) in &mapped {
-            for d in -2..=2 {
-                cv.put(x as i64 + d, y as i64, *c);
-                cv.put(x as i64, y as i64 + d, *c);
+    let pad = ((y1 - y0) * 0.05).max(1e-9);
+    let (y0, y1) = (y0 - pad, y1 + pad);
+    let mut buf = vec![255u8; w * h * 3];
+    let err = |e: String| Error::Input(format!("drawing the plot '{}': {e}", p.title));
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w as u32, h as u32)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let mut chart = ChartBuilder::on(&root)
+            .caption(p.title, ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(76)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|e| err(e.to_string()))?;
+        let log_y = p.log_y;
+        let y_fmt = move |v: &f64| {
+            let v = if log_y { 10f64.powf(*v) } else { *v };
+            if v != 0.0 && (v.abs() < 0.01 || v.abs() >= 1e4) {
+                format!("{v:.1e}")
+            } else {
+                format!("{v:.3}")
             }
+        };
+        let x_fmt = |v: &f64| {
+            if v.fract().abs() < 1e-9 {
+                format!("{v:.0}")
+            } else {
+                format!("{v:.2}")
+            }
+        };
+        chart
+            .configure_mesh()
+            .x_desc(p.x_label)
+            .x_label_formatter(&x_fmt)
+            .y_desc(if p.log_y {
+                format!("{} (log scale)", p.y_label)
+            } else {
+                p.y_label.to_string()
+            })
+            .y_label_formatter(&y_fmt)
+            .label_style(("sans-serif", 13))
+            .axis_desc_style(("sans-serif", 15))
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for &(name, pts, [r, g, b]) in &p.series {
+            let colour = RGBColor(r, g, b);
+            let line: Vec<(f64, f64)> = pts
+                .iter()
+                .filter(|q| keep(q.1))
+                .map(|&(x, y)| (x, map(y)))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(line.clone(), colour.stroke_width(2)))
+                .map_err(|e| err(e.to_string()))?
+                .label(name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 22, y)], colour.stroke_width(3))
+                });
+            chart
+                .draw_series(line.iter().map(|&q| Circle::new(q, 2, colour.filled())))
+                .map_err(|e| err(e.to_string()))?;
         }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
     }
-    cv.img
+    Ok(RgbImage {
+        width: w,
+        height: h,
+        data: buf,
+    })
 }
 
 /// `img` with the boundary of `mask` (pixels whose right or lower neighbour differs) drawn in

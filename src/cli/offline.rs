@@ -422,7 +422,7 @@ impl TrainArgs {
         trained.model.extractor = Some(extractor);
         trained.model.save(&out)?;
         let plot = out.with_extension("loss.png");
-        stepp::pictures::save_png(&plot, &stepp::training::train::loss_plot(&trained.log))?;
+        stepp::pictures::save_png(&plot, &stepp::training::train::loss_plot(&trained.log)?)?;
         let st = trained.model.stats.clone().unwrap();
         let summary = serde_json::json!({
             "model": out.display().to_string(), "architecture": trained.model.architecture(),
@@ -554,10 +554,16 @@ impl EvalArgs {
                 .collect();
             stepp::pictures::save_png(
                 &p,
-                &stepp::pictures::line_plot(
-                    &[(&acc, [31, 119, 180]), (&iou, [44, 160, 44])],
-                    false,
-                ),
+                &stepp::pictures::line_plot(&stepp::pictures::Plot {
+                    title: "traversability against the labels, by threshold",
+                    x_label: "cost threshold",
+                    y_label: "score",
+                    log_y: false,
+                    series: vec![
+                        ("accuracy", &acc, [31, 119, 180]),
+                        ("IoU", &iou, [44, 160, 44]),
+                    ],
+                })?,
             )?;
         }
         if let Some(j) = json {

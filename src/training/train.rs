@@ -226,13 +226,22 @@ fn forward_layer(l: &Linear, x: &[f32], rows: usize, relu: bool) -> Vec<f32> {
 }
 
 /// The loss curves: training loss (blue) and validation loss (red) per epoch, log scale.
-pub fn loss_plot(log: &[EpochLog]) -> crate::features::preprocess::RgbImage {
+pub fn loss_plot(log: &[EpochLog]) -> Result<crate::features::preprocess::RgbImage> {
     let train: Vec<(f64, f64)> = log.iter().map(|e| (e.epoch as f64, e.train_loss)).collect();
     let val: Vec<(f64, f64)> = log
         .iter()
         .filter_map(|e| Some((e.epoch as f64, e.val_loss?)))
         .collect();
-    crate::pictures::line_plot(&[(&train, [31, 119, 180]), (&val, [214, 39, 40])], true)
+    crate::pictures::line_plot(&crate::pictures::Plot {
+        title: "autoencoder training",
+        x_label: "epoch",
+        y_label: "reconstruction loss (MSE)",
+        log_y: true,
+        series: vec![
+            ("training", &train, [31, 119, 180]),
+            ("validation (held-out frames)", &val, [214, 39, 40]),
+        ],
+    })
 }
 
 /// Mean squared error per row of x against its reconstruction.
