@@ -357,11 +357,14 @@ fn the_costmap_puts_the_trail_below_boxes_and_trees() {
         "--size",
         "112",
         "--seeded-weights",
+        "--seed",
+        "3",
     ]);
     assert!(ok, "{log}");
+    // scene 3 puts a box and a tree within sight of the held-out frames
     let truth = stepp::data::synth::ground_class(&stepp::data::synth::SynthConfig {
         frames: 40,
-        seed: 1,
+        seed: 3,
         ..Default::default()
     });
     let run = stepp::data::bag::Bag::open(&out.join("run.mcap")).unwrap();
