@@ -431,7 +431,7 @@ fn memory_stays_flat_over_a_long_run() {
         let f = Frame {
             stamp_ns: i as u64 * 100_000_000,
             rgb: rgb.clone(),
-            depth,
+            depth: Arc::new(depth),
             camera_pose: pose,
             base_pose: base,
         };

@@ -119,7 +119,7 @@ impl RunConfig {
 pub struct Frame {
     pub stamp_ns: u64,
     pub rgb: RgbImage,
-    pub depth: Depth,
+    pub depth: Arc<Depth>,
     /// odom_T_camera at the frame's stamp.
     pub camera_pose: Rigid,
     /// odom_T_base at the frame's stamp (filters are relative to the base).

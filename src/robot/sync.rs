@@ -6,6 +6,7 @@
 //! image's own stamp decides it at once: pairing adds no latency on a live robot.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use crate::data::frames::Depth;
 use crate::features::preprocess::RgbImage;
@@ -14,13 +15,14 @@ use crate::features::preprocess::RgbImage;
 pub struct Paired {
     pub stamp_ns: u64,
     pub rgb: RgbImage,
-    pub depth: Depth,
+    /// Shared: several images may pair with one depth frame, and none copies it.
+    pub depth: Arc<Depth>,
 }
 
 pub struct Synchroniser {
     tolerance_ns: u64,
     rgb: BTreeMap<u64, RgbImage>,
-    depth: BTreeMap<u64, Depth>,
+    depth: BTreeMap<u64, Arc<Depth>>,
     /// The newest depth stamp seen.
     watermark: Option<u64>,
     /// Images with no depth frame within the tolerance.
@@ -44,7 +46,7 @@ impl Synchroniser {
 
     pub fn push_depth(&mut self, stamp_ns: u64, depth: Depth) {
         self.watermark = Some(self.watermark.map_or(stamp_ns, |w| w.max(stamp_ns)));
-        self.depth.insert(stamp_ns, depth);
+        self.depth.insert(stamp_ns, Arc::new(depth));
     }
 
     /// Whether the image with this stamp still waits to be decided.
@@ -98,8 +100,7 @@ impl Synchroniser {
             Some(d) => Some(Paired {
                 stamp_ns: t,
                 rgb,
-                // several images may pair with one depth frame
-                depth: self.depth[&d].clone(),
+                depth: Arc::clone(&self.depth[&d]),
             }),
             None => {
                 self.unmatched += 1;
