@@ -506,9 +506,7 @@ pub fn run_node(
     std::thread::scope(|scope| -> Result<NodeSummary> {
         let mut worker: Option<std::thread::ScopedJoinHandle<Result<()>>> = None;
         let started = Instant::now();
-        let mut last_status = Instant::now();
-        let mut last_in = 0usize;
-        let mut last_published = 0usize;
+        let mut status = Status::new();
         let mut said: HashSet<String> = HashSet::new();
         let mut events = Events::with_capacity(16);
         let result = loop {
@@ -558,70 +556,11 @@ pub fn run_node(
             for (f, h, arrived) in world.place() {
                 queue.offer((f, h, arrived));
             }
-            // Waiting states, said once each.
             if started.elapsed() >= Duration::from_secs(3) {
-                for input in INPUTS {
-                    let topic = world.topic(input).to_string();
-                    let needed = match input {
-                        Input::CameraInfo => opts.intrinsics.is_none(),
-                        Input::Tf | Input::TfStatic => false,
-                        _ => true,
-                    };
-                    if needed && !world.seen.contains(&input) && said.insert(topic.clone()) {
-                        let seen: Vec<String> = net
-                            .topics_seen()
-                            .into_iter()
-                            .map(|(n, t)| format!("{n} ({t})"))
-                            .collect();
-                        say(&format!(
-                            "waiting: no messages on {topic} yet{}; topics seen: {}",
-                            if input == Input::CameraInfo {
-                                " (for CameraInfo)"
-                            } else {
-                                ""
-                            },
-                            if seen.is_empty() {
-                                "none".to_string()
-                            } else {
-                                seen.join(", ")
-                            }
-                        ));
-                    }
-                }
+                say_waiting(&world, &net, &mut said, say);
             }
-            if last_status.elapsed() >= opts.status_every {
-                let dt = last_status.elapsed().as_secs_f64();
-                let mut p = crate::gpu::hold(&progress);
-                let w = std::mem::take(&mut p.window);
-                let published = p.published;
-                drop(p);
-                let lat = match (
-                    percentile(&w, 0.5),
-                    percentile(&w, 0.95),
-                    percentile(&w, 0.99),
-                ) {
-                    (Some(a), Some(b), Some(c)) => {
-                        format!("latency p50 {a:.0} ms, p95 {b:.0} ms, p99 {c:.0} ms")
-                    }
-                    _ => "no frame published".into(),
-                };
-                let skipped: usize = world.summary.skipped.values().sum();
-                say(&format!(
-                    "in {:.1} images/s, processed {:.1} frames/s, {} dropped (engine busy), {} skipped, {} unpaired; {lat}",
-                    (world.summary.images_in - last_in) as f64 / dt,
-                    (published - last_published) as f64 / dt,
-                    queue.dropped(),
-                    skipped,
-                    world.sync.unmatched,
-                ));
-                for (reason, n) in &world.summary.skipped {
-                    if said.insert(format!("skip:{reason}")) {
-                        say(&format!("skipping frames: {reason} ({n} so far)"));
-                    }
-                }
-                last_in = world.summary.images_in;
-                last_published = published;
-                last_status = Instant::now();
+            if status.due(opts.status_every) {
+                status.say(&world, &progress, queue.dropped(), &mut said, say);
             }
         };
         queue.stop();
@@ -647,6 +586,105 @@ pub fn run_node(
         }
         Ok(s)
     })
+}
+
+/// Waiting states, each said once: an input with no message yet, naming what the network
+/// does publish.
+fn say_waiting(
+    world: &World,
+    net: &Network,
+    said: &mut HashSet<String>,
+    say: &(dyn Fn(&str) + Sync),
+) {
+    for input in INPUTS {
+        let needed = match input {
+            Input::CameraInfo => world.opts.intrinsics.is_none(),
+            Input::Tf | Input::TfStatic => false,
+            _ => true,
+        };
+        let topic = world.topic(input).to_string();
+        if !needed || world.seen.contains(&input) || !said.insert(topic.clone()) {
+            continue;
+        }
+        let seen: Vec<String> = net
+            .topics_seen()
+            .into_iter()
+            .map(|(n, t)| format!("{n} ({t})"))
+            .collect();
+        say(&format!(
+            "waiting: no messages on {topic} yet{}; topics seen: {}",
+            if input == Input::CameraInfo {
+                " (for CameraInfo)"
+            } else {
+                ""
+            },
+            if seen.is_empty() {
+                "none".to_string()
+            } else {
+                seen.join(", ")
+            }
+        ));
+    }
+}
+
+/// The periodic status line: rates since the last one, drops, skips, latency percentiles.
+struct Status {
+    last: Instant,
+    images_in: usize,
+    published: usize,
+}
+
+impl Status {
+    fn new() -> Status {
+        Status {
+            last: Instant::now(),
+            images_in: 0,
+            published: 0,
+        }
+    }
+
+    fn due(&self, every: Duration) -> bool {
+        self.last.elapsed() >= every
+    }
+
+    fn say(
+        &mut self,
+        world: &World,
+        progress: &std::sync::Mutex<Progress>,
+        dropped: usize,
+        said: &mut HashSet<String>,
+        say: &(dyn Fn(&str) + Sync),
+    ) {
+        let dt = self.last.elapsed().as_secs_f64();
+        let (window, published) = {
+            let mut p = crate::gpu::hold(progress);
+            (std::mem::take(&mut p.window), p.published)
+        };
+        let q = |x| percentile(&window, x);
+        let latency = match (q(0.5), q(0.95), q(0.99)) {
+            (Some(a), Some(b), Some(c)) => {
+                format!("latency p50 {a:.0} ms, p95 {b:.0} ms, p99 {c:.0} ms")
+            }
+            _ => "no frame published".into(),
+        };
+        let skipped: usize = world.summary.skipped.values().sum();
+        say(&format!(
+            "in {:.1} images/s, processed {:.1} frames/s, {dropped} dropped (engine busy), {skipped} skipped, {} unpaired; {latency}",
+            (world.summary.images_in - self.images_in) as f64 / dt,
+            (published - self.published) as f64 / dt,
+            world.sync.unmatched,
+        ));
+        for (reason, n) in &world.summary.skipped {
+            if said.insert(format!("skip:{reason}")) {
+                say(&format!("skipping frames: {reason} ({n} so far)"));
+            }
+        }
+        *self = Status {
+            last: Instant::now(),
+            images_in: world.summary.images_in,
+            published,
+        };
+    }
 }
 
 /// The engine's thread: the oldest waiting frame (the newest, at depth 1) through the
