@@ -113,6 +113,13 @@ fn stepp(args: &[&str]) -> Output {
         .unwrap()
 }
 
+/// `stepp weights fetch NAME --dir DIR --mirror MIRROR EXTRA...`
+fn fetch(name: &str, dir: &str, mirror: &str, extra: &[&str]) -> Output {
+    let mut a = vec!["weights", "fetch", name, "--dir", dir, "--mirror", mirror];
+    a.extend_from_slice(extra);
+    stepp(&a)
+}
+
 fn log(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned() + &String::from_utf8_lossy(&o.stdout)
 }
@@ -148,15 +155,7 @@ fn a_truncated_transfer_is_resumed_and_the_file_checked() {
         .insert(BACKBONE_PATH.into(), weights.clone());
     let d = scratch("resume");
     let dir = d.to_str().unwrap();
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "dinov2_vits14",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-    ]);
+    let o = fetch("dinov2_vits14", dir, &srv.url, &[]);
     assert!(o.status.success(), "{}", log(&o));
     let got = std::fs::read(d.join("dinov2_vits14_pretrain.pth")).unwrap();
     assert!(
@@ -185,15 +184,7 @@ fn a_truncated_transfer_is_resumed_and_the_file_checked() {
         "nothing else left"
     );
     // fetched again: present, checked, not downloaded
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "dinov2_vits14",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-    ]);
+    let o = fetch("dinov2_vits14", dir, &srv.url, &[]);
     assert!(
         o.status.success() && log(&o).contains("already present, checked"),
         "{}",
@@ -217,15 +208,7 @@ fn a_corrupted_or_wrong_shape_file_is_refused_and_removed() {
         .insert(BACKBONE_PATH.into(), std::fs::read(&model).unwrap());
     std::fs::remove_file(&model).unwrap();
     let dir = d.to_str().unwrap();
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "dinov2_vits14",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-    ]);
+    let o = fetch("dinov2_vits14", dir, &srv.url, &[]);
     assert_eq!(o.status.code(), Some(1), "{}", log(&o));
     assert!(
         log(&o).contains("dinov2_vits14: refused and removed: dinov2_vits14_pretrain.pth does not load as DINOv2 backbone weights"),
@@ -247,15 +230,7 @@ fn a_corrupted_or_wrong_shape_file_is_refused_and_removed() {
     let mut bytes = std::fs::read(real).unwrap();
     let path = "/RPL-CS-UCL/STEPP-Code/raw/3f1fe26/checkpoints/all_ViT_small_input_700_big_nn_checkpoint_20240827-1935.pth";
     srv.files.lock().unwrap().insert(path.into(), bytes.clone());
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "stepp-all",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-    ]);
+    let o = fetch("stepp-all", dir, &srv.url, &[]);
     assert!(
         o.status.success(),
         "the real checkpoint matches its pin: {}",
@@ -266,15 +241,7 @@ fn a_corrupted_or_wrong_shape_file_is_refused_and_removed() {
     let n = bytes.len();
     bytes[n / 2] ^= 1;
     srv.files.lock().unwrap().insert(path.into(), bytes);
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "stepp-all",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-    ]);
+    let o = fetch("stepp-all", dir, &srv.url, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(
         log(&o).contains("the manifest pins dced8595"),
@@ -300,15 +267,7 @@ fn an_unreachable_or_silent_mirror_fails_clearly_in_bounded_time() {
         .port();
     let mirror = format!("http://127.0.0.1:{port}");
     let t = Instant::now();
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "dinov2_vits14",
-        "--dir",
-        dir,
-        "--mirror",
-        &mirror,
-    ]);
+    let o = fetch("dinov2_vits14", dir, &mirror, &[]);
     assert_eq!(o.status.code(), Some(1));
     assert!(
         log(&o).contains(&format!("downloading {mirror}{BACKBONE_PATH}")),
@@ -323,17 +282,7 @@ fn an_unreachable_or_silent_mirror_fails_clearly_in_bounded_time() {
     // a server that accepts and never answers: the response timeout ends each attempt
     let srv = serve(false, true);
     let t = Instant::now();
-    let o = stepp(&[
-        "weights",
-        "fetch",
-        "dinov2_vits14",
-        "--dir",
-        dir,
-        "--mirror",
-        &srv.url,
-        "--timeout-s",
-        "1",
-    ]);
+    let o = fetch("dinov2_vits14", dir, &srv.url, &["--timeout-s", "1"]);
     assert_eq!(o.status.code(), Some(1), "{}", log(&o));
     assert!(log(&o).contains("attempt 3"), "{}", log(&o));
     assert!(
