@@ -79,38 +79,7 @@ fn with_tiny_fs(mnt: &Path, size_kb: usize, script: &str) -> Output {
     o
 }
 
-struct Fixture {
-    walk: String,
-    model: String,
-    weights: String,
-}
-
-/// A 6-frame synthetic walk and an autoencoder for the tiny test backbone (64-dim).
-fn fixture_walk(d: &Path) -> Fixture {
-    let walk = d.join("walk.mcap");
-    ok(&[
-        "synth",
-        "--out",
-        walk.to_str().unwrap(),
-        "--frames",
-        "30",
-        "--size",
-        "64x48",
-    ]);
-    let model = d.join("model.safetensors");
-    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
-        .save(&model)
-        .unwrap();
-    Fixture {
-        walk: walk.to_string_lossy().into_owned(),
-        model: model.to_string_lossy().into_owned(),
-        weights: fixture("backbone/tiny_reg/model.pth")
-            .to_string_lossy()
-            .into_owned(),
-    }
-}
-
-fn run_args<'a>(f: &'a Fixture, out: &'a str) -> Vec<&'a str> {
+fn run_args<'a>(f: &'a TinyWalk, out: &'a str) -> Vec<&'a str> {
     vec![
         "run",
         "--bag",
@@ -130,7 +99,7 @@ fn run_args<'a>(f: &'a Fixture, out: &'a str) -> Vec<&'a str> {
     ]
 }
 
-fn extract_args<'a>(f: &'a Fixture, out: &'a str) -> Vec<&'a str> {
+fn extract_args<'a>(f: &'a TinyWalk, out: &'a str) -> Vec<&'a str> {
     vec![
         "extract",
         "--bag",
@@ -173,7 +142,7 @@ fn a_full_disk_mid_run_leaves_no_output_and_says_so() {
         return;
     }
     let d = dir("run-disk");
-    let f = fixture_walk(&d);
+    let f = tiny_walk(&d);
     let mnt = d.join("mnt");
     let out = mnt.join("run.mcap");
     let out_s = out.to_string_lossy().into_owned();
@@ -202,7 +171,7 @@ fn a_full_disk_mid_extraction_resumes_to_the_same_rows() {
         return;
     }
     let d = dir("extract-disk");
-    let f = fixture_walk(&d);
+    let f = tiny_walk(&d);
     let fresh = d.join("fresh");
     ok(&extract_args(&f, fresh.to_str().unwrap()));
     let once = Dataset::open(&fresh).unwrap();
@@ -245,7 +214,7 @@ fn a_full_disk_during_train_and_export_leaves_no_half_file() {
         return;
     }
     let d = dir("train-disk");
-    let f = fixture_walk(&d);
+    let f = tiny_walk(&d);
     let ds = d.join("ds");
     ok(&extract_args(&f, ds.to_str().unwrap()));
     let mnt = d.join("mnt");
@@ -299,7 +268,7 @@ fn a_lost_or_hung_gpu_mid_run_names_the_stage_and_leaves_nothing() {
         return;
     }
     let d = dir("gpu-fault");
-    let f = fixture_walk(&d);
+    let f = tiny_walk(&d);
     let out = d.join("out");
     std::fs::create_dir_all(&out).unwrap();
     let run_out = out.join("run.mcap");

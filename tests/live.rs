@@ -161,38 +161,12 @@ impl Drop for Proc {
     }
 }
 
-struct Fixture {
-    walk: PathBuf,
-    model: PathBuf,
-    weights: PathBuf,
-}
-
-/// A 30-frame synthetic walk and an autoencoder for the tiny test backbone.
-fn fixture(d: &Path) -> Fixture {
-    let walk = d.join("walk.mcap");
-    let o = Command::new(exe())
-        .args(["synth", "--frames", "30", "--size", "64x48", "--out"])
-        .arg(&walk)
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let model = d.join("model.safetensors");
-    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
-        .save(&model)
-        .unwrap();
-    Fixture {
-        walk,
-        model,
-        weights: common::fixture("backbone/tiny_reg/model.pth"),
-    }
-}
-
-fn model_args(f: &Fixture) -> Vec<String> {
+fn model_args(f: &TinyWalk) -> Vec<String> {
     [
         "--model",
-        f.model.to_str().unwrap(),
+        f.model.as_str(),
         "--weights",
-        f.weights.to_str().unwrap(),
+        f.weights.as_str(),
         "--size",
         "56",
         "--segments",
@@ -204,7 +178,7 @@ fn model_args(f: &Fixture) -> Vec<String> {
     .to_vec()
 }
 
-fn node_args(f: &Fixture, extra: &[&str]) -> Vec<String> {
+fn node_args(f: &TinyWalk, extra: &[&str]) -> Vec<String> {
     let mut a = vec!["node".to_string()];
     a.extend(model_args(f));
     a.extend(
@@ -229,13 +203,9 @@ fn strs(v: &[String]) -> Vec<&str> {
 }
 
 /// (stamp, points) of every /stepp/cloud message `stepp run` writes for the walk.
-fn run_clouds(f: &Fixture, d: &Path) -> Vec<(u64, Vec<[f32; 4]>)> {
+fn run_clouds(f: &TinyWalk, d: &Path) -> Vec<(u64, Vec<[f32; 4]>)> {
     let out = d.join("run.mcap");
-    let mut a = vec![
-        "run".to_string(),
-        "--bag".into(),
-        f.walk.to_str().unwrap().into(),
-    ];
+    let mut a = vec!["run".to_string(), "--bag".into(), f.walk.clone()];
     a.extend(model_args(f));
     a.extend(["--out".to_string(), out.to_str().unwrap().into()]);
     let o = Command::new(exe()).args(&a).output().unwrap();
@@ -276,7 +246,7 @@ fn play_to_node_to_subscriber_equals_the_bag_runner() {
         return;
     }
     let d = scratch("equal");
-    let f = fixture(&d);
+    let f = tiny_walk(&d);
     let want = run_clouds(&f, &d);
     assert_eq!(want.len(), 30, "the bag runner processes every frame");
     let dom = domain(1);
@@ -292,14 +262,7 @@ fn play_to_node_to_subscriber_equals_the_bag_runner() {
         node.stderr()
     );
     let mut play = Proc::start(
-        &[
-            "play",
-            f.walk.to_str().unwrap(),
-            "--rate",
-            "0.5",
-            "--delay-s",
-            "1.5",
-        ],
+        &["play", f.walk.as_str(), "--rate", "0.5", "--delay-s", "1.5"],
         &dom,
     );
     let mut got: Vec<(u64, Vec<[f32; 4]>)> = vec![];
@@ -341,7 +304,7 @@ fn a_missing_topic_is_said_and_sigint_stops_the_node_cleanly() {
         return;
     }
     let d = scratch("sigint");
-    let f = fixture(&d);
+    let f = tiny_walk(&d);
     let dom = domain(2);
     let mut a = node_args(&f, &[]);
     let i = a.iter().position(|x| x == "/camera/image_raw").unwrap();
@@ -349,13 +312,7 @@ fn a_missing_topic_is_said_and_sigint_stops_the_node_cleanly() {
     let mut node = Proc::start(&strs(&a), &dom);
     // something else on the network for the node to name
     let mut play = Proc::start(
-        &[
-            "play",
-            f.walk.to_str().unwrap(),
-            "--loop",
-            "--topics",
-            "/odom",
-        ],
+        &["play", f.walk.as_str(), "--loop", "--topics", "/odom"],
         &dom,
     );
     assert!(
@@ -482,11 +439,11 @@ fn cyclone_dds_publishes_the_walk_and_reads_the_cloud() {
         return;
     }
     let d = scratch("cyclone");
-    let f = fixture(&d);
+    let f = tiny_walk(&d);
     // the walk's messages as the Python peer reads them: topic, type, time, CDR bytes
     let dump = d.join("walk.jsonl");
     let mut lines = String::new();
-    let bag = Bag::open(&f.walk).unwrap();
+    let bag = Bag::open(Path::new(&f.walk)).unwrap();
     for m in bag.messages().unwrap() {
         let m = m.unwrap();
         if m.topic().starts_with("/ground_truth") {
@@ -576,7 +533,7 @@ fn a_foxglove_client_receives_the_cost_image() {
     use tungstenite::Message;
     use tungstenite::client::IntoClientRequest;
     let d = scratch("foxglove");
-    let f = fixture(&d);
+    let f = tiny_walk(&d);
     let dom = domain(5);
     let node = Proc::start(
         &strs(&node_args(
@@ -603,7 +560,7 @@ fn a_foxglove_client_receives_the_cost_image() {
     if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
         s.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
     }
-    let _play = Proc::start(&["play", f.walk.to_str().unwrap()], &dom);
+    let _play = Proc::start(&["play", f.walk.as_str()], &dom);
     let t = Instant::now();
     let mut cost_channel = None;
     let mut got = None;
@@ -661,7 +618,7 @@ fn a_foxglove_client_receives_the_cost_image() {
 #[test]
 fn bad_network_settings_fail_clearly() {
     let d = scratch("bad");
-    let f = fixture(&d);
+    let f = tiny_walk(&d);
     let run = |args: &[&str], env: &[(&str, &str)]| {
         let mut c = Command::new(exe());
         c.args(args);
@@ -674,7 +631,7 @@ fn bad_network_settings_fail_clearly() {
             String::from_utf8_lossy(&o.stderr).into_owned(),
         )
     };
-    let walk = f.walk.to_str().unwrap();
+    let walk = f.walk.as_str();
     let (code, err) = run(&["play", walk], &[("ROS_DOMAIN_ID", "999")]);
     assert_eq!(code, Some(1));
     assert!(

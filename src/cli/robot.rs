@@ -87,9 +87,9 @@ impl RunArgs {
 /// ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (Jazzy) are honoured, `--localhost` forces it.
 #[derive(clap::Args)]
 pub struct Ros2Args {
-    /// The node's name.
-    #[arg(long, default_value = "stepp")]
-    pub node_name: String,
+    /// The node's name (default: stepp for the node, stepp_play for play).
+    #[arg(long)]
+    pub node_name: Option<String>,
     /// The node's namespace (relative topic names resolve in it).
     #[arg(long, default_value = "/")]
     pub namespace: String,
@@ -100,11 +100,7 @@ pub struct Ros2Args {
 
 impl Ros2Args {
     fn options(&self, default_name: &str) -> Result<NetworkOptions> {
-        let name = if self.node_name == "stepp" {
-            default_name
-        } else {
-            &self.node_name
-        };
+        let name = self.node_name.as_deref().unwrap_or(default_name);
         let mut o = NetworkOptions::from_env(name, &self.namespace)?;
         o.localhost_only |= self.localhost;
         Ok(o)

@@ -140,6 +140,13 @@ const INPUTS: [Input; 6] = [
     Input::TfStatic,
 ];
 
+/// Why a paired image cannot be placed (yet).
+struct Unplaced {
+    reason: String,
+    /// Waiting cannot change it: skip at once.
+    for_good: bool,
+}
+
 /// A paired image waiting to be placed.
 struct Pending {
     pair: Paired,
@@ -285,33 +292,46 @@ impl World {
         self.tf.lookup(child, image_frame, t)
     }
 
-    /// Why an image at `t` in `frame` cannot be placed yet, if it cannot.
-    fn why_not(&self, frame: &str, t: u64) -> Option<String> {
+    /// The camera's extrinsic for an image at `t` in `frame`, once everything needed to
+    /// place it is known; else why not, and whether waiting could still change that.
+    fn placement(&self, frame: &str, t: u64) -> std::result::Result<Rigid, Unplaced> {
+        let wait = |reason: String| Unplaced {
+            reason,
+            for_good: false,
+        };
         let Some((t0, _)) = self.trajectory.range() else {
-            return Some("no odometry yet".into());
+            return Err(wait("no odometry yet".into()));
         };
         if self.camera.is_none() {
-            return Some("no CameraInfo yet".into());
+            return Err(wait("no CameraInfo yet".into()));
         }
         if t < t0 {
-            return Some("before the first odometry".into());
+            // odometry only moves forward: this can never change
+            return Err(Unplaced {
+                reason: "before the first odometry".into(),
+                for_good: true,
+            });
         }
         if self.trajectory.at(t).is_none() {
-            return Some("odometry did not reach the image stamp in time".into());
-        }
-        if self.extrinsic(frame, t).is_none() {
-            return Some(format!(
-                "no TF from the odometry frame '{}' to the image frame '{frame}'",
-                self.child_frame.as_deref().unwrap_or("?")
+            return Err(wait(
+                "odometry did not reach the image stamp in time".into(),
             ));
         }
-        let depth = self.depth_frame.as_deref()?;
-        let same = depth.trim_start_matches('/') == frame.trim_start_matches('/');
-        (!same && self.tf.lookup(frame, depth, t).is_none()).then(|| {
-            format!(
-                "depth frame '{depth}' is not the image frame '{frame}' and no TF connects them"
-            )
-        })
+        let Some(extrinsic) = self.extrinsic(frame, t) else {
+            return Err(wait(format!(
+                "no TF from the odometry frame '{}' to the image frame '{frame}'",
+                self.child_frame.as_deref().unwrap_or("?")
+            )));
+        };
+        if let Some(depth) = self.depth_frame.as_deref() {
+            let same = depth.trim_start_matches('/') == frame.trim_start_matches('/');
+            if !same && self.tf.lookup(frame, depth, t).is_none() {
+                return Err(wait(format!(
+                    "depth frame '{depth}' is not the image frame '{frame}' and no TF connects them"
+                )));
+            }
+        }
+        Ok(extrinsic)
     }
 
     /// Place every waiting image whose poses are known; those that waited longer than
@@ -321,18 +341,14 @@ impl World {
         let mut out = vec![];
         for p in std::mem::take(&mut self.pending) {
             let t = p.pair.stamp_ns;
-            let frame = &p.header.frame_id;
-            match self.why_not(frame, t) {
-                // before the first odometry can never change: skip at once
-                Some(r) if r.starts_with("before") || p.arrived.elapsed() >= wait => self.skip(r),
-                Some(_) => self.pending.push(p),
-                None => {
-                    let extrinsic = self.extrinsic(frame, t).unwrap();
-                    match Frame::place(p.pair, &self.trajectory, &extrinsic) {
-                        Some(f) => out.push((f, p.header, p.arrived)),
-                        None => self.skip("odometry did not reach the image stamp in time".into()),
-                    }
-                }
+            match self.placement(&p.header.frame_id, t) {
+                Err(u) if u.for_good || p.arrived.elapsed() >= wait => self.skip(u.reason),
+                Err(_) => self.pending.push(p),
+                // `placement` checked that the odometry covers `t`
+                Ok(extrinsic) => match Frame::place(p.pair, &self.trajectory, &extrinsic) {
+                    Some(f) => out.push((f, p.header, p.arrived)),
+                    None => self.skip("odometry did not reach the image stamp in time".into()),
+                },
             }
         }
         out

@@ -9,6 +9,7 @@ use std::time::Duration;
 
 use ros2_client::dds::rustdds;
 use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions};
+use rustdds::bytes::Bytes;
 use rustdds::no_key::{Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
 use rustdds::policy::{Durability, History, Reliability};
 use rustdds::{QosPolicies, QosPolicyBuilder, RepresentationIdentifier, TopicKind};
@@ -16,8 +17,9 @@ use rustdds::{QosPolicies, QosPolicyBuilder, RepresentationIdentifier, TopicKind
 use crate::error::{Error, Result};
 
 /// A message as raw CDR, encapsulation header first (exactly what an MCAP record holds).
+/// `Bytes`, so that handing it to RustDDS (and its history) slices instead of copying.
 #[derive(Clone, Debug)]
-pub struct RawCdr(pub Vec<u8>);
+pub struct RawCdr(pub Bytes);
 
 /// RustDDS strips the encapsulation header off incoming payloads and adds one to outgoing
 /// ones; this adapter puts it back on the way in and takes ours off on the way out.
@@ -47,7 +49,7 @@ impl<'de> Decode<'de, RawCdr> for RawDecoder {
         v.extend_from_slice(&encoding.to_bytes());
         v.extend_from_slice(&[0, 0]);
         v.extend_from_slice(input);
-        Ok(RawCdr(v))
+        Ok(RawCdr(v.into()))
     }
 }
 
@@ -75,9 +77,9 @@ impl SerializerAdapter<RawCdr> for RawAdapter {
     fn output_encoding() -> RepresentationIdentifier {
         RepresentationIdentifier::CDR_LE
     }
-    fn to_bytes(value: &RawCdr) -> std::result::Result<rustdds::bytes::Bytes, RawError> {
+    fn to_bytes(value: &RawCdr) -> std::result::Result<Bytes, RawError> {
         match value.0.get(..2) {
-            Some([0, 1]) => Ok(rustdds::bytes::Bytes::copy_from_slice(&value.0[4..])),
+            Some([0, 1]) if value.0.len() >= 4 => Ok(value.0.slice(4..)),
             _ => Err(RawError(
                 "only little-endian CDR (encapsulation 0x0001) is published".into(),
             )),
@@ -301,7 +303,7 @@ pub fn ros_type(dds: &str) -> String {
 
 /// Publish one raw message; a full reliable history does not stop the node.
 pub fn publish(w: &RawWriter, data: Vec<u8>, topic: &str) -> Result<()> {
-    w.write(RawCdr(data), None)
+    w.write(RawCdr(data.into()), None)
         .map_err(|e| net_error(&format!("publishing on {topic}"), format!("{e:?}")))
 }
 
@@ -311,7 +313,7 @@ pub fn take_all(r: &RawReader, topic: &str) -> Result<Vec<Vec<u8>>> {
     let mut out = vec![];
     loop {
         match r.try_take_one() {
-            Ok(Some(m)) => out.push(m.sample.0),
+            Ok(Some(m)) => out.push(Vec::from(m.sample.0)),
             Ok(None) => return Ok(out),
             Err(e) => return Err(net_error(&format!("reading {topic}"), format!("{e:?}"))),
         }

@@ -106,44 +106,26 @@ impl<W: Write + Seek> RunWriter<W> {
     /// `out` names the file in errors.
     pub fn new(sink: W, out: &Path) -> Result<RunWriter<W>> {
         let mut w = mcap::Writer::new(sink).map_err(|e| write_error(out, e))?;
-        let err = |e| write_error(out, e);
-        let meta = BTreeMap::new();
-        let img_s = w
-            .add_schema(Image::SCHEMA, "ros2msg", schemas::image().as_bytes())
-            .map_err(err)?;
-        let cimg_s = w
-            .add_schema(
-                CompressedImage::SCHEMA,
-                "ros2msg",
-                schemas::compressed_image().as_bytes(),
-            )
-            .map_err(err)?;
-        let pc_s = w
-            .add_schema(
-                POINTCLOUD2_SCHEMA,
-                "ros2msg",
-                schemas::pointcloud2().as_bytes(),
-            )
-            .map_err(err)?;
-        let grid_s = w
-            .add_schema(
-                OCCUPANCY_GRID_SCHEMA,
-                "ros2msg",
-                schemas::occupancy_grid().as_bytes(),
-            )
-            .map_err(err)?;
-        let costmap_c = w
-            .add_channel(grid_s, COSTMAP_TOPIC, "cdr", &meta)
-            .map_err(err)?;
-        let cost_c = w
-            .add_channel(img_s, COST_TOPIC, "cdr", &meta)
-            .map_err(err)?;
-        let overlay_c = w
-            .add_channel(cimg_s, OVERLAY_TOPIC, "cdr", &meta)
-            .map_err(err)?;
-        let cloud_c = w
-            .add_channel(pc_s, CLOUD_TOPIC, "cdr", &meta)
-            .map_err(err)?;
+        // one schema and one channel per output topic, schemas embedded for Foxglove and ROS
+        let mut channel = |schema: &str, text: String, topic: &str| -> Result<u16> {
+            let s = w
+                .add_schema(schema, "ros2msg", text.as_bytes())
+                .map_err(|e| write_error(out, e))?;
+            w.add_channel(s, topic, "cdr", &BTreeMap::new())
+                .map_err(|e| write_error(out, e))
+        };
+        let costmap_c = channel(
+            OCCUPANCY_GRID_SCHEMA,
+            schemas::occupancy_grid(),
+            COSTMAP_TOPIC,
+        )?;
+        let cost_c = channel(Image::SCHEMA, schemas::image(), COST_TOPIC)?;
+        let overlay_c = channel(
+            CompressedImage::SCHEMA,
+            schemas::compressed_image(),
+            OVERLAY_TOPIC,
+        )?;
+        let cloud_c = channel(POINTCLOUD2_SCHEMA, schemas::pointcloud2(), CLOUD_TOPIC)?;
         Ok(RunWriter {
             w,
             out: out.to_path_buf(),

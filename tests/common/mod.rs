@@ -164,3 +164,32 @@ pub fn tiny_engine_config() -> stepp::engine::EngineConfig {
 pub fn tiny_vit() -> stepp::features::VitWeights {
     stepp::features::VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap()
 }
+
+/// A 30-frame 64x48 synthetic walk, a seeded 64-32-64 autoencoder for the tiny test
+/// backbone and that backbone's weights, as paths for command lines.
+pub struct TinyWalk {
+    pub walk: String,
+    pub model: String,
+    pub weights: String,
+}
+
+/// `TinyWalk` in `d` (the walk rendered by `stepp synth`).
+pub fn tiny_walk(d: &std::path::Path) -> TinyWalk {
+    let walk = d.join("walk.mcap");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_stepp"))
+        .args(["synth", "--frames", "30", "--size", "64x48", "--out"])
+        .arg(&walk)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let model = d.join("model.safetensors");
+    stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64])
+        .save(&model)
+        .unwrap();
+    let s = |p: std::path::PathBuf| p.to_string_lossy().into_owned();
+    TinyWalk {
+        walk: s(walk),
+        model: s(model),
+        weights: s(fixture("backbone/tiny_reg/model.pth")),
+    }
+}
