@@ -618,8 +618,11 @@ fn say_waiting(
             Input::Tf | Input::TfStatic => false,
             _ => true,
         };
-        let topic = world.topic(input).to_string();
-        if !needed || world.seen.contains(&input) || !said.insert(topic.clone()) {
+        if !needed || world.seen.contains(&input) {
+            continue;
+        }
+        let topic = world.topic(input);
+        if !said.insert(topic.to_string()) {
             continue;
         }
         let seen: Vec<String> = net
