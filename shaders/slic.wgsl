@@ -2,12 +2,23 @@
 // fixed-point CIELAB, integer cluster centres, each centre claiming its (2S+1)^2 window
 // by an atomic minimum over (distance << 16 | cluster), centres updated from exact integer
 // sums. Integer arithmetic throughout, so the result does not depend on atomic order.
+//
+// Two assignment kernels compute the same minimum. `assign` (the window pass): a workgroup
+// per centre walks its window, atomicMin per pixel. `assign_gather` (gSLICr's shape): the
+// centres are first binned by position into S x S cells (`bin_centers`); then each pixel
+// scans the centres of its 3x3 neighbouring cells and writes its own winner, no atomics.
+// A centre whose window holds the pixel (|dy|, |dx| <= S) always sits in one of those
+// nine cells, so both kernels see the same candidates and give identical labels.
 
 struct Params {
     width: u32,
     height: u32,
     clusters: u32,
     step: i32,   // S
+    bins_x: u32, // centre bins per row, (width - 1) / S + 1
+    bins_y: u32,
+    _p0: u32,
+    _p1: u32,
 }
 
 struct Center {
@@ -30,6 +41,8 @@ struct Center {
 @group(0) @binding(6) var<storage, read_write> best: array<atomic<u32>>;
 @group(0) @binding(7) var<storage, read_write> sums: array<atomic<u32>>; // 6 per cluster
 @group(0) @binding(8) var<storage, read_write> labels: array<u32>;
+// The centre bins: count[nb] | start[nb + 1] | slot[K] | order[K], nb = bins_x * bins_y.
+@group(0) @binding(9) var<storage, read_write> bins: array<atomic<u32>>;
 
 const LAB_OFFSET: u32 = 256u;
 const MATRIX_OFFSET: u32 = 8449u; // 256 + 8193
@@ -162,4 +175,77 @@ fn seed_colors(@builtin(global_invocation_id) gid: vec3<u32>) {
     c.a = v.y;
     c.b = v.z;
     centers[k] = c;
+}
+
+fn bin_of(c: Center) -> u32 {
+    return u32(c.y / p.step) * p.bins_x + u32(c.x / p.step);
+}
+
+// One workgroup: counting sort of the centres by bin. The order inside a bin is whatever
+// the atomics give; the pixels' minimum does not depend on it.
+@compute @workgroup_size(256, 1, 1)
+fn bin_centers(@builtin(local_invocation_id) lid: vec3<u32>) {
+    let nb = p.bins_x * p.bins_y;
+    let start = nb;
+    let slot = 2u * nb + 1u;
+    let order = slot + p.clusters;
+    for (var b = lid.x; b < nb; b += 256u) {
+        atomicStore(&bins[b], 0u);
+    }
+    storageBarrier();
+    workgroupBarrier();
+    for (var k = lid.x; k < p.clusters; k += 256u) {
+        atomicStore(&bins[slot + k], atomicAdd(&bins[bin_of(centers[k])], 1u));
+    }
+    storageBarrier();
+    workgroupBarrier();
+    if lid.x == 0u {
+        var total = 0u;
+        for (var b = 0u; b < nb; b++) {
+            atomicStore(&bins[start + b], total);
+            total += atomicLoad(&bins[b]);
+        }
+        atomicStore(&bins[start + nb], total);
+    }
+    storageBarrier();
+    workgroupBarrier();
+    for (var k = lid.x; k < p.clusters; k += 256u) {
+        let at = atomicLoad(&bins[start + bin_of(centers[k])]) + atomicLoad(&bins[slot + k]);
+        atomicStore(&bins[order + at], k);
+    }
+}
+
+// One invocation per pixel: the nearest centre among those of the 3x3 neighbouring bins.
+@compute @workgroup_size(64, 1, 1)
+fn assign_gather(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_id(gid, nwg);
+    if i >= p.width * p.height {
+        return;
+    }
+    let nb = p.bins_x * p.bins_y;
+    let start = nb;
+    let order = 2u * nb + 1u + p.clusters;
+    let y = i32(i / p.width);
+    let x = i32(i % p.width);
+    let v = unpack(lab[i]);
+    let by = y / p.step;
+    let bx = x / p.step;
+    var winner = 0xffffffffu;
+    for (var gy = max(by - 1, 0); gy <= min(by + 1, i32(p.bins_y) - 1); gy++) {
+        for (var gx = max(bx - 1, 0); gx <= min(bx + 1, i32(p.bins_x) - 1); gx++) {
+            let b = u32(gy) * p.bins_x + u32(gx);
+            let end = atomicLoad(&bins[start + b + 1u]);
+            for (var j = atomicLoad(&bins[start + b]); j < end; j++) {
+                let k = atomicLoad(&bins[order + j]);
+                let c = centers[k];
+                let dy = abs(y - c.y);
+                let dx = abs(x - c.x);
+                if dy <= p.step && dx <= p.step {
+                    let dist = u32(abs(v.x - c.l) + abs(v.y - c.a) + abs(v.z - c.b)) + spatial[u32(dy + dx)];
+                    winner = min(winner, (dist << 16u) | k);
+                }
+            }
+        }
+    }
+    atomicStore(&best[i], winner);
 }

@@ -30,6 +30,59 @@ impl BackendKind {
     }
 }
 
+/// What `--backend` asks for: a backend, or `auto`, the fastest one this machine has.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendChoice {
+    Auto,
+    Wgpu,
+    Onnx,
+    Cpu,
+}
+
+impl BackendChoice {
+    /// The backend named, when one is (not `auto`).
+    pub fn named(self) -> Option<BackendKind> {
+        match self {
+            BackendChoice::Auto => None,
+            BackendChoice::Wgpu => Some(BackendKind::Wgpu),
+            BackendChoice::Onnx => Some(BackendKind::Onnx),
+            BackendChoice::Cpu => Some(BackendKind::Cpu),
+        }
+    }
+
+    /// The backend to run, and one line saying which and why. `auto`: the WGSL backbone on
+    /// a real GPU; on a CPU adapter (lavapipe), ONNX Runtime when its library can be loaded
+    /// (its CPU kernels run the backbone ~25x faster than WGSL on lavapipe, README
+    /// "Performance"), else WGSL.
+    pub fn resolve(self, gpu: &Gpu) -> (BackendKind, String) {
+        let adapter = &gpu.info.name;
+        let chosen = |k: BackendKind, why: String| (k, format!("backend: {} ({why})", k.name()));
+        if let Some(k) = self.named() {
+            return chosen(k, format!("--backend {}", k.name()));
+        }
+        match self {
+            BackendChoice::Auto if !gpu.is_cpu_adapter() => chosen(
+                BackendKind::Wgpu,
+                format!("auto: {adapter} is a GPU, the WGSL kernels run there"),
+            ),
+            _ => match crate::onnx::runtime::version() {
+                Ok(v) => chosen(
+                    BackendKind::Onnx,
+                    format!(
+                        "auto: {adapter} is a CPU adapter and ONNX Runtime {v} is here, ~25x faster on a CPU; --backend wgpu to use the WGSL kernels"
+                    ),
+                ),
+                Err(e) => chosen(
+                    BackendKind::Wgpu,
+                    format!(
+                        "auto: {adapter} is a CPU adapter, but ONNX Runtime, ~25x faster there, cannot be loaded: {e}"
+                    ),
+                ),
+            },
+        }
+    }
+}
+
 /// A backbone that runs off the engine's GPU pipeline and hands features back to the host.
 pub enum HostBackbone {
     Onnx {

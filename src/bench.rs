@@ -122,6 +122,7 @@ pub fn run(
             );
         }
     }
+    let slic = slic_rows(&gpu, &opts.sizes)?;
     let ae = Autoencoder::seeded(&Autoencoder::PAPER_WIDTHS);
     let (cw, ch) = (1280, 720);
     let cam = RgbImage {
@@ -181,8 +182,54 @@ pub fn run(
         "adapter": gpu.info.name, "backend": format!("{:?}", gpu.info.backend),
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),
         "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
-        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "results": rows,
+        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "slic": slic,
+        "results": rows,
     }))
+}
+
+/// SLIC alone at each size with every kernel (the paper's 400 superpixels, compactness 15),
+/// min of 3 after a warm-up: the GPU kernels' dispatches (input written beforehand), and
+/// native SLIC on the host with all its threads.
+fn slic_rows(gpu: &Arc<Gpu>, sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
+    use crate::segments::native::NativeSlic;
+    use crate::segments::slic::{GpuSlic, SlicKernel};
+    let mut rows = vec![];
+    for &size in sizes {
+        let img: Vec<u8> = (0..size * size * 3)
+            .map(|i| {
+                (((i / 3) % size * 255 / size + (i / 3 / size) * 97 / size + i % 3 * 40) % 256)
+                    as u8
+            })
+            .collect();
+        let mut parts = vec![];
+        for kernel in SlicKernel::ALL {
+            let mut times = vec![];
+            for _ in 0..4 {
+                let t = match kernel {
+                    SlicKernel::Native => {
+                        let slic = NativeSlic::new(SlicParams::default())?;
+                        let t = Instant::now();
+                        slic.segment(&img, size, size)?;
+                        t.elapsed()
+                    }
+                    k => {
+                        let slic = GpuSlic::with_kernel(gpu.clone(), SlicParams::default(), k)?;
+                        let plan = slic.plan(size, size)?;
+                        slic.write_frame(&plan, &img)?;
+                        let t = Instant::now();
+                        gpu.run("SLIC bench", &plan.steps)?;
+                        t.elapsed()
+                    }
+                };
+                times.push(t.as_secs_f64() * 1e3);
+            }
+            let (min, _) = min_median(times[1..].to_vec());
+            parts.push(format!("{} {min:.1} ms", kernel.name()));
+            rows.push(serde_json::json!({"size": size, "kernel": kernel.name(), "min_ms": min}));
+        }
+        println!("slic {size}x{size} (400 superpixels): {}", parts.join(", "));
+    }
+    Ok(rows)
 }
 
 /// What one engine's row is reported against.

@@ -40,6 +40,8 @@ pub struct DemoOptions {
     pub split: Split,
     pub calibration: crate::autoencoder::Calibration,
     pub epochs: usize,
+    /// Who computes the backbone features (resolved from `--backend`).
+    pub backend: crate::backend::BackendKind,
 }
 
 /// The cost of one scene class on the held-out frames.
@@ -90,7 +92,7 @@ pub struct DemoReport {
 /// Run the demo into `opts.out`; `log` gets one line per step.
 pub fn run(
     gpu: Arc<Gpu>,
-    weights: &VitWeights,
+    weights: &Arc<VitWeights>,
     label: &str,
     opts: &DemoOptions,
     log: &mut dyn FnMut(&str),
@@ -131,7 +133,7 @@ pub fn run(
     let extractor = serde_json::json!({"backbone": label, "size": size, "segments": segments});
     let engine = Stepp::features_only(
         gpu.clone(),
-        crate::engine::BackboneSource::Wgpu(weights),
+        crate::engine::BackboneSource::of(opts.backend, weights),
         cfg.clone(),
     )?;
     let selected: Vec<u64> = walk
@@ -185,7 +187,12 @@ pub fn run(
     let mut run_cfg = cfg.clone();
     run_cfg.cost = CostSettings::for_model(Some(stats.clone()), None)?;
     let cost_settings = run_cfg.cost.clone();
-    let engine = Stepp::new(gpu.clone(), weights, model, run_cfg)?;
+    let engine = Stepp::with_backend(
+        gpu.clone(),
+        crate::engine::BackboneSource::of(opts.backend, weights),
+        model,
+        run_cfg,
+    )?;
     let pipeline = Arc::new(Pipeline::new(
         engine,
         walk.camera.clone(),

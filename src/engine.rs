@@ -13,12 +13,14 @@ use crate::cost::CostSettings;
 use crate::cost::gpu::{CostInputs, cost_pass};
 use crate::error::{Error, Result};
 use crate::features::backbone::{Backbone, Plan};
+use crate::features::gpu_preprocess::{PreprocessPass, preprocess_pass};
 use crate::features::preprocess::{RgbImage, normalize, resize_linear};
 use crate::features::vit::{PATCH, VitConfig, VitWeights, check_input_size};
 use crate::gpu::{Gpu, Precision, Step};
 use crate::segments::SlicParams;
+use crate::segments::native::NativeSlic;
 use crate::segments::pooling::{PoolingInputs, pooling_pass, pooling_shader};
-use crate::segments::slic::{GpuSlic, SlicPlan};
+use crate::segments::slic::{GpuSlic, SlicKernel, SlicPlan};
 
 #[derive(Clone, Debug)]
 pub struct EngineConfig {
@@ -32,6 +34,9 @@ pub struct EngineConfig {
 struct FramePlan {
     /// The WGSL backbone's plan (None with a host backbone).
     backbone: Option<Arc<Plan>>,
+    /// Resize + normalise on the GPU from the camera's RGB8 bytes, when nothing on the host
+    /// needs the resized image (a WGSL backbone and SLIC on the GPU).
+    preprocess: Option<PreprocessPass>,
     /// (grid cells x dim) f32 features: the backbone plan's, or the engine's own buffer
     /// that a host backbone's features are written into.
     features: wgpu::Buffer,
@@ -63,12 +68,17 @@ type Held<'a> = (
 
 /// A frame made ready on the host, before any shared GPU buffer is touched.
 struct Prepared {
+    /// The resized image (empty when the GPU resizes).
     small: RgbImage,
-    /// The backbone's normalised input (WGSL backbone) or its features (host backbone).
+    /// The backbone's normalised input (WGSL backbone), its features (host backbone), or
+    /// nothing (the GPU preprocesses).
     input: Vec<f32>,
     preprocess_ms: f64,
     /// Time in the host backbone (0 with the WGSL one).
     host_backbone_ms: f64,
+    /// Segment labels and their count, when SLIC runs natively on the host.
+    segments: Option<(Vec<u32>, u32)>,
+    native_slic_ms: f64,
 }
 
 /// A frame's results.
@@ -137,6 +147,13 @@ pub struct Stepp {
     pub vit: VitConfig,
     pub precision: Precision,
     pub slic: GpuSlic,
+    /// Set when SLIC runs on the host (CPU adapters): the GPU plan's SLIC steps are skipped
+    /// and its labels written in their place.
+    pub native_slic: Option<NativeSlic>,
+    /// Resize + normalise on the GPU where nothing on the host needs the resized image
+    /// (default true; false keeps them on the host, for comparisons). Set before the first
+    /// frame of a camera size: plans are built once.
+    pub gpu_preprocessing: bool,
     /// None for an engine that only extracts segment features (`stepp extract`).
     pub autoencoder: Option<GpuAutoencoder>,
     pub config: EngineConfig,
@@ -191,7 +208,12 @@ impl Stepp {
             vit,
             precision,
             slic: GpuSlic::new(gpu.clone(), config.slic.clone())?,
+            native_slic: match SlicKernel::for_adapter(&gpu) {
+                SlicKernel::Native => Some(NativeSlic::new(config.slic.clone())?),
+                _ => None,
+            },
             autoencoder: None,
+            gpu_preprocessing: true,
             gpu,
             config,
             plans: Mutex::new(HashMap::new()),
@@ -231,6 +253,23 @@ impl Stepp {
             None => None,
         };
         let slic = self.slic.plan(s, s)?;
+        let preprocess = match &backbone {
+            // (a camera buffer over the binding limit stays on the host path)
+            Some(b)
+                if self.native_slic.is_none()
+                    && self.gpu_preprocessing
+                    && (cam_w * cam_h * 3) as u64 <= gpu.limits.max_storage_buffer_binding_size =>
+            {
+                Some(preprocess_pass(
+                    gpu,
+                    (cam_w, cam_h),
+                    (s, s),
+                    &b.input,
+                    &slic.rgb,
+                )?)
+            }
+            _ => None,
+        };
         let dim = self.vit.embed_dim;
         let features = match &backbone {
             Some(p) => p.features.clone(),
@@ -291,6 +330,7 @@ impl Stepp {
         };
         let plan = Arc::new(FramePlan {
             backbone,
+            preprocess,
             features,
             slic,
             head,
@@ -311,11 +351,30 @@ impl Stepp {
         Ok(plan)
     }
 
-    /// Resize and normalise (and run a host backbone): work that needs no shared buffer,
-    /// so concurrent callers overlap here.
-    fn prepare(&self, img: &RgbImage) -> Result<Prepared> {
+    /// Whether frames of this camera size are resized and normalised on the GPU.
+    pub fn preprocesses_on_gpu(&self, cam_w: usize, cam_h: usize) -> Result<bool> {
+        Ok(self.plan(cam_w, cam_h)?.preprocess.is_some())
+    }
+
+    /// Resize and normalise (and run a host backbone and native SLIC): work that needs no
+    /// shared buffer, so concurrent callers overlap here. Nothing, when the GPU preprocesses.
+    fn prepare(&self, plan: &FramePlan, img: &RgbImage) -> Result<Prepared> {
         let s = self.config.size;
         let t0 = Instant::now();
+        if plan.preprocess.is_some() {
+            return Ok(Prepared {
+                small: RgbImage {
+                    width: 0,
+                    height: 0,
+                    data: vec![],
+                },
+                input: vec![],
+                preprocess_ms: 0.0,
+                host_backbone_ms: 0.0,
+                segments: None,
+                native_slic_ms: 0.0,
+            });
+        }
         let small = resize_linear(img, s, s);
         let input = normalize(&small);
         let t1 = Instant::now();
@@ -323,15 +382,18 @@ impl Stepp {
             Some(host) => host.features(&input, s, s)?,
             None => input,
         };
+        let t2 = Instant::now();
+        let segments = match &self.native_slic {
+            Some(slic) => Some(slic.segment(&small.data, s, s)?),
+            None => None,
+        };
         Ok(Prepared {
             small,
             input,
             preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
-            host_backbone_ms: if self.host_backbone.is_some() {
-                t1.elapsed().as_secs_f64() * 1e3
-            } else {
-                0.0
-            },
+            host_backbone_ms: (t2 - t1).as_secs_f64() * 1e3,
+            segments,
+            native_slic_ms: t2.elapsed().as_secs_f64() * 1e3,
         })
     }
 
@@ -350,13 +412,40 @@ impl Stepp {
         &self,
         plan: &FramePlan,
         head: &[Step],
+        img: &RgbImage,
         frame: &Prepared,
         times: Option<&mut StageTimes>,
     ) -> Result<()> {
-        self.slic.write_frame(&plan.slic, &frame.small.data)?;
+        let preprocess_steps: &[Step] = match &plan.preprocess {
+            Some(pass) => {
+                pass.write(&self.gpu, img)?;
+                self.slic.write_seeds(&plan.slic);
+                std::slice::from_ref(&pass.step)
+            }
+            None => &[],
+        };
+        // Native SLIC's labels take the place of the GPU's; its steps are skipped.
+        let slic_steps: &[Step] = match &frame.segments {
+            Some((labels, count)) => {
+                let q = &self.gpu.queue;
+                q.write_buffer(&plan.slic.segments, 0, bytemuck::cast_slice(labels));
+                q.write_buffer(
+                    &plan.slic.count,
+                    (plan.slic.count_index * 4) as u64,
+                    bytemuck::bytes_of(count),
+                );
+                &[]
+            }
+            None if plan.preprocess.is_some() => &plan.slic.steps,
+            None => {
+                self.slic.write_frame(&plan.slic, &frame.small.data)?;
+                &plan.slic.steps
+            }
+        };
         // A host backbone's features go straight into the features buffer; the WGSL
         // backbone's steps are skipped.
         let backbone_steps: &[Step] = match (&self.backbone, &plan.backbone) {
+            (Some(_), Some(p)) if plan.preprocess.is_some() => &p.steps,
             (Some(b), Some(p)) => {
                 b.write_input(p, &frame.input)?;
                 &p.steps
@@ -380,19 +469,22 @@ impl Stepp {
         match times {
             None => {
                 let mut enc = self.gpu.device.create_command_encoder(&Default::default());
+                self.gpu.encode_into(&mut enc, preprocess_steps);
                 self.gpu.encode_into(&mut enc, backbone_steps);
-                self.gpu.encode_into(&mut enc, &plan.slic.steps);
+                self.gpu.encode_into(&mut enc, slic_steps);
                 count_copy(&mut enc);
                 self.gpu.encode_into(&mut enc, head);
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("processing a frame", Some(idx))?;
             }
             Some(t) => {
-                t.preprocess = frame.preprocess_ms;
+                let p = Instant::now();
+                self.gpu.run("preprocessing", preprocess_steps)?;
+                t.preprocess = frame.preprocess_ms + p.elapsed().as_secs_f64() * 1e3;
                 let a = Instant::now();
                 self.gpu.run("backbone", backbone_steps)?;
                 let b = Instant::now();
-                self.gpu.run("SLIC", &plan.slic.steps)?;
+                self.gpu.run("SLIC", slic_steps)?;
                 let c = Instant::now();
                 let mut enc = self.gpu.device.create_command_encoder(&Default::default());
                 count_copy(&mut enc);
@@ -400,9 +492,8 @@ impl Stepp {
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("pooling, autoencoder and cost", Some(idx))?;
                 let d = Instant::now();
-                let host = frame.host_backbone_ms;
-                t.backbone = (b - a).as_secs_f64() * 1e3 + host;
-                t.slic = (c - b).as_secs_f64() * 1e3;
+                t.backbone = (b - a).as_secs_f64() * 1e3 + frame.host_backbone_ms;
+                t.slic = (c - b).as_secs_f64() * 1e3 + frame.native_slic_ms;
                 t.head = (d - c).as_secs_f64() * 1e3;
             }
         }
@@ -434,9 +525,9 @@ impl Stepp {
     pub fn segment_features(&self, img: &RgbImage) -> Result<SegmentFeatures> {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
-        let frame = self.prepare(img)?;
+        let frame = self.prepare(&plan, img)?;
         let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head[..plan.pool_steps], &frame, None)?;
+        self.submit(&plan, &plan.head[..plan.pool_steps], img, &frame, None)?;
         let (labels, count) = self.read_labels(&plan)?;
         let gpu = &*self.gpu;
         let s = self.config.size;
@@ -491,9 +582,9 @@ impl Stepp {
         self.need_autoencoder()?;
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
-        let frame = self.prepare(img)?;
+        let frame = self.prepare(&plan, img)?;
         let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head, &frame, times.as_deref_mut())?;
+        self.submit(&plan, &plan.head, img, &frame, times.as_deref_mut())?;
         let r = Instant::now();
         let cost = self
             .gpu

@@ -18,6 +18,7 @@ use stepp::features::preprocess::{RgbImage, normalize, resize_linear};
 use stepp::features::vit::VitWeights;
 use stepp::gpu::Precision;
 use stepp::npy;
+use stepp::segments::native::NativeSlic;
 use stepp::segments::pooling::{self, pooling_pass};
 use stepp::segments::{SlicParams, cpu as slic_cpu};
 
@@ -338,12 +339,35 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
         },
         cost: CostSettings::for_model(None, Some(Normalize::Paper)).unwrap(),
     };
-    let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg.clone()).unwrap();
+    // Every placement of the stages: resize on the GPU from RGB8 with GPU SLIC; on the host
+    // with GPU SLIC; on the host with native SLIC (the CPU adapters' default).
+    for (gpu_preprocessing, native) in [(true, false), (false, false), (false, true)] {
+        let mut engine = Stepp::new(gpu.clone(), &vit, &ae, cfg.clone()).unwrap();
+        engine.gpu_preprocessing = gpu_preprocessing;
+        engine.native_slic = native.then(|| NativeSlic::new(cfg.slic.clone()).unwrap());
+        let label = format!("gpu preprocessing {gpu_preprocessing}, native SLIC {native}");
+        engine_matches_the_cpu_pipeline(&gpu, &engine, &vit, &ae, &cfg, &label);
+        assert_eq!(
+            engine.preprocesses_on_gpu(150, 90).unwrap(),
+            gpu_preprocessing,
+            "{label}"
+        );
+    }
+}
+
+fn engine_matches_the_cpu_pipeline(
+    gpu: &Arc<stepp::gpu::Gpu>,
+    engine: &Stepp,
+    vit: &VitWeights,
+    ae: &Autoencoder,
+    cfg: &EngineConfig,
+    label: &str,
+) {
     let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
     let cam = resize_linear(&src, 150, 90); // non-square camera
     let frame = engine.process(&cam).unwrap();
     assert_eq!((frame.width, frame.height), (150, 90));
-    let want = cpu_frame(&vit, &ae, &cfg, &cam);
+    let want = cpu_frame(vit, ae, cfg, &cam);
     let bad = frame
         .cost
         .iter()
@@ -352,7 +376,7 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
         .count();
     assert!(
         bad == 0,
-        "{bad} of {} cost pixels differ from the CPU pipeline by > 1e-3",
+        "{label}: {bad} of {} cost pixels differ from the CPU pipeline by > 1e-3",
         want.len()
     );
     let details = engine.last_segments(150, 90).unwrap();
@@ -364,19 +388,23 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     assert_eq!(
         gpu.buffers_created(),
         before,
-        "steady-state frames allocated GPU buffers"
+        "{label}: steady-state frames allocated GPU buffers"
     );
     // A uniform image still has position-dependent features (position embeddings), so
     // costs vary; they must stay finite and in range, and match the CPU pipeline.
+    // (Odd sizes: 64x47x3 bytes is not a multiple of 4, the GPU upload pads it.)
     let grey = RgbImage {
         width: 64,
-        height: 48,
-        data: vec![90; 64 * 48 * 3],
+        height: 47,
+        data: vec![90; 64 * 47 * 3],
     };
     let f = engine.process(&grey).unwrap();
     assert!(f.cost.iter().all(|c| (0.0..=1.0).contains(c)));
-    let want = cpu_frame(&vit, &ae, &cfg, &grey);
-    assert!(f.cost.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-3));
+    let want = cpu_frame(vit, ae, cfg, &grey);
+    assert!(
+        f.cost.iter().zip(&want).all(|(g, w)| (g - w).abs() < 1e-3),
+        "{label}: uniform image"
+    );
 }
 
 /// A host backend (here the CPU reference) holds the caller's weights (shared, not copied)

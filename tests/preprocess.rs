@@ -60,3 +60,43 @@ fn a_file_that_is_not_an_image_is_named_in_the_error() {
         "{err}"
     );
 }
+
+/// The GPU's resize + normalise from RGB8 against the twin: the same bits, for the backbone
+/// input and SLIC's packed pixels, downscaling and upscaling, square and not, and byte
+/// counts that are not a multiple of 4 (the upload pads the last word).
+#[test]
+fn gpu_preprocessing_is_bit_identical_to_the_twin() {
+    let Some(gpu) = common::gpu() else { return };
+    let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
+    let odd = resize_linear(&src, 37, 23);
+    let cases = [
+        (&src, 224, 224),
+        (&src, 700, 700),
+        (&src, 333, 250),
+        (&odd, 70, 42),
+        (&odd, 37, 23),
+        (&odd, 14, 28),
+    ];
+    for (img, w, h) in cases {
+        let small = resize_linear(img, w, h);
+        let want = normalize(&small);
+        let (input, rgb) =
+            stepp::features::gpu_preprocess::preprocess_on_gpu(&gpu, img, w, h).unwrap();
+        let label = format!("{}x{} -> {w}x{h}", img.width, img.height);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let differ = bits(&input)
+            .iter()
+            .zip(bits(&want))
+            .filter(|(a, b)| **a != *b)
+            .count();
+        assert_eq!(
+            differ, 0,
+            "{label}: {differ} input values differ from the twin's bits"
+        );
+        assert_eq!(
+            rgb,
+            stepp::segments::slic::pack_rgb(&small.data),
+            "{label}: SLIC's packed pixels differ from the twin's resize"
+        );
+    }
+}

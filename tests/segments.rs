@@ -7,7 +7,8 @@ use common::*;
 use stepp::features::preprocess::{RgbImage, resize_linear};
 use stepp::segments::SlicParams;
 use stepp::segments::cpu;
-use stepp::segments::slic::GpuSlic;
+use stepp::segments::native::NativeSlic;
+use stepp::segments::slic::{GpuSlic, SlicKernel};
 
 fn photo(w: usize, h: usize) -> RgbImage {
     resize_linear(
@@ -71,13 +72,19 @@ fn check_segmentation(labels: &[u32], n: u32, h: usize, w: usize, min_size: u32)
 #[test]
 fn gpu_slic_matches_cpu_twin() {
     let Some(gpu) = gpu() else { return };
+    for kernel in [SlicKernel::Window, SlicKernel::Gather] {
+        gpu_slic_kernel_matches_cpu_twin(&gpu, kernel);
+    }
+}
+
+fn gpu_slic_kernel_matches_cpu_twin(gpu: &std::sync::Arc<stepp::gpu::Gpu>, kernel: SlicKernel) {
     for (w, h, k) in [(700, 700, 400), (333, 250, 150), (64, 48, 12)] {
         let img = photo(w, h);
         let params = SlicParams {
             segments: k,
             ..Default::default()
         };
-        let slic = GpuSlic::new(gpu.clone(), params.clone()).unwrap();
+        let slic = GpuSlic::with_kernel(gpu.clone(), params.clone(), kernel).unwrap();
         let (labels, n) = slic.segment(&img.data, h, w).unwrap();
         let plan = slic.plan(h, w).unwrap();
         let gpu_raw = slic.raw_labels(&plan).unwrap();
@@ -85,14 +92,16 @@ fn gpu_slic_matches_cpu_twin() {
         let same = gpu_raw.iter().zip(&cpu_raw).filter(|(a, b)| a == b).count();
         let agree = same as f64 / (h * w) as f64;
         eprintln!(
-            "{w}x{h} K={k}: raw labels agree on {:.4}% of pixels, {n} segments",
-            agree * 100.0
+            "{} {w}x{h} K={k}: raw labels agree on {:.4}% of pixels, {n} segments",
+            agree * 100.0,
+            kernel.name()
         );
         // The README claims identical raw labels: integer atomics make the GPU's result
         // independent of thread order, so anything short of every pixel is a bug.
         assert!(
             same == h * w,
-            "{w}x{h}: GPU and CPU SLIC differ on {} of {} pixels ({:.4}% agree)",
+            "{} {w}x{h}: GPU and CPU SLIC differ on {} of {} pixels ({:.4}% agree)",
+            kernel.name(),
             h * w - same,
             h * w,
             agree * 100.0
@@ -146,4 +155,59 @@ fn uniform_and_tiny_and_non_square_images() {
     // Too small for the requested count: a clear error.
     let err = slic.segment(&tiny.data[..6], 1, 2).unwrap_err().to_string();
     assert!(err.contains("too small"), "{err}");
+}
+
+/// The host's fast SLIC against the twin: the same raw labels and segments, whatever the
+/// number of threads (bands of rows must not change the result), on photos, a uniform image,
+/// non-square and tiny ones, and with the paper's and other settings.
+#[test]
+fn native_slic_matches_cpu_twin() {
+    let grey = RgbImage {
+        width: 140,
+        height: 98,
+        data: vec![128u8; 140 * 98 * 3],
+    };
+    let cases = [
+        (photo(700, 700), 400, 15.0),
+        (photo(333, 250), 150, 15.0),
+        (photo(333, 250), 150, 40.0),
+        (photo(64, 48), 12, 15.0),
+        (photo(5, 4), 4, 15.0),
+        (grey, 40, 15.0),
+    ];
+    for (img, k, compactness) in cases {
+        let (w, h) = (img.width, img.height);
+        let params = SlicParams {
+            segments: k,
+            compactness,
+            ..Default::default()
+        };
+        let twin_raw = cpu::slic_raw(&img.data, h, w, &params);
+        let twin = cpu::connectivity(&twin_raw, h, w, params.min_size(h, w));
+        for threads in [1, 2, 3, 7] {
+            let native = NativeSlic::with_threads(params.clone(), threads).unwrap();
+            let raw = native.raw(&img.data, h, w).unwrap();
+            let differ = raw.iter().zip(&twin_raw).filter(|(a, b)| a != b).count();
+            assert_eq!(
+                differ, 0,
+                "{w}x{h} K={k} m={compactness}, {threads} threads: native SLIC differs from the twin on {differ} pixels"
+            );
+            let segmented = native.segment(&img.data, h, w).unwrap();
+            assert!(segmented == twin, "{w}x{h}: segments differ");
+        }
+        check_segmentation(&twin.0, twin.1, h, w, params.min_size(h, w));
+    }
+    // Bad input: a clear error, as from the GPU kernels.
+    let native = NativeSlic::new(SlicParams::default()).unwrap();
+    let err = native.segment(&[0u8; 6], 1, 2).unwrap_err().to_string();
+    assert!(err.contains("too small"), "{err}");
+    let err = native.segment(&[0u8; 5], 1, 2).unwrap_err().to_string();
+    assert!(err.contains("expected 2x1x3"), "{err}");
+    assert!(
+        NativeSlic::new(SlicParams {
+            compactness: f32::NAN,
+            ..Default::default()
+        })
+        .is_err()
+    );
 }

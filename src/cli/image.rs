@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
-use stepp::backend::BackendKind;
+use stepp::backend::BackendChoice;
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::gpu::Precision;
 use stepp::segments::SlicParams;
@@ -29,8 +29,8 @@ pub struct FeaturesArgs {
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
     /// Who runs the backbone: wgpu (the engine), onnx (ONNX Runtime) or cpu (reference).
-    #[arg(long, default_value = "wgpu")]
-    pub backend: BackendKind,
+    #[arg(long, default_value = "auto")]
+    pub backend: BackendChoice,
     #[arg(long)]
     pub out: PathBuf,
 }
@@ -55,13 +55,29 @@ impl FeaturesArgs {
             }
             (None, None) => unreachable!("clap requires one"),
         };
+        // A named host backend needs no adapter; auto asks the adapter what it is.
+        let mut adapter_gpu = None;
+        let backend = match backend.named() {
+            Some(k) => k,
+            None => {
+                let g = gpu(adapter)?;
+                let (k, why) = backend.resolve(&g);
+                eprintln!("{why}");
+                adapter_gpu = Some(g);
+                k
+            }
+        };
         eprintln!(
             "weights: {label}; backend {}; {} {h}x{wd}",
             backend.name(),
             precision.name()
         );
         let w = Arc::new(w);
-        let f = stepp::backend::features(backend, &w, precision, || gpu(adapter), &input, h, wd)?;
+        let gpu = || match adapter_gpu {
+            Some(g) => Ok(g),
+            None => gpu(adapter),
+        };
+        let f = stepp::backend::features(backend, &w, precision, gpu, &input, h, wd)?;
         npy::write_f32(&out, &[h / 14, wd / 14, w.config.embed_dim], &f)?;
         eprintln!(
             "wrote {} ({}x{}x{})",

@@ -10,7 +10,7 @@ pub mod tools;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use stepp::autoencoder::Autoencoder;
-use stepp::backend::BackendKind;
+use stepp::backend::BackendChoice;
 use stepp::cost::{CostSettings, Normalize};
 use stepp::data::geometry::{Camera, Distortion, Rigid};
 use stepp::data::walk::WalkOptions;
@@ -152,8 +152,8 @@ pub struct ModelArgs {
     /// SLIC compactness (default: the checkpoint's extraction setting, else 15, the paper's).
     #[arg(long)]
     pub compactness: Option<f32>,
-    #[arg(long, default_value = "wgpu")]
-    pub backend: BackendKind,
+    #[arg(long, default_value = "auto")]
+    pub backend: BackendChoice,
 }
 
 impl ModelArgs {
@@ -201,8 +201,11 @@ impl ModelArgs {
         // The weights move into the engine: a host backend keeps them, the WGSL one uploads
         // them and they are dropped here.
         let w = Arc::new(w);
-        let source = stepp::engine::BackboneSource::of(self.backend, &w);
-        let engine = Stepp::with_backend(gpu(adapter)?, source, &ae, config)?;
+        let gpu = gpu(adapter)?;
+        let (backend, why) = self.backend.resolve(&gpu);
+        eprintln!("{why}");
+        let source = stepp::engine::BackboneSource::of(backend, &w);
+        let engine = Stepp::with_backend(gpu, source, &ae, config)?;
         eprintln!(
             "weights: {label}; model: {} ({})",
             self.model.display(),

@@ -4,7 +4,7 @@
 use super::{ModelArgs, WalkArgs, WeightsArgs, gpu};
 use std::path::{Path, PathBuf};
 use stepp::autoencoder::{Autoencoder, Calibration};
-use stepp::backend::BackendKind;
+use stepp::backend::BackendChoice;
 use stepp::cost::CostSettings;
 use stepp::data::bag::Bag;
 use stepp::data::path::{Horizon, PathConfig};
@@ -186,8 +186,8 @@ pub struct ExtractArgs {
     pub size: usize,
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
-    #[arg(long, default_value = "wgpu")]
-    pub backend: BackendKind,
+    #[arg(long, default_value = "auto")]
+    pub backend: BackendChoice,
     /// Use every K-th image.
     #[arg(long, default_value_t = 1)]
     pub every: usize,
@@ -243,8 +243,11 @@ impl ExtractArgs {
             cost: CostSettings::for_model(None, None)?,
         };
         let w = std::sync::Arc::new(w);
+        let gpu = gpu(adapter)?;
+        let (backend, why) = backend.resolve(&gpu);
+        eprintln!("{why}");
         let source = stepp::engine::BackboneSource::of(backend, &w);
-        let engine = Stepp::features_only(gpu(adapter)?, source, config)?;
+        let engine = Stepp::features_only(gpu, source, config)?;
         let extractor = serde_json::json!({
             "backbone": label, "size": size, "precision": engine.precision.name(),
             "segments": segments, "compactness": compactness,

@@ -4,6 +4,7 @@ use super::{ModelArgs, WalkArgs, WeightsArgs, gpu, print_run_summary};
 use std::path::PathBuf;
 use std::sync::Arc;
 use stepp::autoencoder::Calibration;
+use stepp::backend::{BackendChoice, BackendKind};
 use stepp::data::walk::Walk;
 use stepp::features::VitWeights;
 use stepp::robot::live::{NodeOptions, run_node, stop_on_signals};
@@ -292,15 +293,25 @@ pub fn demo(adapter: &Option<String>, a: &DemoArgs) -> Result<()> {
     } else {
         weights.load()?
     };
+    let (backend, why) = a.backend.resolve(&gpu);
+    println!("{why}");
+    // On a CPU adapter the largest input that keeps the demo within about three minutes on
+    // a 2-core machine (README "Demo"): 448 with ONNX Runtime's backbone, 168 with WGSL's.
+    let cpu_size = if backend == BackendKind::Wgpu {
+        168
+    } else {
+        448
+    };
     let size = a
         .size
-        .unwrap_or(if gpu.is_cpu_adapter() { 168 } else { 700 });
-    if gpu.is_cpu_adapter() {
+        .unwrap_or(if gpu.is_cpu_adapter() { cpu_size } else { 700 });
+    if gpu.is_cpu_adapter() && a.size.is_none() {
         println!(
             "Adapter '{}' is a CPU adapter: using a {size}x{size} backbone input to finish in minutes.",
             gpu.info.name
         );
     }
+    let w = std::sync::Arc::new(w);
     let report = stepp::demo::run(
         gpu,
         &w,
@@ -313,6 +324,7 @@ pub fn demo(adapter: &Option<String>, a: &DemoArgs) -> Result<()> {
             split: a.split,
             calibration: a.calibration,
             epochs: 150,
+            backend,
         },
         &mut |line| println!("{line}"),
     )?;
@@ -331,9 +343,12 @@ pub struct DemoArgs {
     pub weights: WeightsArgs,
     #[arg(long, default_value_t = 64)]
     pub frames: usize,
-    /// Backbone input size (default: 700, or 168 on a CPU adapter).
+    /// Backbone input size (default: 700; on a CPU adapter 448 with ONNX Runtime, else 168).
     #[arg(long)]
     pub size: Option<usize>,
+    /// Who runs the backbone: auto (the fastest here), wgpu, onnx or cpu.
+    #[arg(long, default_value = "auto")]
+    pub backend: BackendChoice,
     /// Seed of the synthetic scene.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,

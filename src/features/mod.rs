@@ -3,6 +3,7 @@
 
 pub mod backbone;
 pub mod cpu;
+pub mod gpu_preprocess;
 pub mod ops;
 pub mod preprocess;
 pub mod vit;

@@ -133,14 +133,35 @@ pub fn resize_linear(img: &RgbImage, dst_w: usize, dst_h: usize) -> RgbImage {
 /// (3, H, W) f32: v / 255, then (v - mean) / std per channel, as torchvision does.
 pub fn normalize(img: &RgbImage) -> Vec<f32> {
     let n = img.width * img.height;
+    let table = normalize_table();
     let mut out = vec![0.0f32; 3 * n];
     for i in 0..n {
         for c in 0..3 {
-            let v = img.data[i * 3 + c] as f32 / 255.0;
-            out[c * n + i] = (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+            out[c * n + i] = table[c * 256 + img.data[i * 3 + c] as usize];
         }
     }
     out
+}
+
+/// The normalised value of every byte per channel (3 x 256): what `normalize` looks up, and
+/// the GPU kernel too, so both give the same bits.
+pub fn normalize_table() -> Vec<f32> {
+    (0..3 * 256)
+        .map(|i| {
+            let (c, v) = (i / 256, (i % 256) as f32 / 255.0);
+            (v - IMAGENET_MEAN[c]) / IMAGENET_STD[c]
+        })
+        .collect()
+}
+
+/// The resize's taps for the GPU kernel: (first source index, w0, w1) per output column,
+/// then per output row, as `resize_linear` computes them.
+pub fn resize_taps(src_w: usize, src_h: usize, dst_w: usize, dst_h: usize) -> Vec<i32> {
+    linear_taps(src_w, dst_w)
+        .into_iter()
+        .chain(linear_taps(src_h, dst_h))
+        .flat_map(|(s, w0, w1)| [s as i32, w0, w1])
+        .collect()
 }
 
 /// Camera image -> the backbone's normalised (3, size, size) input.

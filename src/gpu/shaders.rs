@@ -60,6 +60,7 @@ pub const SHADERS: &[(&str, &str)] = &[
     ),
     ("pos_embed", include_str!("../../shaders/pos_embed.wgsl")),
     ("slic", include_str!("../../shaders/slic.wgsl")),
+    ("preprocess", include_str!("../../shaders/preprocess.wgsl")),
     (
         "connectivity",
         include_str!("../../shaders/connectivity.wgsl"),

@@ -306,19 +306,23 @@ pub fn connectivity(raw: &[u32], h: usize, w: usize, min_size: u32) -> (Vec<u32>
     for &r in &root {
         size[r as usize] += 1;
     }
-    let resolve = |mut r: u32| -> u32 {
-        while r != 0 && size[r as usize] < min_size {
-            let leader = r as usize;
-            let nb = if !leader.is_multiple_of(w) {
-                leader - 1
-            } else {
-                leader - w
-            };
-            r = root[nb];
-        }
-        r
-    };
-    let kept_root: Vec<u32> = root.iter().map(|&r| resolve(r)).collect();
+    // A small component takes the kept root of the pixel left of (or above) its first
+    // pixel. That pixel comes earlier in raster order, so one pass in that order resolves
+    // every chain of small components once (walking each chain per pixel is quadratic on
+    // noise, where most components are small).
+    let mut kept_root = vec![0u32; n];
+    for p in 0..n {
+        let r = root[p] as usize;
+        kept_root[p] = if r != p {
+            kept_root[r]
+        } else if r == 0 || size[r] >= min_size {
+            r as u32
+        } else if !r.is_multiple_of(w) {
+            kept_root[r - 1]
+        } else {
+            kept_root[r - w]
+        };
+    }
     let mut rank = vec![0u32; n];
     let mut count = 0u32;
     for p in 0..n {

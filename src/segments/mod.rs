@@ -2,6 +2,7 @@
 //! connectivity enforced, then segment pooling of the backbone features.
 
 pub mod cpu;
+pub mod native;
 pub mod pooling;
 pub mod slic;
 

@@ -19,6 +19,9 @@ struct SlicUniform {
     height: u32,
     clusters: u32,
     step: i32,
+    bins_x: u32,
+    bins_y: u32,
+    _pad: [u32; 2],
 }
 
 #[repr(C)]
@@ -67,9 +70,50 @@ struct Connectivity {
     keep: Vec<wgpu::Buffer>,
 }
 
+/// How SLIC's assignment step runs. All give the same labels (tested against the twin).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum SlicKernel {
+    /// A workgroup per centre walks its window with atomicMin (fast_slic's loop order).
+    Window,
+    /// gSLICr's shape: centres binned by position, each pixel scans the 3x3 neighbouring
+    /// bins and writes its own winner, no atomics on pixels.
+    Gather,
+    /// On the host (`segments::native`): for CPU adapters, whose "GPU" is these cores.
+    Native,
+}
+
+impl SlicKernel {
+    pub const ALL: [SlicKernel; 3] = [SlicKernel::Window, SlicKernel::Gather, SlicKernel::Native];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            SlicKernel::Window => "window",
+            SlicKernel::Gather => "gather",
+            SlicKernel::Native => "native",
+        }
+    }
+
+    /// `STEPP_SLIC=window|gather|native` overrides; otherwise native on CPU adapters (the
+    /// bench's SLIC rows: lavapipe's window pass is tens of times slower than the host's)
+    /// and gather on GPUs (a pixel per invocation, no contended atomics: gSLICr's design).
+    pub fn for_adapter(gpu: &Gpu) -> SlicKernel {
+        let wanted = std::env::var("STEPP_SLIC").ok();
+        Self::ALL
+            .into_iter()
+            .find(|k| wanted.as_deref() == Some(k.name()))
+            .unwrap_or(if gpu.is_cpu_adapter() {
+                SlicKernel::Native
+            } else {
+                SlicKernel::Gather
+            })
+    }
+}
+
 pub struct GpuSlic {
     pub gpu: Arc<Gpu>,
     pub params: SlicParams,
+    /// Window or Gather (Native is the engine's choice to skip the GPU plan's SLIC steps).
+    pub kernel: SlicKernel,
     tables: wgpu::Buffer,
     plans: Mutex<HashMap<(usize, usize), Arc<SlicPlan>>>,
 }
@@ -82,18 +126,22 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
 }
 
 impl GpuSlic {
+    /// GPU SLIC with the adapter's assignment kernel (gather where the choice is native:
+    /// this object always runs on the GPU).
     pub fn new(gpu: Arc<Gpu>, params: SlicParams) -> Result<GpuSlic> {
-        if params.segments == 0 || params.segments > 0xFFFE {
-            return Err(Error::Input(format!(
-                "SLIC needs 1..65534 segments, got {}",
-                params.segments
-            )));
-        }
-        if !(params.compactness.is_finite() && params.compactness > 0.0) {
-            return Err(Error::Input(format!(
-                "SLIC compactness must be positive, got {}",
-                params.compactness
-            )));
+        let kernel = match SlicKernel::for_adapter(&gpu) {
+            SlicKernel::Native => SlicKernel::Gather,
+            k => k,
+        };
+        Self::with_kernel(gpu, params, kernel)
+    }
+
+    pub fn with_kernel(gpu: Arc<Gpu>, params: SlicParams, kernel: SlicKernel) -> Result<GpuSlic> {
+        super::native::check_params(&params)?;
+        if kernel == SlicKernel::Native {
+            return Err(Error::Input(
+                "GpuSlic runs SLIC on the GPU; native SLIC is segments::native::NativeSlic".into(),
+            ));
         }
         let t = LabTables::new();
         let mut tables = t.gamma.clone();
@@ -103,6 +151,7 @@ impl GpuSlic {
             tables: gpu.upload("lab tables", &tables),
             gpu,
             params,
+            kernel,
             plans: Mutex::new(HashMap::new()),
         })
     }
@@ -128,6 +177,9 @@ impl GpuSlic {
         let k = self.params.segments;
         let s = self.params.step(h, w);
         let key = |entry: &'static str| PipelineKey::new("slic", Elem::F32, Elem::F32).entry(entry);
+        // Centre bins of S x S pixels (the gather kernel's).
+        let (bins_x, bins_y) = ((w - 1) / s as usize + 1, (h - 1) / s as usize + 1);
+        let nb = bins_x * bins_y;
         let bytes = |count: usize| (count * 4) as u64;
 
         let uniform = gpu.uniform(
@@ -137,6 +189,9 @@ impl GpuSlic {
                 height: h as u32,
                 clusters: k as u32,
                 step: s,
+                bins_x: bins_x as u32,
+                bins_y: bins_y as u32,
+                _pad: [0; 2],
             },
         );
         let rgb = gpu.storage_buffer("slic rgb", bytes(n));
@@ -179,17 +234,39 @@ impl GpuSlic {
             &[(0, &uniform), (6, &best), (7, &sums)],
             clear_groups,
         )?;
-        let assign = st(
-            "assign",
-            &[
-                (0, &uniform),
-                (3, &lab),
-                (4, &centers),
-                (5, &spatial),
-                (6, &best),
+        let bins = gpu.storage_buffer("slic centre bins", bytes(2 * nb + 1 + 2 * k));
+        let assign: Vec<Step> = match self.kernel {
+            SlicKernel::Gather => vec![
+                st(
+                    "bin_centers",
+                    &[(0, &uniform), (4, &centers), (9, &bins)],
+                    [1, 1, 1],
+                )?,
+                st(
+                    "assign_gather",
+                    &[
+                        (0, &uniform),
+                        (3, &lab),
+                        (4, &centers),
+                        (5, &spatial),
+                        (6, &best),
+                        (9, &bins),
+                    ],
+                    pixels,
+                )?,
             ],
-            assign_groups,
-        )?;
+            _ => vec![st(
+                "assign",
+                &[
+                    (0, &uniform),
+                    (3, &lab),
+                    (4, &centers),
+                    (5, &spatial),
+                    (6, &best),
+                ],
+                assign_groups,
+            )?],
+        };
         let accumulate = st(
             "accumulate",
             &[(0, &uniform), (3, &lab), (6, &best), (7, &sums)],
@@ -208,14 +285,12 @@ impl GpuSlic {
             groups: s.groups,
         };
         for _ in 0..self.params.iterations {
-            steps.extend([
-                again(&clear),
-                again(&assign),
-                again(&accumulate),
-                again(&update),
-            ]);
+            steps.push(again(&clear));
+            steps.extend(assign.iter().map(again));
+            steps.extend([again(&accumulate), again(&update)]);
         }
-        steps.extend([again(&clear), again(&assign)]);
+        steps.push(again(&clear));
+        steps.extend(assign.iter().map(again));
         steps.push(st(
             "write_labels",
             &[(0, &uniform), (6, &best), (8, &raw)],
@@ -239,7 +314,7 @@ impl GpuSlic {
             centers,
             steps,
             busy: Mutex::new(()),
-            _keep: [vec![uniform, lab, spatial, best, sums], conn.keep].concat(),
+            _keep: [vec![uniform, lab, spatial, best, sums, bins], conn.keep].concat(),
         })
     }
 
@@ -347,6 +422,13 @@ impl GpuSlic {
         q.write_buffer(&plan.rgb, 0, bytemuck::cast_slice(&pack_rgb(rgb)));
         q.write_buffer(&plan.centers, 0, bytemuck::cast_slice(&plan.seeds));
         Ok(())
+    }
+
+    /// Reset the seeds only: the frame's pixels were written on the GPU (preprocessing).
+    pub fn write_seeds(&self, plan: &SlicPlan) {
+        self.gpu
+            .queue
+            .write_buffer(&plan.centers, 0, bytemuck::cast_slice(&plan.seeds));
     }
 
     /// Segment labels (H*W, 0..n-1) and n, read back to the host.
