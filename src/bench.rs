@@ -81,6 +81,42 @@ pub fn matmul_gflops(
     Ok(2.0 * (m * n * k) as f64 / min / 1e9)
 }
 
+/// GFLOP/s of one attention layer (t tokens, `dim` wide, heads of 64: 4 t^2 dim FLOPs
+/// for QK^T and PV), min over `reps`, with the given kernel.
+pub fn attention_gflops(
+    gpu: &Gpu,
+    kernel: ops::AttentionKernel,
+    matmul: MatmulKernel,
+    precision: Precision,
+    tokens: usize,
+    dim: usize,
+    reps: usize,
+) -> Result<f64> {
+    let e = precision.elem();
+    let qkv = gpu.upload_elems(
+        "bench qkv",
+        &seeded::uniform("bench qkv", 1, tokens * 3 * dim),
+        e,
+    );
+    let out = gpu.storage_buffer("bench attention out", (tokens * dim) as u64 * e.bytes());
+    let steps = match kernel {
+        ops::AttentionKernel::Split => {
+            let scratch = ops::SplitScratch::new(gpu, e, tokens);
+            ops::attention_split(gpu, matmul, e, (tokens, dim), &qkv, &out, &scratch)?
+        }
+        ops::AttentionKernel::Flash => vec![ops::attention(gpu, e, tokens, dim, &qkv, &out)?],
+    };
+    gpu.run("attention warm-up", &steps)?;
+    let mut times = vec![];
+    for _ in 0..reps {
+        let t = Instant::now();
+        gpu.run("attention bench", &steps)?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let (min, _) = min_median(times);
+    Ok(4.0 * (tokens * tokens * dim) as f64 / min / 1e9)
+}
+
 /// Run the benchmark, printing as it goes; returns the JSON report. Backends are timed
 /// interleaved, frame by frame, so drift in the machine's speed affects them alike.
 pub fn run(
@@ -118,6 +154,31 @@ pub fn run(
             );
             best = best.max(g);
             matmuls.push(
+                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
+            );
+        }
+    }
+    // Attention at the paper's 700 (2501 tokens with the class token, 6 heads of 64).
+    let mut attentions = vec![];
+    for &p in &opts.precisions {
+        let p = gpu.resolve_precision(p);
+        for kernel in [ops::AttentionKernel::Split, ops::AttentionKernel::Flash] {
+            let g = attention_gflops(
+                &gpu,
+                kernel,
+                MatmulKernel::for_adapter(&gpu),
+                p,
+                2501,
+                384,
+                2,
+            )?;
+            println!(
+                "attention 2501 tokens x 6 heads {:<5} {}: {g:7.1} GFLOP/s ({:.0}% of the best matmul)",
+                kernel.name(),
+                p.name(),
+                100.0 * g / best
+            );
+            attentions.push(
                 serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
             );
         }
@@ -173,7 +234,15 @@ pub fn run(
                 profile: opts.profile,
             };
             for (b, e, times) in &engines {
-                rows.push(report(*b, e, times, &ctx)?);
+                let mut row = report(*b, e, times, &ctx)?;
+                let (seq, piped) = throughput(e, &cam, opts.frames.max(2))?;
+                println!(
+                    "     frames/s: sequential {seq:.2}, two in flight {piped:.2} ({:.2}x)",
+                    piped / seq
+                );
+                row["frames_per_s_sequential"] = serde_json::json!(seq);
+                row["frames_per_s_pipelined"] = serde_json::json!(piped);
+                rows.push(row);
             }
         }
     }
@@ -182,9 +251,28 @@ pub fn run(
         "adapter": gpu.info.name, "backend": format!("{:?}", gpu.info.backend),
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),
         "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
-        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "slic": slic,
+        "weights": weights_label, "matmul": matmuls, "best_matmul_gflops": best, "slic": slic, "attention": attentions,
         "results": rows,
     }))
+}
+
+/// Frames per second over `n` frames: one by one (`process`), then two in flight
+/// (`FrameStream`), back to back on the same engine and camera image.
+fn throughput(e: &Stepp, cam: &RgbImage, n: usize) -> Result<(f64, f64)> {
+    let t = Instant::now();
+    for _ in 0..n {
+        e.process(cam)?;
+    }
+    let seq = n as f64 / t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let mut stream = e.stream(cam.width, cam.height)?;
+    let mut done = 0;
+    for _ in 0..n {
+        done += stream.push(cam)?.is_some() as usize;
+    }
+    done += stream.finish()?.len();
+    assert_eq!(done, n, "every streamed frame comes back");
+    Ok((seq, n as f64 / t.elapsed().as_secs_f64()))
 }
 
 /// SLIC alone at each size with every kernel (the paper's 400 superpixels, compactness 15),
@@ -287,6 +375,12 @@ fn report(
             _ => String::new(),
         }
     );
+    if let Some(o) = onnx_ms {
+        println!(
+            "     whole frame = {:.2}x the onnx backbone alone (min {fr_min:.1} / {o:.1} ms)",
+            fr_min / o
+        );
+    }
     let med = |f: fn(&StageTimes) -> f64| stat(times, f).1;
     let rest = med(|t| t.slic) + med(|t| t.head) + med(|t| t.readback);
     println!(
@@ -302,6 +396,7 @@ fn report(
         "backend": b.name(), "size": size, "precision": prec, "gflop": gflop,
         "backbone_min_ms": bb_min, "backbone_median_ms": bb_med, "backbone_gflops": rate,
         "frame_min_ms": fr_min, "frame_median_ms": fr_med, "speed_vs_onnx": vs_onnx,
+        "frame_vs_onnx_backbone": onnx_ms.map(|o| fr_min / o),
         "stages_median_ms": {"preprocess": med(|t| t.preprocess), "backbone": bb_med, "slic": med(|t| t.slic),
             "pooling_autoencoder_cost": med(|t| t.head), "readback": med(|t| t.readback)},
     });

@@ -82,6 +82,7 @@ struct Prepared {
 }
 
 /// A frame's results.
+#[derive(Clone, Debug)]
 pub struct CostFrame {
     pub width: usize,
     pub height: usize,
@@ -407,7 +408,9 @@ impl Stepp {
     }
 
     /// Run one frame: backbone, SLIC, then `head` (all of it, or only the pooling).
-    /// The caller holds `Self::hold(plan)` until it has read the results back.
+    /// The caller holds `Self::hold(plan)` until it has read the results back. With
+    /// `stream_to`, the cost image is copied there in the same submission, which is
+    /// returned without waiting (frames in flight; the caller may release the hold).
     fn submit(
         &self,
         plan: &FramePlan,
@@ -415,7 +418,8 @@ impl Stepp {
         img: &RgbImage,
         frame: &Prepared,
         times: Option<&mut StageTimes>,
-    ) -> Result<()> {
+        stream_to: Option<&wgpu::Buffer>,
+    ) -> Result<Option<wgpu::SubmissionIndex>> {
         let preprocess_steps: &[Step] = match &plan.preprocess {
             Some(pass) => {
                 pass.write(&self.gpu, img)?;
@@ -474,6 +478,10 @@ impl Stepp {
                 self.gpu.encode_into(&mut enc, slic_steps);
                 count_copy(&mut enc);
                 self.gpu.encode_into(&mut enc, head);
+                if let Some(slot) = stream_to {
+                    enc.copy_buffer_to_buffer(&plan.cost_image, 0, slot, 0, slot.size());
+                    return Ok(Some(self.gpu.queue.submit([enc.finish()])));
+                }
                 let idx = self.gpu.queue.submit([enc.finish()]);
                 self.gpu.wait("processing a frame", Some(idx))?;
             }
@@ -497,7 +505,7 @@ impl Stepp {
                 t.head = (d - c).as_secs_f64() * 1e3;
             }
         }
-        Ok(())
+        Ok(None)
     }
 
     fn check_image(img: &RgbImage) -> Result<()> {
@@ -521,13 +529,47 @@ impl Stepp {
         Ok(())
     }
 
+    /// Frames in flight for a stream of camera images of one size: see `FrameStream`.
+    pub fn stream(&self, cam_w: usize, cam_h: usize) -> Result<FrameStream<'_>> {
+        self.need_autoencoder()?;
+        let plan = self.plan(cam_w, cam_h)?;
+        let bytes = (cam_w * cam_h * 4) as u64;
+        let slot = |i: usize| {
+            self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(if i == 0 {
+                    "cost readback 0"
+                } else {
+                    "cost readback 1"
+                }),
+                size: bytes,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        };
+        Ok(FrameStream {
+            engine: self,
+            plan,
+            size: (cam_w, cam_h),
+            slots: [slot(0), slot(1)],
+            pending: std::collections::VecDeque::new(),
+            next_slot: 0,
+        })
+    }
+
     /// Superpixels and their mean features for one frame (no autoencoder, no cost).
     pub fn segment_features(&self, img: &RgbImage) -> Result<SegmentFeatures> {
         Self::check_image(img)?;
         let plan = self.plan(img.width, img.height)?;
         let frame = self.prepare(&plan, img)?;
         let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head[..plan.pool_steps], img, &frame, None)?;
+        self.submit(
+            &plan,
+            &plan.head[..plan.pool_steps],
+            img,
+            &frame,
+            None,
+            None,
+        )?;
         let (labels, count) = self.read_labels(&plan)?;
         let gpu = &*self.gpu;
         let s = self.config.size;
@@ -584,7 +626,7 @@ impl Stepp {
         let plan = self.plan(img.width, img.height)?;
         let frame = self.prepare(&plan, img)?;
         let _held = Self::hold(&plan);
-        self.submit(&plan, &plan.head, img, &frame, times.as_deref_mut())?;
+        self.submit(&plan, &plan.head, img, &frame, times.as_deref_mut(), None)?;
         let r = Instant::now();
         let cost = self
             .gpu
@@ -625,6 +667,114 @@ impl Stepp {
             count,
             errors,
             cells,
+        })
+    }
+}
+
+/// Two frames in flight. `push` prepares frame N on the host (resize, a host backbone,
+/// native SLIC) while the GPU still runs N-1, then hands back N-2's cost image, whose
+/// readback was mapped asynchronously, and submits N without waiting for it. Each frame's
+/// submission copies its cost image into one of two readback buffers, so the next frame may
+/// overwrite the plan's buffers as soon as the queue reaches it: one queue runs submissions
+/// in order, which is also why the plan itself needs no second copy. The plan's locks are
+/// held per submission only, so other callers of the engine interleave safely. The costs are
+/// those of `process` frame by frame (tested).
+pub struct FrameStream<'a> {
+    engine: &'a Stepp,
+    plan: Arc<FramePlan>,
+    size: (usize, usize),
+    slots: [wgpu::Buffer; 2],
+    /// (slot, submission, map result) of the frames submitted and not yet handed back.
+    pending: std::collections::VecDeque<InFlight>,
+    next_slot: usize,
+}
+
+struct InFlight {
+    slot: usize,
+    submission: wgpu::SubmissionIndex,
+    mapped: std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>,
+}
+
+impl FrameStream<'_> {
+    /// Submit one frame; returns the cost image of the frame two before it, once two are in
+    /// flight.
+    pub fn push(&mut self, img: &RgbImage) -> Result<Option<CostFrame>> {
+        Stepp::check_image(img)?;
+        if (img.width, img.height) != self.size {
+            return Err(Error::Input(format!(
+                "camera image is {}x{}, but this stream was opened for {}x{}",
+                img.width, img.height, self.size.0, self.size.1
+            )));
+        }
+        let e = self.engine;
+        let frame = e.prepare(&self.plan, img)?;
+        let done = if self.pending.len() == self.slots.len() {
+            Some(self.take_oldest()?)
+        } else {
+            None
+        };
+        let slot = self.next_slot;
+        self.next_slot = (slot + 1) % self.slots.len();
+        let submission = {
+            let _held = Stepp::hold(&self.plan);
+            e.submit(
+                &self.plan,
+                &self.plan.head,
+                img,
+                &frame,
+                None,
+                Some(&self.slots[slot]),
+            )?
+            .expect("a streamed submission returns its index")
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        self.slots[slot].map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.pending.push_back(InFlight {
+            slot,
+            submission,
+            mapped: rx,
+        });
+        Ok(done)
+    }
+
+    /// The cost images of the frames still in flight, oldest first.
+    pub fn finish(mut self) -> Result<Vec<CostFrame>> {
+        let mut out = vec![];
+        while !self.pending.is_empty() {
+            out.push(self.take_oldest()?);
+        }
+        Ok(out)
+    }
+
+    fn take_oldest(&mut self) -> Result<CostFrame> {
+        let f = self.pending.pop_front().expect("a frame in flight");
+        let gpu = &self.engine.gpu;
+        gpu.wait("processing a frame", Some(f.submission))?;
+        let stage = "reading a streamed frame back";
+        match f.mapped.recv_timeout(std::time::Duration::from_secs(1)) {
+            Ok(Ok(())) => {}
+            _ => {
+                return Err(Error::Gpu {
+                    stage: stage.into(),
+                    message: "buffer could not be mapped".into(),
+                });
+            }
+        }
+        let buf = &self.slots[f.slot];
+        let cost = {
+            let view = buf.get_mapped_range(..).map_err(|e| Error::Gpu {
+                stage: stage.into(),
+                message: e.to_string(),
+            })?;
+            bytemuck::cast_slice::<u8, f32>(&view).to_vec()
+        };
+        buf.unmap();
+        Ok(CostFrame {
+            width: self.size.0,
+            height: self.size.1,
+            cost,
         })
     }
 }

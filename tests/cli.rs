@@ -429,3 +429,70 @@ fn the_costmap_puts_the_trail_below_boxes_and_trees() {
     let pic = stepp::features::preprocess::RgbImage::open(&out.join("costmap.png")).unwrap();
     assert_eq!((pic.width, pic.height), (2 * 600 + 6, 600));
 }
+
+/// `--backend auto`, the default, says in one line which backend it took and why: on a CPU
+/// adapter ONNX Runtime where its library loads, else WGSL naming what was missing; on a
+/// GPU the WGSL kernels. Both choices give Meta's features.
+#[test]
+fn auto_backend_takes_the_fastest_and_says_why() {
+    let Some(gpu) = gpu() else { return };
+    let input = scratch("auto-x.npy");
+    npy::write_f32(
+        &input,
+        &[1, 3, 56, 42],
+        &stepp::weights::seeded::image_input(56, 42, 7),
+    )
+    .unwrap();
+    let weights = fixture("backbone/tiny_reg/model.safetensors");
+    let (_, want) = npy::read_f32(&fixture("backbone/tiny_reg/out_56x42.npy")).unwrap();
+    let run = |ort_path: Option<&str>| {
+        let out = scratch("auto-f.npy");
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_stepp"));
+        cmd.args([
+            "features",
+            "--preprocessed",
+            input.to_str().unwrap(),
+            "--weights",
+            weights.to_str().unwrap(),
+            "--precision",
+            "f32",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        if let Some(p) = ort_path {
+            cmd.env("ORT_DYLIB_PATH", p);
+        }
+        let o = cmd.output().unwrap();
+        let log = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(o.status.success(), "{log}");
+        let (_, got) = npy::read_f32(&out).unwrap();
+        assert_cosine("auto features", &got, &want, 64, 0.99999, 0.99999);
+        log.lines()
+            .find(|l| l.starts_with("backend: "))
+            .unwrap_or_else(|| panic!("no backend line in:\n{log}"))
+            .to_string()
+    };
+    let line = run(None);
+    let ort_here = stepp::onnx::runtime::version().is_ok();
+    if !gpu.is_cpu_adapter() {
+        assert!(
+            line.starts_with("backend: wgpu (auto:") && line.contains("is a GPU"),
+            "{line}"
+        );
+        return;
+    }
+    if ort_here {
+        assert!(
+            line.starts_with("backend: onnx (auto:") && line.contains("CPU adapter"),
+            "{line}"
+        );
+    } else {
+        assert!(line.starts_with("backend: wgpu (auto:"), "{line}");
+    }
+    // Without a loadable ONNX Runtime the CPU adapter falls back to WGSL, saying why.
+    let line = run(Some("/no/such/libonnxruntime.so"));
+    assert!(
+        line.starts_with("backend: wgpu (auto:") && line.contains("/no/such/libonnxruntime.so"),
+        "{line}"
+    );
+}

@@ -458,3 +458,78 @@ fn a_host_backbone_neither_uploads_nor_copies_the_weights() {
         "{off} pixels differ between backends"
     );
 }
+
+/// Two frames in flight give the costs of processing the frames one by one, in order, and
+/// refuse a frame of another size.
+#[test]
+fn frames_in_flight_match_sequential_processing() {
+    if gpu().is_none() {
+        return;
+    }
+    let gpu = Arc::new(stepp::gpu::Gpu::new(Default::default()).unwrap());
+    let vit = tiny_vit();
+    let ae = Autoencoder::seeded(&[64, 32, 64]);
+    let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
+    // Distinct frames: crops of the photo at different offsets, all 96x72.
+    let frames: Vec<RgbImage> = (0..5)
+        .map(|i| {
+            let (x0, y0) = (i * 9, i * 5);
+            let (w, h) = (src.width - 50, src.height - 30);
+            let mut data = vec![];
+            for y in y0..y0 + h {
+                data.extend_from_slice(
+                    &src.data[(y * src.width + x0) * 3..(y * src.width + x0 + w) * 3],
+                );
+            }
+            resize_linear(
+                &RgbImage {
+                    width: w,
+                    height: h,
+                    data,
+                },
+                96,
+                72,
+            )
+        })
+        .collect();
+    for native in [false, true] {
+        let mut engine = Stepp::new(gpu.clone(), &vit, &ae, tiny_engine_config()).unwrap();
+        engine.native_slic = native.then(|| NativeSlic::new(tiny_engine_config().slic).unwrap());
+        let sequential: Vec<Vec<f32>> = frames
+            .iter()
+            .map(|f| engine.process(f).unwrap().cost)
+            .collect();
+        let mut stream = engine.stream(96, 72).unwrap();
+        let mut streamed = vec![];
+        for (i, f) in frames.iter().enumerate() {
+            let done = stream.push(f).unwrap();
+            // nothing comes back until two frames are in flight
+            assert_eq!(done.is_some(), i >= 2, "frame {i}");
+            streamed.extend(done);
+        }
+        streamed.extend(stream.finish().unwrap());
+        assert_eq!(streamed.len(), frames.len());
+        for (i, (s, q)) in streamed.iter().zip(&sequential).enumerate() {
+            let worst = s
+                .cost
+                .iter()
+                .zip(q)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(
+                worst <= 1e-5,
+                "native SLIC {native}: frame {i} differs by {worst}"
+            );
+        }
+        // The frames differ from one another, so an order mix-up could not pass.
+        let apart = sequential[0]
+            .iter()
+            .zip(&sequential[4])
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(apart > 1e-3, "test frames too alike ({apart})");
+        let mut stream = engine.stream(96, 72).unwrap();
+        let err = stream.push(&src).unwrap_err().to_string();
+        assert!(err.contains("opened for 96x72"), "{err}");
+    }
+}

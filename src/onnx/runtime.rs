@@ -141,8 +141,12 @@ impl OrtBackbone {
                 .with_execution_providers(providers)
                 .map_err(|e| ort_err("GPU provider", e))?;
         }
+        // No spinning: ORT's idle worker threads otherwise busy-wait after each run and take
+        // the cores from the stages that follow it (native SLIC was 7x slower beside them).
         let session = builder
             .with_intra_threads(threads)
+            .map_err(|e| ort_err("threads", e))?
+            .with_intra_op_spinning(false)
             .map_err(|e| ort_err("threads", e))?
             .commit_from_memory(model)
             .map_err(|e| ort_err("cannot load the exported model", e))?;
