@@ -10,7 +10,8 @@ use stepp::backend::BackendChoice;
 use stepp::features::preprocess::{RgbImage, preprocess, resize_linear};
 use stepp::gpu::Precision;
 use stepp::segments::SlicParams;
-use stepp::segments::slic::GpuSlic;
+use stepp::segments::native::NativeSlic;
+use stepp::segments::slic::{GpuSlic, SlicKernel};
 use stepp::{Error, Result, npy};
 
 #[derive(clap::Args)]
@@ -166,13 +167,26 @@ impl SlicArgs {
             iterations,
             ..Default::default()
         };
-        let slic = GpuSlic::new(gpu(adapter)?, params)?;
-        let (labels, n) = slic.segment(&img.data, size, size)?;
+        // The adapter's kernel, as the engine picks it (native on CPU adapters); all give
+        // the same labels.
+        let gpu = gpu(adapter)?;
+        let kernel = SlicKernel::for_adapter(&gpu);
+        eprintln!("SLIC: {} kernel on {}", kernel.name(), gpu.info.name);
+        let (gpu_slic, native) = match kernel {
+            SlicKernel::Native => (None, Some(NativeSlic::new(params)?)),
+            k => (Some(GpuSlic::with_kernel(gpu, params, k)?), None),
+        };
+        let segment = |rgb: &[u8]| match (&gpu_slic, &native) {
+            (Some(g), _) => g.segment(rgb, size, size),
+            (_, Some(n)) => n.segment(rgb, size, size),
+            _ => unreachable!("one SLIC is built"),
+        };
+        let (labels, n) = segment(&img.data)?;
         if repeat > 0 {
             let mut times = vec![];
             for _ in 0..repeat {
                 let t = std::time::Instant::now();
-                slic.segment(&img.data, size, size)?;
+                segment(&img.data)?;
                 times.push(t.elapsed().as_secs_f64() * 1e3);
             }
             times.sort_by(|a, b| a.partial_cmp(b).unwrap());

@@ -126,11 +126,12 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
 }
 
 impl GpuSlic {
-    /// GPU SLIC with the adapter's assignment kernel (gather where the choice is native:
-    /// this object always runs on the GPU).
+    /// GPU SLIC with the adapter's assignment kernel; where that is native (CPU adapters),
+    /// the window pass, the faster of the two there (`stepp bench`'s SLIC rows: 209 vs
+    /// 383 ms at 700 on lavapipe): this object always runs on the GPU.
     pub fn new(gpu: Arc<Gpu>, params: SlicParams) -> Result<GpuSlic> {
         let kernel = match SlicKernel::for_adapter(&gpu) {
-            SlicKernel::Native => SlicKernel::Gather,
+            SlicKernel::Native => SlicKernel::Window,
             k => k,
         };
         Self::with_kernel(gpu, params, kernel)
