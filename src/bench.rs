@@ -69,16 +69,20 @@ pub fn matmul_gflops(
             c: &c,
         },
     )?;
-    let steps = [step];
-    gpu.run("matmul warm-up", &steps)?;
+    let min = min_seconds(gpu, "matmul bench", &[step], reps)?;
+    Ok(2.0 * (m * n * k) as f64 / min / 1e9)
+}
+
+/// The fastest of `reps` submissions of `steps`, in seconds, after a warm-up.
+fn min_seconds(gpu: &Gpu, stage: &str, steps: &[crate::gpu::Step], reps: usize) -> Result<f64> {
+    gpu.run(stage, steps)?;
     let mut times = vec![];
     for _ in 0..reps {
         let t = Instant::now();
-        gpu.run("matmul bench", &steps)?;
+        gpu.run(stage, steps)?;
         times.push(t.elapsed().as_secs_f64());
     }
-    let (min, _) = min_median(times);
-    Ok(2.0 * (m * n * k) as f64 / min / 1e9)
+    Ok(min_median(times).0)
 }
 
 /// GFLOP/s of one attention layer (t tokens, `dim` wide, heads of 64: 4 t^2 dim FLOPs
@@ -106,14 +110,7 @@ pub fn attention_gflops(
         }
         ops::AttentionKernel::Flash => vec![ops::attention(gpu, e, tokens, dim, &qkv, &out)?],
     };
-    gpu.run("attention warm-up", &steps)?;
-    let mut times = vec![];
-    for _ in 0..reps {
-        let t = Instant::now();
-        gpu.run("attention bench", &steps)?;
-        times.push(t.elapsed().as_secs_f64());
-    }
-    let (min, _) = min_median(times);
+    let min = min_seconds(gpu, "attention bench", &steps, reps)?;
     Ok(4.0 * (tokens * tokens * dim) as f64 / min / 1e9)
 }
 

@@ -9,7 +9,7 @@ use std::process::Command;
 use common::*;
 use stepp::npy;
 
-fn stepp(args: &[&str]) -> (bool, String) {
+fn stepp<S: AsRef<std::ffi::OsStr>>(args: &[S]) -> (bool, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_stepp"))
         .args(args)
         .output()
@@ -18,6 +18,24 @@ fn stepp(args: &[&str]) -> (bool, String) {
         out.status.success(),
         String::from_utf8_lossy(&out.stderr).into_owned() + &String::from_utf8_lossy(&out.stdout),
     )
+}
+
+/// `stepp features` of a preprocessed input with the tiny test backbone, in f32.
+fn tiny_features_args(input: &std::path::Path, out: &std::path::Path) -> Vec<String> {
+    let weights = fixture("backbone/tiny_reg/model.safetensors");
+    [
+        "features",
+        "--preprocessed",
+        input.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "--precision",
+        "f32",
+        "--out",
+        out.to_str().unwrap(),
+    ]
+    .map(String::from)
+    .to_vec()
 }
 
 fn scratch(name: &str) -> PathBuf {
@@ -39,18 +57,7 @@ fn features_from_a_preprocessed_input_match_meta() {
     )
     .unwrap();
     let out = scratch("f.npy");
-    let weights = fixture("backbone/tiny_reg/model.safetensors");
-    let (ok, log) = stepp(&[
-        "features",
-        "--preprocessed",
-        input.to_str().unwrap(),
-        "--weights",
-        weights.to_str().unwrap(),
-        "--precision",
-        "f32",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let (ok, log) = stepp(&tiny_features_args(&input, &out));
     assert!(ok, "{log}");
     let (shape, got) = npy::read_f32(&out).unwrap();
     assert_eq!(shape, vec![4, 3, 64]);
@@ -443,22 +450,11 @@ fn auto_backend_takes_the_fastest_and_says_why() {
         &stepp::weights::seeded::image_input(56, 42, 7),
     )
     .unwrap();
-    let weights = fixture("backbone/tiny_reg/model.safetensors");
     let (_, want) = npy::read_f32(&fixture("backbone/tiny_reg/out_56x42.npy")).unwrap();
     let run = |ort_path: Option<&str>| {
         let out = scratch("auto-f.npy");
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_stepp"));
-        cmd.args([
-            "features",
-            "--preprocessed",
-            input.to_str().unwrap(),
-            "--weights",
-            weights.to_str().unwrap(),
-            "--precision",
-            "f32",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        cmd.args(tiny_features_args(&input, &out));
         if let Some(p) = ort_path {
             cmd.env("ORT_DYLIB_PATH", p);
         }
