@@ -1,6 +1,7 @@
 // Attention split into matmuls, one head at a time (scores in f32, probabilities stored as S), for adapters where the matmul kernel
 // runs far faster than the flash kernel (CPU adapters such as lavapipe): scores = q k^T
-// (matmul), row softmax (here), out = p v (matmul against v transposed, here). The T x T
+// (matmul), row softmax (here), out = p v (matmul against v transposed, here). The outer
+// matmul kernel, which reads B as K x N, gets k transposed for q k^T (here). The T x T
 // score matrix of one head in f32 (25 MB at 700x700) fits any binding; all heads at once
 // would not. Rows are padded to a multiple of 4 with zeros so the vec4 matmul can read them.
 
@@ -86,6 +87,23 @@ fn transpose_v(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     var v = S(0.0);
     if j < p.tokens {
         v = qkv[j * 3u * p.dim + 2u * p.dim + p.head * 64u + d];
+    }
+    v_t[i] = v;
+}
+
+// k^T of one head: (64, stride), zero past the last token (B of q k^T for the outer
+// matmul kernel, which reads B as K x N).
+@compute @workgroup_size(64, 1, 1)
+fn transpose_k(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = flat_id(gid, nwg);
+    if i >= 64u * p.stride {
+        return;
+    }
+    let d = i / p.stride;
+    let j = i % p.stride;
+    var v = S(0.0);
+    if j < p.tokens {
+        v = qkv[j * 3u * p.dim + p.dim + p.head * 64u + d];
     }
     v_t[i] = v;
 }

@@ -1,6 +1,7 @@
-// Shared by the matmul kernels (prepended to matmul_reg.wgsl and matmul_tiled.wgsl):
+// Shared by the matmul kernels (prepended to matmul_reg, matmul_tiled and matmul_outer):
 // C[c_off + (row + c_row_offset) * ldc + col] = epilogue(alpha * A[row] . B[col] (+ bias)),
-// where B is a PyTorch Linear weight (out, in), so both operands are contiguous along K.
+// where B is a PyTorch Linear weight (out, in), so both operands are contiguous along K
+// (matmul_outer alone reads B transposed, K x N).
 
 struct Params {
     m: u32,

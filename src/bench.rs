@@ -59,7 +59,7 @@ pub fn matmul_gflops(
             storage: e,
             output: e,
             epilogue: Epilogue::Bias,
-            shape: MatmulShape::new(m, n, k),
+            shape: MatmulShape::dense_for(kernel, m, n, k),
         },
         &MatmulIo {
             a: &a,
@@ -142,7 +142,7 @@ pub fn run(
     let mut best = 0.0f64;
     for &p in &opts.precisions {
         let p = gpu.resolve_precision(p);
-        for kernel in [MatmulKernel::Register, MatmulKernel::Tiled] {
+        for kernel in MatmulKernel::ALL {
             let g = matmul_gflops(&gpu, kernel, p, m, n, k, 3)?;
             println!(
                 "matmul {m}x{k}x{n} {:<8} {}: {g:7.1} GFLOP/s",

@@ -68,6 +68,9 @@ enum Command {
     Weights(tools::WeightsCommand),
     /// Backbone ms per image and GFLOP/s beside the engine's best matmul, in one run.
     Bench(tools::BenchArgs),
+    /// Time every kernel variant on this adapter, keep the fastest of each and cache the
+    /// choice (done on an adapter's first use anyway; this re-measures).
+    Tune,
 }
 
 fn main() {
@@ -92,6 +95,7 @@ fn main() {
         Command::Play(a) => a.run(),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
+        Command::Tune => tools::tune(&cli.adapter),
         Command::Weights(c) => tools::weights(c),
     };
     if let Err(e) = result {

@@ -68,7 +68,7 @@ fn cpu_backbone_matches_meta() {
 fn gpu_backbone_matches_meta_f32_and_f16_with_every_kernel_variant() {
     let Some(gpu) = gpu() else { return };
     let w = vits14();
-    for matmul in [MatmulKernel::Register, MatmulKernel::Tiled] {
+    for matmul in MatmulKernel::ALL {
         for attention in [AttentionKernel::Flash, AttentionKernel::Split] {
             let f32_bb =
                 Backbone::with_kernels(gpu.clone(), &w, Precision::F32, matmul, attention).unwrap();

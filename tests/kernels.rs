@@ -27,16 +27,23 @@ fn check(what: &str, elem: Elem, got: &[f32], want: &[f32], dim: usize) {
 #[test]
 fn matmul_kernels_match_cpu() {
     let Some(gpu) = gpu() else { return };
-    for kernel in [MatmulKernel::Register, MatmulKernel::Tiled] {
+    for kernel in MatmulKernel::ALL {
         for elem in [Elem::F32, Elem::F16] {
-            // K = 1, 13: the register kernel falls back to tiled; 68, 588, 384: vec4 path
+            // K = 1, 13: the register kernel falls back to tiled; 68, 588, 384: vec4 path.
+            // The outer kernel takes the shapes with K and N in multiples of 4 (partial
+            // blocks of its 12 rows x 16 columns included) and refuses the others.
             for (m, n, k) in [
                 (1, 1, 1),
                 (37, 70, 13),
                 (65, 130, 68),
                 (130, 64, 588),
                 (33, 37, 384),
+                (45, 100, 68),
+                (13, 36, 384),
             ] {
+                if kernel == MatmulKernel::Outer && (k % 4 != 0 || n % 4 != 0) {
+                    continue;
+                }
                 for epi in [
                     Epilogue::Bias,
                     Epilogue::BiasGelu,
@@ -48,6 +55,33 @@ fn matmul_kernels_match_cpu() {
             }
         }
     }
+}
+
+#[test]
+fn the_outer_matmul_refuses_shapes_it_cannot_read() {
+    let Some(gpu) = gpu() else { return };
+    let buf = gpu.upload("t", &[0.0f32; 64]);
+    let err = ops::matmul(
+        &gpu,
+        MatmulOp {
+            kernel: MatmulKernel::Outer,
+            storage: Elem::F32,
+            output: Elem::F32,
+            epilogue: Epilogue::Bias,
+            shape: MatmulShape::dense_for(MatmulKernel::Outer, 3, 5, 13),
+        },
+        &MatmulIo {
+            a: &buf,
+            b: &buf,
+            bias: &buf,
+            gamma: &buf,
+            c: &buf,
+        },
+    )
+    .err()
+    .expect("an unaligned shape is refused")
+    .to_string();
+    assert!(err.contains("multiples of 4"), "{err}");
 }
 
 fn run_matmul(
@@ -93,7 +127,13 @@ fn run_matmul(
     );
 
     let up = |v: &[f32]| gpu.upload_elems("t", v, elem);
-    let (ga, gb, gbias, ggamma) = (up(&a), up(&b), up(&bias), up(&gamma));
+    // B as the kernel reads it: N x K, or K x N for the outer kernel.
+    let b_gpu = if kernel.b_is_k_by_n() {
+        ops::transpose(&b, n, k)
+    } else {
+        b.clone()
+    };
+    let (ga, gb, gbias, ggamma) = (up(&a), up(&b_gpu), up(&bias), up(&gamma));
     let gc = gpu.upload_elems("c", &c0, out_elem);
     let step = ops::matmul(
         gpu,
@@ -102,7 +142,7 @@ fn run_matmul(
             storage: elem,
             output: out_elem,
             epilogue: epi,
-            shape: MatmulShape::new(m, n, k).row_offset(off),
+            shape: MatmulShape::dense_for(kernel, m, n, k).row_offset(off),
         },
         &MatmulIo {
             a: &ga,

@@ -89,7 +89,12 @@ impl GpuAutoencoder {
             })
             .collect();
         Ok(GpuAutoencoder {
-            kernel: MatmulKernel::for_adapter(&gpu),
+            // The autoencoder's weights stay (out, in), and its widths need not be multiples
+            // of 4: the outer kernel's choice becomes the register kernel, the next fastest.
+            kernel: match MatmulKernel::for_adapter(&gpu) {
+                MatmulKernel::Outer => MatmulKernel::Register,
+                k => k,
+            },
             dim: ae.input_dim(),
             layers,
             gpu,

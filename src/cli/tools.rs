@@ -25,6 +25,29 @@ pub fn adapters(_adapter: &Option<String>) -> Result<()> {
     Ok(())
 }
 
+/// `stepp tune`: measure every kernel variant now, print and cache the choice.
+pub fn tune(adapter: &Option<String>) -> Result<()> {
+    use stepp::gpu::tuning;
+    let gpu = gpu(adapter)?;
+    println!("adapter: {}", gpu.describe());
+    let t = tuning::measure(&gpu)?;
+    for (variant, ms) in &t.timings_ms {
+        println!("{variant:<18} {ms:9.2} ms");
+    }
+    println!(
+        "fastest: matmul {}, attention {}, SLIC {}",
+        t.matmul, t.attention, t.slic
+    );
+    match tuning::cache_path() {
+        Some(p) => {
+            tuning::save(&p, &t)?;
+            println!("cached in {} (key: {})", p.display(), t.key);
+        }
+        None => println!("not cached: no HOME or XDG_CACHE_HOME"),
+    }
+    Ok(())
+}
+
 #[derive(clap::Args)]
 pub struct BenchArgs {
     #[command(flatten)]

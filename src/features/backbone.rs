@@ -92,8 +92,16 @@ impl Backbone {
     ) -> Result<Backbone> {
         let s = precision.elem();
         let up = |label: &str, v: &[f32]| gpu.upload_elems(label, v, s);
+        // Linear weights are (out, in); the kernels that read B as K x N get them transposed.
         let lin = |label: &str, l: &crate::nn::Linear| GpuLinear {
-            weight: up(label, &l.weight),
+            weight: if matmul.b_is_k_by_n() {
+                up(
+                    label,
+                    &ops::transpose(&l.weight, l.out_features, l.in_features),
+                )
+            } else {
+                up(label, &l.weight)
+            },
             bias: up(label, &l.bias),
         };
         let blocks = weights
@@ -345,6 +353,11 @@ impl Backbone {
         gamma: Option<&wgpu::Buffer>,
         label: &'static str,
     ) -> Result<Step> {
+        // the weight's layout is the kernel's (uploaded transposed for K x N readers)
+        let mut shape = shape;
+        if self.matmul.b_is_k_by_n() {
+            shape.ldb = shape.n;
+        }
         let op = MatmulOp {
             kernel: self.matmul,
             storage: self.precision.elem(),

@@ -1,6 +1,8 @@
 //! Host side of each backbone kernel: owns its pipeline key, its uniform block and its
 //! dispatch size, and returns a recorded `Step`. The CPU twin of each lives in `cpu`.
 
+use std::sync::Arc;
+
 use bytemuck::{Pod, Zeroable};
 
 use crate::error::Result;
@@ -14,43 +16,73 @@ pub enum MatmulKernel {
     Register,
     /// 64x64 tiles through workgroup memory: for real GPUs.
     Tiled,
+    /// Outer-product form on B stored K x N (`b_is_k_by_n`), 12 x 16 outputs per
+    /// invocation: the fastest on lavapipe.
+    Outer,
 }
 
-/// The kernel variant `var` names, else the one measured fastest on this kind of adapter.
-fn variant<K: Copy>(
+/// The kernel variant `var` names, else the one measured fastest on this adapter
+/// (`gpu::tuning`), else the default for its kind of adapter.
+pub fn variant<K: Copy>(
     var: &str,
-    all: [K; 2],
+    all: &[K],
     name: fn(K) -> &'static str,
-    on_cpu: K,
-    on_gpu: K,
+    tuned: Option<&str>,
+    (on_cpu, on_gpu): (K, K),
     gpu: &Gpu,
 ) -> K {
     let wanted = std::env::var(var).ok();
-    all.into_iter()
-        .find(|&k| wanted.as_deref() == Some(name(k)))
+    let named = |want: Option<&str>| all.iter().copied().find(|&k| want == Some(name(k)));
+    named(wanted.as_deref())
+        .or_else(|| named(tuned))
         .unwrap_or(if gpu.is_cpu_adapter() { on_cpu } else { on_gpu })
 }
 
 impl MatmulKernel {
-    /// `STEPP_MATMUL=register|tiled` overrides; otherwise by adapter type, as measured by
-    /// `stepp bench` (README: lavapipe runs the register kernel faster).
-    pub fn for_adapter(gpu: &Gpu) -> MatmulKernel {
+    /// `STEPP_MATMUL=register|tiled` overrides; otherwise the faster on this adapter
+    /// (`gpu::tuning`), else by adapter type (lavapipe runs the register kernel faster).
+    pub fn for_adapter(gpu: &Arc<Gpu>) -> MatmulKernel {
         use MatmulKernel::*;
+        let tuned = crate::gpu::tuning::tuned(gpu).map(|t| t.matmul.as_str());
         variant(
             "STEPP_MATMUL",
-            [Register, Tiled],
+            &Self::ALL,
             Self::name,
-            Register,
-            Tiled,
+            tuned,
+            (Register, Tiled),
             gpu,
         )
     }
+    pub const ALL: [MatmulKernel; 3] = [
+        MatmulKernel::Register,
+        MatmulKernel::Tiled,
+        MatmulKernel::Outer,
+    ];
+
     pub fn name(self) -> &'static str {
         match self {
             MatmulKernel::Register => "register",
             MatmulKernel::Tiled => "tiled",
+            MatmulKernel::Outer => "outer",
         }
     }
+
+    /// Whether this kernel reads B as K x N (else N x K, a PyTorch Linear weight).
+    pub fn b_is_k_by_n(self) -> bool {
+        self == MatmulKernel::Outer
+    }
+}
+
+/// (rows x cols) row-major -> (cols x rows): a Linear weight (out x in) for the kernels
+/// that read B as K x N.
+pub fn transpose(v: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = vec![0.0; v.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = v[r * cols + c];
+        }
+    }
+    t
 }
 
 #[repr(C)]
@@ -104,6 +136,14 @@ impl MatmulShape {
             alpha: 1.0,
             has_bias: true,
         }
+    }
+    /// A dense product whose B is laid out for `kernel`: ldb = N when it reads K x N.
+    pub fn dense_for(kernel: MatmulKernel, m: usize, n: usize, k: usize) -> MatmulShape {
+        let mut s = Self::new(m, n, k);
+        if kernel.b_is_k_by_n() {
+            s.ldb = n;
+        }
+        s
     }
     pub fn row_offset(mut self, rows: usize) -> MatmulShape {
         self.c_row_offset = rows;
@@ -159,8 +199,16 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
         gamma,
         c,
     } = *io;
-    // The register kernel reads K as vec4; other shapes fall back to the tiled kernel.
-    let kernel = if shape.vec4_aligned() {
+    // The register kernel reads K as vec4; other shapes fall back to the tiled kernel. The
+    // outer kernel's B is laid out for it alone, so there is nothing to fall back to.
+    if kernel == MatmulKernel::Outer
+        && !(shape.vec4_aligned() && shape.ldb >= shape.n.next_multiple_of(4))
+    {
+        return Err(crate::error::Error::Input(format!(
+            "the outer matmul kernel needs K, strides and offsets in multiples of 4, got {shape:?}"
+        )));
+    }
+    let kernel = if shape.vec4_aligned() || kernel == MatmulKernel::Outer {
         kernel
     } else {
         MatmulKernel::Tiled
@@ -174,6 +222,11 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
         MatmulKernel::Tiled => (
             "matmul_tiled",
             [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1],
+        ),
+        // 32x1 invocations of 12 rows x 16 columns: 12 rows x 512 columns per workgroup
+        MatmulKernel::Outer => (
+            "matmul_outer",
+            [shape.n.div_ceil(512) as u32, shape.m.div_ceil(12) as u32, 1],
         ),
     };
     let key = PipelineKey::new(shader, storage, output).with("EPILOGUE", epilogue.code());
@@ -313,15 +366,17 @@ pub enum AttentionKernel {
 }
 
 impl AttentionKernel {
-    /// `STEPP_ATTENTION=flash|split` overrides; otherwise split on CPU adapters.
-    pub fn for_adapter(gpu: &Gpu) -> AttentionKernel {
+    /// `STEPP_ATTENTION=flash|split` overrides; otherwise the faster on this adapter
+    /// (`gpu::tuning`), else split on CPU adapters.
+    pub fn for_adapter(gpu: &Arc<Gpu>) -> AttentionKernel {
         use AttentionKernel::*;
+        let tuned = crate::gpu::tuning::tuned(gpu).map(|t| t.attention.as_str());
         variant(
             "STEPP_ATTENTION",
-            [Flash, Split],
+            &[Flash, Split],
             Self::name,
-            Split,
-            Flash,
+            tuned,
+            (Split, Flash),
             gpu,
         )
     }
@@ -382,10 +437,21 @@ pub fn attention_split(
 ) -> Result<Vec<Step>> {
     let hd = super::vit::HEAD_DIM;
     let key = |e: &'static str| PipelineKey::new("attention_split", storage, storage).entry(e);
+    // What q k^T reads as B: k (N x K) for most kernels, k^T (K x N) for the outer one.
+    // p v always runs on an N x K kernel against v^T: its N is a head's 64 columns, which
+    // would leave most of the outer kernel's 512-column workgroups idle (measured: split
+    // attention at 700 ran 9.3 GFLOP/s with outer p v, 11.7 with the register kernel).
+    let outer = kernel.b_is_k_by_n();
+    let pv_kernel = if outer {
+        MatmulKernel::Register
+    } else {
+        kernel
+    };
     let (softmax, transpose) = (
         gpu.pipeline(&key("softmax_rows"))?,
         gpu.pipeline(&key("transpose_v"))?,
     );
+    let transpose_k = gpu.pipeline(&key("transpose_k"))?;
     let stride = scratch.stride;
     let rows = if tokens <= 65535 {
         [tokens as u32, 1, 1]
@@ -404,16 +470,31 @@ pub fn attention_split(
             },
         );
         // scores = q_h k_h^T / sqrt(64), in f32
+        let (ldb, b_off) = if outer {
+            (stride, 0)
+        } else {
+            (3 * dim, dim + head * hd)
+        };
         let qk = MatmulShape {
             lda: 3 * dim,
-            ldb: 3 * dim,
+            ldb,
             ldc: stride,
             a_off: head * hd,
-            b_off: dim + head * hd,
+            b_off,
             alpha: 1.0 / (hd as f32).sqrt(),
             has_bias: false,
             ..MatmulShape::new(tokens, tokens, hd)
         };
+        let groups = gpu.groups_1d((hd * stride) as u64, 64);
+        if outer {
+            steps.push(gpu.step_with(
+                "attention",
+                transpose_k.clone(),
+                &[(0, &params), (2, qkv), (3, &scratch.v_t)],
+                groups,
+            ));
+        }
+        let k_operand = if outer { &scratch.v_t } else { qkv };
         let mut s = matmul(
             gpu,
             MatmulOp {
@@ -425,7 +506,7 @@ pub fn attention_split(
             },
             &MatmulIo {
                 a: qkv,
-                b: qkv,
+                b: k_operand,
                 bias: qkv,
                 gamma: qkv,
                 c: &scratch.scores,
@@ -441,7 +522,6 @@ pub fn attention_split(
         );
         s.label = "attention";
         steps.push(s);
-        let groups = gpu.groups_1d((hd * stride) as u64, 64);
         steps.push(gpu.step_with(
             "attention",
             transpose.clone(),
@@ -460,7 +540,7 @@ pub fn attention_split(
         let mut s = matmul(
             gpu,
             MatmulOp {
-                kernel,
+                kernel: pv_kernel,
                 storage,
                 output: storage,
                 epilogue: Epilogue::Bias,

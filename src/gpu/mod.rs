@@ -3,6 +3,7 @@
 //! recorded kernel sequences, timed polls and error capture.
 
 pub mod shaders;
+pub mod tuning;
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -111,6 +112,8 @@ pub struct Gpu {
     /// lost device (`N:timeout`: a timed-out wait), so that what a run does when the GPU
     /// fails mid-way can be tested.
     fault_at_wait: Option<(u64, bool)>,
+    /// The kernel variants measured fastest here (`tuning::tuned`).
+    tuning: std::sync::OnceLock<Option<tuning::Tuning>>,
 }
 
 /// Lock a mutex whose holders leave no half-made state behind for the next one (a plan's
@@ -221,6 +224,7 @@ impl Gpu {
             readback: Mutex::new(HashMap::new()),
             buffers_created: AtomicU64::new(0),
             no_row_limit: std::sync::OnceLock::new(),
+            tuning: std::sync::OnceLock::new(),
         })
     }
 

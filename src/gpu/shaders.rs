@@ -38,6 +38,13 @@ pub const SHADERS: &[(&str, &str)] = &[
         ),
     ),
     (
+        "matmul_outer",
+        concat!(
+            include_str!("../../shaders/matmul_common.wgsl"),
+            include_str!("../../shaders/matmul_outer.wgsl")
+        ),
+    ),
+    (
         "matmul_tiled",
         concat!(
             include_str!("../../shaders/matmul_common.wgsl"),

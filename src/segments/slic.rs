@@ -93,19 +93,20 @@ impl SlicKernel {
         }
     }
 
-    /// `STEPP_SLIC=window|gather|native` overrides; otherwise native on CPU adapters (the
-    /// bench's SLIC rows: lavapipe's window pass is tens of times slower than the host's)
-    /// and gather on GPUs (a pixel per invocation, no contended atomics: gSLICr's design).
-    pub fn for_adapter(gpu: &Gpu) -> SlicKernel {
-        let wanted = std::env::var("STEPP_SLIC").ok();
-        Self::ALL
-            .into_iter()
-            .find(|k| wanted.as_deref() == Some(k.name()))
-            .unwrap_or(if gpu.is_cpu_adapter() {
-                SlicKernel::Native
-            } else {
-                SlicKernel::Gather
-            })
+    /// `STEPP_SLIC=window|gather|native` overrides; otherwise the fastest on this adapter
+    /// (`gpu::tuning`), else native on CPU adapters (lavapipe's window pass is several
+    /// times slower than the host's) and gather on GPUs (a pixel per invocation, no
+    /// contended atomics: gSLICr's design).
+    pub fn for_adapter(gpu: &Arc<Gpu>) -> SlicKernel {
+        let tuned = crate::gpu::tuning::tuned(gpu).map(|t| t.slic.as_str());
+        crate::features::ops::variant(
+            "STEPP_SLIC",
+            &Self::ALL,
+            Self::name,
+            tuned,
+            (SlicKernel::Native, SlicKernel::Gather),
+            gpu,
+        )
     }
 }
 
@@ -126,12 +127,14 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
 }
 
 impl GpuSlic {
-    /// GPU SLIC with the adapter's assignment kernel; where that is native (CPU adapters),
-    /// the window pass, the faster of the two there (`stepp bench`'s SLIC rows: 209 vs
-    /// 383 ms at 700 on lavapipe): this object always runs on the GPU.
+    /// GPU SLIC with the adapter's assignment kernel; where that is native, the faster GPU
+    /// kernel as tuned (else the window pass, the faster on lavapipe: 215 vs 387 ms at
+    /// 700): this object always runs on the GPU.
     pub fn new(gpu: Arc<Gpu>, params: SlicParams) -> Result<GpuSlic> {
         let kernel = match SlicKernel::for_adapter(&gpu) {
-            SlicKernel::Native => SlicKernel::Window,
+            SlicKernel::Native => crate::gpu::tuning::tuned(&gpu)
+                .filter(|t| t.timings_ms["slic gather"] < t.timings_ms["slic window"])
+                .map_or(SlicKernel::Window, |_| SlicKernel::Gather),
             k => k,
         };
         Self::with_kernel(gpu, params, kernel)
