@@ -9,10 +9,11 @@ use crate::error::Result;
 use crate::gpu::{Elem, Gpu, PipelineKey, Step};
 use crate::nn::Epilogue;
 
-/// Which matmul kernel to use; both are kept tested, the faster is picked per adapter.
+/// Which matmul kernel to use; all are kept tested, the fastest is picked per adapter.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum MatmulKernel {
-    /// Register-blocked, no workgroup memory: fastest on CPU adapters such as lavapipe.
+    /// Register-blocked dot products, no workgroup memory: the default on CPU adapters when
+    /// nothing was measured (its B layout is the Linear weight's, like the tiled kernel's).
     Register,
     /// 64x64 tiles through workgroup memory: for real GPUs.
     Tiled,
@@ -39,8 +40,9 @@ pub fn variant<K: Copy>(
 }
 
 impl MatmulKernel {
-    /// `STEPP_MATMUL=register|tiled` overrides; otherwise the faster on this adapter
-    /// (`gpu::tuning`), else by adapter type (lavapipe runs the register kernel faster).
+    /// `STEPP_MATMUL=outer|register|tiled` overrides; otherwise the fastest on this adapter
+    /// (`gpu::tuning`; on lavapipe the outer kernel), else by adapter type: register on CPU
+    /// adapters (it shares the tiled kernel's B layout), tiled on GPUs.
     pub fn for_adapter(gpu: &Arc<Gpu>) -> MatmulKernel {
         use MatmulKernel::*;
         let tuned = crate::gpu::tuning::tuned(gpu).map(|t| t.matmul.as_str());
