@@ -107,3 +107,34 @@ fn transpose_k(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     }
     v_t[i] = v;
 }
+
+// softmax_rows with one subgroup per row: where every subgroup has the same size (lavapipe
+// 8, NVIDIA 32), a workgroup of exactly one subgroup reduces with subgroupMax/subgroupAdd,
+// no workgroup memory and no barriers (on lavapipe, barriers switch between the
+// workgroup's SIMD groups, which made softmax a quarter of the attention time).
+override SUBGROUP: u32 = 8u;
+
+@compute @workgroup_size(SUBGROUP, 1, 1)
+fn softmax_rows_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
+    let row = wid.x + wid.y * 65535u;
+    if row >= p.tokens {
+        return;
+    }
+    let lid = lid3.x;
+    let base = row * p.stride;
+    var m = -3.0e38;
+    for (var j = lid; j < p.tokens; j += SUBGROUP) {
+        m = max(m, scores[base + j]);
+    }
+    m = subgroupMax(m);
+    var s = 0.0;
+    for (var j = lid; j < p.tokens; j += SUBGROUP) {
+        let e = exp(scores[base + j] - m);
+        scores[base + j] = e;
+        s += e;
+    }
+    let inv = 1.0 / subgroupAdd(s);
+    for (var j = lid; j < p.stride; j += SUBGROUP) {
+        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
+    }
+}

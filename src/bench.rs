@@ -106,7 +106,15 @@ pub fn attention_gflops(
     let steps = match kernel {
         ops::AttentionKernel::Split => {
             let scratch = ops::SplitScratch::new(gpu, e, tokens);
-            ops::attention_split(gpu, matmul, e, (tokens, dim), &qkv, &out, &scratch)?
+            ops::attention_split(
+                gpu,
+                (matmul, ops::fixed_subgroup(gpu)),
+                e,
+                (tokens, dim),
+                &qkv,
+                &out,
+                &scratch,
+            )?
         }
         ops::AttentionKernel::Flash => vec![ops::attention(gpu, e, tokens, dim, &qkv, &out)?],
     };

@@ -234,7 +234,7 @@ fn attention_matches_cpu() {
             }
             let want = cpu::attention(&qkv, tokens, dim);
             let gq = gpu.upload_elems("qkv", &qkv, elem);
-            let go = gpu.storage_buffer("out", (tokens * dim * 4) as u64);
+            let go = gpu.storage_buffer("out", (tokens * dim * elem.bytes() as usize) as u64);
             let step = ops::attention(&gpu, elem, tokens, dim, &gq, &go).unwrap();
             gpu.run("attention test", &[step]).unwrap();
             let got = gpu.read_elems(&go, tokens * dim, elem).unwrap();
@@ -245,6 +245,34 @@ fn attention_matches_cpu() {
                 &want,
                 64,
             );
+            // Split attention with every matmul kernel, and both softmaxes: a workgroup of
+            // 64 per row, and one subgroup per row where the adapter has a fixed size.
+            let scratch = ops::SplitScratch::new(&gpu, elem, tokens);
+            for kernel in MatmulKernel::ALL {
+                for subgroup in [None, ops::fixed_subgroup(&gpu)] {
+                    let steps = ops::attention_split(
+                        &gpu,
+                        (kernel, subgroup),
+                        elem,
+                        (tokens, dim),
+                        &gq,
+                        &go,
+                        &scratch,
+                    )
+                    .unwrap();
+                    gpu.run("split attention test", &steps).unwrap();
+                    let got = gpu.read_elems(&go, tokens * dim, elem).unwrap();
+                    check(
+                        &format!(
+                            "split attention {kernel:?} subgroup {subgroup:?} {elem:?} T={tokens} H={heads}"
+                        ),
+                        elem,
+                        &got,
+                        &want,
+                        64,
+                    );
+                }
+            }
         }
     }
 }

@@ -298,7 +298,7 @@ impl Backbone {
         match split {
             Some(scratch) => steps.extend(ops::attention_split(
                 gpu,
-                self.matmul,
+                (self.matmul, ops::fixed_subgroup(gpu)),
                 s,
                 (t, d),
                 st.qkv,

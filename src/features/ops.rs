@@ -427,10 +427,18 @@ struct SplitParams {
     stride: u32,
 }
 
-/// Split attention: the steps for every head, writing heads side by side into `out`.
+/// The subgroup size when the adapter has subgroup operations and a single subgroup size:
+/// split attention's softmax then runs one subgroup per row.
+pub fn fixed_subgroup(gpu: &Gpu) -> Option<u32> {
+    let (lo, hi) = (gpu.info.subgroup_min_size, gpu.info.subgroup_max_size);
+    (gpu.features.contains(wgpu::Features::SUBGROUP) && lo == hi && lo >= 4).then_some(lo)
+}
+
+/// Split attention: the steps for every head, with the matmul kernel and the softmax's
+/// subgroup size (`fixed_subgroup`; None: a workgroup of 64 per row), writing heads side by side into `out`.
 pub fn attention_split(
     gpu: &Gpu,
-    kernel: MatmulKernel,
+    (kernel, subgroup): (MatmulKernel, Option<u32>),
     storage: Elem,
     (tokens, dim): (usize, usize),
     qkv: &wgpu::Buffer,
@@ -449,10 +457,12 @@ pub fn attention_split(
     } else {
         kernel
     };
-    let (softmax, transpose) = (
-        gpu.pipeline(&key("softmax_rows"))?,
-        gpu.pipeline(&key("transpose_v"))?,
-    );
+    // One subgroup per score row with `subgroup` (`fixed_subgroup`), else a workgroup of 64.
+    let softmax = match subgroup {
+        Some(sg) => gpu.pipeline(&key("softmax_rows_subgroup").with("SUBGROUP", sg))?,
+        None => gpu.pipeline(&key("softmax_rows"))?,
+    };
+    let transpose = gpu.pipeline(&key("transpose_v"))?;
     let transpose_k = gpu.pipeline(&key("transpose_k"))?;
     let stride = scratch.stride;
     let rows = if tokens <= 65535 {
@@ -490,7 +500,7 @@ pub fn attention_split(
         let groups = gpu.groups_1d((hd * stride) as u64, 64);
         if outer {
             steps.push(gpu.step_with(
-                "attention",
+                "attention k^T",
                 transpose_k.clone(),
                 &[(0, &params), (2, qkv), (3, &scratch.v_t)],
                 groups,
@@ -514,18 +524,18 @@ pub fn attention_split(
                 c: &scratch.scores,
             },
         )?;
-        s.label = "attention";
+        s.label = "attention q k^T";
         steps.push(s);
         let mut s = gpu.step_with(
-            "attention",
+            "attention softmax",
             softmax.clone(),
             &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)],
             rows,
         );
-        s.label = "attention";
+        s.label = "attention softmax";
         steps.push(s);
         steps.push(gpu.step_with(
-            "attention",
+            "attention v^T",
             transpose.clone(),
             &[(0, &params), (2, qkv), (3, &scratch.v_t)],
             groups,
@@ -556,7 +566,7 @@ pub fn attention_split(
                 c: out,
             },
         )?;
-        s.label = "attention";
+        s.label = "attention p v";
         steps.push(s);
     }
     Ok(steps)
