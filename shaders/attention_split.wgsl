@@ -75,26 +75,13 @@ fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     }
 }
 
-// v^T of one head: (64, stride), zero past the last token.
-@compute @workgroup_size(64, 1, 1)
-fn transpose_v(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
-    let i = flat_id(gid, nwg);
-    if i >= 64u * p.stride {
-        return;
-    }
-    let d = i / p.stride;
-    let j = i % p.stride;
-    var v = S(0.0);
-    if j < p.tokens {
-        v = qkv[j * 3u * p.dim + 2u * p.dim + p.head * 64u + d];
-    }
-    v_t[i] = v;
-}
+// One head's k or v transposed: (64, stride), zero past the last token. PART picks the
+// slice of qkv: 1 = k (B of q k^T for the outer matmul kernel, which reads B as K x N),
+// 2 = v (B of p v, read as N x K).
+override PART: u32 = 2u;
 
-// k^T of one head: (64, stride), zero past the last token (B of q k^T for the outer
-// matmul kernel, which reads B as K x N).
 @compute @workgroup_size(64, 1, 1)
-fn transpose_k(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+fn transpose_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = flat_id(gid, nwg);
     if i >= 64u * p.stride {
         return;
@@ -103,7 +90,7 @@ fn transpose_k(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workg
     let j = i % p.stride;
     var v = S(0.0);
     if j < p.tokens {
-        v = qkv[j * 3u * p.dim + p.dim + p.head * 64u + d];
+        v = qkv[j * 3u * p.dim + PART * p.dim + p.head * 64u + d];
     }
     v_t[i] = v;
 }

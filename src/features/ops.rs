@@ -462,8 +462,8 @@ pub fn attention_split(
         Some(sg) => gpu.pipeline(&key("softmax_rows_subgroup").with("SUBGROUP", sg))?,
         None => gpu.pipeline(&key("softmax_rows"))?,
     };
-    let transpose = gpu.pipeline(&key("transpose_v"))?;
-    let transpose_k = gpu.pipeline(&key("transpose_k"))?;
+    let transpose = gpu.pipeline(&key("transpose_head").with("PART", 2))?;
+    let transpose_k = gpu.pipeline(&key("transpose_head").with("PART", 1))?;
     let stride = scratch.stride;
     let rows = if tokens <= 65535 {
         [tokens as u32, 1, 1]
