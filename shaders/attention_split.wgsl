@@ -49,6 +49,33 @@ fn reduce_sum(v: f32, lid: u32) -> f32 {
     return r;
 }
 
+// The three passes over one score row, by invocation `lid` of `n` (the reductions
+// between them are the caller's): the row's partial maximum, exp(s - m) in place with its
+// partial sum, and the probabilities (zero in the padding past the last token).
+fn row_max(base: u32, lid: u32, n: u32) -> f32 {
+    var m = -3.0e38;
+    for (var j = lid; j < p.tokens; j += n) {
+        m = max(m, scores[base + j]);
+    }
+    return m;
+}
+
+fn row_exp(base: u32, m: f32, lid: u32, n: u32) -> f32 {
+    var s = 0.0;
+    for (var j = lid; j < p.tokens; j += n) {
+        let e = exp(scores[base + j] - m);
+        scores[base + j] = e;
+        s += e;
+    }
+    return s;
+}
+
+fn row_probs(base: u32, inv: f32, lid: u32, n: u32) {
+    for (var j = lid; j < p.stride; j += n) {
+        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
+    }
+}
+
 // One workgroup per row of scores (already scaled by 1/sqrt(d)).
 @compute @workgroup_size(64, 1, 1)
 fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
@@ -58,21 +85,9 @@ fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
     }
     let lid = lid3.x;
     let base = row * p.stride;
-    var m = -3.0e38;
-    for (var j = lid; j < p.tokens; j += WG) {
-        m = max(m, scores[base + j]);
-    }
-    m = reduce_max(m, lid);
-    var s = 0.0;
-    for (var j = lid; j < p.tokens; j += WG) {
-        let e = exp(scores[base + j] - m);
-        scores[base + j] = e;
-        s += e;
-    }
-    let inv = 1.0 / reduce_sum(s, lid);
-    for (var j = lid; j < p.stride; j += WG) {
-        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
-    }
+    let m = reduce_max(row_max(base, lid, WG), lid);
+    let inv = 1.0 / reduce_sum(row_exp(base, m, lid, WG), lid);
+    row_probs(base, inv, lid, WG);
 }
 
 // One head's k or v transposed: (64, stride), zero past the last token. PART picks the
@@ -93,35 +108,4 @@ fn transpose_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
         v = qkv[j * 3u * p.dim + PART * p.dim + p.head * 64u + d];
     }
     v_t[i] = v;
-}
-
-// softmax_rows with one subgroup per row: where every subgroup has the same size (lavapipe
-// 8, NVIDIA 32), a workgroup of exactly one subgroup reduces with subgroupMax/subgroupAdd,
-// no workgroup memory and no barriers (on lavapipe, barriers switch between the
-// workgroup's SIMD groups, which made softmax a quarter of the attention time).
-override SUBGROUP: u32 = 8u;
-
-@compute @workgroup_size(SUBGROUP, 1, 1)
-fn softmax_rows_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
-    let row = wid.x + wid.y * 65535u;
-    if row >= p.tokens {
-        return;
-    }
-    let lid = lid3.x;
-    let base = row * p.stride;
-    var m = -3.0e38;
-    for (var j = lid; j < p.tokens; j += SUBGROUP) {
-        m = max(m, scores[base + j]);
-    }
-    m = subgroupMax(m);
-    var s = 0.0;
-    for (var j = lid; j < p.tokens; j += SUBGROUP) {
-        let e = exp(scores[base + j] - m);
-        scores[base + j] = e;
-        s += e;
-    }
-    let inv = 1.0 / subgroupAdd(s);
-    for (var j = lid; j < p.stride; j += SUBGROUP) {
-        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
-    }
 }

@@ -52,7 +52,7 @@ impl BackendChoice {
 
     /// The backend to run, and one line saying which and why. `auto`: the WGSL backbone on
     /// a real GPU; on a CPU adapter (lavapipe), ONNX Runtime when its library can be loaded
-    /// (its CPU kernels run the backbone ~25x faster than WGSL on lavapipe, README
+    /// (its CPU kernels run the backbone ~12x faster than WGSL on lavapipe, README
     /// "Performance"), else WGSL.
     pub fn resolve(self, gpu: &Gpu) -> (BackendKind, String) {
         let adapter = &gpu.info.name;
@@ -69,13 +69,13 @@ impl BackendChoice {
                 Ok(v) => chosen(
                     BackendKind::Onnx,
                     format!(
-                        "auto: {adapter} is a CPU adapter and ONNX Runtime {v} is here, ~25x faster on a CPU; --backend wgpu to use the WGSL kernels"
+                        "auto: {adapter} is a CPU adapter and ONNX Runtime {v} is here, ~12x faster on a CPU; --backend wgpu to use the WGSL kernels"
                     ),
                 ),
                 Err(e) => chosen(
                     BackendKind::Wgpu,
                     format!(
-                        "auto: {adapter} is a CPU adapter, but ONNX Runtime, ~25x faster there, cannot be loaded: {e}"
+                        "auto: {adapter} is a CPU adapter, but ONNX Runtime, ~12x faster there, cannot be loaded: {e}"
                     ),
                 ),
             },

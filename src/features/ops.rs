@@ -459,7 +459,11 @@ pub fn attention_split(
     };
     // One subgroup per score row with `subgroup` (`fixed_subgroup`), else a workgroup of 64.
     let softmax = match subgroup {
-        Some(sg) => gpu.pipeline(&key("softmax_rows_subgroup").with("SUBGROUP", sg))?,
+        Some(sg) => gpu.pipeline(
+            &PipelineKey::new("softmax_subgroup", storage, storage)
+                .entry("softmax_rows_subgroup")
+                .with("SUBGROUP", sg),
+        )?,
         None => gpu.pipeline(&key("softmax_rows"))?,
     };
     let transpose = gpu.pipeline(&key("transpose_head").with("PART", 2))?;

@@ -58,6 +58,13 @@ pub const SHADERS: &[(&str, &str)] = &[
         include_str!("../../shaders/attention_split.wgsl"),
     ),
     (
+        "softmax_subgroup",
+        concat!(
+            include_str!("../../shaders/attention_split.wgsl"),
+            include_str!("../../shaders/softmax_subgroup.wgsl")
+        ),
+    ),
+    (
         "patch_embed",
         include_str!("../../shaders/patch_embed.wgsl"),
     ),
