@@ -16,6 +16,8 @@ use crate::features::preprocess::RgbImage;
 use crate::gpu::{Gpu, Precision};
 use crate::nn::Epilogue;
 use crate::segments::SlicParams;
+use crate::segments::native::NativeSlic;
+use crate::segments::slic::{GpuSlic, SlicKernel};
 use crate::weights::seeded;
 
 pub struct BenchOptions {
@@ -69,20 +71,22 @@ pub fn matmul_gflops(
             c: &c,
         },
     )?;
-    let min = min_seconds(gpu, "matmul bench", &[step], reps)?;
-    Ok(2.0 * (m * n * k) as f64 / min / 1e9)
+    let ms = min_ms(reps, || {
+        gpu.run("matmul bench", std::slice::from_ref(&step))
+    })?;
+    Ok(2.0 * (m * n * k) as f64 / ms / 1e6)
 }
 
-/// The fastest of `reps` submissions of `steps`, in seconds, after a warm-up.
-fn min_seconds(gpu: &Gpu, stage: &str, steps: &[crate::gpu::Step], reps: usize) -> Result<f64> {
-    gpu.run(stage, steps)?;
-    let mut times = vec![];
+/// The fastest of `reps` runs of `f` after a warm-up, in ms.
+pub fn min_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut best = f64::INFINITY;
     for _ in 0..reps {
         let t = Instant::now();
-        gpu.run(stage, steps)?;
-        times.push(t.elapsed().as_secs_f64());
+        f()?;
+        best = best.min(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(min_median(times).0)
+    Ok(best)
 }
 
 /// GFLOP/s of one attention layer (t tokens, `dim` wide, heads of 64: 4 t^2 dim FLOPs
@@ -118,8 +122,8 @@ pub fn attention_gflops(
         }
         ops::AttentionKernel::Flash => vec![ops::attention(gpu, e, tokens, dim, &qkv, &out)?],
     };
-    let min = min_seconds(gpu, "attention bench", &steps, reps)?;
-    Ok(4.0 * (tokens * tokens * dim) as f64 / min / 1e9)
+    let ms = min_ms(reps, || gpu.run("attention bench", &steps))?;
+    Ok(4.0 * (tokens * tokens * dim) as f64 / ms / 1e6)
 }
 
 /// Run the benchmark, printing as it goes; returns the JSON report. Backends are timed
@@ -280,43 +284,36 @@ fn throughput(e: &Stepp, cam: &RgbImage, n: usize) -> Result<(f64, f64)> {
     Ok((seq, n as f64 / t.elapsed().as_secs_f64()))
 }
 
-/// SLIC alone at each size with every kernel (the paper's 400 superpixels, compactness 15),
-/// min of 3 after a warm-up: the GPU kernels' dispatches (input written beforehand), and
-/// native SLIC on the host with all its threads.
+/// ms of SLIC alone on a `side` x `side` gradient image (the paper's 400 superpixels,
+/// compactness 15), min of 3 after a warm-up: a GPU kernel's dispatches (the input written
+/// beforehand), or native SLIC on the host with all its threads. Also what tuning times.
+pub fn slic_ms(gpu: &Arc<Gpu>, kernel: SlicKernel, side: usize) -> Result<f64> {
+    let img: Vec<u8> = (0..side * side * 3)
+        .map(|i| {
+            (((i / 3) % side * 255 / side + (i / 3 / side) * 97 / side + i % 3 * 40) % 256) as u8
+        })
+        .collect();
+    match kernel {
+        SlicKernel::Native => {
+            let slic = NativeSlic::new(SlicParams::default())?;
+            min_ms(3, || slic.segment(&img, side, side).map(|_| ()))
+        }
+        k => {
+            let slic = GpuSlic::with_kernel(gpu.clone(), SlicParams::default(), k)?;
+            let plan = slic.plan(side, side)?;
+            slic.write_frame(&plan, &img)?;
+            min_ms(3, || gpu.run("SLIC bench", &plan.steps))
+        }
+    }
+}
+
+/// SLIC alone at each size with every kernel.
 fn slic_rows(gpu: &Arc<Gpu>, sizes: &[usize]) -> Result<Vec<serde_json::Value>> {
-    use crate::segments::native::NativeSlic;
-    use crate::segments::slic::{GpuSlic, SlicKernel};
     let mut rows = vec![];
     for &size in sizes {
-        let img: Vec<u8> = (0..size * size * 3)
-            .map(|i| {
-                (((i / 3) % size * 255 / size + (i / 3 / size) * 97 / size + i % 3 * 40) % 256)
-                    as u8
-            })
-            .collect();
         let mut parts = vec![];
         for kernel in SlicKernel::ALL {
-            let mut times = vec![];
-            for _ in 0..4 {
-                let t = match kernel {
-                    SlicKernel::Native => {
-                        let slic = NativeSlic::new(SlicParams::default())?;
-                        let t = Instant::now();
-                        slic.segment(&img, size, size)?;
-                        t.elapsed()
-                    }
-                    k => {
-                        let slic = GpuSlic::with_kernel(gpu.clone(), SlicParams::default(), k)?;
-                        let plan = slic.plan(size, size)?;
-                        slic.write_frame(&plan, &img)?;
-                        let t = Instant::now();
-                        gpu.run("SLIC bench", &plan.steps)?;
-                        t.elapsed()
-                    }
-                };
-                times.push(t.as_secs_f64() * 1e3);
-            }
-            let (min, _) = min_median(times[1..].to_vec());
+            let min = slic_ms(gpu, kernel, size)?;
             parts.push(format!("{} {min:.1} ms", kernel.name()));
             rows.push(serde_json::json!({"size": size, "kernel": kernel.name(), "min_ms": min}));
         }

@@ -66,10 +66,12 @@ type Held<'a> = (
     std::sync::MutexGuard<'a, ()>,
 );
 
-/// A frame made ready on the host, before any shared GPU buffer is touched.
+/// A frame made ready on the host, before any shared GPU buffer is touched (all empty when
+/// the GPU preprocesses).
+#[derive(Default)]
 struct Prepared {
-    /// The resized image (empty when the GPU resizes).
-    small: RgbImage,
+    /// The resized image (None when the GPU resizes).
+    small: Option<RgbImage>,
     /// The backbone's normalised input (WGSL backbone), its features (host backbone), or
     /// nothing (the GPU preprocesses).
     input: Vec<f32>,
@@ -363,18 +365,7 @@ impl Stepp {
         let s = self.config.size;
         let t0 = Instant::now();
         if plan.preprocess.is_some() {
-            return Ok(Prepared {
-                small: RgbImage {
-                    width: 0,
-                    height: 0,
-                    data: vec![],
-                },
-                input: vec![],
-                preprocess_ms: 0.0,
-                host_backbone_ms: 0.0,
-                segments: None,
-                native_slic_ms: 0.0,
-            });
+            return Ok(Prepared::default());
         }
         let small = resize_linear(img, s, s);
         let input = normalize(&small);
@@ -389,7 +380,7 @@ impl Stepp {
             None => None,
         };
         Ok(Prepared {
-            small,
+            small: Some(small),
             input,
             preprocess_ms: (t1 - t0).as_secs_f64() * 1e3,
             host_backbone_ms: (t2 - t1).as_secs_f64() * 1e3,
@@ -440,9 +431,10 @@ impl Stepp {
                 );
                 &[]
             }
-            None if plan.preprocess.is_some() => &plan.slic.steps,
             None => {
-                self.slic.write_frame(&plan.slic, &frame.small.data)?;
+                if let Some(small) = &frame.small {
+                    self.slic.write_frame(&plan.slic, &small.data)?;
+                }
                 &plan.slic.steps
             }
         };
@@ -534,23 +526,12 @@ impl Stepp {
         self.need_autoencoder()?;
         let plan = self.plan(cam_w, cam_h)?;
         let bytes = (cam_w * cam_h * 4) as u64;
-        let slot = |i: usize| {
-            self.gpu.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(if i == 0 {
-                    "cost readback 0"
-                } else {
-                    "cost readback 1"
-                }),
-                size: bytes,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            })
-        };
+        let slot = || self.gpu.readback_buffer("cost readback", bytes);
         Ok(FrameStream {
             engine: self,
             plan,
             size: (cam_w, cam_h),
-            slots: [slot(0), slot(1)],
+            slots: [slot(), slot()],
             pending: std::collections::VecDeque::new(),
             next_slot: 0,
         })
@@ -692,7 +673,7 @@ pub struct FrameStream<'a> {
 struct InFlight {
     slot: usize,
     submission: wgpu::SubmissionIndex,
-    mapped: std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>,
+    mapped: crate::gpu::Mapping,
 }
 
 impl FrameStream<'_> {
@@ -727,14 +708,10 @@ impl FrameStream<'_> {
             )?
             .expect("a streamed submission returns its index")
         };
-        let (tx, rx) = std::sync::mpsc::channel();
-        self.slots[slot].map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
         self.pending.push_back(InFlight {
             slot,
             submission,
-            mapped: rx,
+            mapped: Gpu::start_map(&self.slots[slot]),
         });
         Ok(done)
     }
@@ -750,27 +727,14 @@ impl FrameStream<'_> {
 
     fn take_oldest(&mut self) -> Result<CostFrame> {
         let f = self.pending.pop_front().expect("a frame in flight");
-        let gpu = &self.engine.gpu;
-        gpu.wait("processing a frame", Some(f.submission))?;
-        let stage = "reading a streamed frame back";
-        match f.mapped.recv_timeout(std::time::Duration::from_secs(1)) {
-            Ok(Ok(())) => {}
-            _ => {
-                return Err(Error::Gpu {
-                    stage: stage.into(),
-                    message: "buffer could not be mapped".into(),
-                });
-            }
-        }
         let buf = &self.slots[f.slot];
-        let cost = {
-            let view = buf.get_mapped_range(..).map_err(|e| Error::Gpu {
-                stage: stage.into(),
-                message: e.to_string(),
-            })?;
-            bytemuck::cast_slice::<u8, f32>(&view).to_vec()
-        };
-        buf.unmap();
+        let cost = self.engine.gpu.finish_map(
+            buf,
+            f.mapped,
+            f.submission,
+            buf.size(),
+            "processing a streamed frame",
+        )?;
         Ok(CostFrame {
             width: self.size.0,
             height: self.size.1,

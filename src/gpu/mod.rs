@@ -116,6 +116,9 @@ pub struct Gpu {
     tuning: std::sync::OnceLock<Option<tuning::Tuning>>,
 }
 
+/// A staging buffer's pending map (`Gpu::start_map`, then `Gpu::finish_map`).
+pub struct Mapping(std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>);
+
 /// Lock a mutex whose holders leave no half-made state behind for the next one (a plan's
 /// `busy` lock: every frame rewrites its inputs), so a poisoned lock is taken as is.
 pub fn hold<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
@@ -553,6 +556,58 @@ impl Gpu {
         ))
     }
 
+    /// A host-readable buffer for results coming back (counted like every other buffer).
+    pub fn readback_buffer(&self, label: &str, size: u64) -> wgpu::Buffer {
+        self.buffers_created.fetch_add(1, Ordering::Relaxed);
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Start mapping `staging` for reading; it maps once the submissions using it finish.
+    pub fn start_map(staging: &wgpu::Buffer) -> Mapping {
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        Mapping(rx)
+    }
+
+    /// Wait for `submission` and the mapping of `staging`, copy its first `bytes` out and
+    /// unmap it.
+    pub fn finish_map<T: bytemuck::Pod>(
+        &self,
+        staging: &wgpu::Buffer,
+        mapping: Mapping,
+        submission: wgpu::SubmissionIndex,
+        bytes: u64,
+        stage: &str,
+    ) -> Result<Vec<T>> {
+        self.wait(stage, Some(submission))?;
+        match mapping.0.recv_timeout(Duration::from_secs(1)) {
+            Ok(Ok(())) => {}
+            _ => {
+                return Err(Error::Gpu {
+                    stage: stage.into(),
+                    message: "buffer could not be mapped".into(),
+                });
+            }
+        }
+        let out = {
+            let view = staging.get_mapped_range(..).map_err(|e| Error::Gpu {
+                stage: stage.into(),
+                message: e.to_string(),
+            })?;
+            let n = bytes as usize / std::mem::size_of::<T>();
+            bytemuck::cast_slice::<u8, T>(&view[..n * std::mem::size_of::<T>()]).to_vec()
+        };
+        staging.unmap();
+        Ok(out)
+    }
+
     /// Copy `bytes` from a buffer back to the host through a pooled staging buffer.
     pub fn read<T: bytemuck::Pod>(&self, src: &wgpu::Buffer, bytes: u64) -> Result<Vec<T>> {
         let size = bytes.next_multiple_of(4);
@@ -560,15 +615,7 @@ impl Gpu {
             let mut pool = self.readback.lock().unwrap();
             pool.get_mut(&size).and_then(|v| v.pop())
         };
-        let staging = staging.unwrap_or_else(|| {
-            self.buffers_created.fetch_add(1, Ordering::Relaxed);
-            self.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("readback"),
-                size,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            })
-        });
+        let staging = staging.unwrap_or_else(|| self.readback_buffer("readback", size));
         let mut encoder = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor {
@@ -576,29 +623,8 @@ impl Gpu {
             });
         encoder.copy_buffer_to_buffer(src, 0, &staging, 0, size);
         let idx = self.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait("reading results back", Some(idx))?;
-        match rx.recv_timeout(Duration::from_secs(1)) {
-            Ok(Ok(())) => {}
-            _ => {
-                return Err(Error::Gpu {
-                    stage: "reading results back".into(),
-                    message: "buffer could not be mapped".into(),
-                });
-            }
-        }
-        let out = {
-            let view = staging.get_mapped_range(..).map_err(|e| Error::Gpu {
-                stage: "reading results back".into(),
-                message: e.to_string(),
-            })?;
-            let n = bytes as usize / std::mem::size_of::<T>();
-            bytemuck::cast_slice::<u8, T>(&view[..n * std::mem::size_of::<T>()]).to_vec()
-        };
-        staging.unmap();
+        let mapping = Self::start_map(&staging);
+        let out = self.finish_map(&staging, mapping, idx, bytes, "reading results back")?;
         self.readback
             .lock()
             .unwrap()

@@ -9,7 +9,6 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Instant;
 
 use super::{Gpu, Precision};
 use crate::error::Result;
@@ -112,34 +111,27 @@ pub fn save(path: &std::path::Path, t: &Tuning) -> Result<()> {
     crate::io::write_atomic(path, &json)
 }
 
-fn min_ms(mut f: impl FnMut() -> Result<()>) -> Result<f64> {
-    f()?;
-    let mut best = f64::INFINITY;
-    for _ in 0..3 {
-        let t = Instant::now();
-        f()?;
-        best = best.min(t.elapsed().as_secs_f64() * 1e3);
-    }
-    Ok(best)
+/// The fastest of `names` in `class` ("matmul", "attention", "slic") by `timings`; the
+/// first name when none was timed.
+pub fn fastest<'a>(timings: &BTreeMap<String, f64>, class: &str, names: &[&'a str]) -> &'a str {
+    let t = |n: &&str| {
+        timings
+            .get(&format!("{class} {n}"))
+            .copied()
+            .unwrap_or(f64::INFINITY)
+    };
+    names
+        .iter()
+        .min_by(|a, b| t(a).total_cmp(&t(b)))
+        .copied()
+        .unwrap_or(names[0])
 }
 
 /// Time every variant and keep the fastest of each class.
 pub fn measure(gpu: &Arc<Gpu>) -> Result<Tuning> {
     use crate::features::ops::{AttentionKernel, MatmulKernel};
-    use crate::segments::SlicParams;
-    use crate::segments::native::NativeSlic;
-    use crate::segments::slic::{GpuSlic, SlicKernel};
+    use crate::segments::slic::SlicKernel;
     let mut timings = BTreeMap::new();
-    let fastest = |timings: &BTreeMap<String, f64>, class: &str, names: &[&str]| -> String {
-        names
-            .iter()
-            .min_by(|a, b| {
-                let t = |n: &&str| timings[&format!("{class} {n}")];
-                t(a).total_cmp(&t(b))
-            })
-            .expect("variants")
-            .to_string()
-    };
     // The 448 input: 1025 tokens, ViT-S's 384 -> 1536 MLP and its attention.
     let (tokens, dim) = (1025, 384);
     let flops = 2.0 * (tokens * 4 * dim * dim) as f64;
@@ -148,7 +140,7 @@ pub fn measure(gpu: &Arc<Gpu>) -> Result<Tuning> {
         timings.insert(format!("matmul {}", k.name()), flops / g / 1e6);
     }
     let names: Vec<&str> = MatmulKernel::ALL.iter().map(|k| k.name()).collect();
-    let matmul = fastest(&timings, "matmul", &names);
+    let matmul = fastest(&timings, "matmul", &names).to_string();
     let mk = MatmulKernel::ALL
         .into_iter()
         .find(|k| k.name() == matmul)
@@ -158,27 +150,14 @@ pub fn measure(gpu: &Arc<Gpu>) -> Result<Tuning> {
         let g = crate::bench::attention_gflops(gpu, a, mk, Precision::F32, tokens, dim, 3)?;
         timings.insert(format!("attention {}", a.name()), att_flops / g / 1e6);
     }
-    let attention = fastest(&timings, "attention", &["split", "flash"]);
-    let side = 448;
-    let img: Vec<u8> = (0..side * side * 3)
-        .map(|i| ((i / 3 % side) * 255 / side + (i / 3 / side) * 97 / side + i % 3 * 40) as u8)
-        .collect();
+    let attention = fastest(&timings, "attention", &["split", "flash"]).to_string();
     for k in SlicKernel::ALL {
-        let ms = match k {
-            SlicKernel::Native => {
-                let slic = NativeSlic::new(SlicParams::default())?;
-                min_ms(|| slic.segment(&img, side, side).map(|_| ()))?
-            }
-            k => {
-                let slic = GpuSlic::with_kernel(gpu.clone(), SlicParams::default(), k)?;
-                let plan = slic.plan(side, side)?;
-                slic.write_frame(&plan, &img)?;
-                min_ms(|| gpu.run("SLIC tuning", &plan.steps))?
-            }
-        };
-        timings.insert(format!("slic {}", k.name()), ms);
+        timings.insert(
+            format!("slic {}", k.name()),
+            crate::bench::slic_ms(gpu, k, 448)?,
+        );
     }
-    let slic = fastest(&timings, "slic", &["window", "gather", "native"]);
+    let slic = fastest(&timings, "slic", &["window", "gather", "native"]).to_string();
     Ok(Tuning {
         key: key(gpu),
         matmul,

@@ -124,9 +124,20 @@ pub fn grid_step(h: usize, w: usize, k: usize) -> i32 {
     (((h * w) / k) as f64).sqrt() as i32
 }
 
-/// fast_slic's seeding: floor(sqrt(K)) rows of centres, the remainder spread over every
-/// other row; spare clusters (if the grid makes fewer) sit at the image centre.
+/// fast_slic's seeding: the seed positions (`seed_positions`) with the colour under each.
 pub fn initial_centers(h: usize, w: usize, k: usize, lab: &[u32]) -> Vec<Center> {
+    let mut centers = seed_positions(h, w, k);
+    for c in &mut centers {
+        let [l, a, b] = unpack_lab(lab[c.y as usize * w + c.x as usize]);
+        (c.l, c.a, c.b) = (l, a, b);
+    }
+    centers
+}
+
+/// fast_slic's seed positions: floor(sqrt(K)) rows of centres, the remainder spread over
+/// every other row; spare clusters (if the grid makes fewer) sit at the image centre.
+/// Colours are left 0.
+pub fn seed_positions(h: usize, w: usize, k: usize) -> Vec<Center> {
     let (h_, w_, k_) = (h as i32, w as i32, k as i32);
     let n_y = (k as f64).sqrt() as i32;
     let mut n_xs = vec![k_ / n_y; n_y as usize];
@@ -166,10 +177,6 @@ pub fn initial_centers(h: usize, w: usize, k: usize, lab: &[u32]) -> Vec<Center>
             x: w_ / 2,
             ..Default::default()
         });
-    }
-    for c in &mut centers {
-        let [l, a, b] = unpack_lab(lab[c.y as usize * w + c.x as usize]);
-        (c.l, c.a, c.b) = (l, a, b);
     }
     centers
 }

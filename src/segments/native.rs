@@ -74,10 +74,11 @@ impl NativeSlic {
                 spatial[(dy.abs() + dx.abs()) as usize]
             })
             .collect();
-        let packed: Vec<u32> = (0..h * w)
-            .map(|p| planes.l[p] as u32 | (planes.a[p] as u32) << 10 | (planes.b[p] as u32) << 21)
-            .collect();
-        let mut centers = cpu::initial_centers(h, w, k, &packed);
+        let mut centers = cpu::seed_positions(h, w, k);
+        for c in &mut centers {
+            let p = c.y as usize * w + c.x as usize;
+            (c.l, c.a, c.b) = (planes.l[p], planes.a[p], planes.b[p]);
+        }
         let bands = self.bands(h);
         let mut best = vec![u32::MAX; h * w];
         for _ in 0..self.params.iterations {

@@ -132,9 +132,12 @@ impl GpuSlic {
     /// 700): this object always runs on the GPU.
     pub fn new(gpu: Arc<Gpu>, params: SlicParams) -> Result<GpuSlic> {
         let kernel = match SlicKernel::for_adapter(&gpu) {
-            SlicKernel::Native => crate::gpu::tuning::tuned(&gpu)
-                .filter(|t| t.timings_ms["slic gather"] < t.timings_ms["slic window"])
-                .map_or(SlicKernel::Window, |_| SlicKernel::Gather),
+            SlicKernel::Native => match crate::gpu::tuning::tuned(&gpu)
+                .map(|t| crate::gpu::tuning::fastest(&t.timings_ms, "slic", &["window", "gather"]))
+            {
+                Some("gather") => SlicKernel::Gather,
+                _ => SlicKernel::Window,
+            },
             k => k,
         };
         Self::with_kernel(gpu, params, kernel)
@@ -305,7 +308,6 @@ impl GpuSlic {
         steps.extend(conn.steps);
         gpu.check("building the SLIC plan")?;
 
-        let lab_dummy = vec![0u32; n];
         Ok(SlicPlan {
             width: w,
             height: h,
@@ -314,7 +316,7 @@ impl GpuSlic {
             count: conn.count,
             count_index: conn.count_index,
             raw,
-            seeds: cpu::initial_centers(h, w, k, &lab_dummy),
+            seeds: cpu::seed_positions(h, w, k),
             centers,
             steps,
             busy: Mutex::new(()),
