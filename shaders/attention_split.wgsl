@@ -1,7 +1,8 @@
 // Attention split into matmuls, one head at a time (scores in f32, probabilities stored as S), for adapters where the matmul kernel
 // runs far faster than the flash kernel (CPU adapters such as lavapipe): scores = q k^T
 // (matmul), row softmax (here), out = p v (matmul against v transposed, here). The outer
-// matmul kernel, which reads B as K x N, gets k transposed for q k^T (here). The T x T
+// matmul kernel, which reads B as K x N, gets k transposed for q k^T (here) and reads v as
+// it lies in qkv for p v (qkv then has its token rows padded to 4 with zeros). The T x T
 // score matrix of one head in f32 (25 MB at 700x700) fits any binding; all heads at once
 // would not. Rows are padded to a multiple of 4 with zeros so the vec4 matmul can read them.
 
@@ -92,7 +93,7 @@ fn softmax_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation
 
 // One head's k or v transposed: (64, stride), zero past the last token. PART picks the
 // slice of qkv: 1 = k (B of q k^T for the outer matmul kernel, which reads B as K x N),
-// 2 = v (B of p v, read as N x K).
+// 2 = v (B of p v for the kernels that read B as N x K).
 override PART: u32 = 2u;
 
 @compute @workgroup_size(64, 1, 1)

@@ -13,11 +13,18 @@
 
 const TM: u32 = 12u; // rows per invocation (16 columns each)
 
+// Which way a workgroup's 32 lanes go. 0: along the columns (12 rows x 512 columns per
+// workgroup), so the lanes share A's loads. 1: along the rows (384 rows x 16 columns),
+// for N narrower than a SIMD group's columns (a head's 64 in attention's p v), which
+// would otherwise leave most lanes of every group idle.
+override ROW_LANES: u32 = 0u;
+
 @compute @workgroup_size(32, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let m = min(p.m, rows[0]);
-    let col0 = gid.x * 16u;
-    let row0 = gid.y * TM;
+    let blocks = select(gid.xy, gid.yx, ROW_LANES == 1u);
+    let col0 = blocks.x * 16u;
+    let row0 = blocks.y * TM;
     if row0 >= m || col0 >= p.n {
         return;
     }

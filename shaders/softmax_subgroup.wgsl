@@ -3,17 +3,47 @@
 // reduces with subgroupMax/subgroupAdd, no workgroup memory and no barriers (on lavapipe,
 // barriers switch between the workgroup's SIMD groups, which made softmax a quarter of the
 // attention time). Its own module, so that adapters without subgroups still compile the rest.
+//
+// Two passes over the row instead of three: the first finds its maximum and its sum
+// together (each lane keeps a running maximum and rescales its sum when that grows, once
+// per 4 elements), the second writes the probabilities. The scores are read twice and
+// written never (the three-pass form read them three times and wrote exp back in place).
 override SUBGROUP: u32 = 8u;
+// Rows per workgroup, one after another (ops::SOFTMAX_ROWS says why).
+override ROWS: u32 = 4u;
+
+const LOWEST: f32 = -3.0e38;
 
 @compute @workgroup_size(SUBGROUP, 1, 1)
 fn softmax_rows_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid3: vec3<u32>) {
-    let row = wid.x + wid.y * 65535u;
-    if row >= p.tokens {
-        return;
-    }
     let lid = lid3.x;
-    let base = row * p.stride;
-    let m = subgroupMax(row_max(base, lid, SUBGROUP));
-    let inv = 1.0 / subgroupAdd(row_exp(base, m, lid, SUBGROUP));
-    row_probs(base, inv, lid, SUBGROUP);
+    let n = SUBGROUP;
+    let last = p.tokens - 1u;
+    for (var r = 0u; r < ROWS; r++) {
+        let row = (wid.x + wid.y * 65535u) * ROWS + r;
+        if row >= p.tokens {
+            return;
+        }
+        let base = row * p.stride;
+        // Elements j, j + n, j + 2n, j + 3n: the subgroup reads 4n consecutive scores per
+        // step; those past the last token count as LOWEST (exp gives 0).
+        var m = LOWEST;
+        var s = 0.0;
+        for (var j = lid; j < p.tokens; j += 4u * n) {
+            let x0 = scores[base + j];
+            let x1 = select(LOWEST, scores[base + min(j + n, last)], j + n < p.tokens);
+            let x2 = select(LOWEST, scores[base + min(j + 2u * n, last)], j + 2u * n < p.tokens);
+            let x3 = select(LOWEST, scores[base + min(j + 3u * n, last)], j + 3u * n < p.tokens);
+            let mb = max(m, max(max(x0, x1), max(x2, x3)));
+            s = s * exp(m - mb) + exp(x0 - mb) + exp(x1 - mb) + exp(x2 - mb) + exp(x3 - mb);
+            m = mb;
+        }
+        // A lane that saw no element keeps (LOWEST, 0), which adds 0 here.
+        let mr = subgroupMax(m);
+        let inv = 1.0 / subgroupAdd(s * exp(m - mr));
+        for (var j = lid; j < p.stride; j += n) {
+            let x = scores[base + min(j, last)];
+            probs[base + j] = S(select(0.0, exp(x - mr) * inv, j < p.tokens));
+        }
+    }
 }

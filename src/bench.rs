@@ -101,11 +101,10 @@ pub fn attention_gflops(
     reps: usize,
 ) -> Result<f64> {
     let e = precision.elem();
-    let qkv = gpu.upload_elems(
-        "bench qkv",
-        &seeded::uniform("bench qkv", 1, tokens * 3 * dim),
-        e,
-    );
+    // Token rows padded to 4 with zeros, as split attention reads them.
+    let mut qkv = seeded::uniform("bench qkv", 1, tokens * 3 * dim);
+    qkv.resize(ops::SplitScratch::qkv_rows(tokens) * 3 * dim, 0.0);
+    let qkv = gpu.upload_elems("bench qkv", &qkv, e);
     let out = gpu.storage_buffer("bench attention out", (tokens * dim) as u64 * e.bytes());
     let steps = match kernel {
         ops::AttentionKernel::Split => {

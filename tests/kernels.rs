@@ -40,6 +40,10 @@ fn matmul_kernels_match_cpu() {
                 (33, 37, 384),
                 (45, 100, 68),
                 (13, 36, 384),
+                // the outer kernel's lanes along the rows (N < 128) over two workgroups
+                // of 384 rows, and along the columns over two of 512
+                (400, 64, 68),
+                (14, 520, 8),
             ] {
                 if kernel == MatmulKernel::Outer && (k % 4 != 0 || n % 4 != 0) {
                     continue;
@@ -233,7 +237,10 @@ fn attention_matches_cpu() {
                 qkv = f16_round(&qkv);
             }
             let want = cpu::attention(&qkv, tokens, dim);
-            let gq = gpu.upload_elems("qkv", &qkv, elem);
+            // Token rows padded to 4 with zeros, as split attention reads them.
+            let mut padded = qkv.clone();
+            padded.resize(ops::SplitScratch::qkv_rows(tokens) * 3 * dim, 0.0);
+            let gq = gpu.upload_elems("qkv", &padded, elem);
             let go = gpu.storage_buffer("out", (tokens * dim * elem.bytes() as usize) as u64);
             let step = ops::attention(&gpu, elem, tokens, dim, &gq, &go).unwrap();
             gpu.run("attention test", &[step]).unwrap();
@@ -275,6 +282,28 @@ fn attention_matches_cpu() {
             }
         }
     }
+}
+
+#[test]
+fn split_attention_refuses_an_unpadded_qkv() {
+    let Some(gpu) = gpu() else { return };
+    let (tokens, dim) = (17, 64);
+    let qkv = gpu.storage_buffer("qkv", (tokens * 3 * dim * 4) as u64);
+    let out = gpu.storage_buffer("out", (tokens * dim * 4) as u64);
+    let scratch = ops::SplitScratch::new(&gpu, Elem::F32, tokens);
+    let err = ops::attention_split(
+        &gpu,
+        (MatmulKernel::Outer, None),
+        Elem::F32,
+        (tokens, dim),
+        &qkv,
+        &out,
+        &scratch,
+    )
+    .err()
+    .expect("a qkv buffer without padding rows is refused")
+    .to_string();
+    assert!(err.contains("20 rows"), "{err}");
 }
 
 #[test]

@@ -174,7 +174,9 @@ impl Backbone {
         let cols = gpu.storage_buffer("patch columns", (n * k_patch) as u64 * s.bytes());
         let x = gpu.storage_buffer("residual stream", (t * d) as u64 * 4);
         let xn = gpu.storage_buffer("normed", (t * d) as u64 * s.bytes());
-        let qkv = gpu.storage_buffer("qkv", (t * 3 * d) as u64 * s.bytes());
+        // Token rows padded to 4 and left zero: split attention's p v reads v over them.
+        let qkv_rows = SplitScratch::qkv_rows(t);
+        let qkv = gpu.storage_buffer("qkv", (qkv_rows * 3 * d) as u64 * s.bytes());
         let att = gpu.storage_buffer("attention", (t * d) as u64 * s.bytes());
         let hidden = gpu.storage_buffer("mlp hidden", (t * hid) as u64 * s.bytes());
 

@@ -215,6 +215,11 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
     } else {
         MatmulKernel::Tiled
     };
+    // The outer kernel's lanes go along the rows when N is narrower than one 8-lane group
+    // of 16-column invocations (lavapipe's SIMD width; a warp on real GPUs is wider still).
+    // Measured for attention's p v at 700 (N = 64): 262-277 ms per layer against 296-300
+    // on the register kernel; for N >= 384 the column layout stays 3-6% faster.
+    let row_lanes = kernel == MatmulKernel::Outer && shape.n < 8 * 16;
     let (shader, groups) = match kernel {
         // 16x4 invocations of 16 rows x 4 columns each: a 64 x 64 tile per workgroup
         MatmulKernel::Register => (
@@ -225,13 +230,21 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
             "matmul_tiled",
             [shape.n.div_ceil(64) as u32, shape.m.div_ceil(64) as u32, 1],
         ),
-        // 32x1 invocations of 12 rows x 16 columns: 12 rows x 512 columns per workgroup
+        // 32x1 invocations of 12 rows x 16 columns: 12 rows x 512 columns per workgroup,
+        // or 384 rows x 16 columns with the lanes along the rows
+        MatmulKernel::Outer if row_lanes => (
+            "matmul_outer",
+            [shape.m.div_ceil(384) as u32, shape.n.div_ceil(16) as u32, 1],
+        ),
         MatmulKernel::Outer => (
             "matmul_outer",
             [shape.n.div_ceil(512) as u32, shape.m.div_ceil(12) as u32, 1],
         ),
     };
-    let key = PipelineKey::new(shader, storage, output).with("EPILOGUE", epilogue.code());
+    let mut key = PipelineKey::new(shader, storage, output).with("EPILOGUE", epilogue.code());
+    if kernel == MatmulKernel::Outer {
+        key = key.with("ROW_LANES", row_lanes as u32);
+    }
     let pipeline = gpu.pipeline(&key)?;
     let params = gpu.uniform(
         "matmul params",
@@ -412,6 +425,11 @@ impl SplitScratch {
             stride,
         }
     }
+    /// Rows of the qkv buffer that split attention reads: the tokens rounded up to 4, so
+    /// that p v can read v over K = stride keys (the padding rows must stay zero).
+    pub fn qkv_rows(tokens: usize) -> usize {
+        tokens.next_multiple_of(4)
+    }
     /// Bytes of the score buffer, to check against the adapter's binding limit.
     pub fn score_bytes(tokens: usize) -> u64 {
         (tokens * tokens.next_multiple_of(4) * 4) as u64
@@ -435,7 +453,9 @@ pub fn fixed_subgroup(gpu: &Gpu) -> Option<u32> {
 }
 
 /// Split attention: the steps for every head, with the matmul kernel and the softmax's
-/// subgroup size (`fixed_subgroup`; None: a workgroup of 64 per row), writing heads side by side into `out`.
+/// subgroup size (`fixed_subgroup`; None: a workgroup of 64 per row), writing heads side by
+/// side into `out`. `qkv` must hold `SplitScratch::qkv_rows(tokens)` rows, the padding zero:
+/// the outer kernel's p v reads v straight from it, K rounded up to 4.
 pub fn attention_split(
     gpu: &Gpu,
     (kernel, subgroup): (MatmulKernel, Option<u32>),
@@ -446,33 +466,42 @@ pub fn attention_split(
     scratch: &SplitScratch,
 ) -> Result<Vec<Step>> {
     let hd = super::vit::HEAD_DIM;
-    let key = |e: &'static str| PipelineKey::new("attention_split", storage, storage).entry(e);
-    // What q k^T reads as B: k (N x K) for most kernels, k^T (K x N) for the outer one.
-    // p v always runs on an N x K kernel against v^T: its N is a head's 64 columns, which
-    // would leave most of the outer kernel's 512-column workgroups idle (measured: split
-    // attention at 700 ran 9.3 GFLOP/s with outer p v, 11.7 with the register kernel).
-    let outer = kernel.b_is_k_by_n();
-    let pv_kernel = if outer {
-        MatmulKernel::Register
-    } else {
-        kernel
-    };
-    // One subgroup per score row with `subgroup` (`fixed_subgroup`), else a workgroup of 64.
-    let softmax = match subgroup {
-        Some(sg) => gpu.pipeline(
-            &PipelineKey::new("softmax_subgroup", storage, storage)
-                .entry("softmax_rows_subgroup")
-                .with("SUBGROUP", sg),
-        )?,
-        None => gpu.pipeline(&key("softmax_rows"))?,
-    };
-    let transpose = gpu.pipeline(&key("transpose_head").with("PART", 2))?;
-    let transpose_k = gpu.pipeline(&key("transpose_head").with("PART", 1))?;
     let stride = scratch.stride;
-    let rows = if tokens <= 65535 {
-        [tokens as u32, 1, 1]
+    let qkv_bytes = (SplitScratch::qkv_rows(tokens) * 3 * dim) as u64 * storage.bytes();
+    if qkv.size() < qkv_bytes {
+        return Err(crate::error::Error::Input(format!(
+            "split attention over {tokens} tokens needs a qkv buffer of {} rows ({qkv_bytes} bytes, \
+             the rows past the last token zero), got {} bytes",
+            SplitScratch::qkv_rows(tokens),
+            qkv.size()
+        )));
+    }
+    let key = |e: &'static str| PipelineKey::new("attention_split", storage, storage).entry(e);
+    // The outer kernel reads B as K x N: q k^T gets k transposed, and p v reads v as it
+    // lies in qkv (its lanes then go along the rows, N being a head's 64 columns; see
+    // `matmul`). The other kernels read B as N x K: k as it lies, and v transposed.
+    let outer = kernel.b_is_k_by_n();
+    // One subgroup per score row with `subgroup` (`fixed_subgroup`), SOFTMAX_ROWS rows per
+    // workgroup; else a workgroup of 64 per row.
+    let (softmax, rows_per_group) = match subgroup {
+        Some(sg) => (
+            gpu.pipeline(
+                &PipelineKey::new("softmax_subgroup", storage, storage)
+                    .entry("softmax_rows_subgroup")
+                    .with("SUBGROUP", sg)
+                    .with("ROWS", SOFTMAX_ROWS as u32),
+            )?,
+            SOFTMAX_ROWS,
+        ),
+        None => (gpu.pipeline(&key("softmax_rows"))?, 1),
+    };
+    let transpose = gpu.pipeline(&key("transpose_head").with("PART", if outer { 1 } else { 2 }))?;
+    // Workgroup w takes rows from (w.x + 65535 w.y) * rows_per_group (see the shader).
+    let groups = tokens.div_ceil(rows_per_group);
+    let softmax_groups = if groups <= 65535 {
+        [groups as u32, 1, 1]
     } else {
-        [65535, tokens.div_ceil(65535) as u32, 1]
+        [65535, groups.div_ceil(65535) as u32, 1]
     };
     let mut steps = vec![];
     for head in 0..dim / hd {
@@ -485,8 +514,26 @@ pub fn attention_split(
                 stride: stride as u32,
             },
         );
+        let transposed = |label| {
+            let mut s = gpu.step_with(
+                label,
+                transpose.clone(),
+                &[(0, &params), (2, qkv), (3, &scratch.v_t)],
+                gpu.groups_1d((hd * stride) as u64, 64),
+            );
+            s.label = label;
+            s
+        };
+        let io = |a, b, c| MatmulIo {
+            a,
+            b,
+            bias: qkv,
+            gamma: qkv,
+            c,
+        };
         // scores = q_h k_h^T / sqrt(64), in f32
         let (ldb, b_off) = if outer {
+            steps.push(transposed("attention k^T"));
             (stride, 0)
         } else {
             (3 * dim, dim + head * hd)
@@ -501,15 +548,6 @@ pub fn attention_split(
             has_bias: false,
             ..MatmulShape::new(tokens, tokens, hd)
         };
-        let groups = gpu.groups_1d((hd * stride) as u64, 64);
-        if outer {
-            steps.push(gpu.step_with(
-                "attention k^T",
-                transpose_k.clone(),
-                &[(0, &params), (2, qkv), (3, &scratch.v_t)],
-                groups,
-            ));
-        }
         let k_operand = if outer { &scratch.v_t } else { qkv };
         let mut s = matmul(
             gpu,
@@ -520,13 +558,7 @@ pub fn attention_split(
                 epilogue: Epilogue::Bias,
                 shape: qk,
             },
-            &MatmulIo {
-                a: qkv,
-                b: k_operand,
-                bias: qkv,
-                gamma: qkv,
-                c: &scratch.scores,
-            },
+            &io(qkv, k_operand, &scratch.scores),
         )?;
         s.label = "attention q k^T";
         steps.push(s);
@@ -534,21 +566,22 @@ pub fn attention_split(
             "attention softmax",
             softmax.clone(),
             &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)],
-            rows,
+            softmax_groups,
         );
         s.label = "attention softmax";
         steps.push(s);
-        steps.push(gpu.step_with(
-            "attention v^T",
-            transpose.clone(),
-            &[(0, &params), (2, qkv), (3, &scratch.v_t)],
-            groups,
-        ));
-        // out[:, h*64..] = p v_h
+        // out[:, h*64..] = p v_h, over K = stride keys (probabilities zero past the last)
+        let (ldb, b_off, v_operand) = if outer {
+            (3 * dim, 2 * dim + head * hd, qkv)
+        } else {
+            steps.push(transposed("attention v^T"));
+            (stride, 0, &scratch.v_t)
+        };
         let pv = MatmulShape {
             lda: stride,
-            ldb: stride,
+            ldb,
             ldc: dim,
+            b_off,
             c_off: head * hd,
             has_bias: false,
             ..MatmulShape::new(tokens, hd, stride)
@@ -556,25 +589,23 @@ pub fn attention_split(
         let mut s = matmul(
             gpu,
             MatmulOp {
-                kernel: pv_kernel,
+                kernel,
                 storage,
                 output: storage,
                 epilogue: Epilogue::Bias,
                 shape: pv,
             },
-            &MatmulIo {
-                a: &scratch.probs,
-                b: &scratch.v_t,
-                bias: qkv,
-                gamma: qkv,
-                c: out,
-            },
+            &io(&scratch.probs, v_operand, out),
         )?;
         s.label = "attention p v";
         steps.push(s);
     }
     Ok(steps)
 }
+
+/// Score rows per workgroup of the subgroup softmax: measured at 700 on lavapipe, 4 rows
+/// ran softmax in 83-89 ms per layer against 96-103 for one (fewer, longer workgroups).
+const SOFTMAX_ROWS: usize = 4;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
