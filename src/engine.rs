@@ -411,48 +411,21 @@ impl Stepp {
         times: Option<&mut StageTimes>,
         stream_to: Option<&wgpu::Buffer>,
     ) -> Result<Option<wgpu::SubmissionIndex>> {
-        let preprocess_steps: &[Step] = match &plan.preprocess {
-            Some(pass) => {
-                pass.write(&self.gpu, img)?;
-                self.slic.write_seeds(&plan.slic);
-                std::slice::from_ref(&pass.step)
-            }
-            None => &[],
-        };
-        // Native SLIC's labels take the place of the GPU's; its steps are skipped.
-        let slic_steps: &[Step] = match &frame.segments {
-            Some((labels, count)) => {
-                let q = &self.gpu.queue;
-                q.write_buffer(&plan.slic.segments, 0, bytemuck::cast_slice(labels));
-                q.write_buffer(
-                    &plan.slic.count,
-                    (plan.slic.count_index * 4) as u64,
-                    bytemuck::bytes_of(count),
-                );
-                &[]
-            }
-            None => {
-                if let Some(small) = &frame.small {
-                    self.slic.write_frame(&plan.slic, &small.data)?;
+        // Where the backbone's and SLIC's inputs come from: the GPU's preprocessing pass
+        // (from the camera image itself), or the host's `frame` (`prepare`).
+        let (preprocess_steps, backbone_steps, slic_steps): (&[Step], &[Step], &[Step]) =
+            match (&plan.preprocess, &plan.backbone) {
+                (Some(pass), Some(p)) => {
+                    pass.write(&self.gpu, img)?;
+                    self.slic.write_seeds(&plan.slic);
+                    (std::slice::from_ref(&pass.step), &p.steps, &plan.slic.steps)
                 }
-                &plan.slic.steps
-            }
-        };
-        // A host backbone's features go straight into the features buffer; the WGSL
-        // backbone's steps are skipped.
-        let backbone_steps: &[Step] = match (&self.backbone, &plan.backbone) {
-            (Some(_), Some(p)) if plan.preprocess.is_some() => &p.steps,
-            (Some(b), Some(p)) => {
-                b.write_input(p, &frame.input)?;
-                &p.steps
-            }
-            _ => {
-                self.gpu
-                    .queue
-                    .write_buffer(&plan.features, 0, bytemuck::cast_slice(&frame.input));
-                &[]
-            }
-        };
+                _ => (
+                    &[],
+                    self.write_host_backbone(plan, frame)?,
+                    self.write_host_slic(plan, frame)?,
+                ),
+            };
         let count_copy = |enc: &mut wgpu::CommandEncoder| {
             enc.copy_buffer_to_buffer(
                 &plan.slic.count,
@@ -498,6 +471,46 @@ impl Stepp {
             }
         }
         Ok(None)
+    }
+
+    /// The host-resized input for the WGSL backbone (its steps), or a host backbone's
+    /// features straight into the features buffer (no steps).
+    fn write_host_backbone<'p>(&self, plan: &'p FramePlan, frame: &Prepared) -> Result<&'p [Step]> {
+        Ok(match (&self.backbone, &plan.backbone) {
+            (Some(b), Some(p)) => {
+                b.write_input(p, &frame.input)?;
+                &p.steps
+            }
+            _ => {
+                self.gpu
+                    .queue
+                    .write_buffer(&plan.features, 0, bytemuck::cast_slice(&frame.input));
+                &[]
+            }
+        })
+    }
+
+    /// The host-resized image for GPU SLIC (its steps), or native SLIC's labels in the
+    /// place of the GPU's (no steps).
+    fn write_host_slic<'p>(&self, plan: &'p FramePlan, frame: &Prepared) -> Result<&'p [Step]> {
+        Ok(match &frame.segments {
+            Some((labels, count)) => {
+                let q = &self.gpu.queue;
+                q.write_buffer(&plan.slic.segments, 0, bytemuck::cast_slice(labels));
+                q.write_buffer(
+                    &plan.slic.count,
+                    (plan.slic.count_index * 4) as u64,
+                    bytemuck::bytes_of(count),
+                );
+                &[]
+            }
+            None => {
+                if let Some(small) = &frame.small {
+                    self.slic.write_frame(&plan.slic, &small.data)?;
+                }
+                &plan.slic.steps
+            }
+        })
     }
 
     fn check_image(img: &RgbImage) -> Result<()> {
