@@ -178,7 +178,8 @@ pub fn run(
                 p,
                 2501,
                 384,
-                2,
+                // (4: single runs of split attention scatter by 10-20% on this machine)
+                4,
             )?;
             println!(
                 "attention 2501 tokens x 6 heads {:<5} {}: {g:7.1} GFLOP/s ({:.0}% of the best matmul)",
