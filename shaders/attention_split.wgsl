@@ -17,7 +17,8 @@ struct Params {
 @group(0) @binding(1) var<storage, read_write> scores: array<f32>;
 @group(0) @binding(2) var<storage, read> qkv: array<S>;
 @group(0) @binding(3) var<storage, read_write> v_t: array<S>;
-@group(0) @binding(4) var<storage, read_write> probs: array<S>;
+// Probabilities in pairs: a pair of f16 is one 32-bit store (stride is a multiple of 4).
+@group(0) @binding(4) var<storage, read_write> probs: array<vec2<S>>;
 
 const WG: u32 = 64u;
 var<workgroup> red: array<f32, 64>;
@@ -72,8 +73,10 @@ fn row_exp(base: u32, m: f32, lid: u32, n: u32) -> f32 {
 }
 
 fn row_probs(base: u32, inv: f32, lid: u32, n: u32) {
-    for (var j = lid; j < p.stride; j += n) {
-        probs[base + j] = S(select(0.0, scores[base + j] * inv, j < p.tokens));
+    for (var j2 = lid; j2 < p.stride / 2u; j2 += n) {
+        let j = 2u * j2;
+        let e = vec2<f32>(scores[base + j], scores[base + j + 1u]) * inv;
+        probs[base / 2u + j2] = vec2<S>(select(vec2<f32>(0.0), e, vec2<u32>(j, j + 1u) < vec2<u32>(p.tokens)));
     }
 }
 

@@ -41,9 +41,12 @@ fn softmax_rows_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
         // A lane that saw no element keeps (LOWEST, 0), which adds 0 here.
         let mr = subgroupMax(m);
         let inv = 1.0 / subgroupAdd(s * exp(m - mr));
-        for (var j = lid; j < p.stride; j += n) {
-            let x = scores[base + min(j, last)];
-            probs[base + j] = S(select(0.0, exp(x - mr) * inv, j < p.tokens));
+        // In pairs (one 32-bit store for two f16; stride is a multiple of 4).
+        for (var j2 = lid; j2 < p.stride / 2u; j2 += n) {
+            let j = 2u * j2;
+            let x = vec2<f32>(scores[base + min(j, last)], scores[base + min(j + 1u, last)]);
+            let e = exp(x - vec2<f32>(mr)) * inv;
+            probs[base / 2u + j2] = vec2<S>(select(vec2<f32>(0.0), e, vec2<u32>(j, j + 1u) < vec2<u32>(p.tokens)));
         }
     }
 }
