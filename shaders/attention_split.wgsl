@@ -10,13 +10,13 @@ struct Params {
     tokens: u32,
     dim: u32,
     head: u32,
-    stride: u32, // padded row length of the score matrix and of v^T
+    stride: u32, // padded row length of the score matrix and of k^T / v^T
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read_write> scores: array<f32>;
 @group(0) @binding(2) var<storage, read> qkv: array<S>;
-@group(0) @binding(3) var<storage, read_write> v_t: array<S>;
+@group(0) @binding(3) var<storage, read_write> head_t: array<S>;
 // Probabilities in pairs: a pair of f16 is one 32-bit store (stride is a multiple of 4).
 @group(0) @binding(4) var<storage, read_write> probs: array<vec2<S>>;
 
@@ -75,9 +75,14 @@ fn row_exp(base: u32, m: f32, lid: u32, n: u32) -> f32 {
 fn row_probs(base: u32, inv: f32, lid: u32, n: u32) {
     for (var j2 = lid; j2 < p.stride / 2u; j2 += n) {
         let j = 2u * j2;
-        let e = vec2<f32>(scores[base + j], scores[base + j + 1u]) * inv;
-        probs[base / 2u + j2] = vec2<S>(select(vec2<f32>(0.0), e, vec2<u32>(j, j + 1u) < vec2<u32>(p.tokens)));
+        store_probs(base, j2, vec2<f32>(scores[base + j], scores[base + j + 1u]) * inv);
     }
+}
+
+// Probabilities 2 j2 and 2 j2 + 1 of the row at `base`, zero past the last token.
+fn store_probs(base: u32, j2: u32, e: vec2<f32>) {
+    let j = vec2<u32>(2u * j2, 2u * j2 + 1u);
+    probs[base / 2u + j2] = vec2<S>(select(vec2<f32>(0.0), e, j < vec2<u32>(p.tokens)));
 }
 
 // One workgroup per row of scores (already scaled by 1/sqrt(d)).
@@ -111,5 +116,5 @@ fn transpose_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     if j < p.tokens {
         v = qkv[j * 3u * p.dim + PART * p.dim + p.head * 64u + d];
     }
-    v_t[i] = v;
+    head_t[i] = v;
 }

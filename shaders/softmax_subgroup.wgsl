@@ -45,8 +45,7 @@ fn softmax_rows_subgroup(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_i
         for (var j2 = lid; j2 < p.stride / 2u; j2 += n) {
             let j = 2u * j2;
             let x = vec2<f32>(scores[base + min(j, last)], scores[base + min(j + 1u, last)]);
-            let e = exp(x - vec2<f32>(mr)) * inv;
-            probs[base / 2u + j2] = vec2<S>(select(vec2<f32>(0.0), e, vec2<u32>(j, j + 1u) < vec2<u32>(p.tokens)));
+            store_probs(base, j2, exp(x - vec2<f32>(mr)) * inv);
         }
     }
 }

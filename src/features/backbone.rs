@@ -248,7 +248,7 @@ impl Backbone {
         keep.extend(
             split
                 .into_iter()
-                .flat_map(|sc| [sc.scores, sc.probs, sc.v_t]),
+                .flat_map(|sc| [sc.scores, sc.probs, sc.head_t]),
         );
         gpu.check("building the backbone plan")?;
         Ok(Plan {

@@ -321,11 +321,7 @@ pub fn layernorm(
             _pad: [0; 3],
         },
     );
-    let groups = if rows <= 65535 {
-        [rows as u32, 1, 1]
-    } else {
-        [65535, rows.div_ceil(65535) as u32, 1]
-    };
+    let groups = row_groups(rows);
     Ok(gpu.step(
         "layernorm",
         pipeline,
@@ -404,11 +400,12 @@ impl AttentionKernel {
 }
 
 /// Scratch buffers of split attention: one head's scores (T x stride, f32), its
-/// probabilities (storage type) and v^T.
+/// probabilities (storage type) and the head operand read transposed (k^T for the outer
+/// matmul kernel, v^T for the others).
 pub struct SplitScratch {
     pub scores: wgpu::Buffer,
     pub probs: wgpu::Buffer,
-    pub v_t: wgpu::Buffer,
+    pub head_t: wgpu::Buffer,
     pub stride: usize,
 }
 
@@ -421,7 +418,10 @@ impl SplitScratch {
                 "attention probabilities",
                 (tokens * stride) as u64 * storage.bytes(),
             ),
-            v_t: gpu.storage_buffer("attention v^T", (64 * stride) as u64 * storage.bytes()),
+            head_t: gpu.storage_buffer(
+                "attention k^T or v^T",
+                (64 * stride) as u64 * storage.bytes(),
+            ),
             stride,
         }
     }
@@ -450,6 +450,15 @@ struct SplitParams {
 pub fn fixed_subgroup(gpu: &Gpu) -> Option<u32> {
     let (lo, hi) = (gpu.info.subgroup_min_size, gpu.info.subgroup_max_size);
     (gpu.features.contains(wgpu::Features::SUBGROUP) && lo == hi && lo >= 4).then_some(lo)
+}
+
+/// `n` workgroups for the kernels that number them w.x + 65535 w.y (one per row).
+fn row_groups(n: usize) -> [u32; 3] {
+    if n <= 65535 {
+        [n as u32, 1, 1]
+    } else {
+        [65535, n.div_ceil(65535) as u32, 1]
+    }
 }
 
 /// Split attention: the steps for every head, with the matmul kernel and the softmax's
@@ -497,12 +506,7 @@ pub fn attention_split(
     };
     let transpose = gpu.pipeline(&key("transpose_head").with("PART", if outer { 1 } else { 2 }))?;
     // Workgroup w takes rows from (w.x + 65535 w.y) * rows_per_group (see the shader).
-    let groups = tokens.div_ceil(rows_per_group);
-    let softmax_groups = if groups <= 65535 {
-        [groups as u32, 1, 1]
-    } else {
-        [65535, groups.div_ceil(65535) as u32, 1]
-    };
+    let softmax_groups = row_groups(tokens.div_ceil(rows_per_group));
     let mut steps = vec![];
     for head in 0..dim / hd {
         let params = gpu.uniform(
@@ -515,14 +519,12 @@ pub fn attention_split(
             },
         );
         let transposed = |label| {
-            let mut s = gpu.step_with(
+            gpu.step_with(
                 label,
                 transpose.clone(),
-                &[(0, &params), (2, qkv), (3, &scratch.v_t)],
+                &[(0, &params), (2, qkv), (3, &scratch.head_t)],
                 gpu.groups_1d((hd * stride) as u64, 64),
-            );
-            s.label = label;
-            s
+            )
         };
         let io = |a, b, c| MatmulIo {
             a,
@@ -548,7 +550,7 @@ pub fn attention_split(
             has_bias: false,
             ..MatmulShape::new(tokens, tokens, hd)
         };
-        let k_operand = if outer { &scratch.v_t } else { qkv };
+        let k_operand = if outer { &scratch.head_t } else { qkv };
         let mut s = matmul(
             gpu,
             MatmulOp {
@@ -562,20 +564,18 @@ pub fn attention_split(
         )?;
         s.label = "attention q k^T";
         steps.push(s);
-        let mut s = gpu.step_with(
+        steps.push(gpu.step_with(
             "attention softmax",
             softmax.clone(),
             &[(0, &params), (1, &scratch.scores), (4, &scratch.probs)],
             softmax_groups,
-        );
-        s.label = "attention softmax";
-        steps.push(s);
+        ));
         // out[:, h*64..] = p v_h, over K = stride keys (probabilities zero past the last)
         let (ldb, b_off, v_operand) = if outer {
             (3 * dim, 2 * dim + head * hd, qkv)
         } else {
             steps.push(transposed("attention v^T"));
-            (stride, 0, &scratch.v_t)
+            (stride, 0, &scratch.head_t)
         };
         let pv = MatmulShape {
             lda: stride,
