@@ -356,10 +356,7 @@ impl Backbone {
         label: &'static str,
     ) -> Result<Step> {
         // the weight's layout is the kernel's (uploaded transposed for K x N readers)
-        let mut shape = shape;
-        if self.matmul.b_is_k_by_n() {
-            shape.ldb = shape.n;
-        }
+        let shape = shape.dense_b_for(self.matmul);
         let op = MatmulOp {
             kernel: self.matmul,
             storage: self.precision.elem(),

@@ -141,11 +141,14 @@ impl MatmulShape {
     }
     /// A dense product whose B is laid out for `kernel`: ldb = N when it reads K x N.
     pub fn dense_for(kernel: MatmulKernel, m: usize, n: usize, k: usize) -> MatmulShape {
-        let mut s = Self::new(m, n, k);
+        Self::new(m, n, k).dense_b_for(kernel)
+    }
+    /// This shape with a dense B laid out for `kernel` (ldb = N when it reads K x N).
+    pub fn dense_b_for(mut self, kernel: MatmulKernel) -> MatmulShape {
         if kernel.b_is_k_by_n() {
-            s.ldb = n;
+            self.ldb = self.n;
         }
-        s
+        self
     }
     pub fn row_offset(mut self, rows: usize) -> MatmulShape {
         self.c_row_offset = rows;
