@@ -5,7 +5,7 @@
 //! MODEL: the authors' .pth, a stepp .safetensors, or a `stepp weights fetch` name.
 //! With `--seeded-weights` last, no DINOv2 weights are needed (the features mean nothing).
 
-use stepp::{Options, RgbImage, Stepp, Weights};
+use stepp::{Options, RgbImage, Stepp, Want, Weights};
 
 fn main() -> stepp::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -20,7 +20,7 @@ fn main() -> stepp::Result<()> {
     // README: from here
     let engine = Stepp::from_checkpoint(model, &opts)?;
     let img = RgbImage::open(photo.as_ref())?;
-    let frame = engine.process(&img)?;
+    let frame = engine.process(&img, Want::COST)?.cost.expect("asked for");
     let threshold = engine.config().cost.threshold();
     let traversable = frame.cost.iter().filter(|&&c| c < threshold).count();
     println!(

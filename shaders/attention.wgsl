@@ -4,12 +4,14 @@
 // accumulator; the workgroup stages BK keys/values at a time in workgroup memory so every
 // key is fetched from global memory once per 64 queries.
 // Input qkv is the fused projection (T, 3*D) in PyTorch's order [q heads | k heads | v heads].
+// A batch of images is one workgroup layer each (z): image i's qkv rows start at row
+// i * image_rows, its output rows at i * tokens; no image attends to another's tokens.
 
 struct Params {
     tokens: u32,
     dim: u32,
     scale: f32,
-    _pad: u32,
+    image_rows: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -24,8 +26,9 @@ const BK: u32 = 32u;
 var<workgroup> k_tile: array<vec4<f32>, 512>; // [BK][HD4]
 var<workgroup> v_tile: array<vec4<f32>, 512>;
 
-fn load4(i: u32) -> vec4<f32> {
-    return vec4<f32>(f32(qkv[i]), f32(qkv[i + 1u]), f32(qkv[i + 2u]), f32(qkv[i + 3u]));
+fn load4(base: u32, i: u32) -> vec4<f32> {
+    let j = base + i;
+    return vec4<f32>(f32(qkv[j]), f32(qkv[j + 1u]), f32(qkv[j + 2u]), f32(qkv[j + 3u]));
 }
 
 @compute @workgroup_size(64, 1, 1)
@@ -35,13 +38,14 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
     let query = wid.x * BQ + lid;
     let stride = 3u * p.dim;
     let head_off = head * HD;
+    let base = wid.z * p.image_rows * stride;
     let valid_query = query < p.tokens;
     let qrow = min(query, p.tokens - 1u);
 
     var q: array<vec4<f32>, HD4>;
     var acc: array<vec4<f32>, HD4>;
     for (var d = 0u; d < HD4; d++) {
-        q[d] = load4(qrow * stride + head_off + d * 4u) * p.scale;
+        q[d] = load4(base, qrow * stride + head_off + d * 4u) * p.scale;
         acc[d] = vec4<f32>(0.0);
     }
     var m = -3.0e38;
@@ -52,8 +56,8 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
         for (var e = lid; e < BK * HD4; e += BQ) {
             let key = min(k0 + e / HD4, p.tokens - 1u);
             let d4 = (e % HD4) * 4u;
-            k_tile[e] = load4(key * stride + p.dim + head_off + d4);
-            v_tile[e] = load4(key * stride + 2u * p.dim + head_off + d4);
+            k_tile[e] = load4(base, key * stride + p.dim + head_off + d4);
+            v_tile[e] = load4(base, key * stride + 2u * p.dim + head_off + d4);
         }
         workgroupBarrier();
         let n_keys = min(BK, p.tokens - k0);
@@ -86,7 +90,7 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_id) lid
 
     if valid_query {
         let inv_l = 1.0 / l;
-        let o = query * p.dim + head_off;
+        let o = (wid.z * p.tokens + query) * p.dim + head_off;
         for (var d = 0u; d < HD4; d++) {
             let r = acc[d] * inv_l;
             out[o + d * 4u] = S(r.x);

@@ -11,6 +11,7 @@ struct Params {
     dim: u32,
     head: u32,
     stride: u32, // padded row length of the score matrix and of k^T / v^T
+    qkv_offset: u32, // where this image's rows start in qkv (image i of a batch)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -114,7 +115,7 @@ fn transpose_head(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_wo
     let j = i % p.stride;
     var v = S(0.0);
     if j < p.tokens {
-        v = qkv[j * 3u * p.dim + PART * p.dim + p.head * 64u + d];
+        v = qkv[p.qkv_offset + j * 3u * p.dim + PART * p.dim + p.head * 64u + d];
     }
     head_t[i] = v;
 }

@@ -2,12 +2,13 @@
 // The patch rows already hold the projected patches; this adds the resized position
 // embeddings and writes the class token (with its position embedding) and the register
 // tokens, which Meta's model inserts after adding position embeddings, so they get none.
+// A batch's images follow each other in x, `tokens` rows each.
 
 struct Params {
     tokens: u32,
     dim: u32,
     registers: u32,
-    _pad: u32,
+    images: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -19,10 +20,10 @@ struct Params {
 @compute @workgroup_size(64, 1, 1)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let i = flat_id(gid, nwg);
-    if i >= p.tokens * p.dim {
+    if i >= p.images * p.tokens * p.dim {
         return;
     }
-    let t = i / p.dim;
+    let t = (i / p.dim) % p.tokens;
     let d = i % p.dim;
     if t == 0u {
         x[i] = cls_token[d] + pos_embed[d];

@@ -88,7 +88,8 @@ pub enum HostBackbone {
         weights: Arc<VitWeights>,
         precision: Precision,
         threads: usize,
-        sessions: PlanCache<(usize, usize), OrtBackbone>,
+        /// By (height, width, images per run).
+        sessions: PlanCache<(usize, usize, usize), OrtBackbone>,
     },
     Cpu(Arc<VitWeights>),
 }
@@ -116,6 +117,16 @@ impl HostBackbone {
     }
 
     pub fn session(&self, h: usize, w: usize) -> Result<Option<Arc<OrtBackbone>>> {
+        self.session_batch(h, w, 1)
+    }
+
+    /// ONNX Runtime's session for `batch` inputs of h x w per run (None for `cpu`).
+    pub fn session_batch(
+        &self,
+        h: usize,
+        w: usize,
+        batch: usize,
+    ) -> Result<Option<Arc<OrtBackbone>>> {
         let HostBackbone::Onnx {
             weights,
             precision,
@@ -126,8 +137,8 @@ impl HostBackbone {
             return Ok(None);
         };
         sessions
-            .get_or_build(&(h, w), || {
-                OrtBackbone::new(weights, h, w, *precision, *threads)
+            .get_or_build(&(h, w, batch), || {
+                OrtBackbone::batched(weights, (h, w), *precision, *threads, batch)
             })
             .map(Some)
     }
@@ -146,6 +157,20 @@ impl HostBackbone {
                 }
                 Ok(cpu::forward(weights, image, h, w))
             }
+        }
+    }
+
+    /// The features of several normalised (3, h, w) inputs: one run of a batched session
+    /// with ONNX Runtime; the CPU reference runs them in turn (it is the twin, not a fast
+    /// path).
+    pub fn features_batch(&self, images: &[&[f32]], h: usize, w: usize) -> Result<Vec<Vec<f32>>> {
+        check_input_size(h, w)?;
+        match self {
+            HostBackbone::Onnx { .. } => self
+                .session_batch(h, w, images.len())?
+                .expect("an onnx session")
+                .features_batch(images),
+            HostBackbone::Cpu(_) => images.iter().map(|i| self.features(i, h, w)).collect(),
         }
     }
 }

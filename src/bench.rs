@@ -10,7 +10,7 @@ use std::time::Instant;
 use crate::autoencoder::Autoencoder;
 use crate::backend::BackendKind;
 use crate::cost::CostSettings;
-use crate::engine::{BackboneSource, EngineConfig, Placement, StageTimes, Stepp};
+use crate::engine::{BackboneSource, EngineConfig, Placement, StageTimes, Stepp, Want};
 use crate::error::{Error, Result};
 use crate::features::VitWeights;
 use crate::features::ops::AttentionKernel;
@@ -151,12 +151,13 @@ pub fn run(
             for &b in &opts.backends {
                 let source = crate::engine::BackboneSource::of(b, weights);
                 let e = Stepp::with_backend(gpu.clone(), source, &ae, config.clone())?;
-                e.process_timed(&cam)?; // warm-up: plans, pipelines, sessions
+                e.process(&cam, Want::COST)?; // warm-up: plans, pipelines, sessions
                 engines.push((b, e, Vec::<StageTimes>::new()));
             }
             for _ in 0..opts.frames.max(1) {
                 for (_, e, times) in engines.iter_mut() {
-                    times.push(e.process_timed(&cam)?.1);
+                    let out = e.process(&cam, Want::COST.with_times())?;
+                    times.push(out.times.expect("asked for"));
                     done += 1;
                     shown.progress("bench: frames", done, Some(total));
                 }
@@ -213,7 +214,7 @@ pub fn run(
 fn throughput(e: &Stepp, cam: &RgbImage, n: usize) -> Result<(f64, f64)> {
     let t = Instant::now();
     for _ in 0..n {
-        e.process(cam)?;
+        e.process(cam, Want::COST)?;
     }
     let seq = n as f64 / t.elapsed().as_secs_f64();
     let t = Instant::now();
@@ -247,6 +248,7 @@ fn cpu_only_row(
             gpu_preprocessing: false,
             slic: Some(SlicKernel::Native),
             head: Some(head),
+            batch: None,
         };
         let source = BackboneSource::of(BackendKind::Onnx, weights);
         Stepp::with_backend(gpu.clone(), source, ae, config)
@@ -254,8 +256,7 @@ fn cpu_only_row(
     let (host, on_gpu) = (engine(HeadPlacement::Host)?, engine(HeadPlacement::Gpu)?);
     let s = config.size;
     let session = host
-        .host_backbone
-        .as_ref()
+        .host_backbone()
         .map(|h| h.session(s, s))
         .transpose()?
         .flatten()
@@ -267,7 +268,7 @@ fn cpu_only_row(
     // same engine's frames in the onnx rows above (the same run, 2026-12-17).
     let pair = |engine: &Stepp| -> Result<(f64, f64)> {
         let mut runs: Vec<Run> = vec![
-            Box::new(|| engine.process(cam).map(|_| ())),
+            Box::new(|| engine.process(cam, Want::COST).map(|_| ())),
             Box::new(|| session.features(&input).map(|_| ())),
         ];
         let ms = interleaved_min_ms(rounds, &mut runs)?;
@@ -276,7 +277,10 @@ fn cpu_only_row(
     let (frame, backbone) = pair(&host)?;
     let (gpu_head, gpu_head_backbone) = pair(&on_gpu)?;
     let times: Vec<StageTimes> = (0..rounds)
-        .map(|_| host.process_timed(cam).map(|(_, t)| t))
+        .map(|_| {
+            host.process(cam, Want::COST.with_times())
+                .map(|o| o.times.expect("asked for"))
+        })
         .collect::<Result<_>>()?;
     let med = |f: fn(&StageTimes) -> f64| stat(&times, f).1;
     let precision = config.precision.name();
@@ -354,14 +358,17 @@ fn adaptation_row(
     // the horizon's frames first, so that the timed ones add rows and train
     for i in 0..(frames + 10) as u64 {
         let t = Instant::now();
-        e.process(cam)?;
+        e.process(cam, Want::COST)?;
         let off_ms = t.elapsed().as_secs_f64() * 1e3;
         let t = Instant::now();
         if let Some(m) = a.take_handover() {
             let v = e.set_model(&m);
             a.installed(m, v);
         }
-        let (_, seg) = e.process_with_features(cam)?;
+        let seg = e
+            .process(cam, Want::COST.with_features())?
+            .features
+            .expect("asked for");
         let pose = Rigid {
             rotation: look,
             translation: glam::DVec3::new(0.5 * i as f64, 0.0, 1.0),
@@ -457,7 +464,7 @@ fn report(
         vs_onnx
             .map(|r| format!("; {r:.2}x the speed of onnx"))
             .unwrap_or_default(),
-        match (&b, &e.backbone) {
+        match (&b, e.wgsl_backbone()) {
             (BackendKind::Wgpu, Some(bb)) => format!(
                 "; {:.0}% of the best matmul (kernels: matmul {}, attention {})",
                 100.0 * rate / best,
@@ -498,7 +505,7 @@ fn report(
     if b == BackendKind::Onnx {
         row["provider"] = serde_json::json!(onnx_provider(e, size));
     }
-    if let Some(bb) = &e.backbone {
+    if let Some(bb) = e.wgsl_backbone() {
         row["fraction_of_best_matmul"] = serde_json::json!(rate / best);
         row["matmul_kernel"] = serde_json::json!(bb.matmul.name());
         row["attention_kernel"] = serde_json::json!(bb.attention.name());
@@ -534,8 +541,7 @@ fn report(
 
 /// The ONNX Runtime execution provider an engine's onnx backbone runs on.
 fn onnx_provider(e: &Stepp, size: usize) -> Option<String> {
-    e.host_backbone
-        .as_ref()?
+    e.host_backbone()?
         .session(size, size)
         .ok()?
         .map(|s| s.provider.clone())

@@ -40,7 +40,7 @@ pub mod training;
 pub mod tune;
 pub mod weights;
 
-pub use engine::{CostFrame, EngineConfig, ModelInfo, Placement, Stepp};
+pub use engine::{CostFrame, EngineConfig, ModelInfo, Placement, Processed, Stepp, Want};
 pub use error::{Error, ErrorKind, Result};
 pub use features::preprocess::{RgbImage, RgbView};
 pub use model::{Options, Weights};

@@ -5,14 +5,14 @@
 //! and the backbone backend (`auto`: the fastest this machine has).
 //!
 //! ```no_run
-//! use stepp::{Options, Stepp};
+//! use stepp::{Options, Stepp, Want};
 //!
 //! let engine = Stepp::from_checkpoint(
 //!     "weights/all_ViT_small_input_700_big_nn_checkpoint_20240827-1935.pth",
 //!     &Options::default(),
 //! )?;
 //! let photo = stepp::RgbImage::open(std::path::Path::new("photo.jpg"))?;
-//! let frame = engine.process(&photo)?;
+//! let frame = engine.process(&photo, Want::COST)?.cost.expect("asked for");
 //! assert_eq!((frame.width, frame.height), (photo.width, photo.height));
 //! # Ok::<(), stepp::Error>(())
 //! ```
@@ -204,7 +204,7 @@ pub fn checkpoint_path(model: &Path) -> Result<PathBuf> {
 
 impl Stepp {
     /// ```
-    /// use stepp::{Options, RgbImage, Stepp, Weights};
+    /// use stepp::{Options, RgbImage, Stepp, Want, Weights};
     ///
     /// // a checkpoint of the paper's autoencoder widths, and seeded DINOv2 weights: no
     /// // download (a trained model and `Weights::Lookup` in real use)
@@ -213,7 +213,7 @@ impl Stepp {
     /// let opts = Options::default().weights(Weights::Seeded).size(56).segments(12);
     /// let engine = Stepp::from_checkpoint(&model, &opts)?;
     /// let photo = RgbImage { width: 64, height: 48, data: vec![120; 64 * 48 * 3] };
-    /// let frame = engine.process(&photo)?;
+    /// let frame = engine.process(&photo, Want::COST)?.cost.expect("asked for");
     /// assert_eq!((frame.width, frame.height), (64, 48));
     /// assert!(frame.cost.iter().all(|c| (0.0..=1.0).contains(c)));
     /// # std::fs::remove_file(&model).ok();

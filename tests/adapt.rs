@@ -16,7 +16,7 @@ use stepp::data::cdr::CdrReader;
 use stepp::data::messages::{DiagnosticArray, Image};
 use stepp::data::path::{Horizon, PathConfig, walk_paths};
 use stepp::data::walk::{Walk, WalkOptions};
-use stepp::engine::{SegmentFeatures, Stepp};
+use stepp::engine::{SegmentFeatures, Stepp, Want};
 use stepp::robot::adapt::{AdaptConfig, Adaptation, Pace};
 use stepp::training::dataset::walked_rows;
 use stepp::training::online::{OnlineTrainer, ReplayBuffer, ReplayConfig};
@@ -305,7 +305,7 @@ fn the_engine_never_runs_a_half_swapped_model() {
         if v > 0 {
             assert_eq!(engine.set_model(&models[v as usize]).unwrap(), v);
         }
-        let c = engine.process(&img).unwrap();
+        let c = engine.process(&img, Want::COST).unwrap().cost.unwrap();
         assert_eq!(c.model, v);
         alone.push(c.cost);
     }
@@ -325,7 +325,7 @@ fn the_engine_never_runs_a_half_swapped_model() {
         });
         let mut seen = std::collections::BTreeSet::new();
         for _ in 0..24 {
-            let c = engine.process(&img).unwrap();
+            let c = engine.process(&img, Want::COST).unwrap().cost.unwrap();
             let want = &alone[(c.model % 3) as usize];
             let worst = c
                 .cost

@@ -144,9 +144,20 @@ fn the_entry_points_errors_say_their_kind() {
         height: 48,
         data: vec![0; 100],
     };
-    let Err(e) = engine.process(&torn) else {
+    let Err(e) = engine.process(&torn, stepp::Want::COST) else {
         panic!("a torn image was processed")
     };
     assert_eq!(e.kind(), ErrorKind::BadInput, "{e}");
     assert!(e.to_string().contains("64x48"), "{e}");
+    // one torn frame among several: the call fails naming it, before anything runs
+    let whole = stepp::RgbImage {
+        width: 64,
+        height: 48,
+        data: vec![0; 64 * 48 * 3],
+    };
+    let Err(e) = engine.process(&[&whole, &torn], stepp::Want::COST) else {
+        panic!("a torn image was processed")
+    };
+    assert_eq!(e.kind(), ErrorKind::BadInput, "{e}");
+    assert!(e.to_string().contains("frame 2 of 2"), "{e}");
 }

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use common::{fixture, gpu};
 use stepp::autoencoder::Autoencoder;
 use stepp::autoencoder::gpu::GpuAutoencoder;
-use stepp::engine::Stepp;
+use stepp::engine::{Stepp, Want};
 use stepp::features::preprocess::{RgbImage, resize_linear};
 use stepp::fuzz::pth_bytes;
 use stepp::weights::TensorMap;
@@ -415,6 +415,11 @@ fn frames() -> Vec<RgbImage> {
         .collect()
 }
 
+/// One frame's superpixels and pooled features.
+fn features_of(engine: &Stepp, img: &RgbImage) -> stepp::engine::SegmentFeatures {
+    engine.process(img, Want::FEATURES).unwrap().features.unwrap()
+}
+
 /// Max |a - b| over two equally long slices.
 fn max_diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len());
@@ -442,9 +447,11 @@ fn four_threads_get_the_sequential_results() {
         (SlicKernel::Native, HeadPlacement::Gpu),
         (SlicKernel::Window, HeadPlacement::Gpu),
     ] {
+        // (several frames of one call batched, beside the single frames)
         let placement = stepp::Placement {
             slic: Some(slic),
             head: Some(head),
+            batch: Some(true),
             ..Default::default()
         };
         let (engine, ae) = tiny_engine_with(gpu.clone(), placement);
@@ -456,7 +463,7 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
     let images = frames();
     let sequential: Vec<Vec<f32>> = images
         .iter()
-        .map(|img| engine.process(img).unwrap().cost)
+        .map(|img| engine.process(img, Want::COST).unwrap().cost.unwrap().cost)
         .collect();
     // Different images must give clearly different costs, or mixing could not be seen.
     for i in 0..images.len() {
@@ -472,7 +479,7 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
     }
     let seq_features: Vec<_> = images
         .iter()
-        .map(|img| engine.segment_features(img).unwrap())
+        .map(|img| features_of(&engine, img))
         .collect();
     let engine = Arc::new(engine);
     let gae = Arc::new(GpuAutoencoder::new(gpu.clone(), ae).unwrap());
@@ -498,14 +505,25 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
         handles.push(std::thread::spawn(move || {
             for k in 0..8 {
                 let i = (t * 3 + k * 5) % images.len();
-                let got = engine.process(&images[i]).unwrap();
+                let got = engine.process(&images[i], Want::COST).unwrap().cost.unwrap();
                 let d = max_diff(&got.cost, &sequential[i]);
                 assert!(
                     d <= 1e-6,
                     "thread {t} frame {k}: image {i}'s cost differs from the sequential run by {d}"
                 );
+                if k % 4 == 1 {
+                    // two frames batched, of two camera sizes or one
+                    let j = (i + 1 + t) % images.len();
+                    let both = engine
+                        .process(&[&images[i], &images[j]], Want::COST)
+                        .unwrap();
+                    for (f, n) in both.iter().zip([i, j]) {
+                        let d = max_diff(&f.cost.as_ref().unwrap().cost, &sequential[n]);
+                        assert!(d <= 1e-6, "thread {t}: batched image {n} differs by {d}");
+                    }
+                }
                 if k % 2 == 0 {
-                    let f = engine.segment_features(&images[i]).unwrap();
+                    let f = features_of(&engine, &images[i]);
                     let want = &seq_features[i];
                     assert!(
                         f.labels == want.labels && f.count == want.count && f.cells == want.cells,
@@ -513,7 +531,10 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
                     );
                     let d = max_diff(&f.means, &want.means);
                     assert!(d <= 1e-6, "thread {t}: features of image {i} differ by {d}");
-                    let (c, seg) = engine.process_with_segments(&images[i]).unwrap();
+                    let out = engine
+                        .process(&images[i], Want::COST.with_segments())
+                        .unwrap();
+                    let (c, seg) = (out.cost.unwrap(), out.segments.unwrap());
                     assert!(max_diff(&c.cost, &sequential[i]) <= 1e-6);
                     assert!(seg.labels == want.labels && seg.cells == want.cells);
                 }

@@ -14,7 +14,7 @@ use stepp::autoencoder::native::NativeAutoencoder;
 use stepp::autoencoder::{Autoencoder, ErrorStats};
 use stepp::cost::gpu::{CostInputs, cost_pass};
 use stepp::cost::{self, CostSettings, Normalize};
-use stepp::engine::{EngineConfig, Stepp};
+use stepp::engine::{CostFrame, EngineConfig, SegmentDetails, SegmentFeatures, Stepp, Want};
 use stepp::features::cpu as vit_cpu;
 use stepp::features::preprocess::{RgbImage, normalize, resize_linear};
 use stepp::features::vit::VitWeights;
@@ -23,6 +23,22 @@ use stepp::head::HeadPlacement;
 use stepp::npy;
 use stepp::segments::pooling::{self, pooling_pass};
 use stepp::segments::{SlicParams, cpu as slic_cpu};
+
+/// The engine's cost image of one frame.
+fn cost_of(e: &Stepp, img: &RgbImage) -> CostFrame {
+    e.process(img, Want::COST).unwrap().cost.unwrap()
+}
+
+/// One frame's cost image and segments, from one call.
+fn with_segments(e: &Stepp, img: &RgbImage) -> (CostFrame, SegmentDetails) {
+    let out = e.process(img, Want::COST.with_segments()).unwrap();
+    (out.cost.unwrap(), out.segments.unwrap())
+}
+
+/// One frame's superpixels and pooled features alone.
+fn features_of(e: &Stepp, img: &RgbImage) -> SegmentFeatures {
+    e.process(img, Want::FEATURES).unwrap().features.unwrap()
+}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("stepp-head-{}", std::process::id()));
@@ -476,10 +492,12 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
         (false, SlicKernel::Native, on_host),
     ] {
         let mut cfg = cfg.clone();
+        // (batching forced, to check batched frames against frames alone in each placement)
         cfg.placement = stepp::Placement {
             gpu_preprocessing,
             slic: Some(kernel),
             head: Some(head),
+            batch: Some(true),
         };
         let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg.clone()).unwrap();
         assert_eq!(engine.runs_native_slic(), kernel == SlicKernel::Native);
@@ -513,6 +531,31 @@ fn engine_matches_the_cpu_pipeline_and_reuses_its_buffers() {
     }
 }
 
+/// Frames of one call batched through the backbone (the engine batches:
+/// `Placement::batch`) give each frame's results alone: costs, segments and features, to
+/// f32 rounding (pooling's atomics may sum in another order); the stage times say the
+/// frames were batched.
+fn frames_batched_are_frames_alone(engine: &Stepp, frames: [&RgbImage; 2], label: &str) {
+    let want = Want::COST.with_segments().with_features();
+    let batched = engine.process(&frames, want.with_times()).unwrap();
+    assert_eq!(batched.len(), 2);
+    for (i, (b, img)) in batched.iter().zip(frames).enumerate() {
+        let alone = engine.process(img, want).unwrap();
+        let label = format!("{label}, batched frame {i}");
+        let (got, expected) = (b.cost.as_ref().unwrap(), alone.cost.as_ref().unwrap());
+        assert_eq!((got.width, got.height), (img.width, img.height), "{label}");
+        let (worst, at) = worst_diff(&got.cost, &expected.cost);
+        assert!(worst <= 1e-5, "{label}: pixel {at} differs by {worst}");
+        let (s, a) = (b.segments.as_ref().unwrap(), alone.segments.as_ref().unwrap());
+        assert!(s.labels == a.labels && s.cells == a.cells, "{label}");
+        assert_close_f32(&label, &s.errors, &a.errors, 1e-5);
+        let (f, a) = (b.features.as_ref().unwrap(), alone.features.as_ref().unwrap());
+        assert_eq!(f.cells, a.cells, "{label}");
+        assert_close_f32(&label, &f.means, &a.means, 1e-5);
+        assert_eq!(b.times.as_ref().unwrap().batched, 2, "{label}");
+    }
+}
+
 /// The largest |a - b| and where.
 fn worst_diff(a: &[f32], b: &[f32]) -> (f32, usize) {
     assert_eq!(a.len(), b.len());
@@ -535,7 +578,7 @@ fn engine_matches_the_cpu_pipeline(
 ) -> (Vec<f32>, stepp::engine::SegmentDetails) {
     let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
     let cam = resize_linear(&src, 150, 90); // non-square camera
-    let frame = engine.process(&cam).unwrap();
+    let (frame, details) = with_segments(engine, &cam);
     assert_eq!((frame.width, frame.height), (150, 90));
     let want = cpu_frame(vit, ae, cfg, &cam);
     let bad = frame
@@ -549,19 +592,19 @@ fn engine_matches_the_cpu_pipeline(
         "{label}: {bad} of {} cost pixels differ from the CPU pipeline by > 1e-3",
         want.len()
     );
-    let details = engine.last_segments(150, 90).unwrap();
     assert!(details.count > 10 && details.errors.iter().all(|e| e.is_finite()));
     assert_eq!(details.errors.len(), details.count, "{label}");
     // Steady state, with frames of two camera sizes alternating (a plan each) and two
     // frames in flight: nothing is created after each size's first frame.
     let other = resize_linear(&src, 96, 64);
-    engine.process(&other).unwrap();
+    frames_batched_are_frames_alone(engine, [&cam, &other], label);
     let mut stream = engine.stream(150, 90).unwrap();
     let before = gpu.allocations();
     for _ in 0..2 {
-        engine.process(&cam).unwrap();
-        engine.process(&other).unwrap();
-        engine.process_timed(&cam).unwrap();
+        cost_of(engine, &cam);
+        cost_of(engine, &other);
+        engine.process(&cam, Want::COST.with_times()).unwrap();
+        engine.process(&[&cam, &other], Want::COST).unwrap();
         stream.push(&cam).unwrap();
     }
     stream.finish().unwrap();
@@ -578,7 +621,7 @@ fn engine_matches_the_cpu_pipeline(
         height: 47,
         data: vec![90; 64 * 47 * 3],
     };
-    let f = engine.process(&grey).unwrap();
+    let f = cost_of(engine, &grey);
     assert!(f.cost.iter().all(|c| (0.0..=1.0).contains(c)));
     let want = cpu_frame(vit, ae, cfg, &grey);
     assert!(
@@ -610,7 +653,7 @@ fn a_host_backbone_neither_uploads_nor_copies_the_weights() {
     let count = |source: BackboneSource| {
         let before = gpu.allocations().buffers;
         let e = Stepp::with_backend(gpu.clone(), source, &ae, cfg.clone()).unwrap();
-        let cost = e.process(&img).unwrap().cost;
+        let cost = cost_of(&e, &img).cost;
         (gpu.allocations().buffers - before, e, cost)
     };
     let (wgpu_buffers, wgpu_engine, wgpu_cost) = count(BackboneSource::Wgpu(&vit));
@@ -660,6 +703,7 @@ fn a_cpu_only_frame_never_touches_the_gpu() {
             gpu_preprocessing: true,
             slic: Some(SlicKernel::Native),
             head: Some(head),
+            batch: None,
         };
         Stepp::with_backend(
             gpu.clone(),
@@ -673,11 +717,14 @@ fn a_cpu_only_frame_never_touches_the_gpu() {
     let img = resize_linear(&src, 80, 60);
     let host = engine(HeadPlacement::Host);
     let (allocations, waits) = (gpu.allocations(), gpu.waits());
-    let (frame, details) = host.process_with_segments(&img).unwrap();
+    let (frame, details) = with_segments(&host, &img);
     let cost = frame.cost;
-    assert_eq!(host.process(&img).unwrap().cost, cost);
-    host.process_timed(&resize_linear(&src, 64, 48)).unwrap();
-    let features = host.segment_features(&img).unwrap();
+    assert_eq!(cost_of(&host, &img).cost, cost);
+    let small = resize_linear(&src, 64, 48);
+    host.process(&small, Want::COST.with_times()).unwrap();
+    let features = features_of(&host, &img);
+    host.process(&[&img, &small], Want::COST.with_features())
+        .unwrap();
     let mut stream = host.stream(80, 60).unwrap();
     let mut streamed = vec![];
     for _ in 0..3 {
@@ -694,13 +741,13 @@ fn a_cpu_only_frame_never_touches_the_gpu() {
     assert!(!host.preprocesses_on_gpu(80, 60).unwrap());
     // the same frame with the head on the GPU
     let on_gpu = engine(HeadPlacement::Gpu);
-    let (want, want_details) = on_gpu.process_with_segments(&img).unwrap();
+    let (want, want_details) = with_segments(&on_gpu, &img);
     let (worst, at) = worst_diff(&cost, &want.cost);
     eprintln!("CPU-only frame vs the GPU head: worst cost difference {worst:.2e} at {at}");
     assert!(worst <= 1e-5, "pixel {at} differs by {worst}");
     assert!(details.labels == want_details.labels && details.cells == want_details.cells);
     assert_close_f32("errors", &details.errors, &want_details.errors, 1e-5);
-    let want_features = on_gpu.segment_features(&img).unwrap();
+    let want_features = features_of(&on_gpu, &img);
     assert_eq!(features.cells, want_features.cells);
     assert_close_f32("means", &features.means, &want_features.means, 1e-5);
 }
@@ -751,7 +798,7 @@ fn frames_in_flight_match_sequential_processing() {
         let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg).unwrap();
         let sequential: Vec<Vec<f32>> = frames
             .iter()
-            .map(|f| engine.process(f).unwrap().cost)
+            .map(|f| cost_of(&engine, f).cost)
             .collect();
         let mut stream = engine.stream(96, 72).unwrap();
         let mut streamed = vec![];
@@ -854,7 +901,7 @@ fn the_f16_engine_matches_the_cpu_pipeline_to_f16_precision() {
         150,
         90,
     );
-    let got = engine.process(&cam).unwrap().cost;
+    let got = cost_of(&engine, &cam).cost;
     let want = cpu_frame(&vit, &ae, &cfg, &cam);
     let diffs: Vec<f32> = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).collect();
     let mean = diffs.iter().sum::<f32>() / diffs.len() as f32;
@@ -871,11 +918,7 @@ fn the_f16_engine_matches_the_cpu_pipeline_to_f16_precision() {
     );
     // and it is not the f32 engine in disguise: the two differ
     cfg.precision = Precision::F32;
-    let f32_cost = Stepp::new(gpu, &vit, &ae, cfg)
-        .unwrap()
-        .process(&cam)
-        .unwrap()
-        .cost;
+    let f32_cost = cost_of(&Stepp::new(gpu, &vit, &ae, cfg).unwrap(), &cam).cost;
     assert!(got.iter().zip(&f32_cost).any(|(a, b)| a != b));
 }
 
@@ -913,6 +956,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
                 gpu_preprocessing: true,
                 slic: Some(slic),
                 head: Some(head),
+                batch: None,
             };
             let kind = if host_backbone {
                 BackendKind::Cpu
@@ -922,7 +966,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
             let source = BackboneSource::of(kind, &vit);
             Stepp::with_backend(gpu.clone(), source, ae, cfg).unwrap()
         };
-        let mut errors = engine(&b).process_with_segments(&img).unwrap().1.errors;
+        let mut errors = with_segments(&engine(&b), &img).1.errors;
         errors.sort_by(f32::total_cmp);
         let q = |p: f32| errors[((errors.len() - 1) as f32 * p) as usize];
         b.stats = Some(ErrorStats {
@@ -933,7 +977,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
             count: errors.len(),
             rule: stepp::autoencoder::Calibration::MeanThreeStd,
         });
-        let want = [&a, &b].map(|ae| engine(ae).process(&img).unwrap().cost);
+        let want = [&a, &b].map(|ae| cost_of(&engine(ae), &img).cost);
         let (apart, _) = worst_diff(&want[0], &want[1]);
         assert!(
             apart > 0.05,
@@ -949,7 +993,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
         };
 
         let e = engine(&a);
-        let f = e.process(&img).unwrap();
+        let f = cost_of(&e, &img);
         assert_eq!(f.model, 0, "{label}");
         check(&f, "before a swap");
         assert_eq!(e.set_model(&b).unwrap(), 1, "{label}");
@@ -958,10 +1002,10 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
             Normalize::Calibrated,
             "{label}"
         );
-        let (f, details) = e.process_with_segments(&img).unwrap();
+        let (f, details) = with_segments(&e, &img);
         assert_eq!(f.model, 1, "{label}");
         check(&f, "after a swap");
-        let want_errors = engine(&b).process_with_segments(&img).unwrap().1.errors;
+        let want_errors = with_segments(&engine(&b), &img).1.errors;
         assert_close_f32(label, &details.errors, &want_errors, 1e-5);
 
         // refused: other widths, a NaN; the model stays B, version 1
@@ -973,7 +1017,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
         nan.layers[1].bias[3] = f32::NAN;
         let err = e.set_model(&nan).unwrap_err();
         assert!(err.to_string().contains("non-finite"), "{label}: {err}");
-        let f = e.process(&img).unwrap();
+        let f = cost_of(&e, &img);
         assert_eq!(f.model, 1, "{label}");
         check(&f, "after refused swaps");
 
@@ -987,9 +1031,10 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
                     let mut last = 0;
                     for i in 0..swaps {
                         let f = if t == 0 {
-                            e.process(img).unwrap()
+                            cost_of(e, img)
                         } else {
-                            e.process_with_features(img).unwrap().0
+                            let out = e.process(img, Want::COST.with_features()).unwrap();
+                            out.cost.unwrap()
                         };
                         check(&f, &format!("thread {t} frame {i}"));
                         assert!(f.model >= last, "{label}: versions went back");
@@ -1016,7 +1061,7 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
                 std::thread::sleep(std::time::Duration::from_millis(2));
             }
         });
-        let f = e.process(&img).unwrap();
+        let f = cost_of(&e, &img);
         assert_eq!(f.model, 1 + swaps as u64, "{label}");
         check(&f, "after the race");
 
@@ -1027,6 +1072,11 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
             Stepp::features_only(gpu.clone(), BackboneSource::of(BackendKind::Cpu, &vit), cfg)
                 .unwrap();
         let err = features_only.set_model(&a).unwrap_err();
+        assert!(
+            err.to_string().contains("feature extraction"),
+            "{label}: {err}"
+        );
+        let err = features_only.process(&img, Want::COST).unwrap_err();
         assert!(
             err.to_string().contains("feature extraction"),
             "{label}: {err}"

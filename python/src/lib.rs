@@ -159,9 +159,13 @@ impl Engine {
         };
         let engine = &self.inner;
         let t = std::time::Instant::now();
-        let (frame, details) = py
-            .detach(|| engine.process_view_with_segments(view))
+        let out = py
+            .detach(|| engine.process(view, stepp::Want::COST.with_segments()))
             .map_err(to_py)?;
+        let (frame, details) = (
+            out.cost.expect("asked for"),
+            out.segments.expect("asked for"),
+        );
         let engine_ms = t.elapsed().as_secs_f64() * 1e3;
         let costs =
             stepp::cost::segment_costs(&details.errors, &details.cells, &engine.cost_settings());
@@ -199,7 +203,7 @@ impl Engine {
         py.detach(|| {
             let t = std::time::Instant::now();
             engine
-                .process_view(view)
+                .process(view, stepp::Want::COST)
                 .map(|_| t.elapsed().as_secs_f64() * 1e3)
         })
         .map_err(to_py)

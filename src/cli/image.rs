@@ -12,7 +12,7 @@ use stepp::gpu::Precision;
 use stepp::segments::SlicParams;
 use stepp::segments::native::NativeSlic;
 use stepp::segments::slic::{GpuSlic, SlicKernel};
-use stepp::{Error, Result, npy};
+use stepp::{Error, Result, Want, npy};
 
 #[derive(clap::Args)]
 pub struct FeaturesArgs {
@@ -283,7 +283,12 @@ impl InferArgs {
         })?;
         let threshold = engine.config().cost.threshold();
         let t = std::time::Instant::now();
-        let frame = engine.process(&img)?;
+        let want = match segments_out.is_some() {
+            true => Want::COST.with_segments(),
+            false => Want::COST,
+        };
+        let processed = engine.process(&img, want)?;
+        let frame = processed.cost.expect("asked for");
         eprintln!(
             "{}x{} -> cost image in {:.0} ms",
             img.width,
@@ -298,7 +303,7 @@ impl InferArgs {
             )?;
         }
         if let Some(p) = segments_out {
-            let d = engine.last_segments(img.width, img.height)?;
+            let d = processed.segments.expect("asked for");
             let labels: Vec<i32> = d.labels.iter().map(|&l| l as i32).collect();
             let s = engine.config().size;
             npy::write_i32(&p, &[s, s], &labels)?;

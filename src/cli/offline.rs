@@ -11,7 +11,7 @@ use stepp::data::bag::Bag;
 use stepp::data::path::{Horizon, PathConfig};
 use stepp::data::synth::SynthConfig;
 use stepp::data::walk::Walk;
-use stepp::engine::{EngineConfig, Stepp};
+use stepp::engine::{EngineConfig, Stepp, Want};
 use stepp::features::preprocess::RgbImage;
 use stepp::gpu::Precision;
 use stepp::segments::SlicParams;
@@ -519,7 +519,7 @@ impl EvalArgs {
         grid.extend(calibrated);
         let mut ev = Evaluation::new(grid);
         let mut add = |img: &RgbImage, mask: &[bool]| -> Result<()> {
-            let f = engine.process(img)?;
+            let f = engine.process(img, Want::COST)?.cost.expect("asked for");
             ev.add(&f.cost, mask);
             Ok(())
         };

@@ -2,6 +2,12 @@
 //! size a `Plan` holds every buffer and recorded dispatch (including the position
 //! embeddings resized for that grid, computed once), so steady-state frames only write the
 //! input, replay the plan and read the features: no new buffers, no new pipelines.
+//!
+//! A plan may carry a batch of images of one size: their token rows follow each other
+//! through every row-wise layer (the LayerNorms and linear layers run once over all of
+//! them, the weights read once), while what mixes tokens (attention) and what is per image
+//! (patch embedding, the final norm) runs per image. Each image's features are those of
+//! the image alone (tested, beside Meta's model and the CPU twin).
 
 use std::sync::{Arc, Mutex};
 
@@ -36,18 +42,23 @@ struct Stream<'a> {
     att: &'a wgpu::Buffer,
     hidden: &'a wgpu::Buffer,
     tokens: usize,
+    /// Images in the batch, and qkv rows per image (the tokens, padded to 4 for split
+    /// attention, whose p v reads each image's padding rows as zeros).
+    images: usize,
+    qkv_rows: usize,
 }
 
-/// Every buffer and dispatch of one forward pass at one input size.
+/// Every buffer and dispatch of one forward pass at one input size, over a batch of
+/// `inputs.len()` images (one, but for frames due together).
 pub struct Plan {
     pub height: usize,
     pub width: usize,
     pub grid_h: usize,
     pub grid_w: usize,
-    /// (3, H, W) normalised f32 input.
-    pub input: wgpu::Buffer,
-    /// (grid_h * grid_w, D) f32 patch features, row-major over the grid.
-    pub features: wgpu::Buffer,
+    /// Per image: (3, H, W) normalised f32 input.
+    pub inputs: Vec<wgpu::Buffer>,
+    /// Per image: (grid_h * grid_w, D) f32 patch features, row-major over the grid.
+    pub features: Vec<wgpu::Buffer>,
     pub steps: Vec<Step>,
     /// Held from writing the input to reading the features (concurrent callers).
     pub busy: Mutex<()>,
@@ -67,7 +78,8 @@ pub struct Backbone {
     blocks: Vec<GpuBlock>,
     norm: (wgpu::Buffer, wgpu::Buffer),
     dummy: wgpu::Buffer,
-    plans: PlanCache<(usize, usize), Plan>,
+    /// By (height, width, images in the batch).
+    plans: PlanCache<(usize, usize, usize), Plan>,
 }
 
 impl Backbone {
@@ -151,11 +163,20 @@ impl Backbone {
 
     /// The plan for an input size, built on first use.
     pub fn plan(&self, h: usize, w: usize) -> Result<Arc<Plan>> {
-        check_input_size(h, w)?;
-        self.plans.get_or_build(&(h, w), || self.build_plan(h, w))
+        self.plan_batch(h, w, 1)
     }
 
-    fn build_plan(&self, h: usize, w: usize) -> Result<Plan> {
+    /// The plan for `images` inputs of one size run as one batch, built on first use.
+    pub fn plan_batch(&self, h: usize, w: usize, images: usize) -> Result<Arc<Plan>> {
+        check_input_size(h, w)?;
+        if images == 0 {
+            return Err(Error::Input("a backbone batch needs at least one image".into()));
+        }
+        self.plans
+            .get_or_build(&(h, w, images), || self.build_plan(h, w, images))
+    }
+
+    fn build_plan(&self, h: usize, w: usize, images: usize) -> Result<Plan> {
         let gpu = &*self.gpu;
         let cfg = &self.config;
         let s = self.precision.elem();
@@ -166,23 +187,38 @@ impl Backbone {
         let hid = cfg.mlp_hidden;
         let k_patch = 3 * PATCH * PATCH;
         let binding_limit = gpu.limits.max_storage_buffer_binding_size;
-        let largest = (t * hid) as u64 * s.bytes();
+        let largest = (images * t * hid) as u64 * s.bytes();
         if largest > binding_limit {
             return Err(Error::Input(format!(
-                "input {h}x{w} needs a {largest}-byte MLP buffer; adapter '{}' binds at most {binding_limit}",
+                "{images} input(s) of {h}x{w} need a {largest}-byte MLP buffer; adapter '{}' binds at most {binding_limit}",
                 gpu.info.name
             )));
         }
-        let input = gpu.storage_buffer("input image", (3 * h * w) as u64 * 4);
-        let features = gpu.storage_buffer("patch features", (n * d) as u64 * 4);
+        let inputs: Vec<wgpu::Buffer> = (0..images)
+            .map(|_| gpu.storage_buffer("input image", (3 * h * w) as u64 * 4))
+            .collect();
+        let features: Vec<wgpu::Buffer> = (0..images)
+            .map(|_| gpu.storage_buffer("patch features", (n * d) as u64 * 4))
+            .collect();
+        // (one image's columns at a time: the patch embedding runs image by image)
         let cols = gpu.storage_buffer("patch columns", (n * k_patch) as u64 * s.bytes());
-        let x = gpu.storage_buffer("residual stream", (t * d) as u64 * 4);
-        let xn = gpu.storage_buffer("normed", (t * d) as u64 * s.bytes());
-        // Token rows padded to 4 and left zero: split attention's p v reads v over them.
-        let qkv_rows = SplitScratch::qkv_rows(t);
-        let qkv = gpu.storage_buffer("qkv", (qkv_rows * 3 * d) as u64 * s.bytes());
-        let att = gpu.storage_buffer("attention", (t * d) as u64 * s.bytes());
-        let hidden = gpu.storage_buffer("mlp hidden", (t * hid) as u64 * s.bytes());
+        let x = gpu.storage_buffer("residual stream", (images * t * d) as u64 * 4);
+        let xn = gpu.storage_buffer("normed", (images * t * d) as u64 * s.bytes());
+        // Split attention reads each image's qkv rows padded to 4, the padding left zero
+        // (its p v reads v over them); flash attention reads them as they follow each other.
+        let split_attention = self.attention.split_matmul(self.matmul).is_some()
+            && SplitScratch::score_bytes(t) <= binding_limit;
+        let qkv_rows = if split_attention {
+            SplitScratch::qkv_rows(t)
+        } else {
+            t
+        };
+        let qkv = gpu.storage_buffer(
+            "qkv",
+            (images * SplitScratch::qkv_rows(t) * 3 * d) as u64 * s.bytes(),
+        );
+        let att = gpu.storage_buffer("attention", (images * t * d) as u64 * s.bytes());
+        let hidden = gpu.storage_buffer("mlp hidden", (images * t * hid) as u64 * s.bytes());
 
         // Position embeddings for this grid: resized once here, kept with the plan.
         let m = cfg.pos_grid;
@@ -198,29 +234,28 @@ impl Backbone {
 
         let prefix = 1 + cfg.registers;
         // Split attention needs one head's T x T scores in one binding; else flash.
-        let split = (self.attention.split_matmul(self.matmul).is_some()
-            && SplitScratch::score_bytes(t) <= binding_limit)
-            .then(|| SplitScratch::new(gpu, s, t));
-        let patch = MatmulShape::new(n, d, k_patch).row_offset(prefix);
-        let mut steps = vec![
-            ops::patch_columns(gpu, s, h, w, &input, &cols)?,
-            self.linear(
+        let split = split_attention.then(|| SplitScratch::new(gpu, s, t));
+        let mut steps = vec![];
+        for (i, input) in inputs.iter().enumerate() {
+            // image i's patch rows go after its class and register tokens
+            let patch = MatmulShape::new(n, d, k_patch).row_offset(i * t + prefix);
+            steps.push(ops::patch_columns(gpu, s, h, w, input, &cols)?);
+            steps.push(self.linear(
                 (Epilogue::Bias, Elem::F32),
                 patch,
                 (&cols, &x),
                 &self.patch,
                 None,
                 "patch matmul",
-            )?,
-            ops::embed_tokens(
-                gpu,
-                (t, d, cfg.registers),
-                &self.cls,
-                &self.registers,
-                pos_ref,
-                &x,
-            )?,
-        ];
+            )?);
+        }
+        steps.push(ops::embed_tokens_images(
+            gpu,
+            (t, d, cfg.registers),
+            images,
+            (&self.cls, &self.registers, pos_ref),
+            &x,
+        )?);
         let stream = Stream {
             x: &x,
             xn: &xn,
@@ -228,25 +263,29 @@ impl Backbone {
             att: &att,
             hidden: &hidden,
             tokens: t,
+            images,
+            qkv_rows,
         };
         for b in &self.blocks {
             steps.extend(self.block_steps(b, &stream, split.as_ref())?);
         }
         // Final norm straight into f32 features, skipping the class and register tokens.
-        steps.push(ops::layernorm(
-            gpu,
-            ops::LayerNormOp {
-                storage: s,
-                output: Elem::F32,
-                rows: n,
-                dim: d,
-                in_row_offset: prefix,
-                eps: LN_EPS,
-            },
-            &x,
-            (&self.norm.0, &self.norm.1),
-            &features,
-        )?);
+        for (i, f) in features.iter().enumerate() {
+            steps.push(ops::layernorm(
+                gpu,
+                ops::LayerNormOp {
+                    storage: s,
+                    output: Elem::F32,
+                    rows: n,
+                    dim: d,
+                    in_row_offset: i * t + prefix,
+                    eps: LN_EPS,
+                },
+                &x,
+                (&self.norm.0, &self.norm.1),
+                f,
+            )?);
+        }
         let mut keep = vec![cols, x, xn, qkv, att, hidden];
         keep.extend(pos);
         keep.extend(
@@ -260,7 +299,7 @@ impl Backbone {
             width: w,
             grid_h: gh,
             grid_w: gw,
-            input,
+            inputs,
             features,
             steps,
             busy: Mutex::new(()),
@@ -279,49 +318,74 @@ impl Backbone {
         let gpu = &*self.gpu;
         let s = self.precision.elem();
         let (t, d, hid) = (st.tokens, self.config.embed_dim, self.config.mlp_hidden);
+        // the row-wise layers run over every image's rows at once
+        let rows = st.images * t;
         let norm = |(w, bias): &(wgpu::Buffer, wgpu::Buffer)| {
             let op = ops::LayerNormOp {
                 storage: s,
                 output: s,
-                rows: t,
+                rows,
                 dim: d,
                 in_row_offset: 0,
                 eps: LN_EPS,
             };
             ops::layernorm(gpu, op, st.x, (w, bias), st.xn)
         };
-        let mut steps = vec![
-            norm(&b.norm1)?,
-            self.linear(
+        let mut steps = vec![norm(&b.norm1)?];
+        // qkv: one product over every row where the images' rows follow each other in
+        // qkv, else one per image into its padded rows
+        let qkv_products = if st.qkv_rows == t {
+            vec![MatmulShape::new(rows, 3 * d, d)]
+        } else {
+            (0..st.images)
+                .map(|i| MatmulShape {
+                    a_off: i * t * d,
+                    ..MatmulShape::new(t, 3 * d, d).row_offset(i * st.qkv_rows)
+                })
+                .collect()
+        };
+        for shape in qkv_products {
+            steps.push(self.linear(
                 (Epilogue::Bias, s),
-                MatmulShape::new(t, 3 * d, d),
+                shape,
                 (st.xn, st.qkv),
                 &b.qkv,
                 None,
                 "qkv",
-            )?,
-        ];
+            )?);
+        }
         match split {
-            Some(scratch) => steps.extend(ops::attention_split(
+            Some(scratch) => {
+                for image in 0..st.images {
+                    steps.extend(ops::attention_split_image(
+                        gpu,
+                        (
+                            self.attention
+                                .split_matmul(self.matmul)
+                                .unwrap_or(self.matmul),
+                            ops::fixed_subgroup(gpu),
+                        ),
+                        s,
+                        (t, d),
+                        image,
+                        (st.qkv, st.att),
+                        scratch,
+                    )?)
+                }
+            }
+            None => steps.push(ops::attention_images(
                 gpu,
-                (
-                    self.attention
-                        .split_matmul(self.matmul)
-                        .unwrap_or(self.matmul),
-                    ops::fixed_subgroup(gpu),
-                ),
                 s,
                 (t, d),
+                st.images,
                 st.qkv,
                 st.att,
-                scratch,
             )?),
-            None => steps.push(ops::attention(gpu, s, t, d, st.qkv, st.att)?),
         }
         let (td, thd, tdh) = (
-            MatmulShape::new(t, d, d),
-            MatmulShape::new(t, hid, d),
-            MatmulShape::new(t, d, hid),
+            MatmulShape::new(rows, d, d),
+            MatmulShape::new(rows, hid, d),
+            MatmulShape::new(rows, d, hid),
         );
         steps.extend([
             self.linear(
@@ -385,8 +449,13 @@ impl Backbone {
         Ok(step)
     }
 
-    /// Write a normalised (3, h, w) image into the plan's input buffer.
+    /// Write a normalised (3, h, w) image into the plan's input buffer (its first image's).
     pub fn write_input(&self, plan: &Plan, image: &[f32]) -> Result<()> {
+        self.write_input_at(plan, 0, image)
+    }
+
+    /// Write a normalised (3, h, w) image as image `index` of the plan's batch.
+    pub fn write_input_at(&self, plan: &Plan, index: usize, image: &[f32]) -> Result<()> {
         if image.len() != 3 * plan.height * plan.width {
             return Err(Error::Input(format!(
                 "backbone input has {} values, expected 3x{}x{} = {}",
@@ -401,22 +470,40 @@ impl Backbone {
                 "backbone input holds a non-finite value at index {i}"
             )));
         }
+        let input = plan.inputs.get(index).ok_or_else(|| {
+            Error::Input(format!(
+                "image {index} of a backbone batch of {}",
+                plan.inputs.len()
+            ))
+        })?;
         self.gpu
             .queue
-            .write_buffer(&plan.input, 0, bytemuck::cast_slice(image));
+            .write_buffer(input, 0, bytemuck::cast_slice(image));
         Ok(())
     }
 
     /// (grid_h * grid_w, D) features of a normalised (3, h, w) image, read back to the host.
     pub fn features(&self, image: &[f32], h: usize, w: usize) -> Result<Vec<f32>> {
-        let plan = self.plan(h, w)?;
+        Ok(self.features_batch(&[image], h, w)?.remove(0))
+    }
+
+    /// The features of each of several normalised (3, h, w) images, run as one batch.
+    pub fn features_batch(&self, images: &[&[f32]], h: usize, w: usize) -> Result<Vec<Vec<f32>>> {
+        let plan = self.plan_batch(h, w, images.len())?;
         let _held = crate::gpu::hold(&plan.busy);
-        self.write_input(&plan, image)?;
+        for (i, image) in images.iter().enumerate() {
+            self.write_input_at(&plan, i, image)?;
+        }
         self.gpu.run("backbone forward", &plan.steps)?;
-        self.gpu.read::<f32>(
-            &plan.features,
-            (plan.grid_h * plan.grid_w * self.config.embed_dim) as u64 * 4,
-        )
+        plan.features
+            .iter()
+            .map(|f| {
+                self.gpu.read::<f32>(
+                    f,
+                    (plan.grid_h * plan.grid_w * self.config.embed_dim) as u64 * 4,
+                )
+            })
+            .collect()
     }
 
     /// Per-kernel GPU times of one forward (None without timestamp queries).

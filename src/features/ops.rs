@@ -73,14 +73,28 @@ struct AttentionParams {
     tokens: u32,
     dim: u32,
     scale: f32,
-    _pad: u32,
+    image_rows: u32,
 }
 
+/// Flash attention over one image's `tokens` rows of qkv.
 pub fn attention(
     gpu: &Gpu,
     storage: Elem,
     tokens: usize,
     dim: usize,
+    qkv: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    attention_images(gpu, storage, (tokens, dim), 1, qkv, out)
+}
+
+/// Flash attention over `images` images in one dispatch (a batch: each image attends to
+/// its own tokens only): image i's qkv rows start at row i * tokens, its output rows too.
+pub fn attention_images(
+    gpu: &Gpu,
+    storage: Elem,
+    (tokens, dim): (usize, usize),
+    images: usize,
     qkv: &wgpu::Buffer,
     out: &wgpu::Buffer,
 ) -> Result<Step> {
@@ -91,7 +105,7 @@ pub fn attention(
             tokens: tokens as u32,
             dim: dim as u32,
             scale: 1.0 / (super::vit::HEAD_DIM as f32).sqrt(),
-            _pad: 0,
+            image_rows: tokens as u32,
         },
     );
     let heads = (dim / super::vit::HEAD_DIM) as u32;
@@ -99,7 +113,7 @@ pub fn attention(
         "attention",
         pipeline,
         &[&params, qkv, out],
-        [tokens.div_ceil(64) as u32, heads, 1],
+        [tokens.div_ceil(64) as u32, heads, images as u32],
     ))
 }
 
@@ -231,6 +245,9 @@ struct SplitParams {
     dim: u32,
     head: u32,
     stride: u32,
+    /// Where the image's rows start in qkv (elements): image i of a batch.
+    qkv_offset: u32,
+    _pad: [u32; 3],
 }
 
 /// The subgroup size when the adapter has subgroup operations and a single subgroup size:
@@ -255,16 +272,34 @@ fn row_groups(n: usize) -> [u32; 3] {
 /// the outer kernel's p v reads v straight from it, K rounded up to 4.
 pub fn attention_split(
     gpu: &Gpu,
-    (kernel, subgroup): (MatmulKernel, Option<u32>),
+    kernels: (MatmulKernel, Option<u32>),
     storage: Elem,
     (tokens, dim): (usize, usize),
     qkv: &wgpu::Buffer,
     out: &wgpu::Buffer,
     scratch: &SplitScratch,
 ) -> Result<Vec<Step>> {
+    attention_split_image(gpu, kernels, storage, (tokens, dim), 0, (qkv, out), scratch)
+}
+
+/// `attention_split` of image `image` of a batch: its qkv rows start at row
+/// `image * SplitScratch::qkv_rows(tokens)` (each image's padding rows zero), its output
+/// rows at `image * tokens`. The scratch is reused image after image (dispatches in order).
+pub fn attention_split_image(
+    gpu: &Gpu,
+    (kernel, subgroup): (MatmulKernel, Option<u32>),
+    storage: Elem,
+    (tokens, dim): (usize, usize),
+    image: usize,
+    (qkv, out): (&wgpu::Buffer, &wgpu::Buffer),
+    scratch: &SplitScratch,
+) -> Result<Vec<Step>> {
     let hd = super::vit::HEAD_DIM;
     let stride = scratch.stride;
-    let qkv_bytes = (SplitScratch::qkv_rows(tokens) * 3 * dim) as u64 * storage.bytes();
+    let qkv_base = image * SplitScratch::qkv_rows(tokens) * 3 * dim;
+    let out_base = image * tokens * dim;
+    let qkv_bytes =
+        ((image + 1) * SplitScratch::qkv_rows(tokens) * 3 * dim) as u64 * storage.bytes();
     if qkv.size() < qkv_bytes {
         return Err(crate::error::Error::Input(format!(
             "split attention over {tokens} tokens needs a qkv buffer of {} rows ({qkv_bytes} bytes, \
@@ -312,6 +347,8 @@ pub fn attention_split(
                 dim: dim as u32,
                 head: head as u32,
                 stride: stride as u32,
+                qkv_offset: qkv_base as u32,
+                _pad: [0; 3],
             },
         );
         let transposed = |label| {
@@ -333,7 +370,7 @@ pub fn attention_split(
         };
         // scores = q_h k_h^T / sqrt(64), in f32
         let (ldb, b_off) = if k_in_place {
-            (3 * dim, dim + head * hd)
+            (3 * dim, qkv_base + dim + head * hd)
         } else {
             steps.push(transposed("attention k^T"));
             (stride, 0)
@@ -342,7 +379,7 @@ pub fn attention_split(
             lda: 3 * dim,
             ldb,
             ldc: stride,
-            a_off: head * hd,
+            a_off: qkv_base + head * hd,
             b_off,
             alpha: 1.0 / (hd as f32).sqrt(),
             has_bias: false,
@@ -371,7 +408,7 @@ pub fn attention_split(
         ));
         // out[:, h*64..] = p v_h, over K = stride keys (probabilities zero past the last)
         let (ldb, b_off, v_operand) = if v_in_place {
-            (3 * dim, 2 * dim + head * hd, qkv)
+            (3 * dim, qkv_base + 2 * dim + head * hd, qkv)
         } else {
             steps.push(transposed("attention v^T"));
             (stride, 0, &scratch.head_t)
@@ -381,7 +418,7 @@ pub fn attention_split(
             ldb,
             ldc: dim,
             b_off,
-            c_off: head * hd,
+            c_off: out_base + head * hd,
             has_bias: false,
             b_k_by_n: v_in_place,
             ..MatmulShape::new(tokens, hd, stride)
@@ -450,17 +487,28 @@ struct EmbedParams {
     tokens: u32,
     dim: u32,
     registers: u32,
-    _pad: u32,
+    images: u32,
 }
 
 /// The token sequence: class token, register tokens, then the patch tokens, each with its
 /// position embedding, for (tokens, dim, registers).
 pub fn embed_tokens(
     gpu: &Gpu,
-    (tokens, dim, registers): (usize, usize, usize),
+    shape: (usize, usize, usize),
     cls: &wgpu::Buffer,
     reg: &wgpu::Buffer,
     pos: &wgpu::Buffer,
+    x: &wgpu::Buffer,
+) -> Result<Step> {
+    embed_tokens_images(gpu, shape, 1, (cls, reg, pos), x)
+}
+
+/// `embed_tokens` for `images` images whose token rows follow each other in x.
+pub fn embed_tokens_images(
+    gpu: &Gpu,
+    (tokens, dim, registers): (usize, usize, usize),
+    images: usize,
+    (cls, reg, pos): (&wgpu::Buffer, &wgpu::Buffer, &wgpu::Buffer),
     x: &wgpu::Buffer,
 ) -> Result<Step> {
     let pipeline = gpu.pipeline(&PipelineKey::new("embed_tokens", Elem::F32, Elem::F32))?;
@@ -470,10 +518,10 @@ pub fn embed_tokens(
             tokens: tokens as u32,
             dim: dim as u32,
             registers: registers as u32,
-            _pad: 0,
+            images: images as u32,
         },
     );
-    let groups = gpu.groups_1d((tokens * dim) as u64, 64);
+    let groups = gpu.groups_1d((images * tokens * dim) as u64, 64);
     Ok(gpu.step(
         "embed tokens",
         pipeline,

@@ -1,6 +1,7 @@
 //! `stepp export-onnx`: the backbone as an ONNX graph (opset 17) with the position
 //! embeddings resized for the input size baked in, exactly as the engine computes them.
 //! Input `image` (1, 3, H, W) normalised float32; output `features` (1, D, H/14, W/14).
+//! A batch of B images (frames due together) is the same graph with B in place of 1.
 
 use std::path::Path;
 
@@ -106,14 +107,15 @@ struct BlockConstants {
 }
 
 impl BlockConstants {
-    fn new(g: &mut Graph, t: usize, heads: usize, d: usize) -> BlockConstants {
+    fn new(g: &mut Graph, (b, t): (usize, usize), heads: usize, d: usize) -> BlockConstants {
+        let b = b as i64;
         BlockConstants {
             scale: g.scalar(1.0 / (HEAD_DIM as f32).sqrt()),
             half: g.scalar(0.5),
             one: g.scalar(1.0),
             sqrt2: g.scalar(std::f32::consts::SQRT_2),
-            qkv_shape: g.ints("shape", &[1, t as i64, 3, heads as i64, HEAD_DIM as i64]),
-            out_shape: g.ints("shape", &[1, t as i64, d as i64]),
+            qkv_shape: g.ints("shape", &[b, t as i64, 3, heads as i64, HEAD_DIM as i64]),
+            out_shape: g.ints("shape", &[b, t as i64, d as i64]),
             index: [g.scalar_index(0), g.scalar_index(1), g.scalar_index(2)],
         }
     }
@@ -173,7 +175,18 @@ pub fn backbone_model(
     w: usize,
     precision: Precision,
 ) -> Result<Vec<u8>> {
+    backbone_model_batch(wts, (h, w), precision, 1)
+}
+
+/// The ONNX model bytes for a batch of `batch` inputs of h x w pixels.
+pub fn backbone_model_batch(
+    wts: &VitWeights,
+    (h, w): (usize, usize),
+    precision: Precision,
+    batch: usize,
+) -> Result<Vec<u8>> {
     check_input_size(h, w)?;
+    let bt = batch as i64;
     let c = &wts.config;
     let (d, r) = (c.embed_dim, c.registers);
     let (gh, gw) = (h / PATCH, w / PATCH);
@@ -202,7 +215,7 @@ pub fn backbone_model(
             Attr::Ints("strides", &[PATCH as i64, PATCH as i64]),
         ],
     );
-    let shape = g.ints("shape", &[1, d as i64, n as i64]);
+    let shape = g.ints("shape", &[bt, d as i64, n as i64]);
     let flat = g.op("Reshape", &[&conv, &shape], &[]);
     let patches = g.op("Transpose", &[&flat], &[Attr::Ints("perm", &[0, 2, 1])]);
     let pos = resize_pos_embed(&wts.pos_embed, c.pos_grid, d, gh, gw);
@@ -214,16 +227,26 @@ pub fn backbone_model(
         .zip(&pos[..d])
         .map(|(a, b)| a + b)
         .collect();
-    let cls = g.float("cls_token", &[1, 1, d], &cls);
+    let mut cls = g.float("cls_token", &[1, 1, d], &cls);
+    // (one class token and one set of registers, repeated for every image of a batch)
+    let per_image = |g: &mut Graph, x: String, rows: usize| {
+        if batch == 1 {
+            return x;
+        }
+        let shape = g.ints("shape", &[bt, rows as i64, d as i64]);
+        g.op("Expand", &[&x, &shape], &[])
+    };
+    cls = per_image(&mut g, cls, 1);
     let mut parts = vec![cls];
     if r > 0 {
-        parts.push(g.float("register_tokens", &[1, r, d], &wts.register_tokens));
+        let reg = g.float("register_tokens", &[1, r, d], &wts.register_tokens);
+        parts.push(per_image(&mut g, reg, r));
     }
     parts.push(patches);
     let refs: Vec<&str> = parts.iter().map(|s| s.as_str()).collect();
     let mut x = g.op("Concat", &refs, &[Attr::Int("axis", 1)]);
 
-    let k = BlockConstants::new(&mut g, t, heads, d);
+    let k = BlockConstants::new(&mut g, (batch, t), heads, d);
     for b in &wts.blocks {
         x = g.block(&x, b, &k, (d, c.mlp_hidden));
     }
@@ -235,7 +258,7 @@ pub fn backbone_model(
     );
     let p = g.op("Slice", &[&xn, &starts, &ends, &axes], &[]);
     let p = g.op("Transpose", &[&p], &[Attr::Ints("perm", &[0, 2, 1])]);
-    let fshape = g.ints("shape", &[1, d as i64, gh as i64, gw as i64]);
+    let fshape = g.ints("shape", &[bt, d as i64, gh as i64, gw as i64]);
     let last = g.nodes.len();
     g.nodes.push(node(
         "Reshape",
@@ -256,14 +279,14 @@ pub fn backbone_model(
     }
     graph.msg(
         11,
-        &value_info("image", proto::FLOAT, &[1, 3, h as i64, w as i64]),
+        &value_info("image", proto::FLOAT, &[bt, 3, h as i64, w as i64]),
     );
     graph.msg(
         12,
         &value_info(
             "features",
             proto::FLOAT,
-            &[1, d as i64, gh as i64, gw as i64],
+            &[bt, d as i64, gh as i64, gw as i64],
         ),
     );
     let mut opset = Msg::default();

@@ -97,6 +97,8 @@ pub struct OrtBackbone {
     session: Mutex<ort::session::Session>,
     pub height: usize,
     pub width: usize,
+    /// Images per run (the graph's batch dimension).
+    pub batch: usize,
     pub dim: usize,
     pub threads: usize,
     pub provider: String,
@@ -111,8 +113,21 @@ impl OrtBackbone {
         precision: Precision,
         threads: usize,
     ) -> Result<OrtBackbone> {
-        let model = super::export::backbone_model(weights, h, w, precision)?;
-        Self::from_model(&model, weights.config.embed_dim, h, w, threads)
+        Self::batched(weights, (h, w), precision, threads, 1)
+    }
+
+    /// `new` for `batch` inputs of h x w per run.
+    pub fn batched(
+        weights: &VitWeights,
+        (h, w): (usize, usize),
+        precision: Precision,
+        threads: usize,
+        batch: usize,
+    ) -> Result<OrtBackbone> {
+        let model = super::export::backbone_model_batch(weights, (h, w), precision, batch)?;
+        let mut b = Self::from_model(&model, weights.config.embed_dim, h, w, threads)?;
+        b.batch = batch;
+        Ok(b)
     }
 
     pub fn from_model(
@@ -155,6 +170,7 @@ impl OrtBackbone {
             session: Mutex::new(session),
             height: h,
             width: w,
+            batch: 1,
             dim,
             threads,
             provider: match (trt, cuda) {
@@ -167,14 +183,30 @@ impl OrtBackbone {
 
     /// (grid_h * grid_w, D) features of a normalised (3, h, w) input, like the engine's.
     pub fn features(&self, image: &[f32]) -> Result<Vec<f32>> {
+        Ok(self.features_batch(&[image])?.remove(0))
+    }
+
+    /// The features of each of `self.batch` inputs, in one run.
+    pub fn features_batch(&self, images: &[&[f32]]) -> Result<Vec<Vec<f32>>> {
         let (h, w) = (self.height, self.width);
-        if image.len() != 3 * h * w {
+        if images.len() != self.batch {
             return Err(Error::Input(format!(
-                "ONNX backbone input has {} values, expected 3x{h}x{w}",
-                image.len()
+                "this ONNX backbone runs {} image(s) at a time, got {}",
+                self.batch,
+                images.len()
             )));
         }
-        let input = ort::value::Tensor::from_array(([1usize, 3, h, w], image.to_vec()))
+        let mut all = Vec::with_capacity(images.len() * 3 * h * w);
+        for image in images {
+            if image.len() != 3 * h * w {
+                return Err(Error::Input(format!(
+                    "ONNX backbone input has {} values, expected 3x{h}x{w}",
+                    image.len()
+                )));
+            }
+            all.extend_from_slice(image);
+        }
+        let input = ort::value::Tensor::from_array(([images.len(), 3, h, w], all))
             .map_err(|e| ort_err("input", e))?;
         let mut session = crate::gpu::hold(&self.session);
         let outputs = session
@@ -183,16 +215,21 @@ impl OrtBackbone {
         let (_, data) = outputs["features"]
             .try_extract_tensor::<f32>()
             .map_err(|e| ort_err("output", e))?;
-        // (1, D, gh, gw) -> (gh * gw, D)
+        // (B, D, gh, gw) -> B x (gh * gw, D)
         let n = (h / PATCH) * (w / PATCH);
         let d = self.dim;
-        let mut out = vec![0.0; n * d];
-        for c in 0..d {
-            for p in 0..n {
-                out[p * d + c] = data[c * n + p];
-            }
-        }
-        Ok(out)
+        Ok(data
+            .chunks_exact(n * d)
+            .map(|image| {
+                let mut out = vec![0.0; n * d];
+                for c in 0..d {
+                    for p in 0..n {
+                        out[p * d + c] = image[c * n + p];
+                    }
+                }
+                out
+            })
+            .collect())
     }
 }
 

@@ -13,7 +13,7 @@ use super::costmap::{CostmapConfig, Grid};
 use super::sync::Paired;
 use crate::data::frames::Depth;
 use crate::data::geometry::{Camera, Rigid, Trajectory};
-use crate::engine::{CostFrame, Stepp};
+use crate::engine::{CostFrame, Stepp, Want};
 use crate::error::{Error, Result};
 use crate::features::preprocess::RgbImage;
 use crate::gpu::hold;
@@ -193,13 +193,15 @@ impl Pipeline {
     /// untrained start has no cost (NaN: unknown, never a guess).
     fn engine_frame(&self, f: &Frame) -> Result<CostFrame> {
         let Some(a) = &self.adaptation else {
-            return self.engine.process(&f.rgb);
+            let out = self.engine.process(&f.rgb, Want::COST)?;
+            return Ok(out.cost.expect("asked for"));
         };
         if let Some(m) = a.take_handover() {
             let v = self.engine.set_model(&m);
             a.installed(m, v);
         }
-        let (mut cost, seg) = self.engine.process_with_features(&f.rgb)?;
+        let out = self.engine.process(&f.rgb, Want::COST.with_features())?;
+        let (mut cost, seg) = (out.cost.expect("asked for"), out.features.expect("asked for"));
         a.observe(f.epoch, f.stamp_ns, &f.camera_pose, seg);
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
@@ -247,7 +249,8 @@ impl Pipeline {
             *stages.entry("depth projection").or_default() += c.elapsed().as_secs_f64() * 1e3;
             return Ok(r);
         }
-        let (cost, t) = self.engine.process_timed(&f.rgb)?;
+        let out = self.engine.process(&f.rgb, Want::COST.with_times())?;
+        let (cost, t) = (out.cost.expect("asked for"), out.times.expect("asked for"));
         for (k, v) in [
             ("preprocess", t.preprocess),
             ("backbone", t.backbone),

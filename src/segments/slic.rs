@@ -112,7 +112,7 @@ pub struct GpuSlic {
     /// Window or Gather (Native is the engine's choice to skip the GPU plan's SLIC steps).
     pub kernel: SlicKernel,
     tables: wgpu::Buffer,
-    plans: PlanCache<(usize, usize), SlicPlan>,
+    plans: PlanCache<(usize, usize, usize), SlicPlan>,
 }
 
 /// Pack 8-bit RGB into one u32 per pixel (the layout the shaders read).
@@ -170,13 +170,19 @@ impl GpuSlic {
     }
 
     pub fn plan(&self, h: usize, w: usize) -> Result<Arc<SlicPlan>> {
+        self.plan_slot(h, w, 0)
+    }
+
+    /// A plan of its own for frame `slot` of a batch (slot 0: the one `plan` gives), so
+    /// that frames submitted together never share SLIC's buffers.
+    pub fn plan_slot(&self, h: usize, w: usize, slot: usize) -> Result<Arc<SlicPlan>> {
         if h * w < self.params.segments || h < 2 || w < 2 {
             return Err(Error::Input(format!(
                 "a {w}x{h} image is too small for {} superpixels",
                 self.params.segments
             )));
         }
-        self.plans.get_or_build(&(h, w), || self.build(h, w))
+        self.plans.get_or_build(&(h, w, slot), || self.build(h, w))
     }
 
     fn build(&self, h: usize, w: usize) -> Result<SlicPlan> {

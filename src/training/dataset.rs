@@ -309,7 +309,10 @@ pub fn extract_walk(
         if !todo.contains(&t) {
             return Ok(());
         }
-        let seg = engine.segment_features(&img)?;
+        let seg = engine
+            .process(&img, crate::engine::Want::FEATURES)?
+            .features
+            .expect("asked for");
         let path = paths
             .iter()
             .find(|p| p.stamp_ns == t)
