@@ -1,6 +1,7 @@
 //! `cargo bench`: the same measurement as `stepp bench`, at small sizes so it finishes
 //! quickly on a software adapter. Sizes/precisions can be overridden with
-//! STEPP_BENCH_SIZES=224,448, STEPP_BENCH_PRECISION=f16,f32 and STEPP_BENCH_BACKENDS=wgpu,onnx.
+//! STEPP_BENCH_SIZES=224,448, STEPP_BENCH_PRECISION=f16,f32, STEPP_BENCH_BACKENDS=wgpu,onnx
+//! and STEPP_BENCH_BATCH_SIZES=224 (two frames batched against two in turn).
 
 use std::sync::Arc;
 
@@ -43,6 +44,7 @@ fn main() {
         frames: 2,
         profile: true,
         backends,
+        batch_sizes: sizes("STEPP_BENCH_BATCH_SIZES", "112"),
     };
     let w = VitWeights::seeded_vits14();
     if let Err(e) = run(

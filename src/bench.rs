@@ -2,7 +2,8 @@
 //! engine's own best matmul on a 2500x384x1536 product measured in the same run, so the
 //! backbone's efficiency is a ratio of two numbers from one adapter at one moment. With
 //! ONNX Runtime, also the CPU-only frame (its backbone, native SLIC, the host head) against
-//! its backbone alone, timed in turns.
+//! its backbone alone, timed in turns. At the batch sizes, two frames of one call through
+//! the backbone as one batch against the same two in turn, per backend.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -30,6 +31,8 @@ pub struct BenchOptions {
     pub frames: usize,
     /// Per-kernel GPU timestamps of the wgpu backbone.
     pub profile: bool,
+    /// The sizes (of `sizes`) at which two frames batched are timed against two in turn.
+    pub batch_sizes: Vec<usize>,
 }
 
 fn min_median(mut v: Vec<f64>) -> (f64, f64) {
@@ -132,6 +135,15 @@ pub fn run(
     };
     let mut rows = vec![];
     let mut cpu_only = vec![];
+    let mut batched = vec![];
+    // the second camera of the batch rows: another image of the same size
+    let cam2 = RgbImage {
+        width: cw,
+        height: ch,
+        data: (0..cw * ch * 3)
+            .map(|i| ((i * 104729) % 241) as u8)
+            .collect(),
+    };
     // every measured frame of every backend, size and precision (warm-ups not counted)
     let total =
         (opts.sizes.len() * opts.precisions.len() * opts.backends.len() * opts.frames.max(1))
@@ -190,6 +202,12 @@ pub fn run(
                 let f = opts.frames;
                 cpu_only.push(cpu_only_row(&gpu, weights, &ae, &config, &cam, f, shown)?);
             }
+            if opts.batch_sizes.contains(&size) {
+                for &b in &opts.backends {
+                    let (two, f) = ([&cam, &cam2], opts.frames);
+                    batched.push(batch_row(&gpu, (b, weights, &ae), &config, two, f, shown)?);
+                }
+            }
             // online adaptation's cost, on the first backend's engine
             if let Some((_, e, _)) = engines.first() {
                 let r = adaptation_row(e, &ae, &cam, opts.frames.max(5), shown)?;
@@ -205,7 +223,7 @@ pub fn run(
         "driver": format!("{} {}", gpu.info.driver, gpu.info.driver_info),
         "onnxruntime": ort_version, "threads": threads, "camera": [cw, ch],
         "weights": weights_label, "coop_shape": coop, "matmul": matmuls, "best_matmul_gflops": best, "slic": slic, "attention": attentions,
-        "results": rows, "cpu_only": cpu_only,
+        "results": rows, "cpu_only": cpu_only, "batched": batched,
     }))
 }
 
@@ -226,6 +244,90 @@ fn throughput(e: &Stepp, cam: &RgbImage, n: usize) -> Result<(f64, f64)> {
     done += stream.finish()?.len();
     assert_eq!(done, n, "every streamed frame comes back");
     Ok((seq, n as f64 / t.elapsed().as_secs_f64()))
+}
+
+/// Two frames of one call (two cameras' images) through the backbone as one batch against
+/// the same two in turn, on two engines alike but for `Placement::batch`, timed in turns (a
+/// round: one call on each; minimum of the rounds); then the backbone alone likewise, on the
+/// two frames' resized inputs: the WGSL plan of two images against two runs of the plan of
+/// one, or ONNX Runtime's batch-of-two session against two runs of its single one.
+fn batch_row(
+    gpu: &Arc<Gpu>,
+    (backend, weights, ae): (BackendKind, &Arc<VitWeights>, &Autoencoder),
+    config: &EngineConfig,
+    cams: [&RgbImage; 2],
+    frames: usize,
+    shown: &mut dyn crate::progress::Report,
+) -> Result<serde_json::Value> {
+    let engine = |batch| {
+        let mut config = config.clone();
+        config.placement.batch = Some(batch);
+        let source = BackboneSource::of(backend, weights);
+        Stepp::with_backend(gpu.clone(), source, ae, config)
+    };
+    let (batched, in_turn) = (engine(true)?, engine(false)?);
+    let rounds = frames.max(3);
+    let whole = interleaved_min_ms(
+        rounds,
+        &mut [
+            Box::new(|| batched.process(&cams, Want::COST).map(|_| ())) as Run,
+            Box::new(|| in_turn.process(&cams, Want::COST).map(|_| ())),
+        ],
+    )?;
+    let s = config.size;
+    let inputs: Vec<Vec<f32>> = cams
+        .iter()
+        .map(|c| normalize(&resize_view(c.view(), s, s)))
+        .collect();
+    let (a, b) = (&inputs[0][..], &inputs[1][..]);
+    let backbone = match (batched.wgsl_backbone(), batched.host_backbone()) {
+        (Some(bb), _) => interleaved_min_ms(
+            rounds,
+            &mut [
+                Box::new(|| bb.features_batch(&[a, b], s, s).map(|_| ())) as Run,
+                Box::new(|| {
+                    bb.features(a, s, s)?;
+                    bb.features(b, s, s).map(|_| ())
+                }),
+            ],
+        )?,
+        (None, Some(host)) => {
+            let (two, one) = (host.session_batch(s, s, 2)?, host.session_batch(s, s, 1)?);
+            match (two, one) {
+                (Some(two), Some(one)) => interleaved_min_ms(
+                    rounds,
+                    &mut [
+                        Box::new(|| two.features_batch(&[a, b]).map(|_| ())) as Run,
+                        Box::new(|| {
+                            one.features(a)?;
+                            one.features(b).map(|_| ())
+                        }),
+                    ],
+                )?,
+                // the CPU reference runs batches in turn: nothing to compare
+                _ => vec![f64::NAN, f64::NAN],
+            }
+        }
+        (None, None) => unreachable!("an engine has a backbone"),
+    };
+    let precision = batched.precision().name();
+    shown.line(&format!(
+        "batch of 2 {} {s}x{s} {precision} ({rounds} rounds in turns): two frames batched min {:.1} ms, in turn {:.1} ms ({:.2}x); the backbone alone batched {:.1} ms, in turn {:.1} ms ({:.2}x)",
+        backend.name(),
+        whole[0],
+        whole[1],
+        whole[1] / whole[0],
+        backbone[0],
+        backbone[1],
+        backbone[1] / backbone[0],
+    ));
+    Ok(serde_json::json!({
+        "backend": backend.name(), "size": s, "precision": precision, "rounds": rounds,
+        "frames_batched_min_ms": whole[0], "frames_in_turn_min_ms": whole[1],
+        "frames_speedup": whole[1] / whole[0],
+        "backbone_batched_min_ms": backbone[0], "backbone_in_turn_min_ms": backbone[1],
+        "backbone_speedup": backbone[1] / backbone[0],
+    }))
 }
 
 /// The CPU-only frame (ONNX Runtime's backbone, native SLIC and the host head: nothing on

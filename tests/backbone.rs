@@ -136,8 +136,112 @@ fn gpu_backbone_matches_meta_in_f16_on_coop_matrices() {
             let (mean, min, at) = row_cosines(&got, &want, 384);
             eprintln!("{what}: cosine mean {mean:.6}, min {min:.6} at token {at}");
             assert_cosine(&what, &got, &want, 384, 0.999, 0.995);
+            // batched with another image: the per-image qkv products and attention offsets
+            // on the coop kernels
+            let other = seeded::image_input(h, wd, 2);
+            let batched = bb.features_batch(&[&other, &img], h, wd).unwrap();
+            assert_cosine(
+                &format!("{what} batched"),
+                &batched[1],
+                &want,
+                384,
+                0.999,
+                0.995,
+            );
+            assert_cosine(
+                &format!("{what} batched vs alone"),
+                &batched[1],
+                &got,
+                384,
+                0.9999,
+                0.9999,
+            );
         }
     }
+}
+
+/// Images batched through one plan (frames due together) each get their own features, on
+/// every kernel variant and in both precisions: each batched image against itself run
+/// alone (f32 to 1e-5 of scale, f16 to cosine 0.9999: the same kernels over the same rows),
+/// the first against Meta's model and the second against the CPU twin at the tolerances of
+/// the images alone; at a size whose token count needs split attention's padding rows
+/// (56x56: 17 tokens) and one that does not (70x42: 16), and three images once.
+#[test]
+fn batched_images_get_their_own_features_with_every_kernel_variant() {
+    let Some(gpu) = gpu() else { return };
+    let w = vits14();
+    let sizes = [(56, 56), (70, 42)];
+    let imgs: Vec<[Vec<f32>; 2]> = sizes
+        .iter()
+        .map(|&(h, wd)| [1, 2].map(|s| seeded::image_input(h, wd, s)))
+        .collect();
+    let twins: Vec<Vec<f32>> = sizes
+        .iter()
+        .zip(&imgs)
+        .map(|(&(h, wd), i)| cpu::forward(&w, &i[1], h, wd))
+        .collect();
+    for matmul in MatmulKernel::ALL {
+        for attention in AttentionKernel::ALL {
+            for precision in [Precision::F32, gpu.resolve_precision(Precision::F16)] {
+                let bb =
+                    Backbone::with_kernels(gpu.clone(), &w, precision, matmul, attention).unwrap();
+                for (((h, wd), imgs), twin) in sizes.into_iter().zip(&imgs).zip(&twins) {
+                    let what = format!("{matmul:?}/{attention:?} {} {h}x{wd}", precision.name());
+                    let batched = bb.features_batch(&[&imgs[0], &imgs[1]], h, wd).unwrap();
+                    assert_eq!(batched.len(), 2);
+                    for (i, (got, img)) in batched.iter().zip(imgs).enumerate() {
+                        let alone = bb.features(img, h, wd).unwrap();
+                        let what = format!("{what}, image {i} batched vs alone");
+                        match precision {
+                            Precision::F32 => assert_close_f32(&what, got, &alone, 1e-5),
+                            Precision::F16 => {
+                                assert_cosine(&what, got, &alone, 384, 0.9999, 0.9999)
+                            }
+                        }
+                    }
+                    let meta = reference(&format!("vits14_seed1_{h}x{wd}.npy"));
+                    let (mean, min) = match precision {
+                        Precision::F32 => (0.99999, 0.99999),
+                        Precision::F16 => (0.999, 0.995),
+                    };
+                    assert_cosine(
+                        &format!("{what} vs meta"),
+                        &batched[0],
+                        &meta,
+                        384,
+                        mean,
+                        min,
+                    );
+                    assert_cosine(&format!("{what} vs cpu"), &batched[1], twin, 384, mean, min);
+                    if precision == Precision::F32 {
+                        assert_close_f32(&format!("{what} vs meta"), &batched[0], &meta, 1e-3);
+                        assert_close_f32(&format!("{what} vs cpu"), &batched[1], twin, 1e-3);
+                    }
+                }
+            }
+        }
+    }
+    // the register model: class and register tokens per image of the batch
+    let w = tiny("model.pth");
+    let bb = Backbone::new(gpu.clone(), &w, Precision::F32).unwrap();
+    let (h, wd) = (56, 42);
+    let (a, b) = (seeded::image_input(h, wd, 7), seeded::image_input(h, wd, 8));
+    let batched = bb.features_batch(&[&b, &a, &b], h, wd).unwrap();
+    let want = reference(&format!("tiny_reg/out_{h}x{wd}.npy"));
+    assert_cosine(
+        "register model batched vs meta",
+        &batched[1],
+        &want,
+        64,
+        0.99999,
+        0.99999,
+    );
+    assert_close_f32("register model batched vs meta", &batched[1], &want, 1e-3);
+    let alone = bb.features(&b, h, wd).unwrap();
+    assert_close_f32("register model batched vs alone", &batched[0], &alone, 1e-5);
+    assert_close_f32("register model batched vs alone", &batched[2], &alone, 1e-5);
+    let err = bb.features_batch(&[], h, wd).unwrap_err().to_string();
+    assert!(err.contains("at least one image"), "{err}");
 }
 
 #[test]

@@ -417,7 +417,11 @@ fn frames() -> Vec<RgbImage> {
 
 /// One frame's superpixels and pooled features.
 fn features_of(engine: &Stepp, img: &RgbImage) -> stepp::engine::SegmentFeatures {
-    engine.process(img, Want::FEATURES).unwrap().features.unwrap()
+    engine
+        .process(img, Want::FEATURES)
+        .unwrap()
+        .features
+        .unwrap()
 }
 
 /// Max |a - b| over two equally long slices.
@@ -477,10 +481,7 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
             }
         }
     }
-    let seq_features: Vec<_> = images
-        .iter()
-        .map(|img| features_of(&engine, img))
-        .collect();
+    let seq_features: Vec<_> = images.iter().map(|img| features_of(&engine, img)).collect();
     let engine = Arc::new(engine);
     let gae = Arc::new(GpuAutoencoder::new(gpu.clone(), ae).unwrap());
     let rows: Vec<Vec<f32>> = (0..4)
@@ -505,7 +506,11 @@ fn four_threads_on(gpu: &Arc<stepp::gpu::Gpu>, engine: Stepp, ae: &Autoencoder) 
         handles.push(std::thread::spawn(move || {
             for k in 0..8 {
                 let i = (t * 3 + k * 5) % images.len();
-                let got = engine.process(&images[i], Want::COST).unwrap().cost.unwrap();
+                let got = engine
+                    .process(&images[i], Want::COST)
+                    .unwrap()
+                    .cost
+                    .unwrap();
                 let d = max_diff(&got.cost, &sequential[i]);
                 assert!(
                     d <= 1e-6,

@@ -546,10 +546,16 @@ fn frames_batched_are_frames_alone(engine: &Stepp, frames: [&RgbImage; 2], label
         assert_eq!((got.width, got.height), (img.width, img.height), "{label}");
         let (worst, at) = worst_diff(&got.cost, &expected.cost);
         assert!(worst <= 1e-5, "{label}: pixel {at} differs by {worst}");
-        let (s, a) = (b.segments.as_ref().unwrap(), alone.segments.as_ref().unwrap());
+        let (s, a) = (
+            b.segments.as_ref().unwrap(),
+            alone.segments.as_ref().unwrap(),
+        );
         assert!(s.labels == a.labels && s.cells == a.cells, "{label}");
         assert_close_f32(&label, &s.errors, &a.errors, 1e-5);
-        let (f, a) = (b.features.as_ref().unwrap(), alone.features.as_ref().unwrap());
+        let (f, a) = (
+            b.features.as_ref().unwrap(),
+            alone.features.as_ref().unwrap(),
+        );
         assert_eq!(f.cells, a.cells, "{label}");
         assert_close_f32(&label, &f.means, &a.means, 1e-5);
         assert_eq!(b.times.as_ref().unwrap().batched, 2, "{label}");
@@ -703,7 +709,7 @@ fn a_cpu_only_frame_never_touches_the_gpu() {
             gpu_preprocessing: true,
             slic: Some(SlicKernel::Native),
             head: Some(head),
-            batch: None,
+            batch: Some(true),
         };
         Stepp::with_backend(
             gpu.clone(),
@@ -796,10 +802,7 @@ fn frames_in_flight_match_sequential_processing() {
         cfg.placement.head = Some(head);
         let label = format!("SLIC {}, head {}", slic.name(), head.name());
         let engine = Stepp::new(gpu.clone(), &vit, &ae, cfg).unwrap();
-        let sequential: Vec<Vec<f32>> = frames
-            .iter()
-            .map(|f| cost_of(&engine, f).cost)
-            .collect();
+        let sequential: Vec<Vec<f32>> = frames.iter().map(|f| cost_of(&engine, f).cost).collect();
         let mut stream = engine.stream(96, 72).unwrap();
         let mut streamed = vec![];
         for (i, f) in frames.iter().enumerate() {
@@ -1082,4 +1085,43 @@ fn set_model_swaps_weights_and_calibration_whole_on_either_head() {
             "{label}: {err}"
         );
     }
+}
+
+/// Batch or in turn: forced by `Placement::batch`; otherwise measured on the engine's own
+/// first calls of two frames (a warm-up and `TIMED` calls each way, alternating, every
+/// call's results each frame's own), then fixed. The rule keeps the batch only when its
+/// fastest call beats the fastest in turn by the margin.
+#[test]
+fn batching_is_forced_or_measured_on_the_first_calls() {
+    use stepp::engine::batching::{MARGIN, TIMED, prefers_batch};
+    assert!(prefers_batch(&[90.0, 200.0], &[100.0, 95.0]));
+    assert!(
+        !prefers_batch(&[95.0 * MARGIN + 0.5], &[95.0]),
+        "within the margin: in turn"
+    );
+    assert!(!prefers_batch(&[120.0], &[100.0]));
+    let Some(gpu) = gpu() else { return };
+    let vit = tiny_vit();
+    let ae = Autoencoder::seeded(&[64, 32, 64]);
+    let src = RgbImage::open(&fixture("preprocess/src.png")).unwrap();
+    let (a, b) = (resize_linear(&src, 80, 60), resize_linear(&src, 64, 48));
+    let engine = Stepp::new(gpu.clone(), &vit, &ae, tiny_engine_config()).unwrap();
+    let alone = [&a, &b].map(|f| cost_of(&engine, f).cost);
+    assert_eq!(engine.batches(1).unwrap(), Some(false));
+    assert_eq!(engine.batches(2).unwrap(), None, "nothing measured yet");
+    for call in 0..2 * (TIMED + 1) {
+        let both = engine.process(&[&a, &b], Want::COST).unwrap();
+        for (f, want) in both.iter().zip(&alone) {
+            let (worst, at) = worst_diff(&f.cost.as_ref().unwrap().cost, want);
+            assert!(worst <= 1e-5, "call {call}: pixel {at} differs by {worst}");
+        }
+    }
+    let chosen = engine.batches(2).unwrap();
+    assert!(chosen.is_some(), "measured, then chosen");
+    engine.process(&[&a, &b], Want::COST).unwrap();
+    assert_eq!(engine.batches(2).unwrap(), chosen, "and kept");
+    let mut cfg = tiny_engine_config();
+    cfg.placement.batch = Some(false);
+    let forced = Stepp::new(gpu, &vit, &ae, cfg).unwrap();
+    assert_eq!(forced.batches(2).unwrap(), Some(false));
 }

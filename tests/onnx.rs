@@ -51,6 +51,46 @@ fn exported_register_model_matches_meta_in_onnx_runtime() {
     }
 }
 
+/// A batch through one ONNX Runtime session (the exported graph with B in place of 1, the
+/// class and register tokens repeated per image): each image's features are those it gets
+/// alone (to 1e-5 of scale) and Meta's model's; a session refuses a batch of another size.
+#[test]
+fn a_batched_session_gives_each_image_its_own_features() {
+    if !ort_available() {
+        return;
+    }
+    let w = VitWeights::load(&fixture("backbone/tiny_reg/model.pth")).unwrap();
+    let (h, wd) = (56, 42);
+    let want = npy::read_f32(&fixture(&format!("backbone/tiny_reg/out_{h}x{wd}.npy")))
+        .unwrap()
+        .1;
+    let (a, b) = (seeded::image_input(h, wd, 7), seeded::image_input(h, wd, 8));
+    let alone = OrtBackbone::new(&w, h, wd, Precision::F32, 2).unwrap();
+    let batched = OrtBackbone::batched(&w, (h, wd), Precision::F32, 2, 2).unwrap();
+    let got = batched.features_batch(&[&b, &a]).unwrap();
+    assert_eq!(got.len(), 2);
+    assert_cosine("onnx batched vs meta", &got[1], &want, 64, 0.99999, 0.9999);
+    assert_close_f32("onnx batched vs meta", &got[1], &want, 1e-3);
+    assert_close_f32(
+        "onnx batched vs alone",
+        &got[0],
+        &alone.features(&b).unwrap(),
+        1e-5,
+    );
+    assert_close_f32(
+        "onnx batched vs alone",
+        &got[1],
+        &alone.features(&a).unwrap(),
+        1e-5,
+    );
+    let err = batched.features(&a).unwrap_err().to_string();
+    assert!(err.contains("2 image(s) at a time, got 1"), "{err}");
+    // the host backend's batched call: a session of its own per batch size
+    let host = backend::HostBackbone::new(BackendKind::Onnx, Arc::new(w), Precision::F32).unwrap();
+    let via_host = host.features_batch(&[&b, &a], h, wd).unwrap();
+    assert_close_f32("host backend batched", &via_host[1], &got[1], 1e-6);
+}
+
 #[test]
 fn all_three_backends_agree_on_vits14() {
     if !ort_available() {

@@ -150,6 +150,10 @@ pub struct BenchArgs {
     /// Per-kernel GPU times (timestamp queries) for each size.
     #[arg(long)]
     pub profile: bool,
+    /// Sizes (of --sizes) at which two frames batched are timed against two in turn, per
+    /// backend (0: at none).
+    #[arg(long, value_delimiter = ',', default_value = "224,448")]
+    pub batch_sizes: Vec<usize>,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }
@@ -163,6 +167,7 @@ impl BenchArgs {
             precision,
             frames,
             profile,
+            batch_sizes,
             json,
         } = self;
         let (w, label) = weights.load()?;
@@ -179,6 +184,7 @@ impl BenchArgs {
                 frames,
                 profile,
                 backends,
+                batch_sizes,
             },
             &mut super::progress::Bars::default(),
         )?;

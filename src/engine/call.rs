@@ -1,7 +1,7 @@
 //! The one call: `Stepp::process` takes one camera frame or several and a `Want` (the
 //! cost image, and any of the segments, the pooled features and the stage times), and
 //! hands back each frame's `Processed`. Several frames (the cameras' newest, due together)
-//! go through the backbone as one batch where the backend gains from it
+//! go through the backbone as one batch where that measured faster on this engine
 //! (`engine::batching`), else in turn; either way each frame's results are those it gets
 //! alone.
 
@@ -146,12 +146,21 @@ impl Stepp {
                 (e, _) => e,
             })?;
         }
-        if images.len() > 1 && super::batching::batches(&self.stages, images.len()) {
-            return self.batch(images, want);
-        }
-        let mut out = Vec::with_capacity(images.len());
-        for img in images {
-            out.extend(self.batch(std::slice::from_ref(img), want)?);
+        let choice = self.batching.choose(&self.stages, images.len())?;
+        let t = Instant::now();
+        let out = match choice.batch {
+            true => self.batch(images, want)?,
+            false => {
+                let mut out = Vec::with_capacity(images.len());
+                for img in images {
+                    out.extend(self.batch(std::slice::from_ref(img), want)?);
+                }
+                out
+            }
+        };
+        if choice.timed {
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            self.batching.record(images.len(), choice.batch, ms);
         }
         Ok(out)
     }

@@ -12,7 +12,7 @@
 //! host), `stepp` (the engine), `batching` (batch or in turn), `call` (the one call),
 //! `stream` (frames in flight).
 
-mod batching;
+pub mod batching;
 mod call;
 mod gpu_head;
 mod host_head;

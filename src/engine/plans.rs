@@ -185,7 +185,10 @@ pub(super) fn prepare(
     if let Some(slic) = &st.native_slic {
         for f in &mut frames {
             let t = Instant::now();
-            let small = f.small.as_ref().expect("native SLIC's frames are resized here");
+            let small = f
+                .small
+                .as_ref()
+                .expect("native SLIC's frames are resized here");
             f.segments = Some(slic.segment(&small.data, s, s)?);
             f.native_slic_ms = t.elapsed().as_secs_f64() * 1e3;
         }
@@ -423,8 +426,8 @@ pub(super) fn read_labels(st: &Stages, plan: &FramePlan) -> Result<(Vec<u32>, us
         .as_ref()
         .expect("labels are read back where SLIC's plan is on the GPU");
     let labels = gpu.read::<u32>(&slic.segments, (s * s * 4) as u64)?;
-    let count = gpu.read::<u32>(&slic.count, ((slic.count_index + 1) * 4) as u64)?
-        [slic.count_index] as usize;
+    let count = gpu.read::<u32>(&slic.count, ((slic.count_index + 1) * 4) as u64)?[slic.count_index]
+        as usize;
     Ok((labels, count.min(plan.capacity)))
 }
 
@@ -474,9 +477,8 @@ pub(super) fn read_features(
     };
     let (labels, count) = read_labels(st, plan)?;
     let gpu = &*st.gpu;
-    let means = gpu.read::<f32>(&gpu_head.means, (plan.capacity * dim * 4) as u64)?
-        [..count * dim]
-        .to_vec();
+    let means =
+        gpu.read::<f32>(&gpu_head.means, (plan.capacity * dim * 4) as u64)?[..count * dim].to_vec();
     let cells = gpu.read::<u32>(&gpu_head.counts, (plan.capacity * 4) as u64)?[..count].to_vec();
     Ok(SegmentFeatures {
         size: st.config.size,

@@ -209,9 +209,7 @@ impl Stages {
                 let native = Arc::new(NativeAutoencoder::new(autoencoder));
                 hold(&self.model).native = Some(native);
             }
-            None => {
-                self.autoencoder = Some(GpuAutoencoder::new(self.gpu.clone(), autoencoder)?)
-            }
+            None => self.autoencoder = Some(GpuAutoencoder::new(self.gpu.clone(), autoencoder)?),
         }
         Ok(())
     }

@@ -5,6 +5,7 @@
 
 use std::sync::Arc;
 
+use super::batching::Batching;
 use super::plans::FramePlan;
 use super::stages::{BackboneSource, EngineConfig, ModelInfo, Stages};
 use crate::autoencoder::Autoencoder;
@@ -27,6 +28,8 @@ pub struct Stepp {
     /// The plans of each batch of camera sizes a call has brought (one size: a single
     /// frame's), the least recently used dropped past `PLANS_KEPT`.
     plans: PlanCache<Vec<(usize, usize)>, Vec<FramePlan>>,
+    /// Batch or in turn, by frames per call (measured on the first calls).
+    pub(super) batching: Batching,
 }
 
 impl Stepp {
@@ -98,6 +101,7 @@ impl Stepp {
             stages: Stages::new(gpu, source, config)?,
             info: None,
             plans: PlanCache::new(crate::gpu::plans::PLANS_KEPT),
+            batching: Batching::default(),
         })
     }
 
@@ -128,6 +132,17 @@ impl Stepp {
     pub(super) fn plans(&self, cameras: &[(usize, usize)]) -> Result<Arc<Vec<FramePlan>>> {
         self.plans.get_or_build(&cameras.to_vec(), || {
             FramePlan::batch(&self.stages, cameras)
+        })
+    }
+
+    /// Whether calls of `frames` frames go through the backbone as one batch: Some once
+    /// decided (`Placement::batch`, `STEPP_BATCH`, or measured on the first calls: see
+    /// `engine::batching`), None while still measuring.
+    pub fn batches(&self, frames: usize) -> Result<Option<bool>> {
+        let c = self.batching.choose(&self.stages, frames)?;
+        Ok(match c.timed {
+            false => Some(c.batch),
+            true => self.batching.chosen(frames),
         })
     }
 

@@ -58,8 +58,7 @@ impl Stepp {
     pub fn stream(&self, cam_w: usize, cam_h: usize) -> Result<FrameStream<'_>> {
         if !self.stages.has_autoencoder() {
             return Err(Error::Config(
-                "this engine was built for feature extraction only: it has no autoencoder"
-                    .into(),
+                "this engine was built for feature extraction only: it has no autoencoder".into(),
             ));
         }
         let plans = self.plans(&[(cam_w, cam_h)])?;
@@ -136,13 +135,8 @@ impl FrameStream<'_> {
                 img,
                 prepared: &prepared[0],
             };
-            let (index, model) = submit(
-                st,
-                &[frame],
-                HeadRun::Whole,
-                None,
-                Some(&self.slots[slot]),
-            )?;
+            let (index, model) =
+                submit(st, &[frame], HeadRun::Whole, None, Some(&self.slots[slot]))?;
             (
                 index.expect("a streamed submission returns its index"),
                 model,

@@ -170,7 +170,9 @@ impl Backbone {
     pub fn plan_batch(&self, h: usize, w: usize, images: usize) -> Result<Arc<Plan>> {
         check_input_size(h, w)?;
         if images == 0 {
-            return Err(Error::Input("a backbone batch needs at least one image".into()));
+            return Err(Error::Input(
+                "a backbone batch needs at least one image".into(),
+            ));
         }
         self.plans
             .get_or_build(&(h, w, images), || self.build_plan(h, w, images))

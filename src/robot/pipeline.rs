@@ -201,7 +201,10 @@ impl Pipeline {
             a.installed(m, v);
         }
         let out = self.engine.process(&f.rgb, Want::COST.with_features())?;
-        let (mut cost, seg) = (out.cost.expect("asked for"), out.features.expect("asked for"));
+        let (mut cost, seg) = (
+            out.cost.expect("asked for"),
+            out.features.expect("asked for"),
+        );
         a.observe(f.epoch, f.stamp_ns, &f.camera_pose, seg);
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
