@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # The benchmark on a real NVIDIA GPU (x86-64 Linux with the NVIDIA driver, onnxruntime and
 # PyTorch installed, no network): stepp's wgpu backbone on Vulkan and ONNX Runtime (CUDA
-# provider when that onnxruntime has it) interleaved in one `stepp bench` run, then, where
+# provider when that onnxruntime has it) interleaved in one `stepp bench` run (with, at
+# every size, two frames batched through the backbone against two in turn, per backend:
+# the `batch of 2` lines and "batched" in bench.json, what decides `STEPP_BATCH`), then, where
 # the adapter has cooperative matrices, the wgpu backbone with the coop kernels forced
 # (tensor cores) against the tuned choice of the first run, then PyTorch CUDA fp16 (what
 # the authors ran) on the same card. Results (JSON and logs) go to OUT_DIR
@@ -31,7 +33,8 @@ nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$out/gpu
 target/release/stepp adapters | tee "$out/adapters.txt"
 frames="${FRAMES:-10}"
 target/release/stepp bench --seeded-weights --backends wgpu,onnx --sizes "${SIZES:-224,448,700}" \
-  --precision f16,f32 --frames "$frames" --profile --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
+  --batch-sizes "${SIZES:-224,448,700}" --precision f16,f32 --frames "$frames" --profile \
+  --json "$out/bench.json" 2>&1 | tee "$out/bench.log"
 if grep -q 'cooperative matrices: yes' "$out/adapters.txt"; then
   STEPP_MATMUL=coop STEPP_ATTENTION=coop target/release/stepp bench --seeded-weights --backends wgpu \
     --sizes "${SIZES:-224,448,700}" --precision f16 --frames "$frames" --profile --json "$out/bench-coop.json" 2>&1 \

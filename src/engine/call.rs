@@ -107,9 +107,10 @@ impl Stepp {
     /// takes `Want::FEATURES`.
     ///
     /// Several frames (the cameras' newest, of any sizes) go through the backbone as one
-    /// batch where the backend gains from it, else in turn (`Placement::batch`); the
-    /// results are each frame's own either way. A bad frame (wrong byte count) fails the
-    /// call before anything runs, naming the frame.
+    /// batch where that measured faster on this engine (its first calls of that many frames
+    /// try both ways: `engine::batching`; `Placement::batch`, `STEPP_BATCH` fix it), else in
+    /// turn; the results are each frame's own either way. A bad frame (wrong byte count)
+    /// fails the call before anything runs, naming the frame.
     ///
     /// ```
     /// use stepp::{Options, RgbImage, Stepp, Want, Weights};

@@ -1,6 +1,7 @@
 //! The training set (the paper's Sec. III-B): for each image of a walk, the superpixels
 //! that the future path's footprint touches, and their mean backbone features. Same
-//! preprocessing, backbone, SLIC and pooling as inference (`Stepp::segment_features`).
+//! preprocessing, backbone, SLIC and pooling as inference (`Stepp::process` with
+//! `Want::FEATURES`).
 //!
 //! On disk a dataset is a folder, appended frame by frame so an interrupted extraction
 //! continues where it stopped without duplicating rows:
