@@ -212,6 +212,11 @@ fn tokens(side: usize) -> usize {
 /// there: its tokens, ViT-S's 384 -> 1536 MLP and its attention, in each precision; SLIC on
 /// a side x side image); the fastest of each class is the choice.
 fn measure_side(gpu: &Arc<Gpu>, side: usize, classes: &Classes) -> Result<Measured> {
+    if classes.backbone {
+        // a coop kernel is timed (and may be chosen) only once it computed what the plain
+        // kernel computes on this adapter; refused, it is no candidate from then on
+        let _ = check_coop(gpu);
+    }
     let tokens = tokens(side);
     // big problems scatter less and cost more: fewer runs there
     let reps = if tokens > 1500 { 2 } else { 3 };
@@ -265,6 +270,121 @@ fn measure_side(gpu: &Arc<Gpu>, side: usize, classes: &Classes) -> Result<Measur
         choices,
         timings_ms: timings,
     })
+}
+
+/// Check the cooperative-matrix kernel against the plain tiled kernel on this device, once
+/// per device (`Gpu::check_coop`), where it has cooperative matrices: they are experimental
+/// in wgpu and were proven on lavapipe alone, and a driver whose tiles compute something
+/// else must not have its kernel chosen for being fast. Refused (a disagreement, or an error
+/// building or running it), the coop kernels are off on this device, said once.
+pub fn check_coop(gpu: &Gpu) -> std::result::Result<(), String> {
+    if gpu.coop().is_none() {
+        return Ok(());
+    }
+    gpu.check_coop(|| compare_coop(gpu).map_err(|e| e.to_string())?)
+}
+
+/// The coop kernel's products against the tiled kernel's on the same f16 operands, on shapes
+/// that cut its 2 x 2-tile blocks in M, N and K, with B in both layouts (the linear layers'
+/// N x K, attention's K x N). Both multiply the same f16 values exactly in f32; what is left
+/// is the accumulation: 4 u (u = 2^-11) of the product's scale into f32, 2 u + sqrt(K) u into
+/// f16 (as the kernels' tests bound it), where a wrong tile is off by the scale itself.
+fn compare_coop(gpu: &Gpu) -> Result<std::result::Result<(), String>> {
+    let Some(coop) = gpu.coop() else {
+        return Ok(Ok(()));
+    };
+    const U16: f32 = 1.0 / 2048.0;
+    for (m, n, k) in [(37, 70, 45), (65, 40, 384)] {
+        let plain = product(gpu, MatmulKernel::Tiled, (m, n, k), false)?;
+        let scale = plain.iter().fold(1e-6f32, |s, v| s.max(v.abs()));
+        let tol = match coop.acc {
+            crate::gpu::Elem::F32 => 4.0 * U16,
+            crate::gpu::Elem::F16 => (2.0 + (k as f32).sqrt()) * U16,
+        };
+        for b_k_by_n in [false, true] {
+            let got = product(gpu, MatmulKernel::Coop, (m, n, k), b_k_by_n)?;
+            let (i, e) = got
+                .iter()
+                .zip(&plain)
+                .map(|(g, p)| {
+                    if g.is_finite() {
+                        (g - p).abs()
+                    } else {
+                        f32::INFINITY
+                    }
+                })
+                .enumerate()
+                .fold((0, 0.0f32), |w, (i, e)| if e > w.1 { (i, e) } else { w });
+            if e > tol * scale {
+                return Ok(Err(format!(
+                    "the cooperative-matrix kernel ({}) disagreed with the plain one on a \
+                     {m}x{n}x{k} product (B {}): {} against {} at row {} col {}, beyond \
+                     {:.1e} of the scale",
+                    coop.describe(),
+                    if b_k_by_n { "K x N" } else { "N x K" },
+                    got[i],
+                    plain[i],
+                    i / n,
+                    i % n,
+                    tol
+                )));
+            }
+        }
+    }
+    Ok(Ok(()))
+}
+
+/// An (m x k) . (n x k)^T product with `kernel` on seeded f16 operands (B stored K x N with
+/// `b_k_by_n`), read back as f32.
+fn product(
+    gpu: &Gpu,
+    kernel: MatmulKernel,
+    (m, n, k): (usize, usize, usize),
+    b_k_by_n: bool,
+) -> Result<Vec<f32>> {
+    let e = Precision::F16.elem();
+    let b = seeded::uniform("coop check b", 2, n * k);
+    let b = if b_k_by_n {
+        matmul::transpose(&b, n, k)
+    } else {
+        b
+    };
+    let a = gpu.upload_elems(
+        "coop check a",
+        &seeded::uniform("coop check a", 1, m * k),
+        e,
+    );
+    let b = gpu.upload_elems("coop check b", &b, e);
+    let bias = gpu.upload_elems(
+        "coop check bias",
+        &seeded::uniform("coop check bias", 3, n),
+        e,
+    );
+    let c = gpu.storage_buffer("coop check c", (m * n * 4) as u64);
+    let shape = MatmulShape {
+        b_k_by_n,
+        ldb: if b_k_by_n { n } else { k },
+        ..MatmulShape::new(m, n, k)
+    };
+    let step = matmul::matmul(
+        gpu,
+        MatmulOp {
+            kernel,
+            storage: e,
+            output: crate::gpu::Elem::F32,
+            epilogue: Epilogue::Bias,
+            shape,
+        },
+        &MatmulIo {
+            a: &a,
+            b: &b,
+            bias: &bias,
+            gamma: &bias,
+            c: &c,
+        },
+    )?;
+    gpu.run("cooperative-matrix check", std::slice::from_ref(&step))?;
+    gpu.read_elems(&c, m * n, crate::gpu::Elem::F32)
 }
 
 /// One class at one size where the choice the kernels would take is no longer the fastest.

@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{fixture, gpu};
+use common::{coop_gpu, fixture, gpu};
 use stepp::features::ops::AttentionKernel;
 use stepp::gpu::{Elem, Gpu, GpuOptions, PipelineKey, Precision};
 use stepp::nn::matmul::MatmulKernel;
@@ -413,4 +413,41 @@ fn cooperative_kernels_are_offered_only_where_the_adapter_has_them() {
         }
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Tuning times a cooperative-matrix kernel only once it computed what the plain kernel
+/// computes on this adapter. The real kernel passes that check here; one that computes
+/// wrong products (injected: B read in the other layout) is refused before anything is
+/// timed, so tuning can never pick it for being fast, and the coop kernels are then off on
+/// that device, saying why.
+#[test]
+fn coop_kernels_that_disagree_with_the_plain_kernel_are_never_tuned() {
+    if coop_gpu().is_none() {
+        return;
+    }
+    let open = || Gpu::new(GpuOptions::default()).unwrap();
+    let good = open();
+    assert_eq!(stepp::tune::check_coop(&good), Ok(()));
+    assert!(good.coop().is_some());
+    let bad = std::sync::Arc::new(open());
+    bad.fail_coop();
+    let fresh = stepp::tune::check(&bad, &Default::default(), &[112], 0.05)
+        .unwrap()
+        .fresh;
+    let timed: Vec<&String> = fresh[0].1.timings_ms.keys().collect();
+    assert!(
+        timed.iter().any(|k| k.starts_with("matmul f16 ")),
+        "{timed:?}"
+    );
+    assert!(
+        !timed.iter().any(|k| k.ends_with(" coop")),
+        "a wrong coop kernel was timed: {timed:?}"
+    );
+    assert!(bad.coop().is_none());
+    let why = bad.coop_missing().unwrap();
+    assert!(why.contains("disagreed with the plain one"), "{why}");
+    assert!(
+        !MatmulKernel::candidates(&bad, Precision::F16).contains(&MatmulKernel::Coop)
+            && !AttentionKernel::candidates(&bad, Precision::F16).contains(&AttentionKernel::Coop)
+    );
 }

@@ -211,16 +211,80 @@ fn coop_matmul_matches_cpu() {
                         Elem::F32 => 2.0 * U16,
                         Elem::F16 => (2.0 + (k as f32).sqrt()) * U16,
                     };
-                    run_coop_matmul(&gpu, coop, (m, n, k), b_k_by_n, epi, tol);
+                    let run = matmul::CoopRun::default();
+                    run_coop_matmul(&gpu, (coop, run), (m, n, k), b_k_by_n, epi, tol);
                 }
             }
         }
     }
 }
 
+/// Where the driver runs a cooperative-matrix workgroup as several subgroups (an adapter
+/// whose subgroups can come smaller than its largest size, which sizes the workgroup), each
+/// accumulator tile is multiplied and stored by one of them. Workgroups of 2, 4 and 8
+/// subgroups (8: more than the 4 tiles) give the twin's products, and each workgroup stores
+/// its 4 tiles 4 times, not once per subgroup (several subgroups storing the same tiles
+/// write the same workgroup memory at once).
+#[test]
+fn coop_matmul_shares_its_tiles_between_subgroups() {
+    let Some(gpu) = coop_gpu() else { return };
+    let coop = gpu.coop().unwrap();
+    let tol = match coop.acc {
+        Elem::F32 => 2.0 * U16,
+        Elem::F16 => (2.0 + 45f32.sqrt()) * U16,
+    };
+    for subgroups in [1, 2, 4, 8] {
+        for b_k_by_n in [false, true] {
+            let run = matmul::CoopRun {
+                subgroups,
+                count_stores: false,
+            };
+            let shape = (37, 70, 45);
+            run_coop_matmul(&gpu, (coop, run), shape, b_k_by_n, Epilogue::Bias, tol);
+        }
+        let (m, n, k) = (37, 70, 45);
+        let zeros = |len: usize| gpu.upload_elems("zeros", &vec![0.0; len], Elem::F16);
+        let (a, b, bias) = (zeros(m * k), zeros(n * k), zeros(n));
+        let c = gpu.storage_buffer("stores", (m * n * 4) as u64);
+        let op = MatmulOp {
+            kernel: MatmulKernel::Coop,
+            storage: Elem::F16,
+            output: Elem::F32,
+            epilogue: Epilogue::Bias,
+            shape: MatmulShape::new(m, n, k),
+        };
+        let io = MatmulIo {
+            a: &a,
+            b: &b,
+            bias: &bias,
+            gamma: &bias,
+            c: &c,
+        };
+        let run = matmul::CoopRun {
+            subgroups,
+            count_stores: true,
+        };
+        let step = matmul::matmul_coop_with(&gpu, op, &io, coop, run).unwrap();
+        gpu.run("coop store count", &[step]).unwrap();
+        let stores = gpu.read_elems(&c, m * n, Elem::F32).unwrap();
+        assert!(
+            stores.iter().all(|&s| s == 4.0),
+            "workgroups of {subgroups} subgroups of {}: tile stores per workgroup {:?}, want 4 \
+             (each tile stored by one subgroup)",
+            gpu.coop_invocations(),
+            stores.iter().fold(vec![], |mut v: Vec<f32>, &s| {
+                if !v.contains(&s) {
+                    v.push(s)
+                }
+                v
+            })
+        );
+    }
+}
+
 fn run_coop_matmul(
     gpu: &Gpu,
-    coop: stepp::gpu::CoopShape,
+    (coop, run): (stepp::gpu::CoopShape, matmul::CoopRun),
     (m, n, k): (usize, usize, usize),
     b_k_by_n: bool,
     epi: Epilogue,
@@ -273,12 +337,13 @@ fn run_coop_matmul(
         gamma: &ggamma,
         c: &gc,
     };
-    let step = matmul::matmul_coop(gpu, op, &io, coop).unwrap();
+    let step = matmul::matmul_coop_with(gpu, op, &io, coop, run).unwrap();
     gpu.run("coop matmul test", &[step]).unwrap();
     let got = gpu.read_elems(&gc, (m + off) * n, out_elem).unwrap();
     let what = format!(
-        "coop matmul {} {epi:?} {m}x{n}x{k} B {}",
+        "coop matmul {} ({} subgroups) {epi:?} {m}x{n}x{k} B {}",
         coop.describe(),
+        run.subgroups,
         if b_k_by_n { "K x N" } else { "N x K" }
     );
     assert_eq!(

@@ -18,8 +18,12 @@ pub fn adapters(_adapter: &Option<String>) -> Result<()> {
     for a in adapters {
         let i = a.get_info();
         let f16 = a.features().contains(wgpu::Features::SHADER_F16);
+        let subgroups = match (i.subgroup_min_size, i.subgroup_max_size) {
+            (lo, hi) if lo == hi => format!("{lo}"),
+            (lo, hi) => format!("{lo}-{hi}"),
+        };
         println!(
-            "{} ({:?}, {:?}, driver {} {}), shader-f16: {f16}",
+            "{} ({:?}, {:?}, driver {} {}), shader-f16: {f16}, subgroup size: {subgroups}",
             i.name, i.backend, i.device_type, i.driver, i.driver_info
         );
         println!("  cooperative matrices: {}", coop_line(&a));
@@ -27,8 +31,8 @@ pub fn adapters(_adapter: &Option<String>) -> Result<()> {
     Ok(())
 }
 
-/// Whether an adapter has cooperative matrices (wgpu's EXPERIMENTAL_COOPERATIVE_MATRIX),
-/// every shape it reports, and which of them the coop kernels take.
+/// Whether an adapter has cooperative matrices (wgpu's EXPERIMENTAL_COOPERATIVE_MATRIX, where
+/// its driver enables them), every shape it reports, and which of them the coop kernels take.
 fn coop_line(a: &wgpu::Adapter) -> String {
     let feature = a
         .features()
@@ -37,21 +41,22 @@ fn coop_line(a: &wgpu::Adapter) -> String {
     if !feature && reported.is_empty() {
         return "none (no EXPERIMENTAL_COOPERATIVE_MATRIX: the coop kernels cannot run)".into();
     }
-    let f16 = a.features().contains(wgpu::Features::SHADER_F16);
-    let usable = stepp::gpu::CoopShape::usable(&reported);
-    let kernels = match usable.first() {
-        Some(c) if feature && f16 => format!("the coop kernels take {}", c.describe()),
-        _ => "none the coop kernels take (8x8x8 or 16x16x16 f16 with shader-f16)".into(),
-    };
-    format!(
-        "{} ({}; {kernels})",
-        if feature {
-            "yes"
-        } else {
-            "reported, feature off"
+    let shapes = stepp::gpu::CoopShape::list_reported(&reported);
+    match stepp::gpu::coop_offered(a) {
+        Err(why) => format!("reported, off: {why} ({shapes})"),
+        Ok(usable) => match usable.first() {
+            Some(c) if feature => format!("yes ({shapes}; the coop kernels take {})", c.describe()),
+            _ => format!(
+                "{} ({shapes}; none the coop kernels take: 8x8x8 or 16x16x16 f16, with \
+                 shader-f16 and subgroups)",
+                if feature {
+                    "yes"
+                } else {
+                    "reported, feature off"
+                }
+            ),
         },
-        stepp::gpu::CoopShape::list_reported(&reported)
-    )
+    }
 }
 
 #[derive(clap::Args)]
@@ -268,7 +273,7 @@ pub fn fuzz(a: FuzzArgs) -> Result<()> {
         );
         return Ok(());
     }
-    let exe = std::env::current_exe().map_err(|e| Error::Input(format!("own executable: {e}")))?;
+    let exe = super::own_program()?;
     let opts = fuzz::Options {
         targets,
         execs: a.execs,

@@ -90,6 +90,17 @@ pub struct Gpu {
     coop: Vec<CoopShape>,
     /// What the adapter reported, for the reason.
     coop_reported: Vec<wgpu::CooperativeMatrixProperties>,
+    /// Why the adapter's cooperative matrices were left off at device creation although it
+    /// reports them (its driver refuses the feature, or the device could not be opened with
+    /// them); None where nothing was left off.
+    coop_off: Option<String>,
+    /// The coop kernel checked against the plain one on this device (`check_coop`): Ok, or
+    /// why it was refused (then `coop` is empty for everything after).
+    coop_check: std::sync::OnceLock<std::result::Result<(), String>>,
+    /// Fault injection for tests (`STEPP_FAULT_COOP=layout`, `fail_coop`): the coop kernel
+    /// reads B in the other layout, as a driver that computes its tiles wrong would give
+    /// wrong products, so that what tuning does with a wrong coop kernel can be tested.
+    coop_fault: std::sync::atomic::AtomicBool,
     poll_timeout: Duration,
     errors: Arc<Mutex<Vec<String>>>,
     lost: Arc<Mutex<Option<String>>>,
@@ -177,6 +188,196 @@ enum Created {
     QuerySet,
 }
 
+/// What an adapter offers of the cooperative matrices: the shapes the kernels can run (what
+/// device creation asks the feature for), what it reported, and why they are off where it
+/// reported some.
+struct Coop {
+    shapes: Vec<CoopShape>,
+    reported: Vec<wgpu::CooperativeMatrixProperties>,
+    off: Option<String>,
+}
+
+const COOP_FEATURE: wgpu::Features = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
+
+impl Coop {
+    /// The cooperative matrices to ask for: where the adapter reports the feature (what it
+    /// reports counts only with it), with f16 (their tiles' inputs) and subgroups (the
+    /// kernel splits its tiles between the subgroups of a workgroup), and where the driver
+    /// really enables them.
+    fn offered(adapter: &wgpu::Adapter, features: wgpu::Features) -> Coop {
+        let reported = if adapter.features().contains(COOP_FEATURE) {
+            adapter.cooperative_matrix_properties()
+        } else {
+            vec![]
+        };
+        let needed = wgpu::Features::SHADER_F16 | wgpu::Features::SUBGROUP;
+        let shapes = if features.contains(needed) {
+            CoopShape::usable(&reported)
+        } else {
+            vec![]
+        };
+        if shapes.is_empty() {
+            return Coop {
+                shapes,
+                reported,
+                off: None,
+            };
+        }
+        match driver_enables_coop(adapter) {
+            Ok(()) => Coop {
+                shapes,
+                reported,
+                off: None,
+            },
+            Err(why) => Coop {
+                shapes: vec![],
+                reported,
+                off: Some(why),
+            },
+        }
+    }
+}
+
+/// What an adapter's cooperative matrices give the kernels, without opening it (`stepp
+/// adapters`): the shapes they take, best first, or why there are none although the adapter
+/// reports some (its driver refuses the feature); empty where it reports none.
+pub fn coop_offered(adapter: &wgpu::Adapter) -> std::result::Result<Vec<CoopShape>, String> {
+    let c = Coop::offered(adapter, adapter.features());
+    match c.off {
+        Some(why) => Err(why),
+        None => Ok(c.shapes),
+    }
+}
+
+/// Whether the driver enables the cooperative-matrix feature it lists shapes for. wgpu
+/// reports EXPERIMENTAL_COOPERATIVE_MATRIX from the shapes alone, but a driver may list
+/// shapes and refuse the feature (arm64 lavapipe, whose llvmpipe vectors are 128 bits:
+/// `cooperativeMatrix = false`); asking for it there fails device creation, inside wgpu-hal,
+/// with a panic. Vulkan says so in VkPhysicalDeviceCooperativeMatrixFeaturesKHR; the other
+/// backends' reports are taken as they are.
+fn driver_enables_coop(adapter: &wgpu::Adapter) -> std::result::Result<(), String> {
+    use wgpu::hal::vulkan::Adapter as VkAdapter;
+    // SAFETY: only reads the physical device's features through the adapter's own instance;
+    // nothing is created, destroyed or kept.
+    let Some(hal) = (unsafe { adapter.as_hal::<wgpu::hal::api::Vulkan>() }) else {
+        return Ok(());
+    };
+    let hal: &VkAdapter = &hal;
+    let shared = hal.shared_instance();
+    if shared.instance_api_version() < ash::vk::API_VERSION_1_1 {
+        return Err(
+            "its Vulkan instance is 1.0, where the cooperative-matrix feature cannot be \
+                    queried"
+                .into(),
+        );
+    }
+    let mut coop = ash::vk::PhysicalDeviceCooperativeMatrixFeaturesKHR::default();
+    let mut all = ash::vk::PhysicalDeviceFeatures2::default().push_next(&mut coop);
+    // SAFETY: a valid physical device of this instance, and a chain of structures Vulkan
+    // defines for this query.
+    unsafe {
+        shared
+            .raw_instance()
+            .get_physical_device_features2(hal.raw_physical_device(), &mut all)
+    };
+    if coop.cooperative_matrix == ash::vk::TRUE {
+        Ok(())
+    } else {
+        Err(
+            "its driver lists cooperative-matrix shapes but does not enable the feature \
+             (VK_KHR_cooperative_matrix's cooperativeMatrix is false)"
+                .into(),
+        )
+    }
+}
+
+/// Open the device with `features`, and with the cooperative matrices where `coop` has
+/// shapes. Where asking for those fails (an error, or a panic inside wgpu, as a driver
+/// refusing a feature it reported gives), the device opens again without them and that is
+/// said once. Opening never panics: a failure is an error naming the adapter.
+fn open(
+    adapter: &wgpu::Adapter,
+    info: &wgpu::AdapterInfo,
+    features: wgpu::Features,
+    limits: &wgpu::Limits,
+    mut coop: Coop,
+) -> Result<(wgpu::Device, wgpu::Queue, wgpu::Features, Coop)> {
+    if let Some(why) = &coop.off {
+        said_once(log::Level::Info, &info.name, why);
+    }
+    if !coop.shapes.is_empty() {
+        match request(adapter, features | COOP_FEATURE, limits, true) {
+            Ok((device, queue)) => return Ok((device, queue, features | COOP_FEATURE, coop)),
+            Err(why) => {
+                let why = format!(
+                    "the device could not be opened with them ({why}); opened without them"
+                );
+                said_once(log::Level::Warn, &info.name, &why);
+                coop.shapes.clear();
+                coop.off = Some(why);
+            }
+        }
+    }
+    let (device, queue) =
+        request(adapter, features, limits, false).map_err(|reason| Error::Device {
+            adapter: info.name.clone(),
+            reason,
+        })?;
+    Ok((device, queue, features, coop))
+}
+
+/// One `request_device`, its panics caught (wgpu-hal panics where a driver refuses a
+/// feature it reported) and given as the error.
+fn request(
+    adapter: &wgpu::Adapter,
+    features: wgpu::Features,
+    limits: &wgpu::Limits,
+    experimental: bool,
+) -> std::result::Result<(wgpu::Device, wgpu::Queue), String> {
+    let experimental_features = if experimental {
+        // SAFETY: wgpu's terms for experimental features (bugs reported, possible UB in
+        // them); the kernels that use them are tested against their twins on lavapipe, and
+        // checked against the plain kernel on each adapter before tuning may pick them.
+        unsafe { wgpu::ExperimentalFeatures::enabled() }
+    } else {
+        wgpu::ExperimentalFeatures::disabled()
+    };
+    let desc = wgpu::DeviceDescriptor {
+        label: Some("stepp"),
+        required_features: features,
+        required_limits: limits.clone(),
+        experimental_features,
+        memory_hints: wgpu::MemoryHints::Performance,
+        trace: wgpu::Trace::Off,
+    };
+    let opened = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        pollster::block_on(adapter.request_device(&desc))
+    }));
+    match opened {
+        Ok(r) => r.map_err(|e| e.to_string()),
+        Err(panic) => Err(panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+            .unwrap_or_else(|| "a panic inside wgpu".into())),
+    }
+}
+
+/// Log why an adapter's cooperative matrices are off, once per adapter and process (every
+/// engine and test opens its own device).
+fn said_once(level: log::Level, adapter: &str, why: &str) {
+    static SAID: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    let mut said = hold(&SAID);
+    if said.iter().any(|a| a == adapter) {
+        return;
+    }
+    said.push(adapter.to_string());
+    log::log!(
+        level,
+        "adapter '{adapter}': cooperative matrices off: {why}"
+    );
+}
+
 /// A staging buffer's pending map (`Gpu::start_map`, then `Gpu::finish_map`).
 pub struct Mapping(std::sync::mpsc::Receiver<std::result::Result<(), wgpu::BufferAsyncError>>);
 
@@ -236,45 +437,12 @@ impl Gpu {
             | wgpu::Features::SHADER_FLOAT32_ATOMIC
             | wgpu::Features::TIMESTAMP_QUERY
             | wgpu::Features::TIMESTAMP_QUERY_INSIDE_ENCODERS;
-        let mut features = adapter.features() & optional;
-        // Cooperative matrices are one of wgpu's experimental features: asked for, with the
-        // experimental opt-in, only where the adapter reports them (and f16, which their
-        // tiles take), so every other adapter opens exactly as before. (What it reports
-        // counts only with the feature.)
-        let coop_feature = wgpu::Features::EXPERIMENTAL_COOPERATIVE_MATRIX;
-        let coop_reported = if adapter.features().contains(coop_feature) {
-            adapter.cooperative_matrix_properties()
-        } else {
-            vec![]
-        };
-        let coop = if features.contains(wgpu::Features::SHADER_F16) {
-            CoopShape::usable(&coop_reported)
-        } else {
-            vec![]
-        };
-        let experimental_features = if coop.is_empty() {
-            wgpu::ExperimentalFeatures::disabled()
-        } else {
-            features |= coop_feature;
-            // SAFETY: wgpu's terms for experimental features (bugs reported, possible UB in
-            // them); the kernels that use them are tested against their twins on lavapipe.
-            unsafe { wgpu::ExperimentalFeatures::enabled() }
-        };
+        let features = adapter.features() & optional;
+        let coop = Coop::offered(&adapter, features);
         // The WebGPU defaults (128 MiB bindings, 16 KiB workgroup memory) are lower than what
         // real adapters offer; ask for everything the adapter has.
         let limits = adapter.limits();
-        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
-            label: Some("stepp"),
-            required_features: features,
-            required_limits: limits.clone(),
-            experimental_features,
-            memory_hints: wgpu::MemoryHints::Performance,
-            trace: wgpu::Trace::Off,
-        }))
-        .map_err(|e| Error::Device {
-            adapter: info.name.clone(),
-            reason: e.to_string(),
-        })?;
+        let (device, queue, features, coop) = open(&adapter, &info, features, &limits, coop)?;
         let errors = Arc::new(Mutex::new(Vec::new()));
         let sink = errors.clone();
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
@@ -293,8 +461,13 @@ impl Gpu {
             info,
             features,
             limits,
-            coop,
-            coop_reported,
+            coop: coop.shapes,
+            coop_reported: coop.reported,
+            coop_off: coop.off,
+            coop_check: std::sync::OnceLock::new(),
+            coop_fault: std::sync::atomic::AtomicBool::new(
+                std::env::var("STEPP_FAULT_COOP").as_deref() == Ok("layout"),
+            ),
             poll_timeout: opts.poll_timeout,
             waits: AtomicU64::new(0),
             faults: Mutex::new(
@@ -385,23 +558,71 @@ impl Gpu {
 
     /// The cooperative-matrix shape the kernels take here (the best `coop_shapes`), if any.
     pub fn coop(&self) -> Option<CoopShape> {
-        self.coop.first().copied()
+        self.coop_shapes().first().copied()
     }
 
-    /// Every cooperative-matrix shape the kernels can run here, best first.
+    /// Every cooperative-matrix shape the kernels can run here, best first (none once the
+    /// coop kernel was refused on this device, `check_coop`).
     pub fn coop_shapes(&self) -> &[CoopShape] {
-        &self.coop
+        match self.coop_check.get() {
+            Some(Err(_)) => &[],
+            _ => &self.coop,
+        }
+    }
+
+    /// The coop kernel's check against the plain kernel on this device: `check` runs once,
+    /// the first time (tuning calls this before it may time a coop kernel); an Err refuses
+    /// the cooperative matrices here (`coop` none, `coop_missing` saying why), said once.
+    pub fn check_coop(
+        &self,
+        check: impl FnOnce() -> std::result::Result<(), String>,
+    ) -> std::result::Result<(), String> {
+        self.coop_check
+            .get_or_init(|| {
+                let verdict = check();
+                if let Err(why) = &verdict {
+                    log::warn!(
+                        "adapter '{}': cooperative matrices off: {why}",
+                        self.info.name
+                    );
+                }
+                verdict
+            })
+            .clone()
+    }
+
+    /// Fault injection for tests (as `STEPP_FAULT_COOP=layout`): the coop kernel reads B in
+    /// the other layout from now on, so it computes wrong products.
+    pub fn fail_coop(&self) {
+        self.coop_fault.store(true, Ordering::Relaxed);
+    }
+
+    /// Whether `fail_coop` (or `STEPP_FAULT_COOP`) is in force.
+    pub fn coop_fault(&self) -> bool {
+        self.coop_fault.load(Ordering::Relaxed)
     }
 
     /// Why the cooperative-matrix kernels cannot run here, naming what is missing (None:
     /// they can).
     pub fn coop_missing(&self) -> Option<String> {
-        if !self.coop.is_empty() {
+        if !self.coop_shapes().is_empty() {
             return None;
         }
         let name = &self.info.name;
-        Some(if !self.has_f16() {
+        Some(if let Some(Err(why)) = self.coop_check.get() {
+            format!("adapter '{name}': {why}")
+        } else if let Some(why) = &self.coop_off {
+            format!(
+                "adapter '{name}' reports cooperative matrices ({}), but {why}",
+                CoopShape::list_reported(&self.coop_reported)
+            )
+        } else if !self.has_f16() {
             format!("adapter '{name}' has no SHADER_F16, which the cooperative-matrix tiles take")
+        } else if !self.features.contains(wgpu::Features::SUBGROUP) {
+            format!(
+                "adapter '{name}' has no SUBGROUP, which the cooperative-matrix kernel splits \
+                 its tiles by"
+            )
         } else if self.coop_reported.is_empty() {
             format!(
                 "adapter '{name}' has no cooperative matrices (wgpu's \
@@ -418,7 +639,9 @@ impl Gpu {
     }
 
     /// Invocations of a cooperative-matrix workgroup: one whole subgroup at the adapter's
-    /// largest subgroup size (a smaller subgroup then fills it evenly, never partly).
+    /// largest subgroup size. Where the driver runs a smaller one, it fills the workgroup
+    /// evenly (sizes are powers of two), never partly, and the kernel shares the tiles
+    /// between those subgroups.
     pub fn coop_invocations(&self) -> u32 {
         self.info.subgroup_max_size.clamp(1, 128)
     }

@@ -10,7 +10,7 @@ pub mod shaders;
 pub mod sync;
 pub mod tuning;
 
-pub use device::{Allocations, Gpu, GpuOptions, Mapping, PipelineKey, Step};
+pub use device::{Allocations, Gpu, GpuOptions, Mapping, PipelineKey, Step, coop_offered};
 pub use plans::PlanCache;
 pub use shaders::{CoopShape, Elem, Precision, SHADERS};
 pub use sync::hold;

@@ -259,7 +259,14 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
         let coop = gpu
             .coop()
             .ok_or_else(|| Error::Unavailable(gpu.coop_missing().unwrap_or_default()))?;
-        return coop_step(gpu, (storage, output, epilogue, &shape), io, rows, coop);
+        let run = CoopRun::default();
+        return coop_step(
+            gpu,
+            (storage, output, epilogue, &shape),
+            io,
+            rows,
+            (coop, run),
+        );
     }
     // The register kernel reads K as vec4; other shapes fall back to the tiled kernel. The
     // outer kernel's B is laid out for it alone, so there is nothing to fall back to.
@@ -337,13 +344,44 @@ fn params(gpu: &Gpu, shape: &MatmulShape) -> wgpu::Buffer {
 }
 
 /// The cooperative-matrix kernel (`matmul_coop.wgsl`) on tiles of `coop`: a workgroup of
-/// one subgroup per 2 x 2 tiles of C. The element types are the other kernels' (f32 storage
-/// is read into f16 tiles, which is why tuning offers it for f16 storage only).
+/// the adapter's largest subgroup size per 2 x 2 tiles of C. The element types are the other
+/// kernels' (f32 storage is read into f16 tiles, which is why tuning offers it for f16
+/// storage only).
 pub fn matmul_coop(
     gpu: &Gpu,
     op: MatmulOp,
     io: &MatmulIo,
     coop: crate::gpu::CoopShape,
+) -> Result<Step> {
+    matmul_coop_with(gpu, op, io, coop, CoopRun::default())
+}
+
+/// How a coop kernel runs (tests): workgroups of `subgroups` times the adapter's largest
+/// subgroup size, as the driver of an adapter whose subgroups come smaller than its largest
+/// makes them; `count_stores`: C receives how many accumulator tiles each workgroup
+/// stored instead of the product (4 when each is stored by one subgroup).
+#[derive(Clone, Copy, Debug)]
+pub struct CoopRun {
+    pub subgroups: u32,
+    pub count_stores: bool,
+}
+
+impl Default for CoopRun {
+    fn default() -> Self {
+        CoopRun {
+            subgroups: 1,
+            count_stores: false,
+        }
+    }
+}
+
+/// `matmul_coop`, run as `run` says.
+pub fn matmul_coop_with(
+    gpu: &Gpu,
+    op: MatmulOp,
+    io: &MatmulIo,
+    coop: crate::gpu::CoopShape,
+    run: CoopRun,
 ) -> Result<Step> {
     if op.kernel != MatmulKernel::Coop || !gpu.coop_shapes().contains(&coop) {
         return Err(Error::Input(format!(
@@ -369,7 +407,7 @@ pub fn matmul_coop(
         (storage, output, epilogue, &shape),
         io,
         gpu.no_row_limit(),
-        coop,
+        (coop, run),
     )
 }
 
@@ -378,13 +416,16 @@ fn coop_step(
     (storage, output, epilogue, shape): (Elem, Elem, Epilogue, &MatmulShape),
     io: &MatmulIo,
     rows: &wgpu::Buffer,
-    coop: crate::gpu::CoopShape,
+    (coop, run): (crate::gpu::CoopShape, CoopRun),
 ) -> Result<Step> {
+    // the injected fault (tests): B read in the other layout, wrong products
+    let b_kn = shape.b_k_by_n != gpu.coop_fault();
     let key = PipelineKey::new("matmul_coop", storage, output)
         .coop(coop)
         .with("EPILOGUE", epilogue.code())
-        .with("B_KN", shape.b_k_by_n as u32)
-        .with("WG", gpu.coop_invocations());
+        .with("B_KN", b_kn as u32)
+        .with("WG", gpu.coop_invocations() * run.subgroups.max(1))
+        .with("COUNT_STORES", run.count_stores as u32);
     let pipeline = gpu.pipeline(&key)?;
     // a workgroup's block of C: 2 x 2 tiles
     let block = 2 * coop.size as usize;
