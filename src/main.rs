@@ -1,8 +1,11 @@
 //! The `stepp` command line: a table of commands. Each lives in `cli/` with its flags and a
 //! `run` that calls the library; every failure prints one sentence naming what was wrong and
-//! exits non-zero; outputs are written to a temporary file and renamed.
+//! exits non-zero; outputs are written to a temporary file and renamed. `run` is the whole
+//! command line: the Python wheel's `stepp` command compiles this file into its module
+//! (python/src/cli.rs) and calls it.
 
-mod cli;
+// public for the wheel, whose module compiles this file (python/src/cli.rs)
+pub mod cli;
 
 use clap::{Parser, Subcommand};
 use cli::{image, offline, robot, tools};
@@ -10,7 +13,7 @@ use cli::{image, offline, robot, tools};
 #[derive(Parser)]
 #[command(
     name = "stepp",
-    version,
+    version = version(),
     about = "STEPP traversability estimation on wgpu"
 )]
 struct Cli {
@@ -75,7 +78,38 @@ enum Command {
 }
 
 fn main() {
-    let cli = Cli::parse();
+    let code = run(std::env::args_os());
+    if code != 0 {
+        std::process::exit(code);
+    }
+}
+
+/// The version `--version` says: with the commit where the build recorded one (the wheel's
+/// build does, python/build.rs: "0.1.0 (commit 1a2b3c4d5e6f)").
+fn version() -> &'static str {
+    match option_env!("STEPP_COMMIT") {
+        Some(commit) => {
+            let (commit, dirty) = match commit.strip_suffix("-dirty") {
+                Some(c) => (c, ", with local changes"),
+                None => (commit, ""),
+            };
+            let line = format!("{} (commit {commit}{dirty})", env!("CARGO_PKG_VERSION"));
+            Box::leak(line.into_boxed_str())
+        }
+        None => env!("CARGO_PKG_VERSION"),
+    }
+}
+
+/// The command line on `args` (the program's name first): its exit status (0, 1 for an
+/// error, said in one sentence; clap's own for bad arguments, 0 for --help and --version).
+pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
+    let cli = match Cli::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return e.exit_code();
+        }
+    };
     cli::logger::install();
     cli::progress::set_quiet(cli.quiet);
     let result = match cli.command {
@@ -100,8 +134,11 @@ fn main() {
         Command::Tune(a) => tools::tune(&cli.adapter, &a),
         Command::Weights(c) => tools::weights(c),
     };
-    if let Err(e) = result {
-        eprintln!("error: {e}");
-        std::process::exit(1);
+    match result {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("error: {e}");
+            1
+        }
     }
 }

@@ -3,6 +3,8 @@
 //! array and gives the cost image, the superpixels and their costs as NumPy arrays. The GIL
 //! is released while the engine works, so Python threads run engines concurrently.
 
+mod cli;
+
 use std::path::PathBuf;
 
 use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray3, PyUntypedArrayMethods};
@@ -257,11 +259,13 @@ fn read_image(py: Python<'_>, path: PathBuf) -> PyResult<Py<PyAny>> {
 
 #[pymodule]
 fn _stepp(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    // stepp's log records go to Python's logging (logger "stepp...")
-    let _ = pyo3_log::try_init();
+    // stepp's log records go to Python's logging (logger "stepp..."), the `stepp`
+    // command's to stderr as the binary prints them
+    cli::install_logger();
     m.add_class::<Engine>()?;
     m.add_class::<FrameResult>()?;
     m.add_function(wrap_pyfunction!(read_image, m)?)?;
-    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add_function(wrap_pyfunction!(cli::cli, m)?)?;
+    m.add("__version__", cli::version())?;
     Ok(())
 }

@@ -1,10 +1,14 @@
 from os import PathLike
-from typing import Dict, Optional, Union
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 import numpy.typing as npt
 
 __version__: str
+
+def cli(argv: Optional[List[str]] = None) -> int:
+    """The `stepp` command line on argv (default sys.argv): the wheel's `stepp` command. Returns
+    the exit status."""
 
 def read_image(path: Union[str, PathLike]) -> npt.NDArray[np.uint8]:
     """A PNG or JPEG as an (H, W, 3) uint8 array, decoded as the `stepp` command line does."""

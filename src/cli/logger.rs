@@ -28,8 +28,17 @@ impl log::Log for Stderr {
     fn flush(&self) {}
 }
 
-/// Install the logger once, at the start of `main`.
+/// Install the logger once, at the start of `main` (where one is installed already, as the
+/// Python module's is in the wheel's `stepp`, that one takes `stderr`'s records itself).
 pub fn install() {
+    let (logger, level) = stderr();
+    if log::set_boxed_logger(logger).is_ok() {
+        log::set_max_level(level);
+    }
+}
+
+/// The command line's logger and the level it shows (STEPP_LOG).
+pub fn stderr() -> (Box<dyn log::Log>, log::LevelFilter) {
     let level = match std::env::var("STEPP_LOG").as_deref() {
         Ok("trace") => log::LevelFilter::Trace,
         Ok("debug") => log::LevelFilter::Debug,
@@ -44,7 +53,5 @@ pub fn install() {
         log::LevelFilter::Debug | log::LevelFilter::Trace => level,
         _ => log::LevelFilter::Off,
     };
-    if log::set_boxed_logger(Box::new(Stderr { others })).is_ok() {
-        log::set_max_level(level);
-    }
+    (Box::new(Stderr { others }), level)
 }

@@ -24,6 +24,18 @@ use stepp::gpu::{Gpu, GpuOptions, Precision};
 use stepp::robot::runner::RunSummary;
 use stepp::{Error, Result, npy};
 
+/// The program that runs this command line again (the fuzzer's child processes): this
+/// executable, unless an embedder set another (the Python wheel's `stepp`, whose executable
+/// is Python, sets its own script).
+pub static OWN_PROGRAM: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+
+pub fn own_program() -> Result<PathBuf> {
+    match OWN_PROGRAM.get() {
+        Some(p) => Ok(p.clone()),
+        None => std::env::current_exe().map_err(|e| Error::Input(format!("own executable: {e}"))),
+    }
+}
+
 #[derive(clap::Args, Clone)]
 pub struct WeightsArgs {
     /// DINOv2 weights: a .pth, .safetensors or folder (default: see weights/README.md).
