@@ -449,7 +449,7 @@ fn train_model(ds: &Dataset, opts: &DemoOptions) -> Result<crate::training::trai
         widths: Autoencoder::paper_widths(ds.dim),
         ..Default::default()
     };
-    train(&ds.features, ds.dim, &row_frames, &cfg, |_, _| {})
+    train(&ds.features, ds.dim, &row_frames, &cfg, |_, _| Ok(()))
 }
 
 /// `costmap.png`: the last frame's costmap beside the scene's ground truth for the same
@@ -568,7 +568,10 @@ fn training_set(
         &mut ds,
         "walk.mcap",
         selected,
-        |done, total, _| report.progress("   extract: frames", done as u64, Some(total as u64)),
+        |done, total, _| {
+            report.progress("   extract: frames", done as u64, Some(total as u64));
+            Ok(())
+        },
     )?;
     report.finish("   extract: frames");
     Ok(ds)

@@ -104,6 +104,41 @@ def test_the_gil_is_released_while_the_engine_works(engine):
     assert r.engine_ms > 5 and during > 1000, (r.engine_ms, during)
 
 
+def test_a_frame_written_during_process_gives_the_frame_as_it_was_at_the_call(engine):
+    """Another thread rewrites the array while process() runs without the GIL: the result
+    is that of the array as it was at the call (it is copied in while the GIL is held),
+    never of a mix of what the writer wrote."""
+    photo = stepp.read_image(PHOTO)
+    a = np.ascontiguousarray(np.repeat(np.repeat(photo, 4, axis=0), 4, axis=1)[:720])
+    b = np.ascontiguousarray(a[::-1, ::-1])  # a camera frame of 1280x720, and turned over
+    want = [engine.process(a).cost, engine.process(b).cost]
+    assert np.abs(want[0] - want[1]).max() > 0.1  # a mix would show
+    arr = a.copy()
+    # each write through a memoryview is one memcpy with the GIL held, so whenever
+    # process() starts, arr holds a or b, whole
+    view = memoryview(arr).cast("B")
+    frames = [a.tobytes(), b.tobytes()]
+    stop = threading.Event()
+    writes = [0]
+
+    def rewrite():
+        while not stop.is_set():
+            view[:] = frames[writes[0] % 2]
+            writes[0] += 1
+
+    t = threading.Thread(target=rewrite)
+    t.start()
+    try:
+        got = [engine.process(arr).cost for _ in range(4)]
+    finally:
+        stop.set()
+        t.join()
+    assert writes[0] > 8, writes[0]  # the writer ran while the engine worked
+    for cost in got:
+        # (pooling's float atomics may differ in the last bit between runs)
+        assert min(np.abs(cost - w).max() for w in want) <= 1e-6
+
+
 def test_two_threads_share_one_engine_and_get_their_own_frames(engine):
     rgb = stepp.read_image(PHOTO)
     frames = [np.roll(rgb, 9 * i, axis=1).copy() for i in range(4)]

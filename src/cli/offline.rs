@@ -2,22 +2,19 @@
 //! training set, training and evaluation.
 
 use super::progress::Progress;
-use super::{ModelArgs, WalkArgs, WeightsArgs, gpu};
+use super::{ModelArgs, WalkArgs, WeightsArgs};
 use std::path::{Path, PathBuf};
 use stepp::autoencoder::{Autoencoder, Calibration};
 use stepp::backend::BackendChoice;
-use stepp::cost::CostSettings;
 use stepp::data::bag::Bag;
 use stepp::data::path::{Horizon, PathConfig};
 use stepp::data::synth::SynthConfig;
 use stepp::data::walk::Walk;
-use stepp::engine::{EngineConfig, Stepp};
 use stepp::features::preprocess::RgbImage;
 use stepp::gpu::Precision;
-use stepp::segments::SlicParams;
-use stepp::training::dataset::{Dataset, extract_walk};
 use stepp::training::eval::{Evaluation, parse_thresholds};
-use stepp::training::train::{RowFrame, Split, TrainConfig, train};
+use stepp::training::extract::{ExtractEvent, ExtractSettings, extract, extraction_engine};
+use stepp::training::train::{Split, TrainConfig, TrainingSet};
 use stepp::{Error, Result};
 
 #[derive(clap::Args)]
@@ -246,84 +243,57 @@ impl ExtractArgs {
             limit,
             out,
         } = self;
-        let (w, label) = weights.load()?;
-        let config = EngineConfig {
-            size,
+        let opts = stepp::Options {
+            weights: weights.weights(),
+            size: Some(size),
+            segments: Some(segments),
+            compactness: Some(compactness),
             precision,
-            slic: SlicParams {
-                segments,
-                compactness,
-                ..Default::default()
-            },
-            cost: CostSettings::for_model(None, None)?,
-            placement: Default::default(),
+            backend,
+            adapter: adapter.clone(),
+            ..Default::default()
         };
-        let w = std::sync::Arc::new(w);
-        let gpu = gpu(adapter)?;
-        let (backend, why) = backend.resolve(&gpu);
-        eprintln!("{why}");
-        let source = stepp::engine::BackboneSource::of(backend, &w);
-        let engine = Stepp::features_only(gpu, source, config)?;
-        let extractor = serde_json::json!({
-            "backbone": label, "size": size, "precision": engine.precision().name(),
-            "segments": segments, "compactness": compactness,
-        });
-        let mut ds = Dataset::open_or_create(&out, w.config.embed_dim, extractor)?;
-        let resumed = ds.rows.len();
-        for b in &bag {
-            let walk = Walk::open(b, &walk.options()?)?;
-            let cfg = PathConfig {
-                horizon: horizon_m
-                    .map(Horizon::Metres)
-                    .unwrap_or(Horizon::Frames(horizon_frames)),
-                camera_height: walk.require_camera_height()?,
-                footprint,
-                ..Default::default()
-            };
-            let paths = stepp::data::path::walk_paths(&walk, &cfg)?;
-            let name = b.display().to_string();
-            let selected: Vec<u64> = walk
-                .image_stamps
-                .iter()
-                .step_by(every.max(1))
-                .skip(skip)
-                .take(limit.unwrap_or(usize::MAX))
-                .copied()
-                .collect();
-            let mut bar: Option<Progress> = None;
-            let mut last_rows = 0;
-            extract_walk(
-                &engine,
-                &walk,
-                &paths,
-                &mut ds,
-                &name,
-                &selected,
-                |done, total, rows| {
+        let engine = extraction_engine(&opts)?;
+        eprintln!("{}", engine.info().map_or("", |i| i.backend.as_str()));
+        let settings = ExtractSettings {
+            walk: walk.options()?,
+            every,
+            skip,
+            limit,
+            horizon: horizon_m
+                .map(Horizon::Metres)
+                .unwrap_or(Horizon::Frames(horizon_frames)),
+            footprint,
+        };
+        let mut bar: Option<Progress> = None;
+        let done = extract(&engine, &bag, &out, &settings, |event| {
+            match event {
+                ExtractEvent::Frame { bag, done, total, .. } => {
                     let bar = bar.get_or_insert_with(|| {
-                        Progress::new(&format!("{name}: frames"), Some(total as u64), false, false)
+                        Progress::new(&format!("{bag}: frames"), Some(total as u64), false, false)
                     });
                     bar.set(done as u64, Some(total as u64));
-                    last_rows = rows;
-                },
-            )?;
-            if let Some(b) = bar.take() {
-                b.finish();
+                }
+                ExtractEvent::Bag(b) => {
+                    if let Some(bar) = bar.take() {
+                        bar.finish();
+                    }
+                    eprintln!("{}: {} rows", b.bag, b.rows);
+                    if b.outside_odometry > 0 {
+                        eprintln!(
+                            "{}: {} images outside the odometry's time range skipped",
+                            b.bag, b.outside_odometry
+                        );
+                    }
+                }
             }
-            eprintln!("{name}: {last_rows} rows");
-            if walk.skipped > 0 {
-                eprintln!(
-                    "{name}: {} images outside the odometry's time range skipped",
-                    walk.skipped
-                );
-            }
-        }
-        ds.write_npy()?;
+            Ok(())
+        })?;
         eprintln!(
             "dataset {}: {} rows ({} new)",
             out.display(),
-            ds.rows.len(),
-            ds.rows.len() - resumed
+            done.rows,
+            done.new_rows
         );
         Ok(())
     }
@@ -369,44 +339,10 @@ impl TrainArgs {
             val_gap_frames,
             calibration,
         } = self;
-        let mut feats = vec![];
-        let mut frames = vec![];
-        let mut dim = 0;
-        let mut extractor = serde_json::Value::Null;
-        for d in &dataset {
-            let ds = Dataset::open(d)?;
-            if dim != 0 && ds.dim != dim {
-                return Err(Error::format(
-                    d,
-                    format!("holds {}-dim features, the others {dim}-dim", ds.dim),
-                ));
-            }
-            dim = ds.dim;
-            if extractor.is_null() {
-                extractor = ds.extractor.clone();
-            } else if extractor != ds.extractor {
-                eprintln!(
-                    "warning: {} was extracted with other settings ({})",
-                    d.display(),
-                    ds.extractor
-                );
-            }
-            feats.extend_from_slice(&ds.features);
-            // The same bag in two datasets is two recordings for the split.
-            frames.extend(ds.rows.iter().map(|r| RowFrame {
-                recording: format!("{}#{}", d.display(), r.bag),
-                stamp_ns: r.stamp_ns,
-            }));
-        }
+        let set = TrainingSet::open(&dataset)?;
         let widths = match &arch {
-            Some(a) => a
-                .split('-')
-                .map(|x| x.parse::<usize>())
-                .collect::<std::result::Result<Vec<_>, _>>()
-                .map_err(|_| {
-                    Error::Config(format!("--arch {a}: expected widths like 384-256-384"))
-                })?,
-            None => Autoencoder::paper_widths(dim),
+            Some(a) => parse_arch(a)?,
+            None => Autoencoder::paper_widths(set.dim),
         };
         let cfg = TrainConfig {
             widths,
@@ -418,17 +354,17 @@ impl TrainArgs {
             calibration,
             ..Default::default()
         };
-        let rows = feats.len() / dim.max(1);
         eprintln!(
-            "training {} on {rows} rows",
+            "training {} on {} rows",
             cfg.widths
                 .iter()
                 .map(|w| w.to_string())
                 .collect::<Vec<_>>()
-                .join("-")
+                .join("-"),
+            set.rows()
         );
         let mut bar = Progress::new("train: epochs", Some(epochs as u64), false, false);
-        let mut trained = train(&feats, dim, &frames, &cfg, |e, _eta| {
+        let summary = set.train_and_save(&out, &cfg, |e, _eta| {
             bar.set(e.epoch as u64, Some(epochs as u64));
             if let Some(v) = e.val_loss {
                 bar.note(&format!(
@@ -436,32 +372,24 @@ impl TrainArgs {
                     e.epoch, e.train_loss
                 ));
             }
+            Ok(())
         })?;
         bar.finish();
-        trained.model.extractor = Some(extractor);
-        trained.model.save(&out)?;
-        let plot = out.with_extension("loss.png");
-        stepp::pictures::save_png(&plot, &stepp::training::train::loss_plot(&trained.log)?)?;
-        let st = trained.model.stats.clone().unwrap();
-        let summary = serde_json::json!({
-            "model": out.display().to_string(), "architecture": trained.model.architecture(),
-            "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
-            "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
-            "split": cfg.split.name(), "val_frames": trained.split.val_frames,
-            "train_frames": trained.split.train_frames, "gap_rows": trained.split.dropped,
-            "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95, "rule": st.rule.name()},
-        });
-        stepp::io::write_atomic(
-            &out.with_extension("summary.json"),
-            serde_json::to_string_pretty(&summary).unwrap().as_bytes(),
-        )?;
         println!("{}", serde_json::to_string_pretty(&summary).unwrap());
         eprintln!(
             "loss curve (blue train, red validation, log scale): {}",
-            plot.display()
+            out.with_extension("loss.png").display()
         );
         Ok(())
     }
+}
+
+/// `--arch 384-256-384`: the autoencoder's layer widths.
+pub fn parse_arch(a: &str) -> Result<Vec<usize>> {
+    a.split('-')
+        .map(|x| x.parse::<usize>())
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|_| Error::Config(format!("--arch {a}: expected widths like 384-256-384")))
 }
 
 #[derive(clap::Args)]

@@ -288,7 +288,8 @@ pub fn walked_rows(
 }
 
 /// Extract one walk into `ds`: for each selected image not yet done, the segment features
-/// of the superpixels its footprint touches. `progress(done, total, rows)` after each frame.
+/// of the superpixels its footprint touches. `progress(done, total, rows)` after each frame
+/// (an `Err` from it stops the extraction there, the frames so far committed).
 pub fn extract_walk(
     engine: &crate::engine::Stepp,
     walk: &crate::data::walk::Walk,
@@ -296,7 +297,7 @@ pub fn extract_walk(
     ds: &mut Dataset,
     bag_name: &str,
     selected: &[u64],
-    mut progress: impl FnMut(usize, usize, usize),
+    mut progress: impl FnMut(usize, usize, usize) -> Result<()>,
 ) -> Result<()> {
     let todo: std::collections::HashSet<u64> = selected
         .iter()
@@ -328,7 +329,6 @@ pub fn extract_walk(
             .collect();
         ds.append_frame(bag_name, t, rows, &feats)?;
         done += 1;
-        progress(done, total, ds.rows.len());
-        Ok(())
+        progress(done, total, ds.rows.len())
     })
 }

@@ -3,5 +3,6 @@
 
 pub mod dataset;
 pub mod eval;
+pub mod extract;
 pub mod online;
 pub mod train;

@@ -345,13 +345,14 @@ fn layer_gradients(
     (gw, gb, gx)
 }
 
-/// Train on `features` (rows x dim); `frames[i]` is where row i came from.
+/// Train on `features` (rows x dim); `frames[i]` is where row i came from. `progress` after
+/// every epoch, with the seconds left (an `Err` from it stops the training and is returned).
 pub fn train(
     features: &[f32],
     dim: usize,
     frames: &[RowFrame],
     cfg: &TrainConfig,
-    mut progress: impl FnMut(&EpochLog, f64),
+    mut progress: impl FnMut(&EpochLog, f64) -> Result<()>,
 ) -> Result<Trained> {
     let n = features.len() / dim;
     if frames.len() != n {
@@ -421,7 +422,7 @@ pub fn train(
             val_loss,
         };
         let eta = start.elapsed().as_secs_f64() / epoch as f64 * (cfg.epochs - epoch) as f64;
-        progress(&entry, eta);
+        progress(&entry, eta)?;
         if let Some(v) = val_loss {
             if v < best.0 {
                 best = (v, epoch, layers.clone());
@@ -453,4 +454,116 @@ pub fn train(
         val_rows: val_idx.len(),
         split,
     })
+}
+
+/// The rows of one or several dataset folders, as `stepp train` trains on them: one
+/// feature width, and one row order whatever folders the rows came in (by bag, stamp and
+/// superpixel; a stable sort, so the same bag in two folders keeps the folders' order).
+/// Per-bag folders then train exactly as one folder holding the same bags: the batches,
+/// the time split and the model are the same.
+pub struct TrainingSet {
+    pub features: Vec<f32>,
+    pub dim: usize,
+    /// Where each row came from: the folder and bag (one recording for the split), stamp.
+    pub frames: Vec<RowFrame>,
+    /// The first folder's extractor settings (recorded in the checkpoint).
+    pub extractor: serde_json::Value,
+}
+
+impl TrainingSet {
+    /// Read the folders (`Dataset::open`: what is committed, so one still being extracted
+    /// may be read). A folder of another feature width is refused; one extracted with
+    /// other settings is trained on with a warning.
+    pub fn open(datasets: &[std::path::PathBuf]) -> Result<TrainingSet> {
+        use crate::training::dataset::Dataset;
+        if datasets.is_empty() {
+            return Err(Error::Config("no datasets to train on".into()));
+        }
+        let mut feats = vec![];
+        let mut rows = vec![];
+        let mut dim = 0;
+        let mut extractor = serde_json::Value::Null;
+        for d in datasets {
+            let ds = Dataset::open(d)?;
+            if dim != 0 && ds.dim != dim {
+                return Err(Error::format(
+                    d,
+                    format!("holds {}-dim features, the others {dim}-dim", ds.dim),
+                ));
+            }
+            dim = ds.dim;
+            if extractor.is_null() {
+                extractor = ds.extractor.clone();
+            } else if extractor != ds.extractor {
+                log::warn!(
+                    "{} was extracted with other settings ({})",
+                    d.display(),
+                    ds.extractor
+                );
+            }
+            feats.extend_from_slice(&ds.features);
+            rows.extend(ds.rows.into_iter().map(|r| {
+                // The same bag in two datasets is two recordings for the split.
+                let frame = RowFrame {
+                    recording: format!("{}#{}", d.display(), r.bag),
+                    stamp_ns: r.stamp_ns,
+                };
+                (r.bag, r.stamp_ns, r.segment, frame)
+            }));
+        }
+        let mut order: Vec<usize> = (0..rows.len()).collect();
+        order.sort_by(|&a, &b| {
+            let (x, y) = (&rows[a], &rows[b]);
+            (&x.0, x.1, x.2).cmp(&(&y.0, y.1, y.2))
+        });
+        let features = if order.iter().enumerate().all(|(i, &o)| i == o) {
+            feats
+        } else {
+            order
+                .iter()
+                .flat_map(|&i| feats[i * dim..(i + 1) * dim].iter().copied())
+                .collect()
+        };
+        let frames = order.iter().map(|&i| rows[i].3.clone()).collect();
+        Ok(TrainingSet {
+            features,
+            dim,
+            frames,
+            extractor,
+        })
+    }
+
+    pub fn rows(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// Train (`train`), then write what `stepp train` writes: the checkpoint `out` (with
+    /// the extractor settings), `out.loss.png` and `out.summary.json`; returns the summary.
+    pub fn train_and_save(
+        &self,
+        out: &std::path::Path,
+        cfg: &TrainConfig,
+        progress: impl FnMut(&EpochLog, f64) -> Result<()>,
+    ) -> Result<serde_json::Value> {
+        let mut trained = train(&self.features, self.dim, &self.frames, cfg, progress)?;
+        trained.model.extractor = Some(self.extractor.clone());
+        trained.model.save(out)?;
+        crate::pictures::save_png(&out.with_extension("loss.png"), &loss_plot(&trained.log)?)?;
+        let st = trained.model.stats.clone().expect("training sets the statistics");
+        let summary = serde_json::json!({
+            "model": out.display().to_string(), "architecture": trained.model.architecture(),
+            "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
+            "best_epoch": trained.best_epoch, "best_val_loss": trained.best_val,
+            "split": cfg.split.name(), "val_frames": trained.split.val_frames,
+            "train_frames": trained.split.train_frames, "gap_rows": trained.split.dropped,
+            "error_stats": {"mean": st.mean, "std": st.std, "p50": st.p50, "p95": st.p95, "rule": st.rule.name()},
+        });
+        crate::io::write_atomic(
+            &out.with_extension("summary.json"),
+            serde_json::to_string_pretty(&summary)
+                .expect("JSON values print")
+                .as_bytes(),
+        )?;
+        Ok(summary)
+    }
 }
