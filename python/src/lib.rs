@@ -224,8 +224,14 @@ fn _open_dataset(py: Python<'_>, path: PathBuf) -> PyResult<Py<PyAny>> {
         PyArray1::from_vec(py, ds.rows.iter().map(|r| r.stamp_ns).collect()),
     )?;
     d.set_item("segment", PyArray1::from_vec(py, col(|r| r.segment)))?;
-    d.set_item("segment_pixels", PyArray1::from_vec(py, col(|r| r.segment_pixels)))?;
-    d.set_item("path_pixels", PyArray1::from_vec(py, col(|r| r.path_pixels)))?;
+    d.set_item(
+        "segment_pixels",
+        PyArray1::from_vec(py, col(|r| r.segment_pixels)),
+    )?;
+    d.set_item(
+        "path_pixels",
+        PyArray1::from_vec(py, col(|r| r.path_pixels)),
+    )?;
     let bags: Vec<String> = ds.rows.into_iter().map(|r| r.bag).collect();
     d.set_item("bag", bags)?;
     Ok(d.into_any().unbind())
@@ -422,9 +428,9 @@ impl Engine {
     ) -> PyResult<Py<PyAny>> {
         let bags: Vec<PathBuf> = match bag.extract::<PathBuf>() {
             Ok(b) => vec![b],
-            Err(_) => bag.extract().map_err(|_| {
-                PyValueError::new_err("bag must be a path or a list of paths")
-            })?,
+            Err(_) => bag
+                .extract()
+                .map_err(|_| PyValueError::new_err("bag must be a path or a list of paths"))?,
         };
         let settings = ExtractSettings {
             walk: stepp::data::walk::WalkOptions {
@@ -450,7 +456,7 @@ impl Engine {
         });
         let done = report.result(done)?;
         let d = PyDict::new(py);
-        d.set_item("dataset", done.dataset)?;
+        d.set_item("dataset", done.dataset.display().to_string())?;
         d.set_item("rows", done.rows)?;
         d.set_item("new_rows", done.new_rows)?;
         let bags: PyResult<Vec<Bound<'_, PyDict>>> =

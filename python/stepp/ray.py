@@ -213,8 +213,7 @@ def extract_bags(bags: Iterable, out_dir, *, num_gpus: float = 0, num_cpus: floa
     if not ray.is_initialized():
         ray.init()
     n = min(len(bags), workers or _workers_fitting(num_cpus, num_gpus))
-    remote = ray.remote(_Worker).options(num_cpus=num_cpus, num_gpus=num_gpus,
-                                         max_concurrency=2)
+    remote = ray.remote(_Worker)
     token = uuid.uuid4().hex[:8]
     results: Dict[str, dict] = {}
     # the largest bags first: the last to finish are the short ones
@@ -232,7 +231,8 @@ def extract_bags(bags: Iterable, out_dir, *, num_gpus: float = 0, num_cpus: floa
     def start_actor():
         name = f"stepp-extract-{token}-{started[0]}"
         started[0] += 1
-        actors[name] = remote.options(name=name).remote(engine_settings)
+        actors[name] = remote.options(name=name, num_cpus=num_cpus, num_gpus=num_gpus,
+                                      max_concurrency=2).remote(engine_settings)
         starting[actors[name].ready.remote()] = name
 
     def give(name):

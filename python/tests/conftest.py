@@ -63,11 +63,11 @@ def stepp_cli(*args):
 
 @pytest.fixture(scope="session")
 def walks(tmp_path_factory):
-    """Three bags: walk_a (12 frames), walk_b (48 frames, long enough to be killed in) and
+    """Three bags: walk_a (24 frames), walk_b (48 frames, long enough to be killed in) and
     corrupt.mcap (walk_a cut in half)."""
     d = tmp_path_factory.mktemp("walks")
     out = {}
-    for name, frames, seed in (("walk_a", 12, 1), ("walk_b", 48, 2)):
+    for name, frames, seed in (("walk_a", 24, 1), ("walk_b", 48, 2)):
         out[name] = str(d / f"{name}.mcap")
         stepp_cli("synth", "--out", out[name], "--frames", frames, "--size", "64x48",
                   "--seed", seed)

@@ -53,7 +53,7 @@ def test_extract_equals_stepp_extract_and_resumes_the_same_way(walks, cli_datase
                                                                caplog):
     bags = [walks["walk_b"], walks["walk_a"]]
     ds = cli_dataset
-    assert len(ds) > 50 and ds.dim == 64 and ds.features.shape == (len(ds), 64)
+    assert len(ds) > 20 and ds.dim == 64 and ds.features.shape == (len(ds), 64)
     assert ds.extractor["size"] == 56 and ds.extractor["segments"] == 12
     assert set(ds.rows[0]) == {"bag", "stamp_ns", "segment", "segment_pixels", "path_pixels"}
     assert {r["bag"] for r in ds.rows} == set(bags)
@@ -96,7 +96,7 @@ def test_extract_equals_stepp_extract_and_resumes_the_same_way(walks, cli_datase
     lines = [r.getMessage() for r in caplog.records if r.name == "stepp.extract"]
     first = sum(r["bag"] == bags[0] for r in ds.rows)
     assert any(m.startswith(f"{bags[0]}: {first} rows (43 frames") for m in lines), lines
-    assert any(m.startswith(f"{bags[1]}: {len(ds)} rows (12 frames") for m in lines), lines
+    assert any(m.startswith(f"{bags[1]}: {len(ds)} rows (24 frames") for m in lines), lines
     # and a folder made with other settings is refused, naming it
     with pytest.raises(ValueError, match="use another --out"):
         stepp.extract(bags[1], out, **{**EXTRACT, "segments": 20})

@@ -268,7 +268,9 @@ impl ExtractArgs {
         let mut bar: Option<Progress> = None;
         let done = extract(&engine, &bag, &out, &settings, |event| {
             match event {
-                ExtractEvent::Frame { bag, done, total, .. } => {
+                ExtractEvent::Frame {
+                    bag, done, total, ..
+                } => {
                     let bar = bar.get_or_insert_with(|| {
                         Progress::new(&format!("{bag}: frames"), Some(total as u64), false, false)
                     });

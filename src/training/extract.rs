@@ -164,14 +164,12 @@ pub fn extract(
             ..Default::default()
         };
         let paths = crate::data::path::walk_paths(&walk, &cfg)?;
-        let ds = match &mut ds {
-            Some(d) => d,
-            None => {
-                let d = Dataset::open_or_create(out, dim, extractor.clone())?;
-                resumed = d.rows.len();
-                ds.insert(d)
-            }
-        };
+        if ds.is_none() {
+            let d = Dataset::open_or_create(out, dim, extractor.clone())?;
+            resumed = d.rows.len();
+            ds = Some(d);
+        }
+        let set = ds.as_mut().expect("made above");
         let name = b.display().to_string();
         let selected: Vec<u64> = walk
             .image_stamps
@@ -182,19 +180,27 @@ pub fn extract(
             .copied()
             .collect();
         let mut new_frames = 0;
-        extract_walk(engine, &walk, &paths, ds, &name, &selected, |d, total, rows| {
-            new_frames = d;
-            progress(ExtractEvent::Frame {
-                bag: &name,
-                done: d,
-                total,
-                rows,
-            })
-        })?;
+        extract_walk(
+            engine,
+            &walk,
+            &paths,
+            set,
+            &name,
+            &selected,
+            |d, total, rows| {
+                new_frames = d;
+                progress(ExtractEvent::Frame {
+                    bag: &name,
+                    done: d,
+                    total,
+                    rows,
+                })
+            },
+        )?;
         let bag = BagExtracted {
             bag: name,
             new_frames,
-            rows: ds.rows.len(),
+            rows: set.rows.len(),
             outside_odometry: walk.skipped,
         };
         progress(ExtractEvent::Bag(&bag))?;

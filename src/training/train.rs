@@ -549,7 +549,11 @@ impl TrainingSet {
         trained.model.extractor = Some(self.extractor.clone());
         trained.model.save(out)?;
         crate::pictures::save_png(&out.with_extension("loss.png"), &loss_plot(&trained.log)?)?;
-        let st = trained.model.stats.clone().expect("training sets the statistics");
+        let st = trained
+            .model
+            .stats
+            .clone()
+            .expect("training sets the statistics");
         let summary = serde_json::json!({
             "model": out.display().to_string(), "architecture": trained.model.architecture(),
             "train_rows": trained.train_rows, "val_rows": trained.val_rows, "epochs_run": trained.log.len(),
