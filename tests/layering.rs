@@ -1,6 +1,7 @@
 //! The house: the layout shows the pipeline, and the tests keep it that way. No source file
 //! imports a file that imports it back (directly or through others), `gpu/` imports nothing
-//! above it, there is one lock policy, and the README's architecture map names every file.
+//! above it, there is one lock policy, and the architecture map (the book's
+//! docs/src/architecture.md) names every file.
 //! Imports are read from the source text: `crate::a::b`, `super::x`, and a `mod.rs` naming
 //! one of its own child modules (`child::Item`).
 
@@ -324,14 +325,17 @@ fn the_library_never_prints_nor_owns_the_process() {
 }
 
 #[test]
-fn the_readme_architecture_map_names_every_source_file() {
-    let readme =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
-    let start = readme
-        .find("## Architecture")
-        .expect("an Architecture section");
-    let section = &readme[start..];
-    let map = &section[..section[3..].find("\n## ").map_or(section.len(), |i| i + 3)];
+fn the_architecture_map_names_every_source_file() {
+    // The map is the book's architecture chapter's block that opens with `src/`.
+    let chapter = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/src/architecture.md"),
+    )
+    .unwrap();
+    let start = chapter
+        .find("```text\nsrc/\n")
+        .expect("docs/src/architecture.md: a ```text block opening with src/ (the map)")
+        + "```text\n".len();
+    let map = &chapter[start..start + chapter[start..].find("\n```").expect("the map's end")];
     let mut files = vec![];
     rust_files(&src(), &mut files);
     let mut missing = vec![];
@@ -350,16 +354,15 @@ fn the_readme_architecture_map_names_every_source_file() {
     }
     assert!(
         missing.is_empty(),
-        "the README's architecture map does not name: {}",
+        "the architecture map (docs/src/architecture.md) does not name: {}",
         missing.join(", ")
     );
     // and names nothing that is gone (in its src/ part; tests/ names test files)
-    let src_part =
-        &map[map.find("    src/").unwrap_or(0)..map.find("    shaders/").unwrap_or(map.len())];
+    let src_part = &map[..map.find("\nshaders/").unwrap_or(map.len())];
     for word in src_part.split_whitespace() {
         let w = word.trim_matches(|c: char| !(c.is_alphanumeric() || c == '_' || c == '.'));
         if w.ends_with(".rs") && !files.iter().any(|f| f.file_name().is_some_and(|n| n == w)) {
-            panic!("the README's architecture map names {w}, which is not in src/");
+            panic!("the architecture map (docs/src/architecture.md) names {w}, which is not in src/");
         }
     }
 }
