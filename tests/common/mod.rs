@@ -26,6 +26,8 @@ pub enum Need {
     /// An adapter with cooperative matrices of a shape the coop kernels take (lavapipe 26
     /// in the Debian sid root `scripts/test` makes, or a real GPU).
     CoopMatrix,
+    /// mdBook, to build the book (docs/): `mdbook` on PATH or `STEPP_MDBOOK`.
+    Mdbook,
 }
 
 impl Need {
@@ -37,6 +39,7 @@ impl Need {
             Need::OnnxRuntime => "STEPP_REQUIRE_ORT",
             Need::Cyclone => "STEPP_REQUIRE_CYCLONE",
             Need::CoopMatrix => "STEPP_REQUIRE_COOP",
+            Need::Mdbook => "STEPP_REQUIRE_MDBOOK",
         }
     }
 }
