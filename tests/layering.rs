@@ -362,7 +362,9 @@ fn the_architecture_map_names_every_source_file() {
     for word in src_part.split_whitespace() {
         let w = word.trim_matches(|c: char| !(c.is_alphanumeric() || c == '_' || c == '.'));
         if w.ends_with(".rs") && !files.iter().any(|f| f.file_name().is_some_and(|n| n == w)) {
-            panic!("the architecture map (docs/src/architecture.md) names {w}, which is not in src/");
+            panic!(
+                "the architecture map (docs/src/architecture.md) names {w}, which is not in src/"
+            );
         }
     }
 }
