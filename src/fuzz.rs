@@ -499,6 +499,7 @@ fn cdr_seeds() -> Vec<Vec<u8>> {
                     stamp_ns: 0,
                 }],
                 header.stamp_ns,
+                &header.frame_id,
             ),
         ),
     ];

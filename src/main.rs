@@ -4,8 +4,9 @@
 
 mod cli;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use cli::{image, offline, robot, tools};
+use stepp::robot::ros::args::RosArgs;
 
 #[derive(Parser)]
 #[command(
@@ -74,9 +75,69 @@ enum Command {
     Tune(tools::TuneArgs),
 }
 
+/// The command line, and what its `--ros-args` said (rcl's grammar; for `node` and
+/// `play`). For `node`, parameters from `-p` and params files become the flags they stand
+/// for, unless the flag itself is given, and the whole is parsed again (cli/ros.rs).
+fn parse() -> stepp::Result<(Cli, RosArgs, Option<robot::NodeRos>)> {
+    let argv: Vec<String> = std::env::args().collect();
+    let (mine, ros_argv) = stepp::robot::ros::args::split(&argv);
+    let ros = stepp::robot::ros::args::parse(&ros_argv)?;
+    // the subcommand: the first argument that is neither a global flag nor its value
+    let mut sub = None;
+    let mut it = mine.iter().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--adapter" => {
+                it.next();
+            }
+            a if a.starts_with('-') => {}
+            a => {
+                sub = Some(a);
+                break;
+            }
+        }
+    }
+    if sub != Some("node") {
+        let cli = Cli::parse_from(&mine);
+        if !ros_argv.is_empty() && !matches!(cli.command, Command::Play(_)) {
+            return Err(stepp::Error::Config(
+                "--ros-args is for `stepp node` and `stepp play`".into(),
+            ));
+        }
+        return Ok((cli, ros, None));
+    }
+    // first with nothing required: the flags given, and the parameters' names
+    let relaxed = Cli::command().mut_subcommand("node", |c| c.mut_args(|a| a.required(false)));
+    let m = relaxed.clone().get_matches_from(&mine);
+    let node_cmd = relaxed.find_subcommand("node").unwrap().clone();
+    let specs = cli::ros::specs(&node_cmd);
+    if let Some(("node", n)) = m.subcommand() {
+        if n.get_flag("print_params_file") {
+            print!("{}", cli::ros::params_file(&specs));
+            std::process::exit(0);
+        }
+        let argv = cli::ros::merge(&mine, n, &specs, &ros)?;
+        let m = Cli::command().get_matches_from(&argv);
+        let cli = Cli::from_arg_matches(&m).unwrap_or_else(|e| e.exit());
+        let n = m.subcommand_matches("node").unwrap();
+        let declared = cli::ros::declared(n, &specs);
+        return Ok((cli, ros.clone(), Some(robot::NodeRos { args: ros, declared })));
+    }
+    Ok((Cli::parse_from(&mine), ros, None))
+}
+
 fn main() {
-    let cli = Cli::parse();
     cli::logger::install();
+    let (cli, ros, node_ros) = match parse() {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("error: {e}");
+            std::process::exit(1);
+        }
+    };
+    if let Some(l) = ros.log_level {
+        log::set_max_level(l.filter());
+    }
     cli::progress::set_quiet(cli.quiet);
     let result = match cli.command {
         Command::Adapters => tools::adapters(&cli.adapter),
@@ -93,8 +154,8 @@ fn main() {
         Command::Train(a) => a.run(&cli.adapter),
         Command::Eval(a) => a.run(&cli.adapter),
         Command::Run(a) => a.run(&cli.adapter),
-        Command::Node(a) => a.run(&cli.adapter),
-        Command::Play(a) => a.run(),
+        Command::Node(a) => a.run(&cli.adapter, node_ros.expect("node's parameters")),
+        Command::Play(a) => a.run(&ros),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
         Command::Tune(a) => tools::tune(&cli.adapter, &a),

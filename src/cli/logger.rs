@@ -17,6 +17,8 @@ impl log::Log for Stderr {
         if !self.enabled(r.metadata()) {
             return;
         }
+        // a running node's records go to its /rosout too
+        stepp::robot::ros::rosout::forward(r);
         match r.level() {
             log::Level::Error => eprintln!("error: {}", r.args()),
             log::Level::Warn => eprintln!("warning: {}", r.args()),

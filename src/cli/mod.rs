@@ -9,6 +9,7 @@ pub mod logger;
 pub mod offline;
 pub mod progress;
 pub mod robot;
+pub mod ros;
 pub mod signals;
 pub mod tools;
 

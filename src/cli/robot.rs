@@ -14,7 +14,9 @@ use stepp::robot::network::NetworkOptions;
 use stepp::robot::pipeline::{Pipeline, RunConfig};
 use stepp::robot::play::{PlayOptions, play};
 use stepp::robot::runner::{RunOptions, run_bag};
-use stepp::robot::writer::{CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, GRID_MAP_TOPIC, OVERLAY_TOPIC};
+use stepp::robot::ros::args::RosArgs;
+use stepp::robot::ros::node::RosSetup;
+use stepp::robot::ros::params::{Declared, LiveSettings};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -146,22 +148,29 @@ impl DepthCameraArgs {
 /// ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (Jazzy) are honoured, `--localhost` forces it.
 #[derive(clap::Args)]
 pub struct Ros2Args {
-    /// The node's name (default: stepp for the node, stepp_play for play).
+    /// The node's name (default: stepp for the node, stepp_play for play; `--ros-args -r
+    /// __node:=NAME` overrides it).
     #[arg(long)]
     pub node_name: Option<String>,
-    /// The node's namespace (relative topic names resolve in it).
+    /// The node's namespace (relative topic names resolve in it; `-r __ns:=/NS` overrides).
     #[arg(long, default_value = "/")]
     pub namespace: String,
     /// Discover and talk on 127.0.0.1 only (as ROS_LOCALHOST_ONLY=1).
     #[arg(long)]
     pub localhost: bool,
+    /// The ROS 2 distribution to introduce the node as: humble or jazzy (default:
+    /// ROS_DISTRO, else jazzy). They differ in the entity ids `ros2 node list` reads.
+    #[arg(long)]
+    pub ros_distro: Option<String>,
 }
 
 impl Ros2Args {
-    fn options(&self, default_name: &str) -> Result<NetworkOptions> {
+    fn options(&self, default_name: &str, ros: &RosArgs) -> Result<NetworkOptions> {
         let name = self.node_name.as_deref().unwrap_or(default_name);
-        let mut o = NetworkOptions::from_env(name, &self.namespace)?;
+        let mut o =
+            NetworkOptions::from_env_as(name, &self.namespace, self.ros_distro.as_deref())?;
         o.localhost_only |= self.localhost;
+        o.remaps = ros.remaps.clone();
         Ok(o)
     }
 }
@@ -191,20 +200,32 @@ pub struct NodeArgs {
     /// Pinhole intrinsics instead of CameraInfo: "fx fy cx cy width height".
     #[arg(long)]
     pub intrinsics: Option<String>,
-    #[arg(long, default_value = COST_TOPIC)]
+    /// The cost image (sensor_msgs/Image 32FC1, the camera's frame; ~/camera_info beside it).
+    #[arg(long, default_value = "~/cost")]
     pub cost_topic: String,
-    #[arg(long, default_value = CLOUD_TOPIC)]
+    /// The remembered cost pointcloud (PointCloud2, the odometry's frame or map_frame).
+    #[arg(long, default_value = "~/cloud")]
     pub cloud_topic: String,
-    #[arg(long, default_value = COSTMAP_TOPIC)]
+    /// The rolling costmap (nav_msgs/OccupancyGrid, latched, for Nav2's StaticLayer).
+    #[arg(long, default_value = "~/costmap")]
     pub costmap_topic: String,
     /// grid_map_msgs/GridMap of the costmap's window (layers cost, observations).
-    #[arg(long, default_value = GRID_MAP_TOPIC)]
+    #[arg(long, default_value = "~/grid_map")]
     pub grid_map_topic: String,
-    #[arg(long, default_value = OVERLAY_TOPIC)]
+    /// The cost over the camera image (PNG CompressedImage), while `overlay` is on.
+    #[arg(long, default_value = "~/overlay")]
     pub overlay_topic: String,
-    /// Also publish the cost blended over the camera image (PNG CompressedImage).
+    /// Also publish the cost blended over the camera image (PNG CompressedImage); live.
     #[arg(long)]
     pub overlay: bool,
+    /// The traversability threshold the overlay is drawn at, a cost in [0, 1] (default:
+    /// the cost mode's, 0.35; upstream 0.2); live.
+    #[arg(long)]
+    pub threshold: Option<f32>,
+    /// Publish the cloud and maps in this frame (e.g. map), through TF from the
+    /// odometry's frame (default: the odometry's own frame).
+    #[arg(long)]
+    pub map_frame: Option<String>,
     /// TOML: tolerance_ms and a [cloud] table, as for `stepp run`.
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -215,7 +236,7 @@ pub struct NodeArgs {
     /// How long a paired image may wait for odometry/TF to reach its stamp, ms.
     #[arg(long, default_value_t = 500.0, value_parser = super::non_negative)]
     pub wait_ms: f64,
-    /// Seconds between status lines.
+    /// Seconds between status lines; live.
     #[arg(long, default_value_t = 5.0, value_parser = super::positive)]
     pub status_s: f64,
     /// Exit after publishing this many frames.
@@ -234,60 +255,29 @@ pub struct NodeArgs {
     #[command(flatten)]
     pub ros: Ros2Args,
     /// With --adapt: the camera's height above the ground, m (the future path is the
-    /// camera's path moved down by it).
+    /// camera's path moved down by it; default: from TF, ground_frame to the camera).
     #[arg(long, value_parser = super::positive)]
     pub camera_height: Option<f64>,
+    /// With --adapt and no --camera-height: the frame on the ground under the robot (REP
+    /// 120's base_footprint), the camera's height above it read from TF.
+    #[arg(long, default_value = "base_footprint")]
+    pub ground_frame: String,
     #[command(flatten)]
     pub adapt: super::adapt::AdaptArgs,
-    /// ROS's own arguments, as a launch file passes them: `--ros-args -p use_sim_time:=true`
-    /// is understood; others are refused by name.
-    #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true, value_name = "ARGS")]
-    pub ros_args: Vec<String>,
+    /// Print the params file of every parameter with its default and description (what
+    /// config/stepp.yaml holds), and exit.
+    #[arg(long)]
+    pub print_params_file: bool,
 }
 
-/// `-p use_sim_time:=true` (and `--param`) from ROS's arguments.
-fn sim_time_from_ros_args(args: &[String]) -> Result<Option<bool>> {
-    let mut found = None;
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "-p" | "--param" => {
-                let Some(kv) = it.next() else {
-                    return Err(stepp::Error::Config(format!(
-                        "--ros-args: {a} needs name:=value"
-                    )));
-                };
-                match kv.split_once(":=") {
-                    Some(("use_sim_time", v)) => {
-                        found = Some(match v {
-                            "true" | "True" | "1" => true,
-                            "false" | "False" | "0" => false,
-                            other => {
-                                return Err(stepp::Error::Config(format!(
-                                    "--ros-args: use_sim_time:={other} must be true or false"
-                                )));
-                            }
-                        })
-                    }
-                    _ => {
-                        return Err(stepp::Error::Config(format!(
-                            "--ros-args: parameter '{kv}' is not one stepp node has (use_sim_time)"
-                        )));
-                    }
-                }
-            }
-            other => {
-                return Err(stepp::Error::Config(format!(
-                    "--ros-args: '{other}' is not understood (only -p use_sim_time:=true|false)"
-                )));
-            }
-        }
-    }
-    Ok(found)
+/// What `--ros-args` brought and the parameters as resolved (main parses them).
+pub struct NodeRos {
+    pub args: RosArgs,
+    pub declared: Vec<Declared>,
 }
 
 impl NodeArgs {
-    pub fn run(self, adapter: &Option<String>) -> Result<()> {
+    pub fn run(self, adapter: &Option<String>, ros: NodeRos) -> Result<()> {
         let run_cfg = match &self.config {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
@@ -298,17 +288,13 @@ impl NodeArgs {
             ..Default::default()
         }
         .options()?;
-        let net = self.ros.options("stepp")?;
+        let net = self.ros.options("stepp", &ros.args)?;
         let stop = stop_on_signals();
-        let adapt = match (self.adapt.adapt, self.camera_height) {
-            (false, _) => None,
-            (true, None) => {
-                return Err(stepp::Error::Config(
-                    "--adapt needs --camera-height (the camera's height above the ground, m)"
-                        .into(),
-                ));
-            }
-            (true, Some(h)) => Some(self.adapt.config(h, true)),
+        // without --camera-height the height comes from TF once the node runs: checked
+        // here with a stand-in (it only has to be positive)
+        let adapt = match self.adapt.adapt {
+            false => None,
+            true => Some(self.adapt.config(self.camera_height.unwrap_or(1.0), true)),
         };
         if let Some(c) = &adapt {
             c.check()?;
@@ -320,8 +306,42 @@ impl NodeArgs {
                 start,
                 untrained,
                 extractor: super::adapt::extractor(&engine),
+                ground_frame: match self.camera_height {
+                    Some(_) => None,
+                    None => Some(self.ground_frame.clone()),
+                },
             }),
             _ => None,
+        };
+        let threshold = self
+            .threshold
+            .unwrap_or_else(|| engine.config().cost.threshold());
+        if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
+            return Err(stepp::Error::Config(format!(
+                "--threshold {threshold} must be a cost in [0, 1]"
+            )));
+        }
+        let mut declared = ros.declared;
+        for d in &mut declared {
+            if d.descriptor.name == "threshold" {
+                d.value = stepp::robot::ros::params::Value::Double(threshold as f64);
+            }
+        }
+        let setup = RosSetup {
+            declared,
+            live: Arc::new(LiveSettings::new(
+                threshold,
+                self.overlay,
+                self.status_s,
+                adapt.is_some(),
+            )),
+            adapting: adapt.is_some(),
+            rosout: ros.args.rosout != Some(false),
+            log_level: ros
+                .args
+                .log_level
+                .unwrap_or(stepp::robot::ros::args::LogLevel::Info),
+            warnings: ros.args.warnings.clone(),
         };
         let opts = NodeOptions {
             camera_info_topic: self
@@ -347,10 +367,11 @@ impl NodeArgs {
             extrinsic: walk.extrinsic,
             max_frames: self.frames,
             foxglove: self.foxglove,
-            use_sim_time: self.use_sim_time
-                || sim_time_from_ros_args(&self.ros_args)? == Some(true),
+            use_sim_time: self.use_sim_time,
             failure_limit: self.max_failures,
             adapt,
+            map_frame: self.map_frame.clone(),
+            ros: Some(setup),
             ..NodeOptions::with_topics(&self.image_topic, &self.depth_topic, &self.odom_topic)
         };
         let s = run_node(engine, run_cfg, net, opts, stop, &|line: &str| {
@@ -425,11 +446,16 @@ pub struct PlayArgs {
 }
 
 impl PlayArgs {
-    pub fn run(self) -> Result<()> {
+    pub fn run(self, ros: &RosArgs) -> Result<()> {
+        if !ros.overrides.files.is_empty() || !ros.overrides.rules.is_empty() {
+            return Err(stepp::Error::Config(
+                "stepp play has no parameters: --ros-args takes only -r remap rules here".into(),
+            ));
+        }
         let stop = stop_on_signals();
         let s = play(
             &self.bag,
-            self.ros.options("stepp_play")?,
+            self.ros.options("stepp_play", ros)?,
             &PlayOptions {
                 rate: self.rate,
                 looped: self.looped,

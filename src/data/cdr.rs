@@ -89,6 +89,12 @@ impl<'a> CdrReader<'a> {
     pub fn f64(&mut self) -> Result<f64> {
         Ok(f64::from_le_bytes(self.fixed::<8>()?))
     }
+    pub fn i64(&mut self) -> Result<i64> {
+        Ok(i64::from_le_bytes(self.fixed::<8>()?))
+    }
+    pub fn u64(&mut self) -> Result<u64> {
+        Ok(u64::from_le_bytes(self.fixed::<8>()?))
+    }
 
     pub fn string(&mut self) -> Result<String> {
         let n = self.u32()? as usize;
@@ -178,6 +184,16 @@ impl CdrWriter {
         self
     }
     pub fn f64(&mut self, v: f64) -> &mut Self {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+    pub fn i64(&mut self, v: i64) -> &mut Self {
+        self.align(8);
+        self.buf.extend_from_slice(&v.to_le_bytes());
+        self
+    }
+    pub fn u64(&mut self, v: u64) -> &mut Self {
         self.align(8);
         self.buf.extend_from_slice(&v.to_le_bytes());
         self

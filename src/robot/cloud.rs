@@ -350,10 +350,11 @@ impl TerrainMemory {
     }
 }
 
-/// `sensor_msgs/PointCloud2` (x, y, z, intensity = cost; float32) in `odom`, CDR encoded.
-pub fn pointcloud2(points: &[CostPoint], stamp_ns: u64) -> Vec<u8> {
+/// `sensor_msgs/PointCloud2` (x, y, z, intensity = cost; float32) in `frame` (the
+/// odometry's), CDR encoded.
+pub fn pointcloud2(points: &[CostPoint], stamp_ns: u64, frame: &str) -> Vec<u8> {
     let mut w = crate::data::cdr::CdrWriter::default();
-    crate::data::messages::write_time(&mut w, stamp_ns).string("odom");
+    crate::data::messages::write_time(&mut w, stamp_ns).string(frame);
     w.u32(1).u32(points.len() as u32);
     w.u32(4);
     for (i, name) in ["x", "y", "z", "intensity"].iter().enumerate() {

@@ -1,5 +1,6 @@
 //! A costmap for planners (beyond the paper): the terrain memory as a robot-centred rolling
-//! grid, `nav_msgs/OccupancyGrid` in `odom` (cost 0-100, -1 unknown), the form Nav2's
+//! grid, `nav_msgs/OccupancyGrid` in the odometry's frame (or `map_frame`; cost 0-100, -1
+//! unknown), the form Nav2's
 //! costmap layers and most planners consume, and the same window as
 //! `grid_map_msgs/GridMap` (layers `cost` in [0, 1], NaN unknown, and `observations`), the
 //! form grid_map and elevation_mapping consumers read. The grid's cells are fixed in `odom`
@@ -108,10 +109,11 @@ impl Grid {
         )
     }
 
-    /// The grid as `nav_msgs/OccupancyGrid` CDR, frame `odom`, stamped with the image.
-    pub fn encode(&self, stamp_ns: u64) -> Vec<u8> {
+    /// The grid as `nav_msgs/OccupancyGrid` CDR in `frame` (the odometry's, or
+    /// `map_frame`), stamped with the image.
+    pub fn encode(&self, stamp_ns: u64, frame: &str) -> Vec<u8> {
         let mut w = CdrWriter::default();
-        write_time(&mut w, stamp_ns).string("odom");
+        write_time(&mut w, stamp_ns).string(frame);
         write_time(&mut w, stamp_ns); // map_load_time
         w.f32(self.resolution as f32)
             .u32(self.width)
@@ -123,17 +125,17 @@ impl Grid {
         w.buf
     }
 
-    /// The grid as `grid_map_msgs/GridMap` CDR, frame `odom`, stamped with the image: the
+    /// The grid as `grid_map_msgs/GridMap` CDR in `frame`, stamped with the image: the
     /// same window, pose at its centre, layers `cost` (NaN unknown; the only basic layer,
     /// so grid_map treats unseen cells as invalid) and `observations`. Stored the way
     /// grid_map's converter writes and insists on reading back: column-major (Eigen's
     /// order), dim[0] "column_index", dim[1] "row_index", `data[c * rows + r]`, with rows
     /// along x and columns along y, and index (0, 0) the cell at max x, max y.
-    pub fn grid_map(&self, stamp_ns: u64) -> Vec<u8> {
+    pub fn grid_map(&self, stamp_ns: u64, frame: &str) -> Vec<u8> {
         let (rows, cols) = (self.width, self.height);
         let (length_x, length_y) = (rows as f64 * self.resolution, cols as f64 * self.resolution);
         let mut w = CdrWriter::default();
-        write_time(&mut w, stamp_ns).string("odom");
+        write_time(&mut w, stamp_ns).string(frame);
         w.f64(self.resolution).f64(length_x).f64(length_y);
         w.f64(self.origin_x + length_x / 2.0)
             .f64(self.origin_y + length_y / 2.0)

@@ -18,16 +18,16 @@ use std::time::{Duration, Instant};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 
 use super::adapt::{AdaptConfig, AdaptStatus, Adaptation};
-use super::costmap::{GRID_MAP_SCHEMA, OCCUPANCY_GRID_SCHEMA};
+use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, RunConfig, percentile};
 use super::queue::FrameQueue;
+use super::ros::diagnostics::Snapshot;
+use super::ros::names::private;
+use super::ros::node::{RosNode, RosSetup, camera_info, in_output_frame};
 use super::world::{INPUTS, Input, Placed, World, WorldOptions, image_schema};
-use super::writer::{
-    ADAPT_TOPIC, CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, FrameMessages, GRID_MAP_TOPIC,
-    OVERLAY_TOPIC, POINTCLOUD2_SCHEMA, adapt_message,
-};
+use super::writer::{FrameMessages, POINTCLOUD2_SCHEMA, adapt_message};
 use crate::autoencoder::Autoencoder;
 use crate::data::cdr::CdrReader;
 use crate::data::geometry::{Camera, Rigid};
@@ -77,6 +77,11 @@ pub struct NodeOptions {
     pub failure_limit: usize,
     /// Online adaptation (`--adapt`), and `/stepp/adapt` with it.
     pub adapt: Option<NodeAdapt>,
+    /// Publish the cloud and maps in this frame (through TF from the odometry's frame)
+    /// instead of the odometry's own.
+    pub map_frame: Option<String>,
+    /// The node's parameters and reporting (None: its live settings' values only).
+    pub ros: Option<RosSetup>,
 }
 
 /// What the node adapts with: the settings, the model the engine runs at the start
@@ -88,6 +93,9 @@ pub struct NodeAdapt {
     pub start: Autoencoder,
     pub untrained: bool,
     pub extractor: serde_json::Value,
+    /// Take the camera's height above the ground from TF, this frame (REP 120's
+    /// `base_footprint`) to the camera's, instead of `config`'s (`--camera-height`).
+    pub ground_frame: Option<String>,
 }
 
 impl NodeOptions {
@@ -121,11 +129,11 @@ impl NodeOptions {
             camera_info_topic: Self::camera_info_beside(image),
             depth_camera_info_topic: Self::camera_info_beside(depth),
             odom_topic: odom.into(),
-            cost_topic: COST_TOPIC.into(),
-            cloud_topic: CLOUD_TOPIC.into(),
-            costmap_topic: COSTMAP_TOPIC.into(),
-            grid_map_topic: GRID_MAP_TOPIC.into(),
-            overlay_topic: OVERLAY_TOPIC.into(),
+            cost_topic: private("cost"),
+            cloud_topic: private("cloud"),
+            costmap_topic: private("costmap"),
+            grid_map_topic: private("grid_map"),
+            overlay_topic: private("overlay"),
             overlay: false,
             queue_depth: 1,
             wait_ms: 500.0,
@@ -138,6 +146,8 @@ impl NodeOptions {
             use_sim_time: false,
             failure_limit: DEFAULT_FAILURE_LIMIT,
             adapt: None,
+            map_frame: None,
+            ros: None,
         }
     }
 
@@ -216,11 +226,12 @@ struct Outputs {
     grid_map: RawWriter,
     overlay: Option<RawWriter>,
     adapt: Option<RawWriter>,
-    /// cost, overlay, cloud, costmap, grid_map, adapt
-    topics: [String; 6],
+    camera_info: RawWriter,
+    /// cost, overlay, cloud, costmap, grid_map, adapt, camera_info
+    topics: [String; 7],
     /// Messages dropped because a reader left the writer's window unacknowledged, by
     /// topic (in `topics`' order).
-    undelivered: [std::sync::atomic::AtomicUsize; 6],
+    undelivered: [std::sync::atomic::AtomicUsize; 7],
 }
 
 impl Outputs {
@@ -231,28 +242,35 @@ impl Outputs {
             // planners read maps latched, as Nav2's StaticLayer does: the newest at once
             costmap: net.writer(&opts.costmap_topic, OCCUPANCY_GRID_SCHEMA, Qos::LatestMap)?,
             grid_map: net.writer(&opts.grid_map_topic, GRID_MAP_SCHEMA, Qos::LatestMap)?,
-            overlay: match opts.overlay {
-                true => Some(net.writer(
-                    &opts.overlay_topic,
-                    CompressedImage::SCHEMA,
-                    Qos::Reliable(10),
-                )?),
-                false => None,
-            },
+            // always there: `overlay` can be switched on while the node runs
+            overlay: Some(net.writer(
+                &opts.overlay_topic,
+                CompressedImage::SCHEMA,
+                Qos::Reliable(10),
+            )?),
             // one message per frame, as the cost image it describes
             adapt: match opts.adapt {
-                Some(_) => {
-                    Some(net.writer(ADAPT_TOPIC, DiagnosticArray::SCHEMA, Qos::Reliable(10))?)
-                }
+                Some(_) => Some(net.writer(
+                    &private("adapt"),
+                    DiagnosticArray::SCHEMA,
+                    Qos::Reliable(10),
+                )?),
                 None => None,
             },
+            // beside the cost image (image_transport's convention), same stamp
+            camera_info: net.writer(
+                &camera_info_beside(&opts.cost_topic),
+                CameraInfo::SCHEMA,
+                Qos::Reliable(10),
+            )?,
             topics: [
-                opts.cost_topic.clone(),
-                opts.overlay_topic.clone(),
-                opts.cloud_topic.clone(),
-                opts.costmap_topic.clone(),
-                opts.grid_map_topic.clone(),
-                ADAPT_TOPIC.to_string(),
+                net.resolve(&opts.cost_topic)?,
+                net.resolve(&opts.overlay_topic)?,
+                net.resolve(&opts.cloud_topic)?,
+                net.resolve(&opts.costmap_topic)?,
+                net.resolve(&opts.grid_map_topic)?,
+                net.resolve(&private("adapt"))?,
+                net.resolve(&camera_info_beside(&opts.cost_topic))?,
             ],
             undelivered: Default::default(),
         })
@@ -261,8 +279,9 @@ impl Outputs {
     /// Every message of a frame; those a stalled subscriber's full window dropped are
     /// counted by topic (and said once per topic).
     fn publish(&self, m: FrameMessages) -> Result<()> {
-        let [cost_t, overlay_t, cloud_t, costmap_t, grid_map_t, adapt_t] = &self.topics;
+        let [cost_t, overlay_t, cloud_t, costmap_t, grid_map_t, adapt_t, info_t] = &self.topics;
         let out = [
+            (Some(&self.camera_info), m.camera_info, info_t, 6),
             (Some(&self.cost), Some(m.cost), cost_t, 0),
             (self.overlay.as_ref(), m.overlay, overlay_t, 1),
             (Some(&self.cloud), Some(m.cloud), cloud_t, 2),
@@ -362,6 +381,8 @@ impl Clock {
 struct Gaps {
     last: HashMap<(Input, ros2_client::dds::rustdds::GUID), i64>,
     lost: usize,
+    /// Messages taken per input (the diagnostics' input rates).
+    taken: BTreeMap<Input, usize>,
 }
 
 /// Publishers remembered for gap counting at most (publishers come and go).
@@ -369,6 +390,7 @@ const GAP_WRITERS_KEPT: usize = 64;
 
 impl Gaps {
     fn saw(&mut self, input: Input, writer: ros2_client::dds::rustdds::GUID, seq: i64) {
+        *self.taken.entry(input).or_default() += 1;
         if !self.last.contains_key(&(input, writer)) && self.last.len() >= GAP_WRITERS_KEPT {
             self.last.clear();
         }
@@ -402,6 +424,17 @@ pub fn run_node(
         false => None,
     };
     let outputs = Outputs::open(&net, &opts)?;
+    let setup = opts.ros.clone().unwrap_or_else(|| {
+        let threshold = engine.config().cost.threshold();
+        let status_s = opts.status_every.as_secs_f64();
+        RosSetup::minimal(threshold, opts.overlay, status_s, opts.adapt.is_some())
+    });
+    let ros = RosNode::open(&net, setup)?;
+    let said = |line: &str| {
+        say(line);
+        ros.info(line);
+    };
+    let say: &(dyn Fn(&str) + Sync) = &said;
     let view = start_view(&opts, say)?;
     let mut poll = Poll::new().map_err(|e| Error::Network(format!("mio poll: {e}")))?;
     for (i, (_, r)) in readers.iter_mut().enumerate() {
@@ -415,8 +448,10 @@ pub fn run_node(
             .map_err(|e| Error::Network(format!("registering the /clock reader: {e}")))?;
     }
     say(&announcement(&net, &opts));
+    let mut world = World::new(opts.world((config.tolerance_ms * 1e6) as u64));
+    world.map_frame = opts.map_frame.clone();
     let node = Node {
-        world: Mutex::new(World::new(opts.world((config.tolerance_ms * 1e6) as u64))),
+        world: Mutex::new(world),
         frames: FrameQueue::new(opts.queue_depth),
         // two encoded frames may wait for the publisher; older ones are dropped
         messages: FrameQueue::new(2),
@@ -435,8 +470,8 @@ pub fn run_node(
         outputs,
         view,
         net,
+        ros,
     };
-    let threshold = engine.config().cost.threshold();
     let mut engine = Some(engine);
     std::thread::scope(|scope| -> Result<NodeSummary> {
         let node = &node;
@@ -458,14 +493,17 @@ pub fn run_node(
                 node.tick_clock(r);
             }
             node.receive_all(&readers, &mut gaps);
-            // The pipeline needs the camera model: it starts once CameraInfo is known.
+            node.ros.spin(|| node.snapshot(&gaps));
+            // The pipeline needs the camera model (and, adapting, the camera's height
+            // above the ground): it starts once CameraInfo (and TF) is known.
             if pipeline.is_none()
                 && let Some(cam) = hold(&node.world).camera.clone()
+                && let Some(adapt_config) = node.adapt_config(&mut lines, say)
             {
                 let mut p = Pipeline::new(engine.take().unwrap(), cam.clone(), config.clone());
-                if let Some(a) = &node.opts.adapt {
+                if let (Some(a), Some(c)) = (&node.opts.adapt, adapt_config) {
                     match Adaptation::new(
-                        a.config.clone(),
+                        c,
                         cam,
                         &a.start,
                         a.untrained,
@@ -476,8 +514,8 @@ pub fn run_node(
                     }
                 }
                 let p = Arc::new(p);
-                let (w, overlay) = (p.clone(), node.opts.overlay);
-                workers.push(scope.spawn(move || node.engine_thread(&w, overlay, threshold)));
+                let w = p.clone();
+                workers.push(scope.spawn(move || node.engine_thread(&w)));
                 workers.push(scope.spawn(move || node.publisher_thread()));
                 pipeline = Some(p);
             }
@@ -525,6 +563,8 @@ struct Node {
     outputs: Outputs,
     view: Option<LiveView>,
     net: Network,
+    /// Parameters, `/rosout`, `/diagnostics`.
+    ros: RosNode,
 }
 
 impl Node {
@@ -570,18 +610,26 @@ impl Node {
     /// The engine's thread: the oldest waiting frame (the newest, at depth 1) through the
     /// pipeline, its messages encoded and handed to the publisher; a failed frame is
     /// counted and skipped.
-    fn engine_thread(&self, pipeline: &Pipeline, overlay: bool, threshold: f32) {
+    fn engine_thread(&self, pipeline: &Pipeline) {
         while let Some(p) = self.frames.take(None) {
             let (f, h) = (&p.frame, &p.header);
+            // the live parameters, as they stand for this frame
+            let live = &self.ros.live;
+            pipeline.set_learning(live.adapt());
             let encoded = pipeline.process(f).and_then(|(cost, cloud)| {
-                let grid = pipeline.costmap(f, &cloud);
+                let (frame, map_t_odom) = &p.output_frame;
+                let base = f.base_pose.translation;
+                let (cloud, base) = in_output_frame(cloud, base, map_t_odom.as_ref());
+                let grid = Grid::from_points(&cloud, base, &pipeline.config.costmap);
                 let mut m = FrameMessages::encode(
                     h,
-                    overlay.then_some((&f.rgb, threshold)),
+                    frame,
+                    live.overlay().then_some((&f.rgb, live.threshold())),
                     &cost,
                     &cloud,
                     &grid,
                 )?;
+                m.camera_info = Some(camera_info(&pipeline.camera, h));
                 let adapt = pipeline.adaptation().map(|a| {
                     let st = a.status();
                     m.adapt = Some(adapt_message(h, &st, cost.model, a.knows(cost.model)));
@@ -609,6 +657,75 @@ impl Node {
         self.messages.close();
         if hold(&self.progress).fatal.is_some() {
             self.done.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// The counters `/diagnostics` reports, now.
+    fn snapshot(&self, gaps: &Gaps) -> Snapshot {
+        let world = hold(&self.world);
+        let p = hold(&self.progress);
+        let topic = |i: Input| {
+            let t = world.opts.topic(i);
+            self.net.resolve(t).unwrap_or_else(|_| t.to_string())
+        };
+        Snapshot {
+            inputs: gaps.taken.iter().map(|(i, n)| (topic(*i), *n)).collect(),
+            images_in: world.counts.images_in,
+            published: p.published,
+            dropped: self.frames.dropped(),
+            lost_in_dds: gaps.lost,
+            skipped: world.counts.skipped.clone(),
+            failed: p.failures.by_reason.clone(),
+            latencies_ms: p.latencies_ms.iter().copied().collect(),
+            adapt: p.adapt.clone(),
+            adapt_on: self.ros.live.adapt(),
+        }
+    }
+
+    /// The adaptation's settings once they can be had: Some(None) without `--adapt`;
+    /// with a ground frame (no `--camera-height`), None until TF gives the camera's
+    /// height above it (REP 120's `base_footprint` is the robot's projection on the
+    /// ground), said once while it waits.
+    fn adapt_config(
+        &self,
+        lines: &mut Lines,
+        say: &(dyn Fn(&str) + Sync),
+    ) -> Option<Option<AdaptConfig>> {
+        let Some(a) = &self.opts.adapt else {
+            return Some(None);
+        };
+        let Some(ground) = &a.ground_frame else {
+            return Some(Some(a.config.clone()));
+        };
+        let world = hold(&self.world);
+        let image = world.image_frame()?.to_string();
+        let t = world.newest(Input::Image)?;
+        match world.lookup(ground, &image, t) {
+            Some(g) if g.translation.z > 0.0 => {
+                let mut c = a.config.clone();
+                c.path.camera_height = g.translation.z;
+                say(&format!(
+                    "adaptation: the camera ('{image}') is {:.3} m above the ground ('{ground}', from TF)",
+                    g.translation.z
+                ));
+                Some(Some(c))
+            }
+            found => {
+                if lines.said.insert("camera height".into()) {
+                    say(&format!(
+                        "waiting: {} for the camera's height above the ground, which \
+                         adaptation needs (--camera-height gives it instead)",
+                        match found {
+                            Some(g) => format!(
+                                "TF puts the camera ('{image}') {:.3} m above '{ground}', not above it",
+                                g.translation.z
+                            ),
+                            None => format!("no TF from '{ground}' to the camera's frame '{image}'"),
+                        }
+                    ));
+                }
+                None
+            }
         }
     }
 
@@ -799,7 +916,7 @@ impl Lines {
         if self.started.elapsed() >= Duration::from_secs(3) {
             say_waiting(&hold(&node.world), &node.net, &mut self.said, say);
         }
-        if self.status.due(node.opts.status_every) {
+        if self.status.due(node.ros.live.status_every()) {
             self.status.say(node, gaps, &mut self.said, say);
         }
     }

@@ -11,6 +11,7 @@ pub mod network;
 pub mod pipeline;
 pub mod play;
 pub mod queue;
+pub mod ros;
 pub mod runner;
 pub mod source;
 pub mod sync;

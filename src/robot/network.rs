@@ -5,16 +5,21 @@
 //! code that writes `stepp run`'s MCAP.
 
 use std::net::{IpAddr, Ipv4Addr};
+use std::sync::Mutex;
 use std::time::Duration;
 
 use ros2_client::dds::rustdds;
-use ros2_client::{MessageTypeName, Name, NodeName, NodeOptions};
 use rustdds::bytes::Bytes;
 use rustdds::no_key::{Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
 use rustdds::policy::{Durability, History, Reliability, ResourceLimits};
 use rustdds::{QosPolicies, QosPolicyBuilder, RepresentationIdentifier, TopicKind};
 
+use super::ros::interfaces::{
+    Distro, NodeEntities, PARTICIPANT_ENTITIES_INFO, participant_entities_info,
+};
+use super::ros::names::{Names, Remap};
 use crate::error::{Error, Result};
+use crate::gpu::hold;
 
 /// A message as raw CDR, encapsulation header first (exactly what an MCAP record holds).
 /// `Bytes`, so that handing it to RustDDS (and its history) slices instead of copying.
@@ -102,6 +107,10 @@ pub enum Qos {
     Reliable(i32),
     /// `/tf_static`: reliable and transient-local (latched), so late joiners get it.
     Latched,
+    /// `ros_discovery_info` and `/rosout`: reliable, transient-local, keep last `n`
+    /// (rmw_dds_common keeps 1; rcl's rosout 1000), so a tool that joins late gets them.
+    Graph,
+    Rosout,
     /// A planner's map (`/stepp/costmap`, `/stepp/grid_map`): reliable, transient-local,
     /// keep last 1, what Nav2's StaticLayer subscribes with, so it and any late joiner get
     /// the newest map at once. Published with `publish_latest`: it never waits.
@@ -153,6 +162,18 @@ impl Qos {
                     max_instances: 1,
                     max_samples_per_instance: depth.max(RELIABLE_WINDOW),
                 }),
+            Qos::Graph => b
+                .reliability(reliable)
+                .durability(Durability::TransientLocal)
+                .history(History::KeepLast { depth: 1 }),
+            // rcl's rosout profile: keep last 1000, latched for 10 s (Humble and Jazzy)
+            Qos::Rosout => b
+                .reliability(reliable)
+                .durability(Durability::TransientLocal)
+                .history(History::KeepLast { depth: 1000 })
+                .lifespan(rustdds::policy::Lifespan {
+                    duration: rustdds::Duration::from_secs(10),
+                }),
             Qos::Latched => b
                 .reliability(reliable)
                 .durability(Durability::TransientLocal)
@@ -183,12 +204,38 @@ pub struct NetworkOptions {
     pub localhost_only: bool,
     pub node_name: String,
     pub namespace: String,
+    /// `--ros-args -r` rules: `__node`, `__ns`, and topic names.
+    pub remaps: Vec<Remap>,
+    /// The distribution whose graph format the node speaks (`--ros-distro`, ROS_DISTRO).
+    pub distro: Distro,
+}
+
+impl Default for NetworkOptions {
+    fn default() -> Self {
+        NetworkOptions {
+            domain_id: 0,
+            localhost_only: false,
+            node_name: super::ros::names::DEFAULT_NODE.into(),
+            namespace: "/".into(),
+            remaps: vec![],
+            distro: Distro::Jazzy,
+        }
+    }
 }
 
 impl NetworkOptions {
-    /// `ROS_DOMAIN_ID` (0 when unset; ros2-client ignores it, so it is read here) and the
-    /// two localhost switches of Humble and Jazzy.
+    /// `ROS_DOMAIN_ID` (0 when unset), the two localhost switches of Humble and Jazzy,
+    /// and `ROS_DISTRO`.
     pub fn from_env(node_name: &str, namespace: &str) -> Result<NetworkOptions> {
+        Self::from_env_as(node_name, namespace, None)
+    }
+
+    /// `from_env` with `--ros-distro` (which beats ROS_DISTRO).
+    pub fn from_env_as(
+        node_name: &str,
+        namespace: &str,
+        distro: Option<&str>,
+    ) -> Result<NetworkOptions> {
         let var = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
         let domain_id = match var("ROS_DOMAIN_ID") {
             None => 0,
@@ -211,30 +258,46 @@ impl NetworkOptions {
             localhost_only,
             node_name: node_name.to_string(),
             namespace: namespace.to_string(),
+            remaps: vec![],
+            distro: Distro::choose(distro, var("ROS_DISTRO").as_deref())?,
         })
     }
 }
 
-/// A joined ROS 2 network: a DDS participant with one publisher and one subscriber, and a
-/// ROS node (so `ros2 node list` shows it).
+/// The node's endpoints as `ros_discovery_info` lists them.
+#[derive(Default)]
+struct Entities {
+    readers: Vec<[u8; 16]>,
+    writers: Vec<[u8; 16]>,
+}
+
+/// A joined ROS 2 network: a DDS participant with one publisher and one subscriber, and
+/// the node registered in the ROS graph: every reader and writer made here is listed in
+/// `ros_discovery_info` (rmw_dds_common's `ParticipantEntitiesInfo`, published by stepp
+/// itself in the distribution's format), which `ros2 node list`, `ros2 node info` and
+/// `ros2 topic info -v` read.
 pub struct Network {
     participant: rustdds::DomainParticipant,
     publisher: rustdds::Publisher,
     subscriber: rustdds::Subscriber,
-    node_name: NodeName,
-    _context: ros2_client::Context,
-    _node: ros2_client::Node,
+    pub names: Names,
+    entities: Mutex<Entities>,
+    discovery: RawWriter,
     pub options: NetworkOptions,
 }
 
-/// `sensor_msgs/msg/Image` -> the DDS type name ROS 2 uses, `sensor_msgs::msg::dds_::Image_`.
+/// `sensor_msgs/msg/Image` -> the DDS type name ROS 2 uses, `sensor_msgs::msg::dds_::Image_`
+/// (services: `rcl_interfaces/srv/GetParameters_Request` -> `..::srv::dds_::..`).
 pub fn dds_type(schema: &str) -> Result<String> {
     let mut parts = schema.split('/');
     match (parts.next(), parts.next(), parts.next(), parts.next()) {
-        (Some(pkg), Some("msg"), Some(ty), None) | (Some(pkg), Some(ty), None, None)
+        (Some(pkg), Some(kind @ ("msg" | "srv")), Some(ty), None)
             if !pkg.is_empty() && !ty.is_empty() =>
         {
-            Ok(MessageTypeName::new(pkg, ty).dds_msg_type())
+            Ok(format!("{pkg}::{kind}::dds_::{ty}_"))
+        }
+        (Some(pkg), Some(ty), None, None) if !pkg.is_empty() && !ty.is_empty() => {
+            Ok(format!("{pkg}::msg::dds_::{ty}_"))
         }
         _ => Err(Error::Config(format!(
             "'{schema}' is not a ROS 2 message type (package/msg/Type)"
@@ -246,8 +309,16 @@ fn net_error(what: &str, e: impl std::fmt::Display) -> Error {
     Error::Network(format!("ROS 2 network: {what}: {e}"))
 }
 
+/// The graph's own topic: reliable, transient-local, keep last 1, as rmw_dds_common has it.
+const DISCOVERY_TOPIC: &str = "ros_discovery_info";
+
 impl Network {
     pub fn join(options: NetworkOptions) -> Result<Network> {
+        let names = Names::new(
+            &options.node_name,
+            &options.namespace,
+            options.remaps.clone(),
+        )?;
         let mut b = rustdds::DomainParticipantBuilder::new(options.domain_id);
         if options.localhost_only {
             b = b.with_only_networks([IpAddr::V4(Ipv4Addr::LOCALHOST)]);
@@ -258,61 +329,138 @@ impl Network {
                 format!("{e:?}"),
             )
         })?;
-        let context = ros2_client::Context::from_domain_participant(participant.clone())
-            .map_err(|e| net_error("creating the ROS 2 context", format!("{e:?}")))?;
-        let node_name = NodeName::new(&options.namespace, &options.node_name).map_err(|e| {
-            Error::Config(format!(
-                "node name '{}' in namespace '{}': {e:?}",
-                options.node_name, options.namespace
-            ))
-        })?;
-        let node = context
-            .new_node(node_name.clone(), NodeOptions::new().enable_rosout(false))
-            .map_err(|e| net_error("creating the node", format!("{e:?}")))?;
         let publisher = participant
             .create_publisher(&QosPolicies::qos_none())
             .map_err(|e| net_error("creating a publisher", format!("{e:?}")))?;
         let subscriber = participant
             .create_subscriber(&QosPolicies::qos_none())
             .map_err(|e| net_error("creating a subscriber", format!("{e:?}")))?;
-        Ok(Network {
+        let topic = participant
+            .create_topic(
+                DISCOVERY_TOPIC.into(),
+                dds_type(PARTICIPANT_ENTITIES_INFO)?,
+                &Qos::Graph.policies(),
+                TopicKind::NoKey,
+            )
+            .map_err(|e| net_error("topic ros_discovery_info", format!("{e:?}")))?;
+        let discovery = publisher
+            .create_datawriter_no_key::<RawCdr, RawAdapter>(&topic, Some(Qos::Graph.policies()))
+            .map_err(|e| net_error("publishing ros_discovery_info", format!("{e:?}")))?;
+        let net = Network {
             participant,
             publisher,
             subscriber,
-            node_name,
-            _context: context,
-            _node: node,
+            names,
+            entities: Mutex::new(Entities::default()),
+            discovery,
             options,
-        })
+        };
+        {
+            use rustdds::RTPSEntity;
+            hold(&net.entities).writers.push(net.discovery.guid().to_bytes());
+        }
+        net.announce()?;
+        Ok(net)
     }
 
-    /// The DDS topic for a ROS topic name (relative names resolve in the node's namespace).
+    /// The node's fully qualified name (`/robot1/front_stepp`).
+    pub fn node_name(&self) -> String {
+        self.names.fully_qualified()
+    }
+
+    /// This participant's GUID.
+    pub fn guid(&self) -> [u8; 16] {
+        use rustdds::RTPSEntity;
+        self.participant.guid().to_bytes()
+    }
+
+    /// Publish the node's entities on `ros_discovery_info` (after each new endpoint, as
+    /// rmw does; keep last 1, latched, so late joiners see the newest).
+    fn announce(&self) -> Result<()> {
+        let e = hold(&self.entities);
+        let node = NodeEntities {
+            namespace: self.names.namespace.clone(),
+            name: self.names.node.clone(),
+            readers: e.readers.clone(),
+            writers: e.writers.clone(),
+        };
+        let info = participant_entities_info(&self.guid(), &[node], self.options.distro);
+        drop(e);
+        publish(&self.discovery, info, DISCOVERY_TOPIC).map(|_| ())
+    }
+
+    /// A ROS topic name as this node resolves it (expanded, remapped).
+    pub fn resolve(&self, ros_topic: &str) -> Result<String> {
+        self.names.resolve(ros_topic)
+    }
+
+    /// The DDS topic for a ROS topic name (relative names resolve in the node's namespace,
+    /// `~/x` under the node's name, remap rules applied).
     fn topic(&self, ros_topic: &str, schema: &str, qos: Qos) -> Result<rustdds::Topic> {
-        let name = Name::parse(ros_topic)
-            .map_err(|e| Error::Config(format!("topic name '{ros_topic}': {e:?}")))?;
-        let dds_name = name.to_dds_name("rt", &self.node_name, "");
+        let name = self.resolve(ros_topic)?;
+        self.dds_topic(&format!("rt{name}"), &dds_type(schema)?, qos)
+    }
+
+    fn dds_topic(&self, dds_name: &str, dds_type: &str, qos: Qos) -> Result<rustdds::Topic> {
         self.participant
             .create_topic(
-                dds_name,
-                dds_type(schema)?,
+                dds_name.to_string(),
+                dds_type.to_string(),
                 &qos.policies(),
                 TopicKind::NoKey,
             )
-            .map_err(|e| net_error(&format!("topic {ros_topic}"), format!("{e:?}")))
+            .map_err(|e| net_error(&format!("topic {dds_name}"), format!("{e:?}")))
+    }
+
+    fn register(&self, guid: rustdds::GUID, reader: bool) -> Result<()> {
+        let mut e = hold(&self.entities);
+        match reader {
+            true => e.readers.push(guid.to_bytes()),
+            false => e.writers.push(guid.to_bytes()),
+        }
+        drop(e);
+        self.announce()
     }
 
     pub fn reader(&self, ros_topic: &str, schema: &str, qos: Qos) -> Result<RawReader> {
         let topic = self.topic(ros_topic, schema, qos)?;
-        self.subscriber
-            .create_simple_datareader_no_key::<RawCdr, RawAdapter>(&topic, Some(qos.policies()))
-            .map_err(|e| net_error(&format!("subscribing to {ros_topic}"), format!("{e:?}")))
+        self.make_reader(&topic, qos, ros_topic)
     }
 
     pub fn writer(&self, ros_topic: &str, schema: &str, qos: Qos) -> Result<RawWriter> {
         let topic = self.topic(ros_topic, schema, qos)?;
-        self.publisher
-            .create_datawriter_no_key::<RawCdr, RawAdapter>(&topic, Some(qos.policies()))
-            .map_err(|e| net_error(&format!("publishing {ros_topic}"), format!("{e:?}")))
+        self.make_writer(&topic, qos, ros_topic)
+    }
+
+    /// A reader of a DDS topic named as DDS sees it (`rq/.../get_parametersRequest`),
+    /// registered with the node like any other.
+    pub fn dds_reader(&self, dds_name: &str, dds_type: &str, qos: Qos) -> Result<RawReader> {
+        let topic = self.dds_topic(dds_name, dds_type, qos)?;
+        self.make_reader(&topic, qos, dds_name)
+    }
+
+    pub fn dds_writer(&self, dds_name: &str, dds_type: &str, qos: Qos) -> Result<RawWriter> {
+        let topic = self.dds_topic(dds_name, dds_type, qos)?;
+        self.make_writer(&topic, qos, dds_name)
+    }
+
+    fn make_reader(&self, topic: &rustdds::Topic, qos: Qos, what: &str) -> Result<RawReader> {
+        let r = self
+            .subscriber
+            .create_simple_datareader_no_key::<RawCdr, RawAdapter>(topic, Some(qos.policies()))
+            .map_err(|e| net_error(&format!("subscribing to {what}"), format!("{e:?}")))?;
+        self.register(r.guid(), true)?;
+        Ok(r)
+    }
+
+    fn make_writer(&self, topic: &rustdds::Topic, qos: Qos, what: &str) -> Result<RawWriter> {
+        use rustdds::RTPSEntity;
+        let w = self
+            .publisher
+            .create_datawriter_no_key::<RawCdr, RawAdapter>(topic, Some(qos.policies()))
+            .map_err(|e| net_error(&format!("publishing {what}"), format!("{e:?}")))?;
+        self.register(w.guid(), false)?;
+        Ok(w)
     }
 
     /// The ROS topics other participants publish, with their types (our own writers and
@@ -360,12 +508,36 @@ pub fn publish(w: &RawWriter, data: Vec<u8>, topic: &str) -> Result<bool> {
     }
 }
 
+/// Publish a reply that names its request (DDS-RPC's enhanced mapping, as rmw_fastrtps
+/// reads it): `related` travels as the RTPS related-sample-identity.
+pub fn publish_related(
+    w: &RawWriter,
+    data: Vec<u8>,
+    related: rustdds::SampleIdentity,
+    topic: &str,
+) -> Result<bool> {
+    let opts = rustdds::WriteOptionsBuilder::new()
+        .related_sample_identity(related)
+        .build();
+    match w.write_with_options(RawCdr(data.into()), opts) {
+        Ok(_) => Ok(true),
+        Err(rustdds::dds::WriteError::WouldBlock { .. }) => Ok(false),
+        Err(e) => Err(net_error(
+            &format!("publishing on {topic}"),
+            format!("{e:?}"),
+        )),
+    }
+}
+
 /// One message taken from a reader: its raw CDR, and which publisher sent it with which
 /// sequence number (gaps are messages lost before they were taken).
 pub struct Received {
     pub data: Vec<u8>,
     pub writer: rustdds::GUID,
     pub sequence: i64,
+    /// The RTPS related-sample-identity the writer sent with it (DDS-RPC's enhanced
+    /// mapping: rmw_fastrtps's service requests carry one), if any.
+    pub related: Option<rustdds::SampleIdentity>,
 }
 
 /// Everything waiting on `r`, oldest first.
@@ -377,6 +549,7 @@ pub fn take_all(r: &RawReader, topic: &str) -> Result<Vec<Received>> {
             Ok(Some(m)) => out.push(Received {
                 writer: m.writer_guid,
                 sequence: i64::from(m.sequence_number),
+                related: m.related_sample_identity(),
                 data: Vec::from(m.sample.0),
             }),
             Ok(None) => return Ok(out),

@@ -163,6 +163,9 @@ pub struct Pipeline {
     outside: std::sync::atomic::AtomicUsize,
     /// Learning from the robot's footprints while it walks (`--adapt`).
     adaptation: Option<Adaptation>,
+    /// Whether the adaptation takes in new frames and installs new models (the live
+    /// node's `adapt` parameter); off, the engine keeps the model it has.
+    learning: std::sync::atomic::AtomicBool,
 }
 
 impl Pipeline {
@@ -175,6 +178,7 @@ impl Pipeline {
             nonfinite: Default::default(),
             outside: Default::default(),
             adaptation: None,
+            learning: std::sync::atomic::AtomicBool::new(true),
         }
     }
 
@@ -188,6 +192,12 @@ impl Pipeline {
         self.adaptation.as_ref()
     }
 
+    /// Pause (false) or resume (true) the adaptation's learning, from the next frame.
+    pub fn set_learning(&self, on: bool) {
+        self.learning
+            .store(on, std::sync::atomic::Ordering::Relaxed);
+    }
+
     /// The engine's part of a frame. Adapting: the newest model is installed first
     /// (between frames), the frame's superpixels go to the adaptation, and a frame of the
     /// untrained start has no cost (NaN: unknown, never a guess).
@@ -195,12 +205,15 @@ impl Pipeline {
         let Some(a) = &self.adaptation else {
             return self.engine.process(&f.rgb);
         };
-        if let Some(m) = a.take_handover() {
+        let learning = self.learning.load(std::sync::atomic::Ordering::Relaxed);
+        if learning && let Some(m) = a.take_handover() {
             let v = self.engine.set_model(&m);
             a.installed(m, v);
         }
         let (mut cost, seg) = self.engine.process_with_features(&f.rgb)?;
-        a.observe(f.epoch, f.stamp_ns, &f.camera_pose, seg);
+        if learning {
+            a.observe(f.epoch, f.stamp_ns, &f.camera_pose, seg);
+        }
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
         }

@@ -147,7 +147,7 @@ pub fn run_bag(
         // The pipeline's side: one frame in, its outputs written; a frame that fails is
         // counted and skipped (`Failures`), as on the robot.
         let mut work = |p: Placed, arrived: Instant, res: &mut Results| -> Result<()> {
-            let (f, h) = (p.frame, p.header);
+            let (f, h, frame) = (p.frame, p.header, p.output_frame.0);
             let done = if opts.realtime {
                 pipeline.process(&f)
             } else {
@@ -162,7 +162,7 @@ pub fn run_bag(
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
             let grid = pipeline.costmap(&f, &cloud);
-            let mut messages = FrameMessages::encode(&h, overlay, &cost, &cloud, &grid)?;
+            let mut messages = FrameMessages::encode(&h, &frame, overlay, &cost, &cloud, &grid)?;
             if let Some(a) = pipeline.adaptation() {
                 messages.adapt = Some(adapt_message(
                     &h,

@@ -124,6 +124,9 @@ struct Unplaced {
 pub struct Placed {
     pub frame: Frame,
     pub header: Header,
+    /// The frame the outputs are in (the odometry's, or `map_frame`) and, for
+    /// `map_frame`, the odometry frame in it at the frame's stamp.
+    pub output_frame: (String, Option<Rigid>),
     pub arrived_ns: u64,
     pub arrived: Instant,
 }
@@ -197,6 +200,10 @@ pub struct World {
     depth_frame: Option<String>,
     trajectory: Trajectory,
     child_frame: Option<String>,
+    /// The odometry's own frame (its header.frame_id), and the frame outputs go out in
+    /// instead when one is asked for (`map_frame`, through TF).
+    odom_frame: Option<String>,
+    pub map_frame: Option<String>,
     tf: TfTree,
     sync: Synchroniser,
     headers: BTreeMap<u64, (Header, u64, Instant)>,
@@ -221,6 +228,8 @@ impl World {
             depth_frame: None,
             trajectory: Trajectory::default(),
             child_frame: None,
+            odom_frame: None,
+            map_frame: None,
             tf: TfTree::default(),
             sync: Synchroniser::new(opts.tolerance_ns),
             headers: BTreeMap::new(),
@@ -356,6 +365,7 @@ impl World {
                 let pose =
                     Rigid::from_pose(&pose).map_err(|e| Error::Input(format!("{what}: {e}")))?;
                 if self.on_timeline(input, h.stamp_ns) {
+                    note_frame(&mut self.odom_frame, &h.frame_id);
                     self.trajectory.insert(h.stamp_ns, pose);
                     if child.is_some() {
                         self.child_frame = child;
@@ -439,7 +449,7 @@ impl World {
         frame: &str,
         depth: &str,
         t: u64,
-    ) -> std::result::Result<(Rigid, Option<DepthCamera>), Unplaced> {
+    ) -> std::result::Result<(Rigid, Option<DepthCamera>, (String, Option<Rigid>)), Unplaced> {
         let wait = |reason: &'static str, detail: String| Unplaced {
             reason,
             detail,
@@ -474,8 +484,11 @@ impl World {
                 ),
             ));
         };
+        let output = self.output_frame(t).map_err(|detail| {
+            wait("no TF from map_frame to the odometry's frame", detail)
+        })?;
         if same_frame(depth, frame) {
-            return Ok((extrinsic, None));
+            return Ok((extrinsic, None, output));
         }
         let Some(colour_t_depth) = self.tf.lookup(frame, depth, t) else {
             return Err(wait(
@@ -503,6 +516,7 @@ impl World {
                     camera: camera.clone(),
                     colour_t_depth,
                 }),
+                output,
             )),
         }
     }
@@ -536,12 +550,13 @@ impl World {
                 }
                 Err(_) => self.pending.push(p),
                 // `placement` checked that the odometry covers `t`
-                Ok((extrinsic, depth_camera)) => {
+                Ok((extrinsic, depth_camera, output_frame)) => {
                     let (trajectory, epoch) = (&self.trajectory, self.epoch);
                     match Frame::place(p.pair, trajectory, &extrinsic, depth_camera, epoch) {
                         Some(frame) => out.push(Placed {
                             frame,
                             header: p.header,
+                            output_frame,
                             arrived_ns: p.arrived_ns,
                             arrived: p.arrived,
                         }),
@@ -556,6 +571,37 @@ impl World {
             }
         }
         out
+    }
+}
+
+impl World {
+    /// The frame the outputs of a frame at `t` are in: the odometry's own (its
+    /// header.frame_id, never assumed), or `map_frame` with the odometry frame in it from
+    /// TF at `t`; Err names the missing transform.
+    pub fn output_frame(&self, t: u64) -> std::result::Result<(String, Option<Rigid>), String> {
+        let odom = self.odom_frame.clone().unwrap_or_default();
+        match &self.map_frame {
+            Some(map) if !same_frame(map, &odom) => match self.tf.lookup(map, &odom, t) {
+                Some(m) => Ok((map.clone(), Some(m))),
+                None => Err(format!("'{map}' to '{odom}'")),
+            },
+            _ => Ok((odom, None)),
+        }
+    }
+
+    /// The transform from `parent` to `child` at `t` from TF (static and dynamic).
+    pub fn lookup(&self, parent: &str, child: &str, t: u64) -> Option<Rigid> {
+        self.tf.lookup(parent, child, t)
+    }
+
+    /// The newest stamp seen on `input` (in the current timeline).
+    pub fn newest(&self, input: Input) -> Option<u64> {
+        self.watermarks.newest.get(&input).copied()
+    }
+
+    /// The newest image's frame id.
+    pub fn image_frame(&self) -> Option<&str> {
+        self.image_frame.as_deref()
     }
 }
 

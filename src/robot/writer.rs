@@ -115,12 +115,18 @@ pub struct FrameMessages {
     pub grid_map: Vec<u8>,
     /// `/stepp/adapt`, when adapting (`adapt_message`).
     pub adapt: Option<Vec<u8>>,
+    /// The live node's `~/camera_info`: the camera's CameraInfo under the cost image's
+    /// header.
+    pub camera_info: Option<Vec<u8>>,
 }
 
 impl FrameMessages {
-    /// `overlay`: the camera image and the cost threshold, when an overlay is wanted.
+    /// `overlay`: the camera image and the cost threshold, when an overlay is wanted;
+    /// `frame`: the frame of the cloud and maps (the odometry's), the cost image keeping
+    /// the camera's (`header`'s).
     pub fn encode(
         header: &Header,
+        frame: &str,
         overlay: Option<(&RgbImage, f32)>,
         cost: &CostFrame,
         cloud: &[CostPoint],
@@ -133,10 +139,11 @@ impl FrameMessages {
                 Some((rgb, threshold)) => Some(overlay_message(header, rgb, cost, threshold)?),
                 None => None,
             },
-            cloud: pointcloud2(cloud, header.stamp_ns),
-            costmap: costmap.encode(header.stamp_ns),
-            grid_map: costmap.grid_map(header.stamp_ns),
+            cloud: pointcloud2(cloud, header.stamp_ns, frame),
+            costmap: costmap.encode(header.stamp_ns, frame),
+            grid_map: costmap.grid_map(header.stamp_ns, frame),
             adapt: None,
+            camera_info: None,
         })
     }
 }
