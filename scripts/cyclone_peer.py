@@ -21,7 +21,17 @@ per map as it takes it (the stalled-subscriber test stops and resumes this proce
 `hold TOPIC cloud`: the same with a reliable, volatile PointCloud2 reader (keep last 10),
 as RViz subscribes to a cloud.
 
-Usage: cyclone_peer.py WALK.jsonl EXPECTED_CLOUDS | maps | hold TOPIC [cloud]
+`citizen NODE DISTRO SECONDS` mode: what ROS 2 tools see of the node NODE
+(/robot1/front_stepp) as an rmw_cyclonedds peer: its `ros_discovery_info` entry (ids of
+DISTRO's size, humble 24 bytes, jazzy 16) with its endpoints checked against the DDS
+publications discovered, `/parameter_events`, `/rosout`, `/diagnostics`, its cloud,
+costmap, cost image, camera_info and overlay; and, as rmw_cyclonedds's client (its request
+header in front of the payload), `list_parameters`, `get_parameters`, `describe_parameters`,
+then, after 3 clouds, `set_parameters` overlay:=true and size:=1 (read-only: refused).
+Prints one line per finding (`discovery`, `event`, `rosout`, `diag`, `cloud`, `costmap`,
+`cost`, `camera_info`, `overlay`, `list`, `get`, `describe`, `set`).
+
+Usage: cyclone_peer.py WALK.jsonl EXPECTED_CLOUDS | maps | hold TOPIC [cloud] | citizen NODE DISTRO SECONDS
 (ROS_DOMAIN_ID selects the domain)
 Loopback only: interface 127.0.0.1, no multicast, peer 127.0.0.1, 4 MB receive buffer.
 """
@@ -53,6 +63,8 @@ from cyclonedds.idl.types import (  # noqa: E402
     float64,
     int8,
     int32,
+    int64,
+    uint64,
     sequence,
     uint8,
     uint16,
@@ -381,7 +393,323 @@ def hold_main(topic_name, kind="grid_map"):
         time.sleep(0.01)
 
 
+
+# rmw_dds_common and rcl_interfaces, as rmw_cyclonedds sees them
+def gid_type(n):
+    @dataclass
+    class Gid(IdlStruct, typename=ros("rmw_dds_common", "Gid")):
+        data: array[uint8, n]
+
+    @dataclass
+    class NodeEntitiesInfo(IdlStruct, typename=ros("rmw_dds_common", "NodeEntitiesInfo")):
+        node_namespace: str
+        node_name: str
+        reader_gid_seq: sequence[Gid]
+        writer_gid_seq: sequence[Gid]
+
+    @dataclass
+    class ParticipantEntitiesInfo(IdlStruct, typename=ros("rmw_dds_common", "ParticipantEntitiesInfo")):
+        gid: Gid
+        node_entities_info_seq: sequence[NodeEntitiesInfo]
+
+    return ParticipantEntitiesInfo
+
+
+@dataclass
+class ParameterValue(IdlStruct, typename=ros("rcl_interfaces", "ParameterValue")):
+    type: uint8
+    bool_value: bool
+    integer_value: int64
+    double_value: float64
+    string_value: str
+    byte_array_value: sequence[uint8]
+    bool_array_value: sequence[bool]
+    integer_array_value: sequence[int64]
+    double_array_value: sequence[float64]
+    string_array_value: sequence[str]
+
+
+@dataclass
+class Parameter(IdlStruct, typename=ros("rcl_interfaces", "Parameter")):
+    name: str
+    value: ParameterValue
+
+
+@dataclass
+class ParameterEvent(IdlStruct, typename=ros("rcl_interfaces", "ParameterEvent")):
+    stamp: Time
+    node: str
+    new_parameters: sequence[Parameter]
+    changed_parameters: sequence[Parameter]
+    deleted_parameters: sequence[Parameter]
+
+
+@dataclass
+class Log(IdlStruct, typename=ros("rcl_interfaces", "Log")):
+    stamp: Time
+    level: uint8
+    name: str
+    msg: str
+    file: str
+    function: str
+    line: uint32
+
+
+@dataclass
+class KeyValue(IdlStruct, typename=ros("diagnostic_msgs", "KeyValue")):
+    key: str
+    value: str
+
+
+@dataclass
+class DiagnosticStatus(IdlStruct, typename=ros("diagnostic_msgs", "DiagnosticStatus")):
+    level: uint8
+    name: str
+    message: str
+    hardware_id: str
+    values: sequence[KeyValue]
+
+
+@dataclass
+class DiagnosticArray(IdlStruct, typename=ros("diagnostic_msgs", "DiagnosticArray")):
+    header: Header
+    status: sequence[DiagnosticStatus]
+
+
+@dataclass
+class CompressedImage(IdlStruct, typename=ros("sensor_msgs", "CompressedImage")):
+    header: Header
+    format: str
+    data: sequence[uint8]
+
+
+@dataclass
+class FloatingPointRange(IdlStruct, typename=ros("rcl_interfaces", "FloatingPointRange")):
+    from_value: float64
+    to_value: float64
+    step: float64
+
+
+@dataclass
+class IntegerRange(IdlStruct, typename=ros("rcl_interfaces", "IntegerRange")):
+    from_value: int64
+    to_value: int64
+    step: uint64
+
+
+@dataclass
+class ParameterDescriptor(IdlStruct, typename=ros("rcl_interfaces", "ParameterDescriptor")):
+    name: str
+    type: uint8
+    description: str
+    additional_constraints: str
+    read_only: bool
+    dynamic_typing: bool
+    floating_point_range: sequence[FloatingPointRange, 1]
+    integer_range: sequence[IntegerRange, 1]
+
+
+@dataclass
+class SetParametersResult(IdlStruct, typename=ros("rcl_interfaces", "SetParametersResult")):
+    successful: bool
+    reason: str
+
+
+# rmw_cyclonedds's request wrapper: the client's id and a sequence number, then the request
+def srv(name, suffix):
+    return f"rcl_interfaces::srv::dds_::{name}_{suffix}_"
+
+
+@dataclass
+class ListRq(IdlStruct, typename=srv("ListParameters", "Request")):
+    guid: uint64
+    seq: int64
+    prefixes: sequence[str]
+    depth: uint64
+
+
+@dataclass
+class ListRp(IdlStruct, typename=srv("ListParameters", "Response")):
+    guid: uint64
+    seq: int64
+    names: sequence[str]
+    prefixes: sequence[str]
+
+
+@dataclass
+class GetRq(IdlStruct, typename=srv("GetParameters", "Request")):
+    guid: uint64
+    seq: int64
+    names: sequence[str]
+
+
+@dataclass
+class GetRp(IdlStruct, typename=srv("GetParameters", "Response")):
+    guid: uint64
+    seq: int64
+    values: sequence[ParameterValue]
+
+
+@dataclass
+class DescribeRq(IdlStruct, typename=srv("DescribeParameters", "Request")):
+    guid: uint64
+    seq: int64
+    names: sequence[str]
+
+
+@dataclass
+class DescribeRp(IdlStruct, typename=srv("DescribeParameters", "Response")):
+    guid: uint64
+    seq: int64
+    descriptors: sequence[ParameterDescriptor]
+
+
+@dataclass
+class SetRq(IdlStruct, typename=srv("SetParameters", "Request")):
+    guid: uint64
+    seq: int64
+    parameters: sequence[Parameter]
+
+
+@dataclass
+class SetRp(IdlStruct, typename=srv("SetParameters", "Response")):
+    guid: uint64
+    seq: int64
+    results: sequence[SetParametersResult]
+
+
+def pvalue(v):
+    """A ParameterValue as text: the set member of its type."""
+    return {
+        0: "unset", 1: v.bool_value, 2: v.integer_value, 3: v.double_value, 4: repr(v.string_value),
+    }.get(v.type, f"type{v.type}")
+
+
+def value_of(**kw):
+    base = dict(type=0, bool_value=False, integer_value=0, double_value=0.0, string_value="",
+                byte_array_value=[], bool_array_value=[], integer_array_value=[],
+                double_array_value=[], string_array_value=[])
+    base.update(kw)
+    return ParameterValue(**base)
+
+
+# rmw_cyclonedds's service QoS (reliable, volatile, keep last 10), in XCDR1 as ROS 2 sends
+SERVICE_QOS = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
+                  Policy.Durability.Volatile, Policy.History.KeepLast(10), XCDR1)
+
+
+class Client:
+    """An rmw_cyclonedds client of one of the node's services."""
+
+    def __init__(self, dp, node, service, rq, rp, guid):
+        self.w = DataWriter(dp, Topic(dp, f"rq{node}/{service}Request", rq, qos=SERVICE_QOS), qos=SERVICE_QOS)
+        self.r = DataReader(dp, Topic(dp, f"rr{node}/{service}Reply", rp, qos=SERVICE_QOS), qos=SERVICE_QOS)
+        self.rq, self.guid, self.seq = rq, guid, 0
+
+    def matched(self):
+        return self.w.get_matched_subscriptions() and self.r.get_matched_publications()
+
+    def call(self, timeout=5.0, **kw):
+        self.seq += 1
+        self.w.write(self.rq(guid=self.guid, seq=self.seq, **kw))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            for m in self.r.take(N=10):
+                if m.guid == self.guid and m.seq == self.seq:
+                    return m
+            time.sleep(0.01)
+        raise AssertionError(f"no reply to {self.rq.__name__} within {timeout} s")
+
+
+def citizen_main(node, distro, seconds):
+    dp = DomainParticipant(int(os.environ.get("ROS_DOMAIN_ID", "0")))
+    latched = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
+                  Policy.Durability.TransientLocal, Policy.History.KeepLast(1))
+    rosout_qos = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
+                     Policy.Durability.TransientLocal, Policy.History.KeepLast(1000))
+    events_qos = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
+                     Policy.History.KeepLast(1000))
+    pei = gid_type(24 if distro == "humble" else 16)
+    readers = {
+        "discovery": DataReader(dp, Topic(dp, "ros_discovery_info", pei, qos=latched), qos=latched),
+        "event": DataReader(dp, Topic(dp, "rt/parameter_events", ParameterEvent), qos=events_qos),
+        "rosout": DataReader(dp, Topic(dp, "rt/rosout", Log, qos=rosout_qos), qos=rosout_qos),
+        "diag": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=VOLATILE),
+        "cloud": DataReader(dp, Topic(dp, f"rt{node}/cloud", PointCloud2), qos=VOLATILE),
+        "costmap": DataReader(dp, Topic(dp, f"rt{node}/costmap", OccupancyGrid, qos=LATCHED_1), qos=LATCHED_1),
+        "cost": DataReader(dp, Topic(dp, f"rt{node}/cost", Image), qos=VOLATILE),
+        "camera_info": DataReader(dp, Topic(dp, f"rt{node}/camera_info", CameraInfo), qos=VOLATILE),
+        "overlay": DataReader(dp, Topic(dp, f"rt{node}/overlay", CompressedImage), qos=VOLATILE),
+    }
+    guid = 0x5EED0000 + os.getpid()
+    clients = {
+        "list": Client(dp, node, "list_parameters", ListRq, ListRp, guid),
+        "get": Client(dp, node, "get_parameters", GetRq, GetRp, guid),
+        "describe": Client(dp, node, "describe_parameters", DescribeRq, DescribeRp, guid),
+        "set": Client(dp, node, "set_parameters", SetRq, SetRp, guid),
+    }
+    print("ready", flush=True)
+    publications, entities, clouds, asked, was_set = {}, None, 0, False, False
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        # the writers our readers matched, as `ros2 topic info -v` finds them (this
+        # cyclonedds's builtin-topic reader crashes, so from the matches)
+        for r in readers.values():
+            for h in r.get_matched_publications():
+                d = r.get_matched_publication_data(h)
+                if d is not None:
+                    publications[d.key.bytes] = d.topic_name
+        for m in readers["discovery"].take(N=10):
+            for n in m.node_entities_info_seq:
+                if f"{n.node_namespace}/{n.node_name}".replace("//", "/") == node:
+                    entities = n
+        for m in readers["event"].take(N=100):
+            if m.node == node:
+                kinds = [("new", m.new_parameters), ("changed", m.changed_parameters)]
+                for kind, ps in kinds:
+                    for p in ps:
+                        print(f"event {kind} {p.name}={pvalue(p.value)}", flush=True)
+        for m in readers["rosout"].take(N=100):
+            print(f"rosout {m.level} {m.name} {m.msg}", flush=True)
+        for m in readers["diag"].take(N=10):
+            for st in m.status:
+                keys = ",".join(kv.key for kv in st.values)
+                print(f"diag {st.level} {st.name} | {st.message} | {keys}", flush=True)
+        for name in ["cloud", "costmap", "cost", "camera_info", "overlay"]:
+            for m in readers[name].take(N=100):
+                print(f"{name} {m.header.frame_id} {stamp_ns(m.header)}", flush=True)
+                clouds += name == "cloud"
+        if not asked and all(c.matched() for c in clients.values()):
+            asked = True
+            r = clients["list"].call(prefixes=[], depth=0)
+            print(f"list {' '.join(r.names)}", flush=True)
+            r = clients["get"].call(names=["queue", "overlay", "image_topic", "use_sim_time"])
+            print(f"get {' '.join(str(pvalue(v)) for v in r.values)}", flush=True)
+            r = clients["describe"].call(names=["threshold", "size"])
+            for d in r.descriptors:
+                print(f"describe {d.name} type={d.type} read_only={d.read_only} | {d.description}", flush=True)
+        if asked and not was_set and clouds >= 3:
+            was_set = True
+            r = clients["set"].call(parameters=[
+                Parameter("overlay", value_of(type=1, bool_value=True)),
+                Parameter("size", value_of(type=2, integer_value=1)),
+            ])
+            for res in r.results:
+                print(f"set {res.successful} {res.reason}", flush=True)
+        time.sleep(0.01)
+    assert entities is not None, f"{node} never in ros_discovery_info"
+    for kind, gids in [("reader", entities.reader_gid_seq), ("writer", entities.writer_gid_seq)]:
+        for g in gids:
+            b = bytes(g.data)
+            assert distro != "humble" or b[16:] == bytes(8), "humble's ids: 16 bytes of GUID, 8 of zeros"
+            if kind == "writer" and b[:16] in publications:
+                print(f"discovery writer {publications[b[:16]]}", flush=True)
+    print(f"discovery {len(entities.reader_gid_seq)} readers {len(entities.writer_gid_seq)} writers", flush=True)
+
+
 def main():
+    if sys.argv[1] == "citizen":
+        return citizen_main(sys.argv[2], sys.argv[3], float(sys.argv[4]))
     if sys.argv[1] == "maps":
         return maps_main()
     if sys.argv[1] == "hold":

@@ -107,16 +107,26 @@ fn parse() -> stepp::Result<(Cli, RosArgs, Option<robot::NodeRos>)> {
         return Ok((cli, ros, None));
     }
     // first with nothing required: the flags given, and the parameters' names
+    let strict = Cli::command();
+    let required: Vec<String> = strict
+        .find_subcommand("node")
+        .unwrap()
+        .get_arguments()
+        .filter(|a| a.is_required_set())
+        .map(|a| a.get_id().to_string())
+        .collect();
     let relaxed = Cli::command().mut_subcommand("node", |c| c.mut_args(|a| a.required(false)));
     let m = relaxed.clone().get_matches_from(&mine);
     let node_cmd = relaxed.find_subcommand("node").unwrap().clone();
     let specs = cli::ros::specs(&node_cmd);
     if let Some(("node", n)) = m.subcommand() {
+        let argv = cli::ros::merge(&mine, n, &specs, &ros)?;
         if n.get_flag("print_params_file") {
-            print!("{}", cli::ros::params_file(&specs));
+            let m = relaxed.get_matches_from(&argv);
+            let values = cli::ros::declared(m.subcommand_matches("node").unwrap(), &specs);
+            print!("{}", cli::ros::params_file(&values, &required));
             std::process::exit(0);
         }
-        let argv = cli::ros::merge(&mine, n, &specs, &ros)?;
         let m = Cli::command().get_matches_from(&argv);
         let cli = Cli::from_arg_matches(&m).unwrap_or_else(|e| e.exit());
         let n = m.subcommand_matches("node").unwrap();

@@ -263,6 +263,7 @@ fn hd_frames_arrive_intact() {
             localhost_only: true,
             node_name: name.into(),
             namespace: "/".into(),
+            ..Default::default()
         })
         .unwrap()
     };
@@ -544,6 +545,7 @@ fn the_map_writer_keeps_a_bounded_history() {
             localhost_only: true,
             node_name: name.into(),
             namespace: "/".into(),
+            ..Default::default()
         })
         .unwrap()
     };
@@ -556,7 +558,7 @@ fn the_map_writer_keeps_a_bounded_history() {
     let t0 = 1_700_000_000_000_000_000u64;
     let mut worst = Duration::ZERO;
     for k in 0..40 {
-        let m = grid.grid_map(t0 + k);
+        let m = grid.grid_map(t0 + k, "odom");
         assert!(m.len() > 320_000);
         let t = Instant::now();
         let sent = publish(&writer, m, "/bounded/grid_map").unwrap();
@@ -611,6 +613,7 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
         localhost_only: true,
         node_name: "maps_pub".into(),
         namespace: "/".into(),
+        ..Default::default()
     })
     .unwrap();
     let topic = "/stall/grid_map";
@@ -639,7 +642,7 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     let mut k = 0;
     let t = Instant::now();
     while newest(&got).is_none() && t.elapsed() < Duration::from_secs(30) {
-        publish(&writer, grid.grid_map(t0 + k), topic).unwrap();
+        publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap();
         k += 1;
         std::thread::sleep(Duration::from_millis(100));
     }
@@ -647,7 +650,7 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     // a planner that keeps up loses nothing at 30 maps/s
     let mut healthy_dropped = 0;
     for _ in 0..60 {
-        healthy_dropped += !publish(&writer, grid.grid_map(t0 + k), topic).unwrap() as usize;
+        healthy_dropped += !publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap() as usize;
         k += 1;
         std::thread::sleep(Duration::from_millis(33));
     }
@@ -662,7 +665,7 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     let (mut sent, mut dropped, mut worst) = (0, 0, Duration::ZERO);
     for _ in 0..60 {
         let t = Instant::now();
-        match publish(&writer, grid.grid_map(t0 + k), topic).unwrap() {
+        match publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap() {
             true => sent += 1,
             false => dropped += 1,
         }
@@ -682,7 +685,7 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     let resumed = t0 + k;
     let t = Instant::now();
     while newest(&got).is_none_or(|n| n < resumed) && t.elapsed() < Duration::from_secs(20) {
-        publish(&writer, grid.grid_map(t0 + k), topic).unwrap();
+        publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap();
         k += 1;
         std::thread::sleep(Duration::from_millis(100));
     }

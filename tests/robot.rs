@@ -1298,7 +1298,7 @@ fn the_grid_map_follows_grid_maps_convention_and_agrees_with_the_costmap() {
         (8, 8, 8.0, 3.0)
     );
     let stamp = 1_700_000_000_123_456_789;
-    let m = check_grid_map_against_costmap(&g.grid_map(stamp), &g.encode(stamp));
+    let m = check_grid_map_against_costmap(&g.grid_map(stamp, "odom"), &g.encode(stamp, "odom"));
     assert_eq!(m.stamp_ns, stamp);
     assert_eq!(m.length, (4.0, 4.0));
     assert_eq!(m.centre, (10.0, 5.0), "pose at the window's centre");

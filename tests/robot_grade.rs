@@ -456,6 +456,7 @@ impl Publisher {
                 localhost_only: true,
                 node_name: "stepp_test_pub".into(),
                 namespace: "/".into(),
+                ..Default::default()
             })
             .unwrap(),
             writers: Default::default(),
@@ -819,6 +820,7 @@ fn a_stalled_subscriber_never_delays_the_next_frame() {
         localhost_only: true,
         node_name: "stepp_test_costs".into(),
         namespace: "/".into(),
+        ..Default::default()
     })
     .unwrap();
     let costs = net

@@ -221,7 +221,7 @@ pub struct NodeArgs {
     /// The traversability threshold the overlay is drawn at, a cost in [0, 1] (default:
     /// the cost mode's, 0.35; upstream 0.2); live.
     #[arg(long)]
-    pub threshold: Option<f32>,
+    pub threshold: Option<f64>,
     /// Publish the cloud and maps in this frame (e.g. map), through TF from the
     /// odometry's frame (default: the odometry's own frame).
     #[arg(long)]
@@ -313,34 +313,49 @@ impl NodeArgs {
             }),
             _ => None,
         };
-        let threshold = self
-            .threshold
-            .unwrap_or_else(|| engine.config().cost.threshold());
+        // the cost mode's, as the decimal it is (not its f32's expansion)
+        let threshold = self.threshold.unwrap_or_else(|| {
+            (engine.config().cost.threshold() as f64 * 1e6).round() / 1e6
+        });
         if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
             return Err(stepp::Error::Config(format!(
                 "--threshold {threshold} must be a cost in [0, 1]"
             )));
         }
+        // `--log-level robot1.front_stepp:=debug` names the node's logger (rcl's name)
+        let logger = stepp::robot::ros::names::Names::new(
+            &net.node_name,
+            &net.namespace,
+            net.remaps.clone(),
+        )?
+        .logger();
+        let log_level = match ros.args.logger_levels.iter().rev().find(|(l, _)| *l == logger) {
+            Some((_, l)) => {
+                log::set_max_level(l.filter());
+                *l
+            }
+            None => ros
+                .args
+                .log_level
+                .unwrap_or(stepp::robot::ros::args::LogLevel::Info),
+        };
         let mut declared = ros.declared;
         for d in &mut declared {
             if d.descriptor.name == "threshold" {
-                d.value = stepp::robot::ros::params::Value::Double(threshold as f64);
+                d.value = stepp::robot::ros::params::Value::Double(threshold);
             }
         }
         let setup = RosSetup {
             declared,
             live: Arc::new(LiveSettings::new(
-                threshold,
+                threshold as f32,
                 self.overlay,
                 self.status_s,
                 adapt.is_some(),
             )),
             adapting: adapt.is_some(),
             rosout: ros.args.rosout != Some(false),
-            log_level: ros
-                .args
-                .log_level
-                .unwrap_or(stepp::robot::ros::args::LogLevel::Info),
+            log_level,
             warnings: ros.args.warnings.clone(),
         };
         let opts = NodeOptions {

@@ -429,10 +429,11 @@ pub fn run_node(
         let status_s = opts.status_every.as_secs_f64();
         RosSetup::minimal(threshold, opts.overlay, status_s, opts.adapt.is_some())
     });
-    let ros = RosNode::open(&net, setup)?;
-    let said = |line: &str| {
+    let ros = Arc::new(RosNode::open(&net, setup)?);
+    let rosout = ros.clone();
+    let said = move |line: &str| {
         say(line);
-        ros.info(line);
+        rosout.info(line);
     };
     let say: &(dyn Fn(&str) + Sync) = &said;
     let view = start_view(&opts, say)?;
@@ -496,8 +497,11 @@ pub fn run_node(
             node.ros.spin(|| node.snapshot(&gaps));
             // The pipeline needs the camera model (and, adapting, the camera's height
             // above the ground): it starts once CameraInfo (and TF) is known.
-            if pipeline.is_none()
-                && let Some(cam) = hold(&node.world).camera.clone()
+            let camera = match pipeline {
+                None => hold(&node.world).camera.clone(),
+                Some(_) => None,
+            };
+            if let Some(cam) = camera
                 && let Some(adapt_config) = node.adapt_config(&mut lines, say)
             {
                 let mut p = Pipeline::new(engine.take().unwrap(), cam.clone(), config.clone());
@@ -564,7 +568,7 @@ struct Node {
     view: Option<LiveView>,
     net: Network,
     /// Parameters, `/rosout`, `/diagnostics`.
-    ros: RosNode,
+    ros: Arc<RosNode>,
 }
 
 impl Node {
@@ -866,7 +870,7 @@ fn start_view(opts: &NodeOptions, say: &(dyn Fn(&str) + Sync)) -> Result<Option<
 fn announcement(net: &Network, opts: &NodeOptions) -> String {
     format!(
         "stepp node '{}' on ROS domain {}{}{}: {} + {} -> {}, {}{}",
-        net.options.node_name,
+        net.node_name(),
         net.options.domain_id,
         if net.options.localhost_only {
             " (localhost only)"

@@ -529,6 +529,24 @@ pub fn publish_related(
     }
 }
 
+/// Keep `matched` at the readers `w` is matched with, from the writer's status events
+/// (RustDDS has no query for them).
+pub fn track_matches(w: &RawWriter, matched: &mut std::collections::HashSet<rustdds::GUID>) {
+    use rustdds::StatusEvented;
+    while let Some(s) = w.try_recv_status() {
+        if let rustdds::DataWriterStatus::PublicationMatched {
+            current, reader, ..
+        } = s
+        {
+            match current.count_change() {
+                c if c > 0 => matched.insert(reader),
+                c if c < 0 => matched.remove(&reader),
+                _ => false,
+            };
+        }
+    }
+}
+
 /// One message taken from a reader: its raw CDR, and which publisher sent it with which
 /// sequence number (gaps are messages lost before they were taken).
 pub struct Received {

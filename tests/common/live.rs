@@ -245,6 +245,7 @@ pub fn subscriber(domain: &str) -> (Network, RawReader) {
         localhost_only: true,
         node_name: "stepp_test".into(),
         namespace: "/".into(),
+        ..Default::default()
     })
     .unwrap();
     let r = net

@@ -23,6 +23,8 @@ pub enum Need {
     OnnxRuntime,
     /// Python's `cyclonedds`.
     Cyclone,
+    /// colcon (colcon-core, colcon-ros-cargo) and cargo-ament-build, for the ROS 2 package.
+    Colcon,
     /// An adapter with cooperative matrices of a shape the coop kernels take (lavapipe 26
     /// in the Debian sid root `scripts/test` makes, or a real GPU).
     CoopMatrix,
@@ -37,6 +39,7 @@ impl Need {
             Need::OnnxRuntime => "STEPP_REQUIRE_ORT",
             Need::Cyclone => "STEPP_REQUIRE_CYCLONE",
             Need::CoopMatrix => "STEPP_REQUIRE_COOP",
+            Need::Colcon => "STEPP_REQUIRE_COLCON",
         }
     }
 }

@@ -9,8 +9,7 @@
 use std::path::PathBuf;
 
 use super::names::{Remap, RemapKind, valid_namespace, valid_node_name};
-use super::params::Overrides;
-use super::yaml;
+use super::yaml::{self, Overrides};
 use crate::error::{Error, Result};
 
 /// rcutils' severities.

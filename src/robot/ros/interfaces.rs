@@ -99,7 +99,7 @@ pub fn decode_participant_entities_info(
 ) -> Result<([u8; 16], Vec<NodeEntities>)> {
     let mut r = CdrReader::new(data, "ros_discovery_info")?;
     let n = distro.gid_len();
-    let mut id = |r: &mut CdrReader| -> Result<[u8; 16]> {
+    let id = |r: &mut CdrReader| -> Result<[u8; 16]> {
         let mut g = [0u8; 16];
         for i in 0..n {
             let b = r.u8()?;

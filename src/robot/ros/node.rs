@@ -4,6 +4,7 @@
 //! at every poll (at least every 50 ms): services are answered there, never on the
 //! engine's thread.
 
+use std::collections::HashSet;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -20,7 +21,8 @@ use crate::data::messages::DiagnosticArray;
 use crate::error::Result;
 use crate::gpu::hold;
 use crate::robot::cloud::CostPoint;
-use crate::robot::network::{Network, Qos, RawWriter, publish};
+use crate::robot::network::{Network, Qos, RawWriter, publish, track_matches};
+use ros2_client::dds::rustdds;
 
 pub const PARAMETER_EVENTS_TOPIC: &str = "/parameter_events";
 
@@ -66,8 +68,9 @@ pub struct RosNode {
     params: Mutex<Parameters>,
     services: Mutex<ParameterServices>,
     events: RawWriter,
-    /// When the start's event is still to be published: since when it waits.
-    start_event: Mutex<Option<Instant>>,
+    /// Since when the start's event waits to be published (None: it was), and the
+    /// subscribers matched so far.
+    start_event: Mutex<(Option<Instant>, HashSet<rustdds::GUID>)>,
     tap: Option<Tap>,
     diagnostics: RawWriter,
     status: Mutex<(Instant, Diagnostics)>,
@@ -92,7 +95,7 @@ impl RosNode {
             params: Mutex::new(Parameters::new(setup.declared, setup.live, setup.adapting)),
             services: Mutex::new(services),
             events,
-            start_event: Mutex::new(Some(Instant::now())),
+            start_event: Mutex::new((Some(Instant::now()), HashSet::new())),
             tap,
             diagnostics,
             status: Mutex::new((Instant::now(), Diagnostics::new(&net.names.node))),
@@ -126,10 +129,12 @@ impl RosNode {
             }
         }
         let mut start = hold(&self.start_event);
-        if let Some(t) = *start
-            && (t.elapsed() >= EVENT_GRACE || !self.events.get_matched_subscriptions().is_empty())
-        {
-            *start = None;
+        let (since, matched) = &mut *start;
+        if since.is_some() {
+            track_matches(&self.events, matched);
+        }
+        if since.is_some_and(|t| t.elapsed() >= EVENT_GRACE || !matched.is_empty()) {
+            *since = None;
             let p = hold(&self.params);
             let all: Vec<(&str, &Value)> =
                 p.all().map(|d| (d.descriptor.name.as_str(), &d.value)).collect();

@@ -11,10 +11,8 @@
 //! order they first appear, later values replacing earlier ones).
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 
-use super::yaml::{NodeEntry, node_matches};
 use crate::error::{Error, Result};
 
 /// `rcl_interfaces/msg/ParameterValue`.
@@ -338,52 +336,6 @@ impl Parameters {
         }
         self.params.get_mut(name).unwrap().value = v.clone();
         Ok(v)
-    }
-}
-
-/// Parameter values from `-p` rules and params files, for one node.
-#[derive(Clone, Debug, Default)]
-pub struct Overrides {
-    /// Params files' node entries, in argv order, each file's in file order.
-    pub files: Vec<(PathBuf, Vec<NodeEntry>)>,
-    /// `-p [node:]name:=value` rules, in argv order.
-    pub rules: Vec<(Option<String>, String, Value)>,
-}
-
-impl Overrides {
-    /// What applies to the node `fqn` (named `node`): the files' matching entries merged
-    /// as rcl merges them (one entry per node name, in order of first appearance, later
-    /// values replacing earlier), then `-p` rules for this node (or any) over them.
-    /// Each value says where it came from, for messages.
-    pub fn resolve(&self, fqn: &str, node: &str) -> BTreeMap<String, (Value, String)> {
-        let mut entries: Vec<(String, BTreeMap<String, (Value, String)>)> = vec![];
-        for (path, nodes) in &self.files {
-            for (name, params) in nodes {
-                let i = match entries.iter().position(|(n, _)| n == name) {
-                    Some(i) => i,
-                    None => {
-                        entries.push((name.clone(), BTreeMap::new()));
-                        entries.len() - 1
-                    }
-                };
-                for (k, v) in params {
-                    let from = format!("{} ({name})", path.display());
-                    entries[i].1.insert(k.clone(), (v.clone(), from));
-                }
-            }
-        }
-        let mut out = BTreeMap::new();
-        for (name, params) in entries {
-            if node_matches(&name, fqn) {
-                out.extend(params);
-            }
-        }
-        for (prefix, k, v) in &self.rules {
-            if prefix.as_deref().is_none_or(|p| p == node || p == fqn) {
-                out.insert(k.clone(), (v.clone(), format!("-p {k}")));
-            }
-        }
-        out
     }
 }
 

@@ -13,7 +13,7 @@
 //! related-sample-identity, rmw_cyclonedds never sends one. Connext's basic mapping (a
 //! header with an instance name) is not served.
 
-use std::collections::VecDeque;
+use std::collections::{HashSet, VecDeque};
 use std::time::{Duration, Instant};
 
 use ros2_client::dds::rustdds;
@@ -26,7 +26,7 @@ use super::params::{Parameters, Value};
 use crate::data::cdr::{CdrReader, CdrWriter};
 use crate::error::Result;
 use crate::robot::network::{
-    Network, Qos, RawReader, RawWriter, publish, publish_related, take_all,
+    Network, Qos, RawReader, RawWriter, publish, publish_related, take_all, track_matches,
 };
 
 /// The services, by their names under the node (`~/get_parameters`) and types.
@@ -92,6 +92,8 @@ struct Service {
     request_topic: String,
     reader: RawReader,
     writer: RawWriter,
+    /// The client reply readers the reply writer is matched with.
+    matched: HashSet<GUID>,
     waiting: VecDeque<(Instant, SampleIdentity, Vec<u8>)>,
 }
 
@@ -120,6 +122,7 @@ impl ParameterServices {
                 reader: net.dds_reader(&request_topic, &ty("Request"), Qos::Reliable(10))?,
                 writer: net.dds_writer(&format!("rr{resolved}Reply"), &ty("Response"), Qos::Reliable(10))?,
                 request_topic,
+                matched: HashSet::new(),
                 waiting: VecDeque::new(),
             });
         }
@@ -180,15 +183,11 @@ impl ParameterServices {
 /// Send the replies whose client reader the reply writer has matched; drop those that
 /// waited longer than `MATCH_WAIT`.
 fn retry_waiting(s: &mut Service) {
+    track_matches(&s.writer, &mut s.matched);
     if s.waiting.is_empty() {
         return;
     }
-    let matched: Vec<GUID> = s
-        .writer
-        .get_matched_subscriptions()
-        .iter()
-        .map(|m| m.key())
-        .collect();
+    let matched = &s.matched;
     let mut keep = VecDeque::new();
     while let Some((t, id, data)) = s.waiting.pop_front() {
         // an id that is the request writer's (an old client) cannot be waited for

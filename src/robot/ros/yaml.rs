@@ -4,7 +4,8 @@
 //! `strtod`-style doubles with `.inf` and `.nan`, anything quoted or `!!str` a string) and
 //! each sequence an array of one type. The YAML grammar itself is yaml-rust2's.
 
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use yaml_rust2::parser::{Event, MarkedEventReceiver, Parser};
 use yaml_rust2::scanner::{Marker, TScalarStyle};
@@ -16,7 +17,7 @@ use crate::error::{Error, Result};
 /// tagged `!!str`), which decides their type.
 #[derive(Clone, Debug)]
 enum Node {
-    Scalar { text: String, string: bool, line: usize },
+    Scalar { text: String, string: bool },
     Seq(Vec<Node>, usize),
     Map(Vec<(String, Node)>, usize),
 }
@@ -69,7 +70,6 @@ impl MarkedEventReceiver for Builder {
                 self.push_value(Node::Scalar {
                     text,
                     string: quoted || tagged_str,
-                    line,
                 });
             }
             Event::SequenceStart(..) => self.stack.push(Node::Seq(vec![], line)),
@@ -302,6 +302,52 @@ pub fn node_matches(pattern: &str, fqn: &str) -> bool {
         }
     }
     go(&pat, &name)
+}
+
+/// Parameter values from `-p` rules and params files, for one node.
+#[derive(Clone, Debug, Default)]
+pub struct Overrides {
+    /// Params files' node entries, in argv order, each file's in file order.
+    pub files: Vec<(PathBuf, Vec<NodeEntry>)>,
+    /// `-p [node:]name:=value` rules, in argv order.
+    pub rules: Vec<(Option<String>, String, Value)>,
+}
+
+impl Overrides {
+    /// What applies to the node `fqn` (named `node`): the files' matching entries merged
+    /// as rcl merges them (one entry per node name, in order of first appearance, later
+    /// values replacing earlier), then `-p` rules for this node (or any) over them.
+    /// Each value says where it came from, for messages.
+    pub fn resolve(&self, fqn: &str, node: &str) -> BTreeMap<String, (Value, String)> {
+        let mut entries: Vec<(String, BTreeMap<String, (Value, String)>)> = vec![];
+        for (path, nodes) in &self.files {
+            for (name, params) in nodes {
+                let i = match entries.iter().position(|(n, _)| n == name) {
+                    Some(i) => i,
+                    None => {
+                        entries.push((name.clone(), BTreeMap::new()));
+                        entries.len() - 1
+                    }
+                };
+                for (k, v) in params {
+                    let from = format!("{} ({name})", path.display());
+                    entries[i].1.insert(k.clone(), (v.clone(), from));
+                }
+            }
+        }
+        let mut out = BTreeMap::new();
+        for (name, params) in entries {
+            if node_matches(&name, fqn) {
+                out.extend(params);
+            }
+        }
+        for (prefix, k, v) in &self.rules {
+            if prefix.as_deref().is_none_or(|p| p == node || p == fqn) {
+                out.insert(k.clone(), (v.clone(), format!("-p {k}")));
+            }
+        }
+        out
+    }
 }
 
 #[cfg(test)]
