@@ -97,14 +97,13 @@ fn parse() -> stepp::Result<(Cli, RosArgs, Option<robot::NodeRos>)> {
             }
         }
     }
+    if !ros_argv.is_empty() && !matches!(sub, Some("node" | "play")) {
+        return Err(stepp::Error::Config(
+            "--ros-args is for `stepp node` and `stepp play`".into(),
+        ));
+    }
     if sub != Some("node") {
-        let cli = Cli::parse_from(&mine);
-        if !ros_argv.is_empty() && !matches!(cli.command, Command::Play(_)) {
-            return Err(stepp::Error::Config(
-                "--ros-args is for `stepp node` and `stepp play`".into(),
-            ));
-        }
-        return Ok((cli, ros, None));
+        return Ok((Cli::parse_from(&mine), ros, None));
     }
     // first with nothing required: the flags given, and the parameters' names
     let strict = Cli::command();

@@ -18,7 +18,9 @@ use common::*;
 use ros2_client::dds::rustdds::{SampleIdentity, SequenceNumber, WriteOptionsBuilder};
 use stepp::data::cdr::{CdrReader, CdrWriter};
 use stepp::data::messages::TfMessage;
-use stepp::robot::network::{Network, NetworkOptions, Qos, RawCdr, RawReader, RawWriter, take_all};
+use stepp::robot::network::{
+    Network, Qos, RawCdr, RawReader, RawWriter, take_all, track_matches,
+};
 use stepp::robot::ros::interfaces::{read_value, write_parameter, write_strings};
 use stepp::robot::ros::params::Value;
 
@@ -77,7 +79,7 @@ fn parameters_come_from_flags_then_p_rules_then_params_files() {
     std::fs::write(
         &yaml,
         "/**:\n  ros__parameters:\n    threshold: 0.1\n    queue: 3\n    overlay: true\n    \
-         image_topic: /camera/color/image_raw\n    intrinsics: [100.0, 100.0, 32, 24, 64, 48]\n\
+         image_topic: /camera/color/image_raw\n    intrinsics: [100.0, 100.0, 32.0, 24.0, 64.0, 48.0]\n\
          /**/front_stepp:\n  ros__parameters:\n    wait_ms: 250\n\
          /robot1/other:\n  ros__parameters:\n    status_s: 9.0\n",
     )
@@ -179,6 +181,7 @@ fn walk_in_its_own_frames(f: &TinyWalk, d: &Path) -> String {
 struct FastClient {
     w: RawWriter,
     r: RawReader,
+    matched: Mutex<std::collections::HashSet<ros2_client::dds::rustdds::GUID>>,
 }
 
 impl FastClient {
@@ -187,15 +190,22 @@ impl FastClient {
         FastClient {
             w: net.dds_writer(&format!("rq{node}/{service}Request"), &ty("Request"), Qos::Reliable(10)).unwrap(),
             r: net.dds_reader(&format!("rr{node}/{service}Reply"), &ty("Response"), Qos::Reliable(10)).unwrap(),
+            matched: Mutex::new(Default::default()),
         }
     }
 
     fn call(&self, body: CdrWriter) -> Vec<u8> {
         let t = Instant::now();
-        while self.w.get_matched_subscriptions().is_empty() {
+        let mut matched = self.matched.lock().unwrap();
+        loop {
+            track_matches(&self.w, &mut matched);
+            if !matched.is_empty() {
+                break;
+            }
             assert!(t.elapsed() < Duration::from_secs(20), "the service never matched");
             std::thread::sleep(Duration::from_millis(20));
         }
+        drop(matched);
         let me = SampleIdentity {
             writer_guid: self.r.guid(),
             sequence_number: SequenceNumber::UNKNOWN,
@@ -342,12 +352,12 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     let ours_cloud = net.reader("/robot1/front_stepp/cloud", stepp::robot::writer::POINTCLOUD2_SCHEMA, Qos::Reliable(1000)).unwrap();
     let fast = call_as_fastrtps(&net, "/robot1/front_stepp");
     let mut play = Proc::start(
-        &strs(&[
+        &[
             "play", &walk, "--rate", "0.5", "--delay-s", "1.5", "--ros-args",
             "-r", "/camera/image_raw:=/front/color/image_raw",
             "-r", "/camera/camera_info:=/front/color/camera_info",
             "-r", "/tf:=/robot1/tf", "-r", "/tf_static:=/robot1/tf_static",
-        ]),
+        ],
         &dom,
     );
     let (mut ours, mut theirs) = (std::collections::BTreeMap::new(), std::collections::BTreeMap::new());

@@ -21,6 +21,7 @@ pub struct AdaptArgs {
     /// --save-every-min minutes while running.
     #[arg(long, requires = "adapt")]
     pub save_model: Option<PathBuf>,
+    /// Minutes between saves of the adapted checkpoint while running (with --save-model).
     #[arg(long, requires = "save_model", value_parser = positive)]
     pub save_every_min: Option<f64>,
     /// Replay buffer rows at most (the oldest go first).
@@ -48,8 +49,10 @@ pub struct AdaptArgs {
     /// Every n-th frame becomes training rows.
     #[arg(long, default_value_t = 2)]
     pub adapt_stride: usize,
+    /// Rows in each gradient step's batch.
     #[arg(long, default_value_t = 32)]
     pub adapt_batch: usize,
+    /// Adam's learning rate.
     #[arg(long, default_value_t = 1e-3)]
     pub adapt_lr: f32,
     /// Training rows before the first step.

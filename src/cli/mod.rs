@@ -160,6 +160,7 @@ pub struct ModelArgs {
     /// else 700).
     #[arg(long)]
     pub size: Option<usize>,
+    /// Arithmetic of the backbone's matmuls and attention: f16 or f32.
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
     /// SLIC superpixels (default: the checkpoint's extraction setting, else 400).
@@ -168,6 +169,7 @@ pub struct ModelArgs {
     /// SLIC compactness (default: the checkpoint's extraction setting, else 15, the paper's).
     #[arg(long)]
     pub compactness: Option<f32>,
+    /// Who runs the backbone: auto (the fastest here), wgpu, onnx or cpu.
     #[arg(long, default_value = "auto")]
     pub backend: BackendChoice,
 }

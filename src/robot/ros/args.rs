@@ -84,6 +84,7 @@ fn bad(flag: &str, arg: &str, why: &str) -> Error {
 fn node_prefix(rule: &str) -> (Option<String>, &str) {
     if let Some(i) = rule.find(':')
         && !rule[i..].starts_with(":=")
+        && !rule[i..].starts_with("://")
         && valid_node_name(&rule[..i])
     {
         return (Some(rule[..i].to_string()), &rule[i + 1..]);

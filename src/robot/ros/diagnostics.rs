@@ -35,7 +35,8 @@ pub struct Snapshot {
 /// The status of the second between two snapshots.
 pub struct Diagnostics {
     pub name: String,
-    last: Option<(Instant, Snapshot)>,
+    /// The previous status's time and counters (the start's, at first).
+    last: (Instant, Snapshot),
 }
 
 fn level_name(level: u8) -> &'static str {
@@ -47,13 +48,13 @@ impl Diagnostics {
     pub fn new(node: &str) -> Diagnostics {
         Diagnostics {
             name: format!("{node}: traversability"),
-            last: None,
+            last: (Instant::now(), Snapshot::default()),
         }
     }
 
     /// The status since the previous call (since the start, the first time).
     pub fn status(&mut self, now: Instant, s: Snapshot) -> DiagnosticStatus {
-        let (t0, prev) = self.last.take().unwrap_or((now, Snapshot::default()));
+        let (t0, prev) = std::mem::replace(&mut self.last, (now, Snapshot::default()));
         let dt = now.duration_since(t0).as_secs_f64().max(1e-3);
         let rate = |a: usize, b: usize| a.saturating_sub(b) as f64 / dt;
         let mut values: Vec<(String, String)> = vec![];
@@ -113,7 +114,7 @@ impl Diagnostics {
         } else {
             (0, format!("{:.1} frames/s", rate(s.published, prev.published)))
         };
-        self.last = Some((now, s));
+        self.last = (now, s);
         DiagnosticStatus {
             level,
             name: self.name.clone(),

@@ -379,7 +379,7 @@ mod tests {
     #[test]
     fn params_files_nest_node_names_and_parameters() {
         let text = "/**:\n  ros__parameters:\n    a: 1\n    cloud:\n      voxel: 0.1\n\
-                    robot1:\n  front_stepp:\n    ros__parameters:\n      b: [x, y]\n";
+                    robot1:\n  front_stepp:\n    ros__parameters:\n      b: [x, z]\n";
         let e = parse_file_text(text, "f").unwrap();
         assert_eq!(e[0].0, "/**");
         assert_eq!(
