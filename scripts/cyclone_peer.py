@@ -21,7 +21,7 @@ per map as it takes it (the stalled-subscriber test stops and resumes this proce
 `hold TOPIC cloud`: the same with a reliable, volatile PointCloud2 reader (keep last 10),
 as RViz subscribes to a cloud.
 
-`citizen NODE DISTRO SECONDS` mode: what ROS 2 tools see of the node NODE
+`citizen NODE DISTRO SECONDS [CLOUDS]` mode: what ROS 2 tools see of the node NODE
 (/robot1/front_stepp) as an rmw_cyclonedds peer: its `ros_discovery_info` entry (ids of
 DISTRO's size, humble 24 bytes, jazzy 16) with its endpoints checked against the DDS
 publications discovered, `/parameter_events`, `/rosout`, `/diagnostics`, its cloud,
@@ -31,7 +31,7 @@ then, after 3 clouds, `set_parameters` overlay:=true and size:=1 (read-only: ref
 Prints one line per finding (`discovery`, `event`, `rosout`, `diag`, `cloud`, `costmap`,
 `cost`, `camera_info`, `overlay`, `list`, `get`, `describe`, `set`).
 
-Usage: cyclone_peer.py WALK.jsonl EXPECTED_CLOUDS | maps | hold TOPIC [cloud] | citizen NODE DISTRO SECONDS
+Usage: cyclone_peer.py WALK.jsonl EXPECTED_CLOUDS | maps | hold TOPIC [cloud] | citizen NODE DISTRO SECONDS [CLOUDS]
 (ROS_DOMAIN_ID selects the domain)
 Loopback only: interface 127.0.0.1, no multicast, peer 127.0.0.1, 4 MB receive buffer.
 """
@@ -614,14 +614,19 @@ class Client:
         self.w.write(self.rq(guid=self.guid, seq=self.seq, **kw))
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            for m in self.r.take(N=10):
+            for m in valid(self.r.take(N=10)):
                 if m.guid == self.guid and m.seq == self.seq:
                     return m
             time.sleep(0.01)
         raise AssertionError(f"no reply to {self.rq.__name__} within {timeout} s")
 
 
-def citizen_main(node, distro, seconds):
+def valid(samples):
+    """The samples with data (a writer that leaves sends invalid ones)."""
+    return [m for m in samples if type(m).__name__ != "InvalidSample"]
+
+
+def citizen_main(node, distro, seconds, expected=None):
     dp = DomainParticipant(int(os.environ.get("ROS_DOMAIN_ID", "0")))
     latched = Qos(Policy.Reliability.Reliable(max_blocking_time=duration(milliseconds=100)),
                   Policy.Durability.TransientLocal, Policy.History.KeepLast(1))
@@ -631,12 +636,14 @@ def citizen_main(node, distro, seconds):
                      Policy.History.KeepLast(1000))
     pei = gid_type(24 if distro == "humble" else 16)
     readers = {
-        "discovery": DataReader(dp, Topic(dp, "ros_discovery_info", pei, qos=latched), qos=latched),
+        # keyless: one history for every participant's entry, so deeper than rmw's 1
+        "discovery": DataReader(dp, Topic(dp, "ros_discovery_info", pei, qos=latched), qos=rosout_qos),
         "event": DataReader(dp, Topic(dp, "rt/parameter_events", ParameterEvent), qos=events_qos),
         "rosout": DataReader(dp, Topic(dp, "rt/rosout", Log, qos=rosout_qos), qos=rosout_qos),
         "diag": DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=VOLATILE),
         "cloud": DataReader(dp, Topic(dp, f"rt{node}/cloud", PointCloud2), qos=VOLATILE),
         "costmap": DataReader(dp, Topic(dp, f"rt{node}/costmap", OccupancyGrid, qos=LATCHED_1), qos=LATCHED_1),
+        "grid_map": DataReader(dp, Topic(dp, f"rt{node}/grid_map", GridMap, qos=LATCHED_1), qos=LATCHED_1),
         "cost": DataReader(dp, Topic(dp, f"rt{node}/cost", Image), qos=VOLATILE),
         "camera_info": DataReader(dp, Topic(dp, f"rt{node}/camera_info", CameraInfo), qos=VOLATILE),
         "overlay": DataReader(dp, Topic(dp, f"rt{node}/overlay", CompressedImage), qos=VOLATILE),
@@ -659,24 +666,24 @@ def citizen_main(node, distro, seconds):
                 d = r.get_matched_publication_data(h)
                 if d is not None:
                     publications[d.key.bytes] = d.topic_name
-        for m in readers["discovery"].take(N=10):
+        for m in valid(readers["discovery"].take(N=10)):
             for n in m.node_entities_info_seq:
                 if f"{n.node_namespace}/{n.node_name}".replace("//", "/") == node:
                     entities = n
-        for m in readers["event"].take(N=100):
+        for m in valid(readers["event"].take(N=100)):
             if m.node == node:
                 kinds = [("new", m.new_parameters), ("changed", m.changed_parameters)]
                 for kind, ps in kinds:
                     for p in ps:
                         print(f"event {kind} {p.name}={pvalue(p.value)}", flush=True)
-        for m in readers["rosout"].take(N=100):
+        for m in valid(readers["rosout"].take(N=100)):
             print(f"rosout {m.level} {m.name} {m.msg}", flush=True)
-        for m in readers["diag"].take(N=10):
+        for m in valid(readers["diag"].take(N=10)):
             for st in m.status:
                 keys = ",".join(kv.key for kv in st.values)
                 print(f"diag {st.level} {st.name} | {st.message} | {keys}", flush=True)
-        for name in ["cloud", "costmap", "cost", "camera_info", "overlay"]:
-            for m in readers[name].take(N=100):
+        for name in ["cloud", "costmap", "grid_map", "cost", "camera_info", "overlay"]:
+            for m in valid(readers[name].take(N=100)):
                 print(f"{name} {m.header.frame_id} {stamp_ns(m.header)}", flush=True)
                 clouds += name == "cloud"
         if not asked and all(c.matched() for c in clients.values()):
@@ -696,6 +703,8 @@ def citizen_main(node, distro, seconds):
             ])
             for res in r.results:
                 print(f"set {res.successful} {res.reason}", flush=True)
+        if expected is not None and was_set and clouds >= expected:
+            deadline = min(deadline, time.monotonic() + 1.0)  # the last messages' chance
         time.sleep(0.01)
     assert entities is not None, f"{node} never in ros_discovery_info"
     for kind, gids in [("reader", entities.reader_gid_seq), ("writer", entities.writer_gid_seq)]:
@@ -709,7 +718,8 @@ def citizen_main(node, distro, seconds):
 
 def main():
     if sys.argv[1] == "citizen":
-        return citizen_main(sys.argv[2], sys.argv[3], float(sys.argv[4]))
+        expected = int(sys.argv[5]) if len(sys.argv) > 5 else None
+        return citizen_main(sys.argv[2], sys.argv[3], float(sys.argv[4]), expected)
     if sys.argv[1] == "maps":
         return maps_main()
     if sys.argv[1] == "hold":

@@ -314,7 +314,7 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     )
     .unwrap();
     let dom = domain(41);
-    let mut peer = cyclone_peer(&["citizen", "/robot1/front_stepp", "jazzy", "60"], &dom, Some(90))
+    let mut peer = cyclone_peer(&["citizen", "/robot1/front_stepp", "jazzy", "60", "30"], &dom, Some(90))
         .spawn()
         .unwrap();
     let peer_out = collect_stdout(&mut peer);
@@ -350,6 +350,8 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     let (net, _) = subscriber(&dom);
     let mapped_cloud = net.reader("/mapped/cloud", stepp::robot::writer::POINTCLOUD2_SCHEMA, Qos::Reliable(1000)).unwrap();
     let ours_cloud = net.reader("/robot1/front_stepp/cloud", stepp::robot::writer::POINTCLOUD2_SCHEMA, Qos::Reliable(1000)).unwrap();
+    // the start's parameters first (they go out once the peer has matched), then sets
+    assert!(wait_for(&peer_out, "event new", Duration::from_secs(15)), "no /parameter_events");
     let fast = call_as_fastrtps(&net, "/robot1/front_stepp");
     let mut play = Proc::start(
         &[
@@ -394,7 +396,7 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
             assert!((b[0] - a[0] - 10.0).abs() < 1e-3 && (b[1] - a[1]).abs() < 1e-3, "{a:?} in map: {b:?}");
         }
     }
-    for want in ["cloud slam ", "costmap slam ", "cost camera_optical ", "camera_info camera_optical "] {
+    for want in ["cloud slam ", "costmap slam ", "grid_map slam ", "cost camera_optical ", "camera_info camera_optical "] {
         assert!(has(want), "{want}:\n{said}");
     }
     let stamps = |kind: &str| -> std::collections::BTreeSet<u64> {
@@ -437,7 +439,12 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
             "get threshold Double(0.5)".into(),
         ]
     );
-    let diag = said.lines().find(|l| l.starts_with("diag ") && l.contains("front_stepp: traversability")).unwrap();
+    // OK while frames flow, WARN before the first and after the last
+    let diag = said
+        .lines()
+        .find(|l| l.starts_with("diag 0 front_stepp: traversability") && l.contains("input rate"))
+        .unwrap_or_else(|| panic!("no OK status while the walk played:\n{said}"));
+    assert!(has("diag 1 front_stepp: traversability | no camera frames"), "{said}");
     for key in ["input rate /front/color/image_raw (Hz)", "processed rate (Hz)", "dropped (engine busy)", "lost in DDS", "latency p50 (ms)", "latency p95 (ms)", "adaptation"] {
         assert!(diag.contains(key), "{key}: {diag}");
     }

@@ -56,8 +56,11 @@ impl RosSetup {
 }
 
 /// How long the start's `/parameter_events` waits for a subscriber to be matched (the
-/// topic is volatile, as rclcpp's: an event written before discovery reaches nobody).
-const EVENT_GRACE: Duration = Duration::from_secs(2);
+/// topic is volatile, as rclcpp's: an event written before discovery reaches nobody), and
+/// then for the subscriber's side of the match (RustDDS matches first; a volatile reader
+/// that has not matched yet drops what arrives).
+const EVENT_GRACE: Duration = Duration::from_secs(3);
+const EVENT_AFTER_MATCH: Duration = Duration::from_secs(1);
 
 /// How often `/diagnostics` goes out.
 pub const DIAGNOSTICS_PERIOD: Duration = Duration::from_secs(1);
@@ -68,9 +71,9 @@ pub struct RosNode {
     params: Mutex<Parameters>,
     services: Mutex<ParameterServices>,
     events: RawWriter,
-    /// Since when the start's event waits to be published (None: it was), and the
-    /// subscribers matched so far.
-    start_event: Mutex<(Option<Instant>, HashSet<rustdds::GUID>)>,
+    /// Since when the start's event waits to be published (None: it was), when a
+    /// subscriber first matched, and the subscribers matched so far.
+    start_event: Mutex<(Option<Instant>, Option<Instant>, HashSet<rustdds::GUID>)>,
     tap: Option<Tap>,
     diagnostics: RawWriter,
     status: Mutex<(Instant, Diagnostics)>,
@@ -95,7 +98,7 @@ impl RosNode {
             params: Mutex::new(Parameters::new(setup.declared, setup.live, setup.adapting)),
             services: Mutex::new(services),
             events,
-            start_event: Mutex::new((Some(Instant::now()), HashSet::new())),
+            start_event: Mutex::new((Some(Instant::now()), None, HashSet::new())),
             tap,
             diagnostics,
             status: Mutex::new((Instant::now(), Diagnostics::new(&net.names.node))),
@@ -129,11 +132,16 @@ impl RosNode {
             }
         }
         let mut start = hold(&self.start_event);
-        let (since, matched) = &mut *start;
+        let (since, first_match, matched) = &mut *start;
         if since.is_some() {
             track_matches(&self.events, matched);
+            if !matched.is_empty() {
+                first_match.get_or_insert_with(Instant::now);
+            }
         }
-        if since.is_some_and(|t| t.elapsed() >= EVENT_GRACE || !matched.is_empty()) {
+        let due = since.is_some_and(|t| t.elapsed() >= EVENT_GRACE)
+            || first_match.is_some_and(|t| t.elapsed() >= EVENT_AFTER_MATCH);
+        if since.is_some() && due {
             *since = None;
             let p = hold(&self.params);
             let all: Vec<(&str, &Value)> =
