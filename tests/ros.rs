@@ -526,8 +526,9 @@ fn adaptation_takes_the_ground_from_tf() {
 }
 
 /// The checkout is a ROS 2 package: colcon (colcon-core, colcon-ros-cargo from PyPI)
-/// discovers it as `ros.ament_cargo`, and cargo-ament-build, as colcon-ros-cargo runs it,
-/// installs lib/stepp/stepp, the ament index entry, the launch file and the params file.
+/// discovers it as `ament_cargo`, and `colcon build` (colcon-ros-cargo running
+/// cargo-ament-build) installs lib/stepp/stepp, the ament index entry, package.xml, the
+/// launch file and the params file, and the setup scripts that `source` needs.
 #[test]
 fn the_checkout_is_a_ros_2_package() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -554,28 +555,48 @@ fn the_checkout_is_a_ros_2_package() {
         .output()
         .unwrap();
     let listed = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && listed.contains("stepp") && listed.contains("(ros.ament_cargo)"), "{listed}{}", String::from_utf8_lossy(&o.stderr));
-    // what colcon-ros-cargo's build task runs, on this build's target folder (built)
-    let target = Path::new(exe()).parent().unwrap().parent().unwrap();
-    let install = ws.join("install/stepp");
-    let o = Command::new("cargo")
-        .args(["ament-build", "--install-base"])
-        .arg(&install)
-        .args(["--", "--manifest-path"])
-        .arg(repo.join("Cargo.toml"))
-        .arg("--target-dir")
-        .arg(target)
-        .args(["--quiet", "--bin", "stepp"])
+    assert!(o.status.success() && listed.contains("stepp") && listed.contains("ament_cargo)"), "{listed}{}", String::from_utf8_lossy(&o.stderr));
+    // `colcon build` as a user runs it, with one stand-in: `cargo build` (a full build of
+    // stepp takes 20 minutes on this machine) copies this suite's binary where cargo would
+    // put it; every other cargo command, cargo-ament-build included, is the real one
+    let shim = ws.join("shim");
+    std::fs::create_dir_all(&shim).unwrap();
+    let real = String::from_utf8(Command::new("sh").args(["-c", "command -v cargo"]).output().unwrap().stdout).unwrap();
+    std::fs::write(
+        shim.join("cargo"),
+        format!(
+            "#!/bin/sh\nif [ \"$1\" = build ]; then\n  t=target; prev=\n  for a in \"$@\"; do [ \"$prev\" = --target-dir ] && t=$a; prev=$a; done\n  \
+             mkdir -p \"$t/debug\" && exec cp {} \"$t/debug/stepp\"\nfi\nexec {} \"$@\"\n",
+            exe(),
+            real.trim()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(shim.join("cargo"), std::fs::Permissions::from_mode(0o755)).unwrap();
+    let path = format!("{}:{}", shim.display(), std::env::var("PATH").unwrap_or_default());
+    let o = Command::new(&colcon)
+        .args(["build", "--base-paths"])
+        .arg(&ws)
+        .arg("--build-base")
+        .arg(ws.join("build"))
+        .arg("--install-base")
+        .arg(ws.join("install"))
+        .args(["--event-handlers", "console_direct-"])
         .current_dir(&ws)
+        .env("PATH", path)
         .output()
         .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let log = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && log.contains("Finished <<< stepp"), "colcon build:\n{log}");
+    let install = ws.join("install/stepp");
     for p in [
         "lib/stepp/stepp",
         "share/ament_index/resource_index/packages/stepp",
         "share/stepp/package.xml",
         "share/stepp/launch/stepp.launch.py",
         "share/stepp/config/stepp.yaml",
+        "../setup.sh",
     ] {
         assert!(install.join(p).is_file(), "{p} not installed");
     }
