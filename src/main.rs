@@ -130,7 +130,14 @@ fn parse() -> stepp::Result<(Cli, RosArgs, Option<robot::NodeRos>)> {
         let cli = Cli::from_arg_matches(&m).unwrap_or_else(|e| e.exit());
         let n = m.subcommand_matches("node").unwrap();
         let declared = cli::ros::declared(n, &specs);
-        return Ok((cli, ros.clone(), Some(robot::NodeRos { args: ros, declared })));
+        return Ok((
+            cli,
+            ros.clone(),
+            Some(robot::NodeRos {
+                args: ros,
+                declared,
+            }),
+        ));
     }
     Ok((Cli::parse_from(&mine), ros, None))
 }

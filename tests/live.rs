@@ -650,7 +650,8 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     // a planner that keeps up loses nothing at 30 maps/s
     let mut healthy_dropped = 0;
     for _ in 0..60 {
-        healthy_dropped += !publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap() as usize;
+        healthy_dropped +=
+            !publish(&writer, grid.grid_map(t0 + k, "odom"), topic).unwrap() as usize;
         k += 1;
         std::thread::sleep(Duration::from_millis(33));
     }

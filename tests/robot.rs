@@ -819,7 +819,8 @@ fn the_costmap_grid_takes_the_worst_point_per_cell_and_rolls_with_the_base() {
     // the base moves less than a cell: the same cells, the same origin
     let g2 = Grid::from_points(&points, base + glam::DVec3::new(0.2, 0.1, 0.0), &cfg);
     assert_eq!(g2, g);
-    let (back, h) = Grid::decode(&g.encode(1_700_000_000_123_456_789), "grid").unwrap();
+    let (back, h) =
+        Grid::decode(&g.encode(1_700_000_000_123_456_789, "camera_init"), "grid").unwrap();
     // an OccupancyGrid carries the rounded cost only
     let occupancy_only = Grid {
         cost: vec![],
@@ -829,7 +830,7 @@ fn the_costmap_grid_takes_the_worst_point_per_cell_and_rolls_with_the_base() {
     assert_eq!(back, occupancy_only);
     assert_eq!(
         (h.stamp_ns, h.frame_id.as_str()),
-        (1_700_000_000_123_456_789, "odom")
+        (1_700_000_000_123_456_789, "camera_init")
     );
     let pic = g.picture(Some(base));
     assert_eq!((pic.width, pic.height, pic.data.len()), (8, 8, 8 * 8 * 3));

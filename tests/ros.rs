@@ -18,16 +18,15 @@ use common::*;
 use ros2_client::dds::rustdds::{SampleIdentity, SequenceNumber, WriteOptionsBuilder};
 use stepp::data::cdr::{CdrReader, CdrWriter};
 use stepp::data::messages::TfMessage;
-use stepp::robot::network::{
-    Network, Qos, RawCdr, RawReader, RawWriter, take_all, track_matches,
-};
+use stepp::robot::network::{Network, Qos, RawCdr, RawReader, RawWriter, take_all, track_matches};
 use stepp::robot::ros::interfaces::{read_value, write_parameter, write_strings};
 use stepp::robot::ros::params::Value;
 
 /// What `stepp node` prints for `--print-params-file` with these arguments.
 fn resolved(args: &[&str]) -> (Option<i32>, String) {
     let o = Command::new(exe()).args(args).output().unwrap();
-    let text = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+    let text =
+        String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
     (o.status.code(), text)
 }
 
@@ -38,14 +37,24 @@ fn value_in(file: &str, name: &str) -> String {
         .lines()
         .find(|l| l.starts_with(&key))
         .unwrap_or_else(|| panic!("no {name} in:\n{file}"));
-    line[key.len()..].split(" #").next().unwrap().trim().to_string()
+    line[key.len()..]
+        .split(" #")
+        .next()
+        .unwrap()
+        .trim()
+        .to_string()
 }
 
 /// launch_ros's command line for `Node(package='stepp', executable='stepp',
 /// arguments=['node'], name='front_stepp', namespace='robot1', parameters=['stepp.yaml',
 /// {...}], remappings=[...])`: `-r __node`, `-r __ns`, the params file, the dict's params
 /// file (named after the node), then the remappings.
-fn launch_ros_argv(stepp_yaml: &str, dict_file: &str, extra: &[&str], remaps: &[&str]) -> Vec<String> {
+fn launch_ros_argv(
+    stepp_yaml: &str,
+    dict_file: &str,
+    extra: &[&str],
+    remaps: &[&str],
+) -> Vec<String> {
     let mut a: Vec<String> = vec!["node".into()];
     a.extend(extra.iter().map(|s| s.to_string()));
     a.extend(
@@ -104,26 +113,60 @@ fn parameters_come_from_flags_then_p_rules_then_params_files() {
     assert_eq!(code, Some(0), "{out}");
     assert_eq!(value_in(&out, "threshold"), "0.9", "the flag wins");
     assert_eq!(value_in(&out, "queue"), "7", "-p beats the files");
-    assert_eq!(value_in(&out, "use_sim_time"), "true", "the node's full name");
+    assert_eq!(
+        value_in(&out, "use_sim_time"),
+        "true",
+        "the node's full name"
+    );
     assert_eq!(value_in(&out, "wait_ms"), "250.0", "/**/front_stepp");
     assert_eq!(value_in(&out, "overlay"), "true", "/**");
-    assert_eq!(value_in(&out, "status_s"), "5.0", "another node's entry is not ours");
-    assert_eq!(value_in(&out, "intrinsics"), "\"100 100 32 24 64 48\"", "a list for a flag of numbers");
+    assert_eq!(
+        value_in(&out, "status_s"),
+        "5.0",
+        "another node's entry is not ours"
+    );
+    assert_eq!(
+        value_in(&out, "intrinsics"),
+        "\"100 100 32 24 64 48\"",
+        "a list for a flag of numbers"
+    );
     assert_eq!(value_in(&out, "image_topic"), "\"/camera/color/image_raw\"");
     let (_, out) = resolved(&strs(&argv));
-    assert_eq!(value_in(&out, "queue"), "4", "the dict's file comes later than stepp.yaml");
+    assert_eq!(
+        value_in(&out, "queue"),
+        "4",
+        "the dict's file comes later than stepp.yaml"
+    );
     // rejected, naming what
-    std::fs::write(d.join("typo.yaml"), "/**:\n  ros__parameters:\n    thresold: 0.3\n").unwrap();
+    std::fs::write(
+        d.join("typo.yaml"),
+        "/**:\n  ros__parameters:\n    thresold: 0.3\n",
+    )
+    .unwrap();
     let typo = d.join("typo.yaml");
     for (args, says) in [
         (
-            vec!["node", "--ros-args", "--params-file", typo.to_str().unwrap()],
+            vec![
+                "node",
+                "--ros-args",
+                "--params-file",
+                typo.to_str().unwrap(),
+            ],
             "stepp node has no parameter 'thresold'",
         ),
-        (vec!["node", "--ros-args", "--foo"], "'--foo' is not a ROS argument"),
-        (vec!["node", "--ros-args", "-p", "queue:=many"], "parameter queue (from -p queue) is string"),
+        (
+            vec!["node", "--ros-args", "--foo"],
+            "'--foo' is not a ROS argument",
+        ),
+        (
+            vec!["node", "--ros-args", "-p", "queue:=many"],
+            "parameter queue (from -p queue) is string",
+        ),
         (vec!["node", "--ros-args", "-p", "queue:=-1"], "--queue"),
-        (vec!["run", "--ros-args", "-r", "a:=b"], "--ros-args is for `stepp node` and `stepp play`"),
+        (
+            vec!["run", "--ros-args", "-r", "a:=b"],
+            "--ros-args is for `stepp node` and `stepp play`",
+        ),
     ] {
         let mut a = args.clone();
         a.insert(1, "--print-params-file");
@@ -138,10 +181,27 @@ fn parameters_come_from_flags_then_p_rules_then_params_files() {
     let (code, defaults) = resolved(&["node", "--print-params-file"]);
     assert_eq!(code, Some(0), "{defaults}");
     let shipped =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/stepp.yaml")).unwrap();
-    assert_eq!(shipped, defaults, "config/stepp.yaml is stale: `stepp node --print-params-file > config/stepp.yaml`");
-    for p in ["image_topic", "model", "threshold", "overlay", "status_s", "adapt", "map_frame", "use_sim_time", "queue"] {
-        let line = shipped.lines().find(|l| l.starts_with(&format!("    {p}: "))).unwrap();
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("config/stepp.yaml"))
+            .unwrap();
+    assert_eq!(
+        shipped, defaults,
+        "config/stepp.yaml is stale: `stepp node --print-params-file > config/stepp.yaml`"
+    );
+    for p in [
+        "image_topic",
+        "model",
+        "threshold",
+        "overlay",
+        "status_s",
+        "adapt",
+        "map_frame",
+        "use_sim_time",
+        "queue",
+    ] {
+        let line = shipped
+            .lines()
+            .find(|l| l.starts_with(&format!("    {p}: ")))
+            .unwrap();
         assert!(line.contains(" # "), "{line}");
     }
 }
@@ -188,8 +248,20 @@ impl FastClient {
     fn new(net: &Network, node: &str, service: &str, kind: &str) -> FastClient {
         let ty = |h: &str| format!("rcl_interfaces::srv::dds_::{kind}_{h}_");
         FastClient {
-            w: net.dds_writer(&format!("rq{node}/{service}Request"), &ty("Request"), Qos::Reliable(10)).unwrap(),
-            r: net.dds_reader(&format!("rr{node}/{service}Reply"), &ty("Response"), Qos::Reliable(10)).unwrap(),
+            w: net
+                .dds_writer(
+                    &format!("rq{node}/{service}Request"),
+                    &ty("Request"),
+                    Qos::Reliable(10),
+                )
+                .unwrap(),
+            r: net
+                .dds_reader(
+                    &format!("rr{node}/{service}Reply"),
+                    &ty("Response"),
+                    Qos::Reliable(10),
+                )
+                .unwrap(),
             matched: Mutex::new(Default::default()),
         }
     }
@@ -202,7 +274,10 @@ impl FastClient {
             if !matched.is_empty() {
                 break;
             }
-            assert!(t.elapsed() < Duration::from_secs(20), "the service never matched");
+            assert!(
+                t.elapsed() < Duration::from_secs(20),
+                "the service never matched"
+            );
             std::thread::sleep(Duration::from_millis(20));
         }
         drop(matched);
@@ -210,8 +285,13 @@ impl FastClient {
             writer_guid: self.r.guid(),
             sequence_number: SequenceNumber::UNKNOWN,
         };
-        let opts = WriteOptionsBuilder::new().related_sample_identity(me).build();
-        let sent = self.w.write_with_options(RawCdr(body.buf.into()), opts).unwrap();
+        let opts = WriteOptionsBuilder::new()
+            .related_sample_identity(me)
+            .build();
+        let sent = self
+            .w
+            .write_with_options(RawCdr(body.buf.into()), opts)
+            .unwrap();
         let want = SampleIdentity {
             writer_guid: self.r.guid(),
             sequence_number: sent.sequence_number,
@@ -241,7 +321,10 @@ fn call_as_fastrtps(net: &Network, node: &str) -> Vec<String> {
     let n = r.u32().unwrap();
     let vals: Vec<Value> = (0..n).map(|_| read_value(&mut r).unwrap()).collect();
     said.push(format!("get {vals:?}"));
-    for (name, v) in [("threshold", Value::Double(0.5)), ("size", Value::Integer(1))] {
+    for (name, v) in [
+        ("threshold", Value::Double(0.5)),
+        ("size", Value::Integer(1)),
+    ] {
         let mut w = CdrWriter::default();
         w.u32(1);
         write_parameter(&mut w, name, &v);
@@ -314,11 +397,18 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     )
     .unwrap();
     let dom = domain(41);
-    let mut peer = cyclone_peer(&["citizen", "/robot1/front_stepp", "jazzy", "60", "30"], &dom, Some(90))
-        .spawn()
-        .unwrap();
+    let mut peer = cyclone_peer(
+        &["citizen", "/robot1/front_stepp", "jazzy", "60", "30"],
+        &dom,
+        Some(90),
+    )
+    .spawn()
+    .unwrap();
     let peer_out = collect_stdout(&mut peer);
-    assert!(wait_for(&peer_out, "ready", Duration::from_secs(20)), "the peer did not start");
+    assert!(
+        wait_for(&peer_out, "ready", Duration::from_secs(20)),
+        "the peer did not start"
+    );
     let remaps = [
         "/camera/color/image_raw:=/front/color/image_raw",
         "/camera/color/camera_info:=/front/color/camera_info",
@@ -328,7 +418,19 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     let argv = launch_ros_argv(yaml.to_str().unwrap(), dict.to_str().unwrap(), &[], &remaps);
     let mut node = Proc::start(&strs(&argv), &dom);
     // a second node beside it, in the map frame, named on the command line
-    let mut a = node_args(&f, &["--queue", "1000", "--frames", "30", "--map-frame", "map", "--node-name", "mapped"]);
+    let mut a = node_args(
+        &f,
+        &[
+            "--queue",
+            "1000",
+            "--frames",
+            "30",
+            "--map-frame",
+            "map",
+            "--node-name",
+            "mapped",
+        ],
+    );
     a.extend(
         [
             "--ros-args",
@@ -345,24 +447,57 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     );
     let mut mapped = Proc::start(&strs(&a), &dom);
     for p in [&node, &mapped] {
-        assert!(p.wait_for_line("stepp node", Duration::from_secs(30)), "{}", p.stderr());
+        assert!(
+            p.wait_for_line("stepp node", Duration::from_secs(30)),
+            "{}",
+            p.stderr()
+        );
     }
     let (net, _) = subscriber(&dom);
-    let mapped_cloud = net.reader("/mapped/cloud", stepp::robot::writer::POINTCLOUD2_SCHEMA, Qos::Reliable(1000)).unwrap();
-    let ours_cloud = net.reader("/robot1/front_stepp/cloud", stepp::robot::writer::POINTCLOUD2_SCHEMA, Qos::Reliable(1000)).unwrap();
+    let mapped_cloud = net
+        .reader(
+            "/mapped/cloud",
+            stepp::robot::writer::POINTCLOUD2_SCHEMA,
+            Qos::Reliable(1000),
+        )
+        .unwrap();
+    let ours_cloud = net
+        .reader(
+            "/robot1/front_stepp/cloud",
+            stepp::robot::writer::POINTCLOUD2_SCHEMA,
+            Qos::Reliable(1000),
+        )
+        .unwrap();
     // the start's parameters first (they go out once the peer has matched), then sets
-    assert!(wait_for(&peer_out, "event new", Duration::from_secs(15)), "no /parameter_events");
+    assert!(
+        wait_for(&peer_out, "event new", Duration::from_secs(15)),
+        "no /parameter_events"
+    );
     let fast = call_as_fastrtps(&net, "/robot1/front_stepp");
     let mut play = Proc::start(
         &[
-            "play", &walk, "--rate", "0.5", "--delay-s", "1.5", "--ros-args",
-            "-r", "/camera/image_raw:=/front/color/image_raw",
-            "-r", "/camera/camera_info:=/front/color/camera_info",
-            "-r", "/tf:=/robot1/tf", "-r", "/tf_static:=/robot1/tf_static",
+            "play",
+            &walk,
+            "--rate",
+            "0.5",
+            "--delay-s",
+            "1.5",
+            "--ros-args",
+            "-r",
+            "/camera/image_raw:=/front/color/image_raw",
+            "-r",
+            "/camera/camera_info:=/front/color/camera_info",
+            "-r",
+            "/tf:=/robot1/tf",
+            "-r",
+            "/tf_static:=/robot1/tf_static",
         ],
         &dom,
     );
-    let (mut ours, mut theirs) = (std::collections::BTreeMap::new(), std::collections::BTreeMap::new());
+    let (mut ours, mut theirs) = (
+        std::collections::BTreeMap::new(),
+        std::collections::BTreeMap::new(),
+    );
     let t = Instant::now();
     while (ours.len() < 30 || theirs.len() < 30) && t.elapsed() < Duration::from_secs(90) {
         for (r, into) in [(&ours_cloud, &mut ours), (&mapped_cloud, &mut theirs)] {
@@ -378,7 +513,10 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     let (ps, plog) = play.wait(Duration::from_secs(30), "stepp play");
     assert!(ps.success(), "play: {plog}");
     let (ns, nlog) = node.wait(Duration::from_secs(20), "the launched node");
-    assert!(ns.success() && nlog.contains("30 frames published"), "{nlog}");
+    assert!(
+        ns.success() && nlog.contains("30 frames published"),
+        "{nlog}"
+    );
     let (ms, mlog) = mapped.wait(Duration::from_secs(20), "the mapped node");
     assert!(ms.success(), "{mlog}");
     let pout = peer.wait_with_output().unwrap();
@@ -393,10 +531,19 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
         assert_eq!(mframe, "map");
         assert_eq!(pts.len(), mpts.len());
         for (a, b) in pts.iter().zip(mpts) {
-            assert!((b[0] - a[0] - 10.0).abs() < 1e-3 && (b[1] - a[1]).abs() < 1e-3, "{a:?} in map: {b:?}");
+            assert!(
+                (b[0] - a[0] - 10.0).abs() < 1e-3 && (b[1] - a[1]).abs() < 1e-3,
+                "{a:?} in map: {b:?}"
+            );
         }
     }
-    for want in ["cloud slam ", "costmap slam ", "grid_map slam ", "cost camera_optical ", "camera_info camera_optical "] {
+    for want in [
+        "cloud slam ",
+        "costmap slam ",
+        "grid_map slam ",
+        "cost camera_optical ",
+        "camera_info camera_optical ",
+    ] {
         assert!(has(want), "{want}:\n{said}");
     }
     let stamps = |kind: &str| -> std::collections::BTreeSet<u64> {
@@ -405,12 +552,29 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
             .filter_map(|l| l.split_whitespace().nth(1)?.parse().ok())
             .collect()
     };
-    assert_eq!(stamps("cost "), stamps("camera_info "), "camera_info beside each cost image");
+    assert_eq!(
+        stamps("cost "),
+        stamps("camera_info "),
+        "camera_info beside each cost image"
+    );
     // the graph: the node, its endpoints as DDS discovered them
-    for topic in ["cloud", "cost", "costmap", "grid_map", "camera_info", "overlay"] {
-        assert!(has(&format!("discovery writer rt/robot1/front_stepp/{topic}")), "{topic}:\n{said}");
+    for topic in [
+        "cloud",
+        "cost",
+        "costmap",
+        "grid_map",
+        "camera_info",
+        "overlay",
+    ] {
+        assert!(
+            has(&format!("discovery writer rt/robot1/front_stepp/{topic}")),
+            "{topic}:\n{said}"
+        );
     }
-    assert!(has("discovery writer rt/parameter_events") && has("discovery writer rt/diagnostics"), "{said}");
+    assert!(
+        has("discovery writer rt/parameter_events") && has("discovery writer rt/diagnostics"),
+        "{said}"
+    );
     // parameters: the start's values, sets by both mappings, read-only refused
     for want in [
         "event new threshold=0.4",
@@ -435,7 +599,10 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
         vec![
             "get [Integer(1000), String(\"/camera/color/image_raw\")]".to_string(),
             "set threshold 1 ".into(),
-            format!("set size 0 parameter 'size' is {}", stepp::robot::ros::params::READ_ONLY_WHY),
+            format!(
+                "set size 0 parameter 'size' is {}",
+                stepp::robot::ros::params::READ_ONLY_WHY
+            ),
             "get threshold Double(0.5)".into(),
         ]
     );
@@ -444,17 +611,39 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
         .lines()
         .find(|l| l.starts_with("diag 0 front_stepp: traversability") && l.contains("input rate"))
         .unwrap_or_else(|| panic!("no OK status while the walk played:\n{said}"));
-    assert!(has("diag 1 front_stepp: traversability | no camera frames"), "{said}");
-    for key in ["input rate /front/color/image_raw (Hz)", "processed rate (Hz)", "dropped (engine busy)", "lost in DDS", "latency p50 (ms)", "latency p95 (ms)", "adaptation"] {
+    assert!(
+        has("diag 1 front_stepp: traversability | no camera frames"),
+        "{said}"
+    );
+    for key in [
+        "input rate /front/color/image_raw (Hz)",
+        "processed rate (Hz)",
+        "dropped (engine busy)",
+        "lost in DDS",
+        "latency p50 (ms)",
+        "latency p95 (ms)",
+        "adaptation",
+    ] {
         assert!(diag.contains(key), "{key}: {diag}");
     }
     // the overlay switched on over the service: from the next frame, not before
     let overlays = stamps("overlay ");
     let clouds: Vec<u64> = ours.keys().copied().collect();
-    assert!(!overlays.is_empty() && overlays.len() < clouds.len(), "{} overlays of {} frames", overlays.len(), clouds.len());
+    assert!(
+        !overlays.is_empty() && overlays.len() < clouds.len(),
+        "{} overlays of {} frames",
+        overlays.len(),
+        clouds.len()
+    );
     assert!(!overlays.contains(&clouds[0]), "the first frames had none");
     let first = *overlays.iter().next().unwrap();
-    assert!(clouds.iter().filter(|c| **c >= first).all(|c| overlays.contains(c)), "every frame after the set has one");
+    assert!(
+        clouds
+            .iter()
+            .filter(|c| **c >= first)
+            .all(|c| overlays.contains(c)),
+        "every frame after the set has one"
+    );
 }
 
 /// ROS_DISTRO=humble (or `--ros-distro humble`): the same binary lists the node with
@@ -467,8 +656,14 @@ fn humble_or_jazzy_is_chosen_at_run_time() {
     let d = scratch("distro");
     let f = tiny_walk_of(&d, 4);
     let dom = domain(43);
-    for (env, flag, distro) in [("humble", None, "humble"), ("", Some("humble"), "humble"), ("jazzy", None, "jazzy")] {
-        let mut peer = cyclone_peer(&["citizen", "/stepp_play", distro, "6"], &dom, Some(30)).spawn().unwrap();
+    for (env, flag, distro) in [
+        ("humble", None, "humble"),
+        ("", Some("humble"), "humble"),
+        ("jazzy", None, "jazzy"),
+    ] {
+        let mut peer = cyclone_peer(&["citizen", "/stepp_play", distro, "6"], &dom, Some(30))
+            .spawn()
+            .unwrap();
         let out = collect_stdout(&mut peer);
         assert!(wait_for(&out, "ready", Duration::from_secs(20)));
         let mut args = vec!["play", f.walk.as_str(), "--loop", "--delay-s", "0"];
@@ -479,10 +674,20 @@ fn humble_or_jazzy_is_chosen_at_run_time() {
         let o = peer.wait_with_output().unwrap();
         play.interrupt();
         let said = out.lock().unwrap().join("\n") + &String::from_utf8_lossy(&o.stderr);
-        assert!(o.status.success(), "{env} {flag:?}:\n{said}\n{}", play.stderr());
-        let line = said.lines().find(|l| l.starts_with("discovery 0 readers")).unwrap_or_else(|| panic!("{said}"));
+        assert!(
+            o.status.success(),
+            "{env} {flag:?}:\n{said}\n{}",
+            play.stderr()
+        );
+        let line = said
+            .lines()
+            .find(|l| l.starts_with("discovery 0 readers"))
+            .unwrap_or_else(|| panic!("{said}"));
         let writers: usize = line.split_whitespace().nth(3).unwrap().parse().unwrap();
-        assert!(writers >= 5, "play's writers and ros_discovery_info's: {line}");
+        assert!(
+            writers >= 5,
+            "play's writers and ros_discovery_info's: {line}"
+        );
     }
     let (code, err) = resolved(&["play", f.walk.as_str(), "--ros-distro", "foxy"]);
     assert_eq!(code, Some(1));
@@ -509,16 +714,31 @@ fn adaptation_takes_the_ground_from_tf() {
     blind.drain(i..i + 2);
     let blind = Proc::start(&strs(&blind), &dom);
     for p in [&node, &blind] {
-        assert!(p.wait_for_line("stepp node", Duration::from_secs(30)), "{}", p.stderr());
+        assert!(
+            p.wait_for_line("stepp node", Duration::from_secs(30)),
+            "{}",
+            p.stderr()
+        );
     }
     let mut play = Proc::start(&["play", &walk, "--rate", "0.5", "--delay-s", "1.5"], &dom);
     let (ps, plog) = play.wait(Duration::from_secs(30), "stepp play");
     assert!(ps.success(), "{plog}");
     let (ns, nlog) = node.wait(Duration::from_secs(30), "stepp node");
-    assert!(ns.success() && nlog.contains("12 frames published"), "{nlog}");
-    assert!(nlog.contains("the camera ('camera_optical') is 1.600 m above the ground ('base_footprint', from TF)"), "{nlog}");
     assert!(
-        blind.wait_for_line("waiting: no TF from 'nowhere' to the camera's frame 'camera_optical'", Duration::from_secs(5)),
+        ns.success() && nlog.contains("12 frames published"),
+        "{nlog}"
+    );
+    assert!(
+        nlog.contains(
+            "the camera ('camera_optical') is 1.600 m above the ground ('base_footprint', from TF)"
+        ),
+        "{nlog}"
+    );
+    assert!(
+        blind.wait_for_line(
+            "waiting: no TF from 'nowhere' to the camera's frame 'camera_optical'",
+            Duration::from_secs(5)
+        ),
         "{}",
         blind.stderr()
     );
@@ -533,17 +753,39 @@ fn adaptation_takes_the_ground_from_tf() {
 fn the_checkout_is_a_ros_2_package() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
     let xml = std::fs::read_to_string(repo.join("package.xml")).unwrap();
-    assert!(xml.contains("<name>stepp</name>") && xml.contains("<build_type>ament_cargo</build_type>"));
+    assert!(
+        xml.contains("<name>stepp</name>") && xml.contains("<build_type>ament_cargo</build_type>")
+    );
     let launch = std::fs::read_to_string(repo.join("launch/stepp.launch.py")).unwrap();
-    for arg in ["\"name\"", "\"namespace\"", "\"params_file\"", "\"image_topic\"", "\"depth_topic\""] {
-        assert!(launch.contains(&format!("DeclareLaunchArgument(\n            {arg}")) || launch.contains(&format!("DeclareLaunchArgument({arg}")), "{arg}");
+    for arg in [
+        "\"name\"",
+        "\"namespace\"",
+        "\"params_file\"",
+        "\"image_topic\"",
+        "\"depth_topic\"",
+    ] {
+        assert!(
+            launch.contains(&format!("DeclareLaunchArgument(\n            {arg}"))
+                || launch.contains(&format!("DeclareLaunchArgument({arg}")),
+            "{arg}"
+        );
     }
     let colcon = std::env::var("STEPP_COLCON").unwrap_or_else(|_| "colcon".into());
-    let ament_build = Command::new("cargo").args(["ament-build", "--help"]).output();
-    let has = Command::new(&colcon).arg("--help").stdout(Stdio::null()).stderr(Stdio::null()).status().is_ok_and(|s| s.success())
+    let ament_build = Command::new("cargo")
+        .args(["ament-build", "--help"])
+        .output();
+    let has = Command::new(&colcon)
+        .arg("--help")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success())
         && ament_build.is_ok_and(|o| o.status.success());
     if !has {
-        skip(Need::Colcon, "colcon (colcon-core, colcon-ros-cargo) or cargo-ament-build is not installed");
+        skip(
+            Need::Colcon,
+            "colcon (colcon-core, colcon-ros-cargo) or cargo-ament-build is not installed",
+        );
         return;
     }
     let ws = scratch("colcon");
@@ -555,13 +797,24 @@ fn the_checkout_is_a_ros_2_package() {
         .output()
         .unwrap();
     let listed = String::from_utf8_lossy(&o.stdout);
-    assert!(o.status.success() && listed.contains("stepp") && listed.contains("ament_cargo)"), "{listed}{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success() && listed.contains("stepp") && listed.contains("ament_cargo)"),
+        "{listed}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     // `colcon build` as a user runs it, with one stand-in: `cargo build` (a full build of
     // stepp takes 20 minutes on this machine) copies this suite's binary where cargo would
     // put it; every other cargo command, cargo-ament-build included, is the real one
     let shim = ws.join("shim");
     std::fs::create_dir_all(&shim).unwrap();
-    let real = String::from_utf8(Command::new("sh").args(["-c", "command -v cargo"]).output().unwrap().stdout).unwrap();
+    let real = String::from_utf8(
+        Command::new("sh")
+            .args(["-c", "command -v cargo"])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
     std::fs::write(
         shim.join("cargo"),
         format!(
@@ -574,7 +827,11 @@ fn the_checkout_is_a_ros_2_package() {
     .unwrap();
     use std::os::unix::fs::PermissionsExt;
     std::fs::set_permissions(shim.join("cargo"), std::fs::Permissions::from_mode(0o755)).unwrap();
-    let path = format!("{}:{}", shim.display(), std::env::var("PATH").unwrap_or_default());
+    let path = format!(
+        "{}:{}",
+        shim.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
     let o = Command::new(&colcon)
         .args(["build", "--base-paths"])
         .arg(&ws)
@@ -588,7 +845,10 @@ fn the_checkout_is_a_ros_2_package() {
         .output()
         .unwrap();
     let log = String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
-    assert!(o.status.success() && log.contains("Finished <<< stepp"), "colcon build:\n{log}");
+    assert!(
+        o.status.success() && log.contains("Finished <<< stepp"),
+        "colcon build:\n{log}"
+    );
     let install = ws.join("install/stepp");
     for p in [
         "lib/stepp/stepp",
@@ -600,6 +860,9 @@ fn the_checkout_is_a_ros_2_package() {
     ] {
         assert!(install.join(p).is_file(), "{p} not installed");
     }
-    let o = Command::new(install.join("lib/stepp/stepp")).args(["node", "--help"]).output().unwrap();
+    let o = Command::new(install.join("lib/stepp/stepp"))
+        .args(["node", "--help"])
+        .output()
+        .unwrap();
     assert!(o.status.success() && String::from_utf8_lossy(&o.stdout).contains("--map-frame"));
 }

@@ -13,10 +13,10 @@ use stepp::robot::live::{NodeOptions, run_node};
 use stepp::robot::network::NetworkOptions;
 use stepp::robot::pipeline::{Pipeline, RunConfig};
 use stepp::robot::play::{PlayOptions, play};
-use stepp::robot::runner::{RunOptions, run_bag};
 use stepp::robot::ros::args::RosArgs;
 use stepp::robot::ros::node::RosSetup;
 use stepp::robot::ros::params::{Declared, LiveSettings};
+use stepp::robot::runner::{RunOptions, run_bag};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -167,8 +167,7 @@ pub struct Ros2Args {
 impl Ros2Args {
     fn options(&self, default_name: &str, ros: &RosArgs) -> Result<NetworkOptions> {
         let name = self.node_name.as_deref().unwrap_or(default_name);
-        let mut o =
-            NetworkOptions::from_env_as(name, &self.namespace, self.ros_distro.as_deref())?;
+        let mut o = NetworkOptions::from_env_as(name, &self.namespace, self.ros_distro.as_deref())?;
         o.localhost_only |= self.localhost;
         o.remaps = ros.remaps.clone();
         Ok(o)
@@ -313,51 +312,7 @@ impl NodeArgs {
             }),
             _ => None,
         };
-        // the cost mode's, as the decimal it is (not its f32's expansion)
-        let threshold = self.threshold.unwrap_or_else(|| {
-            (engine.config().cost.threshold() as f64 * 1e6).round() / 1e6
-        });
-        if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
-            return Err(stepp::Error::Config(format!(
-                "--threshold {threshold} must be a cost in [0, 1]"
-            )));
-        }
-        // `--log-level robot1.front_stepp:=debug` names the node's logger (rcl's name)
-        let logger = stepp::robot::ros::names::Names::new(
-            &net.node_name,
-            &net.namespace,
-            net.remaps.clone(),
-        )?
-        .logger();
-        let log_level = match ros.args.logger_levels.iter().rev().find(|(l, _)| *l == logger) {
-            Some((_, l)) => {
-                log::set_max_level(l.filter());
-                *l
-            }
-            None => ros
-                .args
-                .log_level
-                .unwrap_or(stepp::robot::ros::args::LogLevel::Info),
-        };
-        let mut declared = ros.declared;
-        for d in &mut declared {
-            if d.descriptor.name == "threshold" {
-                d.value = stepp::robot::ros::params::Value::Double(threshold);
-            }
-        }
-        let setup = RosSetup {
-            declared,
-            live: Arc::new(LiveSettings::new(
-                threshold as f32,
-                self.overlay,
-                self.status_s,
-                adapt.is_some(),
-            )),
-            adapting: adapt.is_some(),
-            rosout: ros.args.rosout != Some(false),
-            log_level,
-            warnings: ros.args.warnings.clone(),
-        };
+        let setup = self.ros_setup(&engine, &net, ros, adapt.is_some())?;
         let opts = NodeOptions {
             camera_info_topic: self
                 .camera_info_topic
@@ -438,6 +393,71 @@ impl NodeArgs {
             println!("adapted model -> {}", p.display());
         }
         Ok(())
+    }
+}
+
+impl NodeArgs {
+    /// The node's parameters and reporting: the resolved parameters with the threshold's
+    /// value filled in, the live settings, `/rosout`'s level (`--log-level [logger:=]level`,
+    /// the logger being rcl's name for the node).
+    fn ros_setup(
+        &self,
+        engine: &stepp::engine::Stepp,
+        net: &NetworkOptions,
+        ros: NodeRos,
+        adapting: bool,
+    ) -> Result<RosSetup> {
+        // the cost mode's, as the decimal it is (not its f32's expansion)
+        let threshold = self
+            .threshold
+            .unwrap_or_else(|| (engine.config().cost.threshold() as f64 * 1e6).round() / 1e6);
+        if !(threshold.is_finite() && (0.0..=1.0).contains(&threshold)) {
+            return Err(stepp::Error::Config(format!(
+                "--threshold {threshold} must be a cost in [0, 1]"
+            )));
+        }
+        // `--log-level robot1.front_stepp:=debug` names the node's logger (rcl's name)
+        let logger = stepp::robot::ros::names::Names::new(
+            &net.node_name,
+            &net.namespace,
+            net.remaps.clone(),
+        )?
+        .logger();
+        let log_level = match ros
+            .args
+            .logger_levels
+            .iter()
+            .rev()
+            .find(|(l, _)| *l == logger)
+        {
+            Some((_, l)) => {
+                log::set_max_level(l.filter());
+                *l
+            }
+            None => ros
+                .args
+                .log_level
+                .unwrap_or(stepp::robot::ros::args::LogLevel::Info),
+        };
+        let mut declared = ros.declared;
+        for d in &mut declared {
+            if d.descriptor.name == "threshold" {
+                d.value = stepp::robot::ros::params::Value::Double(threshold);
+            }
+        }
+        Ok(RosSetup {
+            declared,
+            live: Arc::new(LiveSettings::new(
+                threshold as f32,
+                self.overlay,
+                self.status_s,
+                adapting,
+            )),
+            adapting,
+            rosout: ros.args.rosout != Some(false),
+            log_level,
+            warnings: ros.args.warnings.clone(),
+        })
     }
 }
 

@@ -86,7 +86,9 @@ pub fn merge(
     let name = node
         .get_one::<String>("node_name")
         .map_or(stepp::robot::ros::names::DEFAULT_NODE, |s| s.as_str());
-    let ns = node.get_one::<String>("namespace").map_or("/", |s| s.as_str());
+    let ns = node
+        .get_one::<String>("namespace")
+        .map_or("/", |s| s.as_str());
     let names = Names::new(name, ns, ros.remaps.clone())?;
     let values = ros.overrides.resolve(&names.fully_qualified(), &names.node);
     let declared: Vec<&str> = specs.iter().map(|s| s.name.as_str()).collect();
@@ -117,7 +119,11 @@ pub fn merge(
             Value::Bool(true) => out.push(format!("--{}", s.long)),
             // false is the flags' default (and a flag cannot be given as false)
             Value::Bool(false) => {}
-            v => out.push(format!("--{}={}", s.long, v.as_flag_text().unwrap_or_default())),
+            v => out.push(format!(
+                "--{}={}",
+                s.long,
+                v.as_flag_text().unwrap_or_default()
+            )),
         }
     }
     Ok(out)
@@ -129,9 +135,9 @@ pub fn declared(node: &clap::ArgMatches, specs: &[ParamSpec]) -> Vec<Declared> {
     specs
         .iter()
         .map(|s| {
-            let raw: Option<Vec<String>> = node.get_raw(&s.id).map(|vs| {
-                vs.map(|v| v.to_string_lossy().into_owned()).collect()
-            });
+            let raw: Option<Vec<String>> = node
+                .get_raw(&s.id)
+                .map(|vs| vs.map(|v| v.to_string_lossy().into_owned()).collect());
             let text = raw.map(|v| v.join(" "));
             let value = match (s.ty, text) {
                 (1, _) => Value::Bool(node.get_flag(&s.id)),

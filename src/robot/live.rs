@@ -279,7 +279,15 @@ impl Outputs {
     /// Every message of a frame; those a stalled subscriber's full window dropped are
     /// counted by topic (and said once per topic).
     fn publish(&self, m: FrameMessages) -> Result<()> {
-        let [cost_t, overlay_t, cloud_t, costmap_t, grid_map_t, adapt_t, info_t] = &self.topics;
+        let [
+            cost_t,
+            overlay_t,
+            cloud_t,
+            costmap_t,
+            grid_map_t,
+            adapt_t,
+            info_t,
+        ] = &self.topics;
         let out = [
             (Some(&self.camera_info), m.camera_info, info_t, 6),
             (Some(&self.cost), Some(m.cost), cost_t, 0),
@@ -506,13 +514,7 @@ pub fn run_node(
             {
                 let mut p = Pipeline::new(engine.take().unwrap(), cam.clone(), config.clone());
                 if let (Some(a), Some(c)) = (&node.opts.adapt, adapt_config) {
-                    match Adaptation::new(
-                        c,
-                        cam,
-                        &a.start,
-                        a.untrained,
-                        a.extractor.clone(),
-                    ) {
+                    match Adaptation::new(c, cam, &a.start, a.untrained, a.extractor.clone()) {
                         Ok(a) => p = p.with_adaptation(a),
                         Err(e) => break Err(e),
                     }
@@ -724,7 +726,8 @@ impl Node {
                                 "TF puts the camera ('{image}') {:.3} m above '{ground}', not above it",
                                 g.translation.z
                             ),
-                            None => format!("no TF from '{ground}' to the camera's frame '{image}'"),
+                            None =>
+                                format!("no TF from '{ground}' to the camera's frame '{image}'"),
                         }
                     ));
                 }

@@ -357,7 +357,9 @@ impl Network {
         };
         {
             use rustdds::RTPSEntity;
-            hold(&net.entities).writers.push(net.discovery.guid().to_bytes());
+            hold(&net.entities)
+                .writers
+                .push(net.discovery.guid().to_bytes());
         }
         net.announce()?;
         Ok(net)

@@ -119,6 +119,9 @@ struct Unplaced {
     for_good: bool,
 }
 
+/// The frame outputs are in, and for `map_frame` the odometry frame's pose in it.
+pub type OutputFrame = (String, Option<Rigid>);
+
 /// A frame ready for the pipeline, with when its image arrived (the caller's time, and
 /// the wall clock for latency).
 pub struct Placed {
@@ -126,7 +129,7 @@ pub struct Placed {
     pub header: Header,
     /// The frame the outputs are in (the odometry's, or `map_frame`) and, for
     /// `map_frame`, the odometry frame in it at the frame's stamp.
-    pub output_frame: (String, Option<Rigid>),
+    pub output_frame: OutputFrame,
     pub arrived_ns: u64,
     pub arrived: Instant,
 }
@@ -449,7 +452,7 @@ impl World {
         frame: &str,
         depth: &str,
         t: u64,
-    ) -> std::result::Result<(Rigid, Option<DepthCamera>, (String, Option<Rigid>)), Unplaced> {
+    ) -> std::result::Result<(Rigid, Option<DepthCamera>, OutputFrame), Unplaced> {
         let wait = |reason: &'static str, detail: String| Unplaced {
             reason,
             detail,
@@ -484,9 +487,9 @@ impl World {
                 ),
             ));
         };
-        let output = self.output_frame(t).map_err(|detail| {
-            wait("no TF from map_frame to the odometry's frame", detail)
-        })?;
+        let output = self
+            .output_frame(t)
+            .map_err(|detail| wait("no TF from map_frame to the odometry's frame", detail))?;
         if same_frame(depth, frame) {
             return Ok((extrinsic, None, output));
         }
@@ -578,7 +581,7 @@ impl World {
     /// The frame the outputs of a frame at `t` are in: the odometry's own (its
     /// header.frame_id, never assumed), or `map_frame` with the odometry frame in it from
     /// TF at `t`; Err names the missing transform.
-    pub fn output_frame(&self, t: u64) -> std::result::Result<(String, Option<Rigid>), String> {
+    pub fn output_frame(&self, t: u64) -> std::result::Result<OutputFrame, String> {
         let odom = self.odom_frame.clone().unwrap_or_default();
         match &self.map_frame {
             Some(map) if !same_frame(map, &odom) => match self.tf.lookup(map, &odom, t) {

@@ -186,9 +186,8 @@ pub fn parse(ros: &[String]) -> Result<RosArgs> {
             }
             "--log-level" => match arg.split_once(":=") {
                 Some((logger, level)) if !logger.is_empty() => {
-                    let l = LogLevel::parse(level).ok_or_else(|| {
-                        bad(f, arg, "levels are debug, info, warn, error, fatal")
-                    })?;
+                    let l = LogLevel::parse(level)
+                        .ok_or_else(|| bad(f, arg, "levels are debug, info, warn, error, fatal"))?;
                     out.logger_levels.push((logger.to_string(), l));
                 }
                 _ => {
@@ -227,8 +226,17 @@ mod tests {
     #[test]
     fn ros_args_are_split_and_parsed_as_rcl_does() {
         let (mine, ros) = split(&s(&[
-            "node", "--frames", "3", "--ros-args", "-r", "__node:=a", "--", "--overlay",
-            "--ros-args", "-p", "x:=1",
+            "node",
+            "--frames",
+            "3",
+            "--ros-args",
+            "-r",
+            "__node:=a",
+            "--",
+            "--overlay",
+            "--ros-args",
+            "-p",
+            "x:=1",
         ]));
         assert_eq!(mine, s(&["node", "--frames", "3", "--overlay"]));
         assert_eq!(ros, s(&["-r", "__node:=a", "-p", "x:=1"]));
@@ -279,7 +287,10 @@ mod tests {
             Value::StringArray(vec!["a".into(), "b".into()])
         );
         assert_eq!(a.log_level, Some(LogLevel::Debug));
-        assert_eq!(a.logger_levels, vec![("robot1.stepp".into(), LogLevel::Warn)]);
+        assert_eq!(
+            a.logger_levels,
+            vec![("robot1.stepp".into(), LogLevel::Warn)]
+        );
         assert_eq!(a.rosout, Some(false));
         assert!(a.warnings[0].contains("enclave"));
         for (args, says) in [
@@ -290,7 +301,10 @@ mod tests {
             (&["-r", "__node:=1bad"], "valid node name"),
             (&["-p", "x"], "name:=value"),
             (&["--log-level", "loud"], "levels are"),
-            (&["--params-file", "/no/such/file.yaml"], "/no/such/file.yaml"),
+            (
+                &["--params-file", "/no/such/file.yaml"],
+                "/no/such/file.yaml",
+            ),
         ] {
             let e = parse(&s(args)).unwrap_err().to_string();
             assert!(e.contains(says), "{args:?}: {e}");

@@ -64,7 +64,10 @@ impl Diagnostics {
                 .iter()
                 .find(|(t, _)| t == topic)
                 .map_or(0, |(_, n)| *n);
-            values.push((format!("input rate {topic} (Hz)"), format!("{:.1}", rate(*n, before))));
+            values.push((
+                format!("input rate {topic} (Hz)"),
+                format!("{:.1}", rate(*n, before)),
+            ));
         }
         let images = s.images_in.saturating_sub(prev.images_in);
         let frames = s.published.saturating_sub(prev.published);
@@ -74,7 +77,10 @@ impl Diagnostics {
         let recent = &s.latencies_ms[s.latencies_ms.len().saturating_sub(frames)..];
         let ms = |q| percentile(recent, q).map_or("-".into(), |v| format!("{v:.1}"));
         values.extend([
-            ("processed rate (Hz)".to_string(), format!("{:.1}", rate(s.published, prev.published))),
+            (
+                "processed rate (Hz)".to_string(),
+                format!("{:.1}", rate(s.published, prev.published)),
+            ),
             ("frames published".into(), s.published.to_string()),
             ("dropped (engine busy)".into(), s.dropped.to_string()),
             ("lost in DDS".into(), s.lost_in_dds.to_string()),
@@ -112,7 +118,10 @@ impl Diagnostics {
                 format!("{dropped} frames dropped (engine busy), {lost} lost in DDS in {dt:.1} s"),
             )
         } else {
-            (0, format!("{:.1} frames/s", rate(s.published, prev.published)))
+            (
+                0,
+                format!("{:.1} frames/s", rate(s.published, prev.published)),
+            )
         };
         self.last = (now, s);
         DiagnosticStatus {
@@ -161,7 +170,10 @@ mod tests {
             ..Default::default()
         };
         let st = d.status(t + Duration::from_secs(1), s.clone());
-        assert_eq!((st.level, st.name.as_str()), (0, "front_stepp: traversability"));
+        assert_eq!(
+            (st.level, st.name.as_str()),
+            (0, "front_stepp: traversability")
+        );
         let v = |st: &DiagnosticStatus, k: &str| {
             st.values.iter().find(|(a, _)| a == k).unwrap().1.clone()
         };

@@ -101,11 +101,12 @@ pub fn decode_participant_entities_info(
     let n = distro.gid_len();
     let id = |r: &mut CdrReader| -> Result<[u8; 16]> {
         let mut g = [0u8; 16];
-        for i in 0..n {
-            let b = r.u8()?;
-            if i < 16 {
-                g[i] = b;
-            }
+        for b in &mut g {
+            *b = r.u8()?;
+        }
+        // Humble's 8 more bytes (zeros)
+        for _ in 16..n {
+            r.u8()?;
         }
         Ok(g)
     };
@@ -379,7 +380,10 @@ mod tests {
         };
         let mut w = CdrWriter::default();
         write_descriptor(&mut w, &d);
-        assert_eq!(read_descriptor(&mut CdrReader::new(&w.buf, "t").unwrap()).unwrap(), d);
+        assert_eq!(
+            read_descriptor(&mut CdrReader::new(&w.buf, "t").unwrap()).unwrap(),
+            d
+        );
         let node = NodeEntities {
             namespace: "/robot1".into(),
             name: "front_stepp".into(),
@@ -388,17 +392,31 @@ mod tests {
         };
         for (distro, len) in [(Distro::Humble, 24), (Distro::Jazzy, 16)] {
             let m = participant_entities_info(&[1; 16], std::slice::from_ref(&node), distro);
-            assert_eq!(&m[4..4 + len], &{
-                let mut g = vec![1u8; 16];
-                g.resize(len, 0);
-                g
-            }[..]);
+            assert_eq!(
+                &m[4..4 + len],
+                &{
+                    let mut g = vec![1u8; 16];
+                    g.resize(len, 0);
+                    g
+                }[..]
+            );
             let (p, nodes) = decode_participant_entities_info(&m, distro).unwrap();
             assert_eq!((p, nodes), ([1; 16], vec![node.clone()]));
         }
         assert_eq!(Distro::choose(None, None).unwrap(), Distro::Jazzy);
-        assert_eq!(Distro::choose(None, Some("humble")).unwrap(), Distro::Humble);
-        assert_eq!(Distro::choose(Some("jazzy"), Some("humble")).unwrap(), Distro::Jazzy);
-        assert!(Distro::choose(None, Some("foxy")).unwrap_err().to_string().contains("ROS_DISTRO=foxy"));
+        assert_eq!(
+            Distro::choose(None, Some("humble")).unwrap(),
+            Distro::Humble
+        );
+        assert_eq!(
+            Distro::choose(Some("jazzy"), Some("humble")).unwrap(),
+            Distro::Jazzy
+        );
+        assert!(
+            Distro::choose(None, Some("foxy"))
+                .unwrap_err()
+                .to_string()
+                .contains("ROS_DISTRO=foxy")
+        );
     }
 }

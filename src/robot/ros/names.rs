@@ -228,6 +228,9 @@ mod tests {
         assert!(d.resolve("a//b").is_err() && d.resolve("/1a").is_err());
         assert!(Names::new("1x", "/", vec![]).is_err());
         assert!(Names::new("x", "no slash", vec![]).is_err());
-        assert_eq!(Names::new("x", "robot", vec![]).unwrap().namespace, "/robot");
+        assert_eq!(
+            Names::new("x", "robot", vec![]).unwrap().namespace,
+            "/robot"
+        );
     }
 }

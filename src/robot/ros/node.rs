@@ -90,7 +90,11 @@ impl RosNode {
             ))),
             false => None,
         };
-        let diagnostics = net.writer(DIAGNOSTICS_TOPIC, DiagnosticArray::SCHEMA, Qos::Reliable(10))?;
+        let diagnostics = net.writer(
+            DIAGNOSTICS_TOPIC,
+            DiagnosticArray::SCHEMA,
+            Qos::Reliable(10),
+        )?;
         let services = ParameterServices::open(net)?;
         let node = RosNode {
             fqn: net.node_name(),
@@ -112,7 +116,8 @@ impl RosNode {
     /// A line the node says (its status and waiting lines), on `/rosout` too.
     pub fn info(&self, line: &str) {
         if let Some(t) = &self.tap {
-            t.rosout().log(LogLevel::Info, line, file!(), "stepp node", line!());
+            t.rosout()
+                .log(LogLevel::Info, line, file!(), "stepp node", line!());
         }
     }
 
@@ -144,8 +149,10 @@ impl RosNode {
         if since.is_some() && due {
             *since = None;
             let p = hold(&self.params);
-            let all: Vec<(&str, &Value)> =
-                p.all().map(|d| (d.descriptor.name.as_str(), &d.value)).collect();
+            let all: Vec<(&str, &Value)> = p
+                .all()
+                .map(|d| (d.descriptor.name.as_str(), &d.value))
+                .collect();
             self.event(&all, &[]);
         }
         drop(start);
@@ -195,7 +202,10 @@ pub fn in_output_frame(
 
 /// The camera's `sensor_msgs/CameraInfo` under `header` (the cost image's stamp and frame),
 /// so that RViz and Foxglove can project the cost image (`~/camera_info` beside it).
-pub fn camera_info(cam: &crate::data::geometry::Camera, header: &crate::data::messages::Header) -> Vec<u8> {
+pub fn camera_info(
+    cam: &crate::data::geometry::Camera,
+    header: &crate::data::messages::Header,
+) -> Vec<u8> {
     use crate::data::geometry::Distortion;
     crate::data::messages::CameraInfo {
         header: header.clone(),
@@ -213,7 +223,9 @@ pub fn camera_info(cam: &crate::data::geometry::Camera, header: &crate::data::me
         },
         k: [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0],
         r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+        p: [
+            cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+        ],
     }
     .encode()
 }

@@ -326,12 +326,16 @@ impl Parameters {
                 (v.as_double().unwrap_or(0.0) as f32).to_bits(),
                 Ordering::Relaxed,
             ),
-            "overlay" => live.overlay.store(v.as_bool() == Some(true), Ordering::Relaxed),
+            "overlay" => live
+                .overlay
+                .store(v.as_bool() == Some(true), Ordering::Relaxed),
             "status_s" => live.status_ms.store(
                 (v.as_double().unwrap_or(1.0) * 1e3).round().max(1.0) as u64,
                 Ordering::Relaxed,
             ),
-            "adapt" => live.adapt.store(v.as_bool() == Some(true), Ordering::Relaxed),
+            "adapt" => live
+                .adapt
+                .store(v.as_bool() == Some(true), Ordering::Relaxed),
             _ => unreachable!("check() lets only the live parameters through"),
         }
         self.params.get_mut(name).unwrap().value = v.clone();
@@ -341,10 +345,7 @@ impl Parameters {
 
 /// Refuse values for parameters stepp does not declare (a typo must not be silently
 /// ignored): names the unknown ones and where they came from.
-pub fn unknown(
-    values: &BTreeMap<String, (Value, String)>,
-    declared: &[&str],
-) -> Result<()> {
+pub fn unknown(values: &BTreeMap<String, (Value, String)>, declared: &[&str]) -> Result<()> {
     let bad: Vec<String> = values
         .iter()
         .filter(|(k, _)| !declared.contains(&k.as_str()))
@@ -394,7 +395,10 @@ mod tests {
             live.clone(),
             false,
         );
-        assert_eq!(p.set("threshold", &Value::Integer(1)), Ok(Value::Double(1.0)));
+        assert_eq!(
+            p.set("threshold", &Value::Integer(1)),
+            Ok(Value::Double(1.0))
+        );
         assert_eq!(live.threshold(), 1.0);
         p.set("overlay", &Value::Bool(true)).unwrap();
         assert!(live.overlay());
@@ -404,12 +408,27 @@ mod tests {
         assert!(e.contains("read-only") && e.contains("restart"), "{e}");
         assert!(p.get("size").unwrap().descriptor.read_only);
         assert!(p.set("threshold", &Value::Double(2.0)).is_err());
-        assert!(p.set("overlay", &Value::String("x".into())).unwrap_err().contains("type"));
-        assert!(p.set("nope", &Value::Bool(true)).unwrap_err().contains("not declared"));
-        assert!(p.set("adapt", &Value::Bool(true)).unwrap_err().contains("--adapt"));
+        assert!(
+            p.set("overlay", &Value::String("x".into()))
+                .unwrap_err()
+                .contains("type")
+        );
+        assert!(
+            p.set("nope", &Value::Bool(true))
+                .unwrap_err()
+                .contains("not declared")
+        );
+        assert!(
+            p.set("adapt", &Value::Bool(true))
+                .unwrap_err()
+                .contains("--adapt")
+        );
         let (names, deeper) = p.list(&[], 1);
         assert!(names.contains(&"size".to_string()) && !names.contains(&"cloud.voxel".into()));
         assert_eq!(deeper, vec!["cloud".to_string()]);
-        assert_eq!(p.list(&["cloud".into()], 0).0, vec!["cloud.voxel".to_string()]);
+        assert_eq!(
+            p.list(&["cloud".into()], 0).0,
+            vec!["cloud.voxel".to_string()]
+        );
     }
 }

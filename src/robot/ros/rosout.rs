@@ -32,7 +32,11 @@ pub fn wall_ns() -> u64 {
 
 impl Rosout {
     pub fn new(writer: RawWriter, logger: String, min: LogLevel) -> Rosout {
-        Rosout { writer, logger, min }
+        Rosout {
+            writer,
+            logger,
+            min,
+        }
     }
 
     /// Publish one record (never blocks; a full window drops it).
@@ -40,7 +44,15 @@ impl Rosout {
         if level < self.min {
             return;
         }
-        let m = log_message(wall_ns(), level as u8, &self.logger, msg, file, function, line);
+        let m = log_message(
+            wall_ns(),
+            level as u8,
+            &self.logger,
+            msg,
+            file,
+            function,
+            line,
+        );
         let _ = publish(&self.writer, m, ROSOUT_TOPIC);
     }
 }

@@ -56,7 +56,12 @@ pub struct Request {
 
 /// Tell a taken request's mapping and strip the Cyclone header. None: too short to be
 /// either (counted by the caller).
-pub fn classify(data: &[u8], writer: GUID, sequence: i64, related: Option<SampleIdentity>) -> Option<Request> {
+pub fn classify(
+    data: &[u8],
+    writer: GUID,
+    sequence: i64,
+    related: Option<SampleIdentity>,
+) -> Option<Request> {
     if let Some(rsi) = related {
         // rmw_fastrtps: reply to the reader named in the request (its writer when none)
         let reader = if rsi.writer_guid == GUID::GUID_UNKNOWN {
@@ -120,7 +125,11 @@ impl ParameterServices {
             services.push(Service {
                 kind,
                 reader: net.dds_reader(&request_topic, &ty("Request"), Qos::Reliable(10))?,
-                writer: net.dds_writer(&format!("rr{resolved}Reply"), &ty("Response"), Qos::Reliable(10))?,
+                writer: net.dds_writer(
+                    &format!("rr{resolved}Reply"),
+                    &ty("Response"),
+                    Qos::Reliable(10),
+                )?,
                 request_topic,
                 matched: HashSet::new(),
                 waiting: VecDeque::new(),
@@ -229,7 +238,11 @@ fn answer(
         "DescribeParameters" | "GetParameters" | "GetParameterTypes" => {
             let names = read_strings(r)?;
             let ok = all_declared(&names, params);
-            let found: Vec<_> = names.iter().filter_map(|n| params.get(n)).filter(|_| ok).collect();
+            let found: Vec<_> = names
+                .iter()
+                .filter_map(|n| params.get(n))
+                .filter(|_| ok)
+                .collect();
             w.u32(found.len() as u32);
             for d in found {
                 match kind {

@@ -210,7 +210,9 @@ pub fn parse_value(text: &str, what: &str) -> Result<Value> {
     match parse(text, what)?.as_slice() {
         [] => Ok(Value::String(String::new())),
         [n] => value(n, what),
-        _ => Err(Error::Config(format!("{what}: more than one YAML document"))),
+        _ => Err(Error::Config(format!(
+            "{what}: more than one YAML document"
+        ))),
     }
 }
 
@@ -304,6 +306,9 @@ pub fn node_matches(pattern: &str, fqn: &str) -> bool {
     go(&pat, &name)
 }
 
+/// Parameter values by name, each with where it came from (for messages).
+pub type Resolved = BTreeMap<String, (Value, String)>;
+
 /// Parameter values from `-p` rules and params files, for one node.
 #[derive(Clone, Debug, Default)]
 pub struct Overrides {
@@ -318,8 +323,8 @@ impl Overrides {
     /// as rcl merges them (one entry per node name, in order of first appearance, later
     /// values replacing earlier), then `-p` rules for this node (or any) over them.
     /// Each value says where it came from, for messages.
-    pub fn resolve(&self, fqn: &str, node: &str) -> BTreeMap<String, (Value, String)> {
-        let mut entries: Vec<(String, BTreeMap<String, (Value, String)>)> = vec![];
+    pub fn resolve(&self, fqn: &str, node: &str) -> Resolved {
+        let mut entries: Vec<(String, Resolved)> = vec![];
         for (path, nodes) in &self.files {
             for (name, params) in nodes {
                 let i = match entries.iter().position(|(n, _)| n == name) {
@@ -371,7 +376,10 @@ mod tests {
         assert_eq!(v("!!str 12"), Value::String("12".into()));
         assert_eq!(v("[1, 2, 3]"), Value::IntegerArray(vec![1, 2, 3]));
         assert_eq!(v("[0.5, 1.0]"), Value::DoubleArray(vec![0.5, 1.0]));
-        assert_eq!(v("[a, 'b']"), Value::StringArray(vec!["a".into(), "b".into()]));
+        assert_eq!(
+            v("[a, 'b']"),
+            Value::StringArray(vec!["a".into(), "b".into()])
+        );
         assert!(parse_value("[1, a]", "-p").is_err(), "mixed types");
         assert!(parse_value("{a: 1}", "-p").is_err());
     }
