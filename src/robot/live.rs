@@ -444,7 +444,7 @@ pub fn run_node(
         rosout.info(line);
     };
     let say: &(dyn Fn(&str) + Sync) = &said;
-    let view = start_view(&opts, say)?;
+    let view = start_view(&net, &opts, say)?;
     let mut poll = Poll::new().map_err(|e| Error::Network(format!("mio poll: {e}")))?;
     for (i, (_, r)) in readers.iter_mut().enumerate() {
         poll.registry()
@@ -846,19 +846,26 @@ fn open_inputs(net: &Network, opts: &NodeOptions) -> Result<Vec<(Input, RawReade
 }
 
 /// The live view, when asked for, and the line that says where to find it.
-fn start_view(opts: &NodeOptions, say: &(dyn Fn(&str) + Sync)) -> Result<Option<LiveView>> {
+fn start_view(
+    net: &Network,
+    opts: &NodeOptions,
+    say: &(dyn Fn(&str) + Sync),
+) -> Result<Option<LiveView>> {
     let Some(addr) = opts.foxglove else {
         return Ok(None);
     };
+    // the names as on the network (`~/cost` is `/stepp/cost`)
+    let [image, cost, overlay, cloud, costmap] = [
+        &opts.image_topic,
+        &opts.cost_topic,
+        &opts.overlay_topic,
+        &opts.cloud_topic,
+        &opts.costmap_topic,
+    ]
+    .map(|t| net.resolve(t));
     let v = LiveView::start(
         addr,
-        [
-            opts.image_topic.as_str(),
-            &opts.cost_topic,
-            &opts.overlay_topic,
-            &opts.cloud_topic,
-            &opts.costmap_topic,
-        ],
+        [&image?, &cost?, &overlay?, &cloud?, &costmap?].map(String::as_str),
         opts.image_schema(),
     )?;
     say(&format!(
@@ -871,6 +878,8 @@ fn start_view(opts: &NodeOptions, say: &(dyn Fn(&str) + Sync)) -> Result<Option<
 
 /// The node's first line: who it is, where, and what it turns into what.
 fn announcement(net: &Network, opts: &NodeOptions) -> String {
+    // the names as on the network (remapped, `~/cost` under the node's name)
+    let name = |t: &str| net.resolve(t).unwrap_or_else(|_| t.to_string());
     format!(
         "stepp node '{}' on ROS domain {}{}{}: {} + {} -> {}, {}{}",
         net.node_name(),
@@ -885,12 +894,12 @@ fn announcement(net: &Network, opts: &NodeOptions) -> String {
         } else {
             ""
         },
-        opts.image_topic,
-        opts.depth_topic,
-        opts.cost_topic,
-        opts.cloud_topic,
+        name(&opts.image_topic),
+        name(&opts.depth_topic),
+        name(&opts.cost_topic),
+        name(&opts.cloud_topic),
         if opts.overlay {
-            format!(", {}", opts.overlay_topic)
+            format!(", {}", name(&opts.overlay_topic))
         } else {
             String::new()
         },
