@@ -1,8 +1,11 @@
 //! The `stepp` command line: a table of commands. Each lives in `cli/` with its flags and a
 //! `run` that calls the library; every failure prints one sentence naming what was wrong and
-//! exits non-zero; outputs are written to a temporary file and renamed.
+//! exits non-zero; outputs are written to a temporary file and renamed. `run` is the whole
+//! command line: the Python wheel's `stepp` command compiles this file into its module
+//! (python/src/cli.rs) and calls it.
 
-mod cli;
+// public for the wheel, whose module compiles this file (python/src/cli.rs)
+pub mod cli;
 
 use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use cli::{image, offline, robot, tools};
@@ -11,7 +14,7 @@ use stepp::robot::ros::args::RosArgs;
 #[derive(Parser)]
 #[command(
     name = "stepp",
-    version,
+    version = version(),
     about = "STEPP traversability estimation on wgpu"
 )]
 struct Cli {
@@ -75,82 +78,173 @@ enum Command {
     Tune(tools::TuneArgs),
 }
 
-/// The command line, and what its `--ros-args` said (rcl's grammar; for `node` and
-/// `play`). For `node`, parameters from `-p` and params files become the flags they stand
-/// for, unless the flag itself is given, and the whole is parsed again (cli/ros.rs).
-fn parse() -> stepp::Result<(Cli, RosArgs, Option<robot::NodeRos>)> {
-    let argv: Vec<String> = std::env::args().collect();
-    let (mine, ros_argv) = stepp::robot::ros::args::split(&argv);
-    let ros = stepp::robot::ros::args::parse(&ros_argv)?;
-    // the subcommand: the first argument that is neither a global flag nor its value
-    let mut sub = None;
-    let mut it = mine.iter().skip(1);
+fn main() {
+    let code = run(std::env::args_os());
+    if code != 0 {
+        std::process::exit(code);
+    }
+}
+
+/// The version `--version` says: with the commit where the build recorded one (the wheel's
+/// build does, python/build.rs: "0.1.0 (commit 1a2b3c4d5e6f)").
+fn version() -> &'static str {
+    match option_env!("STEPP_COMMIT") {
+        Some(commit) => {
+            let (commit, dirty) = match commit.strip_suffix("-dirty") {
+                Some(c) => (c, ", with local changes"),
+                None => (commit, ""),
+            };
+            let line = format!("{} (commit {commit}{dirty})", env!("CARGO_PKG_VERSION"));
+            Box::leak(line.into_boxed_str())
+        }
+        None => env!("CARGO_PKG_VERSION"),
+    }
+}
+
+/// What a command line said: the command, its `--ros-args` (rcl's grammar; for `node`
+/// and `play`) and, for `node`, its parameters as resolved.
+struct Parsed {
+    cli: Cli,
+    ros: RosArgs,
+    node: Option<robot::NodeRos>,
+}
+
+/// Why parsing ended without a command: clap's error (its own message and status), a
+/// sentence (status 1), or a request answered (printed; status 0).
+enum Stop {
+    Clap(clap::Error),
+    Error(stepp::Error),
+    Done,
+}
+
+impl From<clap::Error> for Stop {
+    fn from(e: clap::Error) -> Stop {
+        Stop::Clap(e)
+    }
+}
+
+impl From<stepp::Error> for Stop {
+    fn from(e: stepp::Error) -> Stop {
+        Stop::Error(e)
+    }
+}
+
+/// The subcommand: the first argument after the program that is neither a global flag
+/// nor its value.
+fn subcommand(argv: &[String]) -> Option<&str> {
+    let mut it = argv.iter().skip(1);
     while let Some(a) = it.next() {
         match a.as_str() {
             "--adapter" => {
                 it.next();
             }
             a if a.starts_with('-') => {}
-            a => {
-                sub = Some(a);
-                break;
-            }
+            a => return Some(a),
         }
     }
-    if !ros_argv.is_empty() && !matches!(sub, Some("node" | "play")) {
-        return Err(stepp::Error::Config(
-            "--ros-args is for `stepp node` and `stepp play`".into(),
-        ));
-    }
-    if sub != Some("node") {
-        return Ok((Cli::parse_from(&mine), ros, None));
-    }
-    // first with nothing required: the flags given, and the parameters' names
-    let strict = Cli::command();
-    let required: Vec<String> = strict
-        .find_subcommand("node")
-        .unwrap()
-        .get_arguments()
-        .filter(|a| a.is_required_set())
-        .map(|a| a.get_id().to_string())
-        .collect();
-    let relaxed = Cli::command().mut_subcommand("node", |c| c.mut_args(|a| a.required(false)));
-    let m = relaxed.clone().get_matches_from(&mine);
-    let node_cmd = relaxed.find_subcommand("node").unwrap().clone();
-    let specs = cli::ros::specs(&node_cmd);
-    if let Some(("node", n)) = m.subcommand() {
-        let argv = cli::ros::merge(&mine, n, &specs, &ros)?;
-        if n.get_flag("print_params_file") {
-            let m = relaxed.get_matches_from(&argv);
-            let values = cli::ros::declared(m.subcommand_matches("node").unwrap(), &specs);
-            print!("{}", cli::ros::params_file(&values, &required));
-            std::process::exit(0);
-        }
-        let m = Cli::command().get_matches_from(&argv);
-        let cli = Cli::from_arg_matches(&m).unwrap_or_else(|e| e.exit());
-        let n = m.subcommand_matches("node").unwrap();
-        let declared = cli::ros::declared(n, &specs);
-        return Ok((
-            cli,
-            ros.clone(),
-            Some(robot::NodeRos {
-                args: ros,
-                declared,
-            }),
-        ));
-    }
-    Ok((Cli::parse_from(&mine), ros, None))
+    None
 }
 
-fn main() {
-    cli::logger::install();
-    let (cli, ros, node_ros) = match parse() {
-        Ok(p) => p,
-        Err(e) => {
-            eprintln!("error: {e}");
-            std::process::exit(1);
-        }
+/// The command line, ROS arguments set apart. For `node`, parameters from `-p` and params
+/// files become the flags they stand for, unless the flag itself is given, and the whole
+/// is parsed again (cli/ros.rs).
+fn parse(argv: &[String]) -> Result<Parsed, Stop> {
+    let (mine, ros_argv) = stepp::robot::ros::args::split(argv);
+    let sub = subcommand(&mine);
+    if !ros_argv.is_empty() && !matches!(sub, Some("node" | "play")) {
+        return Err(Stop::Error(stepp::Error::Config(
+            "--ros-args is for `stepp node` and `stepp play`".into(),
+        )));
+    }
+    if sub != Some("node") {
+        let cli = Cli::try_parse_from(&mine)?;
+        let ros = stepp::robot::ros::args::parse(&ros_argv)?;
+        return Ok(Parsed {
+            cli,
+            ros,
+            node: None,
+        });
+    }
+    let ros = stepp::robot::ros::args::parse(&ros_argv)?;
+    let required: Vec<String> = Cli::command()
+        .find_subcommand("node")
+        .map(|n| {
+            n.get_arguments()
+                .filter(|a| a.is_required_set())
+                .map(|a| a.get_id().to_string())
+                .collect()
+        })
+        .unwrap_or_default();
+    // first with nothing required: the flags given, and the parameters' names
+    let relaxed = Cli::command().mut_subcommand("node", |c| c.mut_args(|a| a.required(false)));
+    let m = relaxed.clone().try_get_matches_from(&mine)?;
+    let specs = relaxed
+        .find_subcommand("node")
+        .map(cli::ros::specs)
+        .unwrap_or_default();
+    let Some(("node", n)) = m.subcommand() else {
+        // --help, --version
+        return Ok(Parsed {
+            cli: Cli::try_parse_from(&mine)?,
+            ros,
+            node: None,
+        });
     };
+    let merged = cli::ros::merge(&mine, n, &specs, &ros)?;
+    if n.get_flag("print_params_file") {
+        let m = relaxed.try_get_matches_from(&merged)?;
+        if let Some(n) = m.subcommand_matches("node") {
+            print!(
+                "{}",
+                cli::ros::params_file(&cli::ros::declared(n, &specs), &required)
+            );
+        }
+        return Err(Stop::Done);
+    }
+    let m = Cli::command().try_get_matches_from(&merged)?;
+    let cli = Cli::from_arg_matches(&m)?;
+    let declared = m
+        .subcommand_matches("node")
+        .map(|n| cli::ros::declared(n, &specs))
+        .unwrap_or_default();
+    Ok(Parsed {
+        cli,
+        ros: ros.clone(),
+        node: Some(robot::NodeRos {
+            args: ros,
+            declared,
+        }),
+    })
+}
+
+/// The command line on `args` (the program's name first): its exit status (0, 1 for an
+/// error, said in one sentence; clap's own for bad arguments, 0 for --help and --version).
+pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
+    let args: Vec<std::ffi::OsString> = args.into_iter().collect();
+    let parsed = match args.iter().map(|a| a.to_str().map(String::from)).collect() {
+        Some(argv) => parse(&argv),
+        // an argument that is not UTF-8 (a path): no ROS arguments to find, clap alone
+        None => Cli::try_parse_from(&args)
+            .map_err(Stop::Clap)
+            .map(|cli| Parsed {
+                cli,
+                ros: RosArgs::default(),
+                node: None,
+            }),
+    };
+    let Parsed { cli, ros, node } = match parsed {
+        Ok(p) => p,
+        Err(Stop::Clap(e)) => {
+            let _ = e.print();
+            return e.exit_code();
+        }
+        Err(Stop::Error(e)) => {
+            eprintln!("error: {e}");
+            return 1;
+        }
+        Err(Stop::Done) => return 0,
+    };
+    cli::logger::install();
     if let Some(l) = ros.log_level {
         log::set_max_level(l.filter());
     }
@@ -170,15 +264,23 @@ fn main() {
         Command::Train(a) => a.run(&cli.adapter),
         Command::Eval(a) => a.run(&cli.adapter),
         Command::Run(a) => a.run(&cli.adapter),
-        Command::Node(a) => a.run(&cli.adapter, node_ros.expect("node's parameters")),
+        Command::Node(a) => match node {
+            Some(ros) => a.run(&cli.adapter, ros),
+            None => Err(stepp::Error::Config(
+                "node's parameters were not resolved".into(),
+            )),
+        },
         Command::Play(a) => a.run(&ros),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
         Command::Tune(a) => tools::tune(&cli.adapter, &a),
         Command::Weights(c) => tools::weights(c),
     };
-    if let Err(e) = result {
-        eprintln!("error: {e}");
-        std::process::exit(1);
+    match result {
+        Ok(()) => 0,
+        Err(e) => {
+            eprintln!("error: {e}");
+            1
+        }
     }
 }

@@ -28,6 +28,8 @@ pub enum Need {
     /// An adapter with cooperative matrices of a shape the coop kernels take (lavapipe 26
     /// in the Debian sid root `scripts/test` makes, or a real GPU).
     CoopMatrix,
+    /// mdBook, to build the book (docs/): `mdbook` on PATH or `STEPP_MDBOOK`.
+    Mdbook,
 }
 
 impl Need {
@@ -40,6 +42,7 @@ impl Need {
             Need::Cyclone => "STEPP_REQUIRE_CYCLONE",
             Need::CoopMatrix => "STEPP_REQUIRE_COOP",
             Need::Colcon => "STEPP_REQUIRE_COLCON",
+            Need::Mdbook => "STEPP_REQUIRE_MDBOOK",
         }
     }
 }
