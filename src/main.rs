@@ -221,7 +221,8 @@ fn parse(argv: &[String]) -> Result<Parsed, Stop> {
 /// error, said in one sentence; clap's own for bad arguments, 0 for --help and --version).
 pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
     let args: Vec<std::ffi::OsString> = args.into_iter().collect();
-    let parsed = match args.iter().map(|a| a.to_str().map(String::from)).collect() {
+    let utf8: Option<Vec<String>> = args.iter().map(|a| a.to_str().map(String::from)).collect();
+    let parsed = match utf8 {
         Some(argv) => parse(&argv),
         // an argument that is not UTF-8 (a path): no ROS arguments to find, clap alone
         None => Cli::try_parse_from(&args)
