@@ -77,7 +77,8 @@ fn next_frame(i: u64, cam: &Camera) -> Frame {
         }),
         camera_pose,
         base_pose: base,
-        // the depth image here is registered to the colour camera
+        // the pipeline's camera; the depth image here is registered to it
+        camera: None,
         depth_camera: None,
         epoch: 0,
     }

@@ -131,6 +131,12 @@ pub fn targets() -> Vec<Target> {
                     .map(|_| ())
             },
         },
+        Target {
+            name: "stream",
+            what: "message sequences through World and the pipeline's terrain and adaptation: CameraInfo, TF, odometry, images and depth with random stamps and sizes",
+            seeds: stream_seeds,
+            run: run_stream,
+        },
     ]
 }
 
@@ -139,7 +145,15 @@ fn run_checkpoint(b: &[u8]) -> Result<()> {
     let map = TensorMap::parse(path, b)?;
     // Both consumers of a checkpoint, as `--weights` and `--model` use it.
     let _ = VitWeights::from_tensors(&map, None);
-    let _ = Autoencoder::parse(path, b);
+    // an autoencoder that loads must also run (a zero-width layer once loaded, then
+    // divided by zero in the host head)
+    if let Ok(ae) = Autoencoder::parse(path, b)
+        && ae.layers.iter().all(|l| l.weight.len() <= 1 << 16)
+    {
+        let zero = vec![0.0; ae.input_dim()];
+        let _ = ae.reconstruction_error_cpu(&zero, 1);
+        let _ = crate::autoencoder::native::NativeAutoencoder::with_threads(&ae, 1);
+    }
     Ok(())
 }
 
@@ -245,6 +259,305 @@ fn decode_by_schema(schema: &str, data: &[u8], what: &str) -> Result<()> {
         "sensor_msgs/msg/PointCloud2" => crate::robot::cloud::decode_pointcloud2(data).map(|_| ()),
         _ => Ok(()),
     }
+}
+
+// ---- the stateful target ----------------------------------------------------------------
+
+/// One step of a `stream` input: 16 bytes, read as
+/// `[kind, flags, w lo, w hi, h lo, h hi, dt (i32 ms, 4 bytes), value (f32, 4 bytes), a, b]`.
+/// `kind` picks the input (7: the rest of the step as a raw message on input `flags`), `dt`
+/// moves the stamp cursor (back too), `value` lands in a focal length, a depth, a pose.
+const STEP: usize = 16;
+/// Steps an input is read to at most (an execution stays well under a millisecond).
+const MAX_STEPS: usize = 48;
+const STREAM_FRAMES: [&str; 4] = ["camera", "depth_cam", "base_link", "/camera"];
+
+/// A message sequence through `World` as the node feeds it (a receive, then placing, per
+/// message, the caller's clock moving on), and every placed frame through the pipeline
+/// after the engine (a cost image made from the frame's own pixels; `Terrain`'s cloud and
+/// costmap, the frame's messages encoded) and online adaptation (its superpixels made up,
+/// a model handed over every other frame).
+fn run_stream(b: &[u8]) -> Result<()> {
+    use crate::robot::world::{World, WorldOptions};
+    let mut world = World::new(WorldOptions {
+        image_topic: "/camera/image_raw".into(),
+        depth_topic: "/camera/depth".into(),
+        camera_info_topic: "/camera/camera_info".into(),
+        odom_topic: "/odom".into(),
+        image_schema: Image::SCHEMA,
+        odom_schema: Odometry::SCHEMA,
+        intrinsics: None,
+        depth_camera_info_topic: "/camera/depth/camera_info".into(),
+        depth_intrinsics: None,
+        extrinsic: None,
+        tolerance_ns: 50_000_000,
+        wait_ns: 200_000_000,
+    });
+    let terrain = crate::robot::pipeline::Terrain::new(Default::default());
+    let adapt = crate::robot::adapt::Adaptation::new(
+        crate::robot::adapt::AdaptConfig {
+            path: crate::data::path::PathConfig {
+                horizon: crate::data::path::Horizon::Frames(2),
+                camera_height: 1.0,
+                ..Default::default()
+            },
+            frame_stride: 1,
+            batch: 2,
+            min_rows: 1,
+            pace: crate::robot::adapt::Pace::Frames {
+                steps: 1,
+                update_frames: 2,
+            },
+            replay: crate::training::online::ReplayConfig {
+                capacity: 64,
+                holdout_frames: 1,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+        stream_camera(),
+        &Autoencoder::seeded(&[4, 3, 4]),
+        false,
+        serde_json::json!({}),
+    )?;
+    let (mut cursor, mut now) = (1_700_000_000_000_000_000u64, 1_000_000_000u64);
+    for step in b.chunks_exact(STEP).take(MAX_STEPS) {
+        let dt = i32::from_le_bytes(step[6..10].try_into().expect("4 bytes")) as i64;
+        cursor = cursor.saturating_add_signed(dt.saturating_mul(1_000_000));
+        now += 10_000_000 + u64::from(step[15]) * 1_000_000;
+        let (input, msg) = stream_message(step, cursor);
+        let _ = world.receive(input, &msg, now);
+        for p in world.place(now) {
+            stream_frame(&terrain, &adapt, p)?;
+        }
+    }
+    for p in world.finish() {
+        stream_frame(&terrain, &adapt, p)?;
+    }
+    let _ = adapt.current_model();
+    Ok(())
+}
+
+/// The camera the adaptation starts with (frames bring their own).
+fn stream_camera() -> crate::data::geometry::Camera {
+    crate::data::geometry::Camera {
+        width: 16,
+        height: 12,
+        fx: 20.0,
+        fy: 20.0,
+        cx: 8.0,
+        cy: 6.0,
+        model: crate::data::geometry::Distortion::None,
+        d: vec![],
+    }
+}
+
+/// One placed frame after the engine: a cost image from its pixels (NaN where the red
+/// channel is 255), its cloud, costmap and messages, and adaptation's share of it.
+fn stream_frame(
+    terrain: &crate::robot::pipeline::Terrain,
+    adapt: &crate::robot::adapt::Adaptation,
+    p: crate::robot::world::Placed,
+) -> Result<()> {
+    let f = &p.frame;
+    let cost = crate::engine::CostFrame {
+        width: f.rgb.width,
+        height: f.rgb.height,
+        cost: f
+            .rgb
+            .data
+            .chunks_exact(3)
+            .map(|px| match px[0] {
+                255 => f32::NAN,
+                r => r as f32 / 254.0,
+            })
+            .collect(),
+        model: 0,
+    };
+    let camera = f.camera.clone().unwrap_or_else(stream_camera);
+    let (cost, cloud) = terrain.cloud(f, &camera, cost, true)?;
+    let grid = terrain.costmap(f, &cloud);
+    crate::robot::writer::FrameMessages::encode(
+        &p.header,
+        Some((&f.rgb, 0.5)),
+        &cost,
+        &cloud,
+        &grid,
+    )?;
+    // four superpixels (quadrants of an 8x8 SLIC grid) with features from the cost
+    let labels = (0..64u32).map(|i| (i / 32) * 2 + (i % 8) / 4).collect();
+    let mean = cost.cost.iter().copied().find(|c| c.is_finite()).unwrap_or(0.5);
+    let seg = crate::engine::SegmentFeatures {
+        size: 8,
+        labels,
+        count: 4,
+        dim: 4,
+        means: (0..16).map(|i| mean + i as f32 * 0.01).collect(),
+        cells: vec![1; 4],
+    };
+    if let Some(m) = adapt.take_handover() {
+        adapt.installed(m, Ok(1));
+    }
+    adapt.observe_in(&camera, f.epoch, f.stamp_ns, &f.camera_pose, seg);
+    Ok(())
+}
+
+/// The message one step makes, on its input.
+fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Vec<u8>) {
+    use crate::robot::world::{INPUTS, Input};
+    let (kind, flags) = (step[0] % 8, step[1]);
+    let w = u16::from_le_bytes([step[2], step[3]]);
+    let h = u16::from_le_bytes([step[4], step[5]]);
+    let v = f32::from_le_bytes(step[10..14].try_into().expect("4 bytes")) as f64;
+    let (a, bb) = (step[14], step[15]);
+    let header = Header {
+        stamp_ns,
+        frame_id: STREAM_FRAMES[(flags & 3) as usize].into(),
+    };
+    // images stay small (an execution must be quick); camera models may be any size
+    let (iw, ih) = (u32::from(w % 24), u32::from(h % 24));
+    let pose = |x: f64| Pose {
+        position: [x, 0.0, 0.0],
+        orientation: match flags & 8 {
+            0 => [0.0, 0.0, 0.0, 1.0],
+            _ => [v, 0.0, 0.0, 1.0],
+        },
+    };
+    let walked = (stamp_ns % 100_000_000_000) as f64 * 1e-9 * 0.5;
+    match kind {
+        0 => {
+            let (enc, bpp) = [("rgb8", 3), ("bgr8", 3), ("mono8", 1), ("rgba8", 4)]
+                [((flags >> 2) & 3) as usize];
+            let step = iw * bpp + u32::from(a % 3);
+            let data = (0..step * ih).map(|i| (i as u8).wrapping_mul(bb | 1)).collect();
+            let m = Image {
+                header,
+                height: ih,
+                width: iw,
+                encoding: enc.into(),
+                is_bigendian: false,
+                step,
+                data,
+            };
+            (Input::Image, m.encode())
+        }
+        1 => {
+            let (enc, bpp) = [("32FC1", 4), ("16UC1", 2)][((flags >> 2) & 1) as usize];
+            let mut data = vec![];
+            for i in 0..iw * ih {
+                let z = if i % u32::from(a | 1) == 0 { v as f32 } else { 2.5 };
+                match bpp {
+                    4 => data.extend_from_slice(&z.to_le_bytes()),
+                    _ => data.extend_from_slice(&((z * 1000.0) as u16).to_le_bytes()),
+                }
+            }
+            let m = Image {
+                header,
+                height: ih,
+                width: iw,
+                encoding: enc.into(),
+                is_bigendian: false,
+                step: iw * bpp,
+                data,
+            };
+            (Input::Depth, m.encode())
+        }
+        2 | 3 => {
+            // a side may be any u16, or a thousand times one (past any camera)
+            let scale = if flags & 0x40 != 0 { 1000 } else { 1 };
+            let (cw, ch) = (u32::from(w % 2048) * scale, u32::from(h % 2048) * scale);
+            let f = if flags & 0x10 != 0 { v } else { 20.0 + v.abs() % 100.0 };
+            let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
+            let m = CameraInfo {
+                header,
+                height: ch,
+                width: cw,
+                distortion_model: ["plumb_bob", "", "rational_polynomial", "equidistant"]
+                    [((flags >> 2) & 3) as usize]
+                    .into(),
+                d: vec![v * 1e-3; (a % 16) as usize],
+                k: [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
+                r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+                p: [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, v * (bb % 2) as f64],
+            };
+            let input = [Input::CameraInfo, Input::DepthInfo][(kind - 2) as usize];
+            (input, m.encode())
+        }
+        4 => {
+            let m = Odometry {
+                header: Header {
+                    frame_id: "odom".into(),
+                    ..header
+                },
+                child_frame_id: ["base_link", "camera"][(flags >> 7) as usize].into(),
+                pose: pose(walked),
+            };
+            (Input::Odometry, m.encode())
+        }
+        5 | 6 => {
+            // base_link -> camera (optical: z forward along x), camera -> depth_cam, or
+            // odom -> base_link, one or two of them
+            let optical = [-0.5, 0.5, -0.5, 0.5];
+            let edges = [
+                ("base_link", "camera", [0.0, 0.0, 1.0], optical),
+                ("camera", "depth_cam", [0.05, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+                ("odom", "base_link", [walked, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+            ];
+            let transforms = (0..1 + (a % 2) as usize)
+                .map(|i| {
+                    let (parent, child, position, orientation) =
+                        edges[(bb as usize + i) % edges.len()];
+                    TransformStamped {
+                        header: Header {
+                            stamp_ns,
+                            frame_id: parent.into(),
+                        },
+                        child_frame_id: child.into(),
+                        transform: match flags & 0x20 {
+                            0 => Pose {
+                                position,
+                                orientation,
+                            },
+                            _ => pose(v),
+                        },
+                    }
+                })
+                .collect();
+            let input = [Input::Tf, Input::TfStatic][(kind - 5) as usize];
+            (input, TfMessage { transforms }.encode())
+        }
+        _ => (INPUTS[flags as usize % INPUTS.len()], step[2..].to_vec()),
+    }
+}
+
+/// A walk as the node would hear it: TF, CameraInfo (colour and depth), then odometry,
+/// TF, image and depth every 100 ms; one seed aligned, one with a depth camera of its own,
+/// one with its stamps jumping back halfway.
+fn stream_seeds() -> Vec<Vec<u8>> {
+    let op = |kind: u8, flags: u8, w: u16, h: u16, dt_ms: i32, v: f32, a: u8, b: u8| {
+        let mut s = vec![kind, flags];
+        s.extend_from_slice(&w.to_le_bytes());
+        s.extend_from_slice(&h.to_le_bytes());
+        s.extend_from_slice(&dt_ms.to_le_bytes());
+        s.extend_from_slice(&v.to_le_bytes());
+        s.extend([a, b]);
+        s
+    };
+    let walk = |depth_flags: u8, jump: bool| {
+        let mut s = vec![];
+        s.extend(op(6, 0, 0, 0, 0, 0.0, 1, 0)); // static base_link -> camera, -> depth_cam
+        s.extend(op(2, 0, 16, 12, 0, 20.0, 5, 0)); // CameraInfo 16x12
+        s.extend(op(3, 1, 16, 12, 0, 20.0, 0, 0)); // depth CameraInfo
+        for i in 0..9 {
+            let back = if jump && i == 5 { -400 } else { 0 };
+            s.extend(op(4, 0, 0, 0, 100 + back, 0.0, 0, 0)); // odometry
+            s.extend(op(5, 0, 0, 0, 0, 0.0, 0, 2)); // TF odom -> base_link
+            s.extend(op(0, 0, 16, 12, 0, 0.0, 0, 7)); // rgb8 16x12
+            s.extend(op(1, depth_flags, 16, 12, 0, 3.0, 5, 0)); // depth
+        }
+        s
+    };
+    vec![walk(0, false), walk(1, false), walk(0, true)]
 }
 
 // ---- seeds ----------------------------------------------------------------------------

@@ -593,3 +593,144 @@ fn adaptation_settings_that_cannot_work_are_refused() {
         "steps/s",
     );
 }
+
+/// After a jump back (a new timeline: a looped walk, a restarted driver), the old
+/// timeline's rows age on: the buffer's clock runs on from its newest row, so a row is as
+/// old as the time since it was seen, not 0 because its stamp is larger than the new
+/// ones. With a 1 s half life, rows 10 s older are drawn almost never; the kept stamps are
+/// one span per timeline, each in order.
+#[test]
+fn the_replay_buffer_ages_old_timelines_rows_across_a_jump_back() {
+    let dim = 4;
+    let mut buf = ReplayBuffer::new(
+        dim,
+        ReplayConfig {
+            half_life_s: 1.0,
+            holdout_frames: 1,
+            ..Default::default()
+        },
+    );
+    let old = [1.0f32; 4];
+    let new = [2.0f32; 4];
+    for f in 0..10u64 {
+        buf.add_frame_of(0, 100_000_000_000 + f * 100_000_000, &old);
+    }
+    // ten seconds of the new timeline, its stamps starting at 0
+    for f in 0..100u64 {
+        buf.add_frame_of(1, f * 100_000_000, &new);
+    }
+    let mut rng = stepp::weights::seeded::Rng::new(3);
+    let x = buf.sample(2000, &mut rng);
+    let olds = x.chunks_exact(dim).filter(|r| r[0] == 1.0).count();
+    assert!(
+        olds < 20,
+        "{olds} of 2000 draws from rows 10 s older (half life 1 s): they count as new"
+    );
+    let spans = buf.spans();
+    assert_eq!(
+        spans,
+        vec![
+            (100_000_000_000, 100_900_000_000),
+            (0, 9_900_000_000)
+        ]
+    );
+}
+
+/// The calibration (every held-out row through the model) runs under no lock the engine's
+/// `observe` takes: while the trainer thread is held inside it, another frame's `observe`
+/// still returns. (Held under the replay buffer's lock, as it was, every update stalled the
+/// engine thread for the whole calibration.) Run alone in its own process: the hook it
+/// sets is process-wide.
+#[test]
+fn observe_never_waits_for_the_calibration() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::mpsc;
+    use std::time::Duration;
+    use stepp::robot::supervise;
+    const NAME: &str = "observe_never_waits_for_the_calibration";
+    if std::env::var_os("STEPP_TEST_ALONE").is_none() {
+        let o = Command::new(std::env::current_exe().unwrap())
+            .args([NAME, "--exact", "--nocapture", "--test-threads", "1"])
+            .env("STEPP_TEST_ALONE", "1")
+            .output()
+            .unwrap();
+        let log =
+            String::from_utf8_lossy(&o.stdout).into_owned() + &String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success() && log.contains("1 passed"), "{log}");
+        return;
+    }
+    let dim = 8;
+    let cam = pinhole(60.0, 64, 48);
+    let cfg = AdaptConfig {
+        path: PathConfig {
+            horizon: Horizon::Frames(2),
+            camera_height: 1.0,
+            ..Default::default()
+        },
+        frame_stride: 1,
+        min_rows: 1,
+        batch: 2,
+        pace: Pace::Wall {
+            steps_per_s: 1000.0,
+            update_s: 0.001,
+        },
+        ..Default::default()
+    };
+    let a = Arc::new(
+        Adaptation::new(
+            cfg,
+            cam.clone(),
+            &Autoencoder::seeded(&[dim, 4, dim]),
+            false,
+            serde_json::json!({}),
+        )
+        .unwrap(),
+    );
+    let (calibrating, wait) = mpsc::channel::<()>();
+    let (observed, seen) = mpsc::channel::<()>();
+    let seen = std::sync::Mutex::new(seen);
+    let first = AtomicBool::new(true);
+    let in_time = Arc::new(AtomicBool::new(false));
+    let ok = in_time.clone();
+    supervise::set_test_hook("calibration", move || {
+        if first.swap(false, Ordering::SeqCst) {
+            // the trainer thread, inside the calibration: another frame must get through
+            calibrating.send(()).unwrap();
+            let got = seen.lock().unwrap().recv_timeout(Duration::from_secs(10));
+            ok.store(got.is_ok(), Ordering::SeqCst);
+        }
+    });
+    // the camera walks 0.5 m a frame, looking ahead: frames' futures are known 2 frames on
+    let look = glam::DQuat::from_mat3(&glam::DMat3::from_cols(
+        glam::DVec3::new(0.0, -1.0, 0.0),
+        glam::DVec3::new(0.0, 0.0, -1.0),
+        glam::DVec3::new(1.0, 0.0, 0.0),
+    ));
+    let frame = |i: u64| {
+        let pose = stepp::data::geometry::Rigid {
+            rotation: look,
+            translation: glam::DVec3::new(0.5 * i as f64, 0.0, 1.0),
+        };
+        a.observe(0, 1_000_000_000 + i * 100_000_000, &pose, quadrants(i, dim));
+    };
+    let mut i = 0;
+    while wait.try_recv().is_err() {
+        assert!(i < 2000, "no calibration after {i} frames: {:?}", a.status());
+        frame(i);
+        i += 1;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    frame(i);
+    observed.send(()).unwrap();
+    // the trainer leaves the hook, and hands the model over
+    let t = std::time::Instant::now();
+    while a.status().p95.is_none() && t.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    supervise::clear_test_hooks();
+    assert!(
+        in_time.load(Ordering::SeqCst),
+        "observe waited for the calibration to end (it ran under the buffer's lock)"
+    );
+    assert!(a.status().rows_added > 0);
+}

@@ -314,6 +314,36 @@ fn mcap_chunks_and_records_with_impossible_lengths_are_refused() {
     assert!(bag.topics().unwrap().len() >= 5);
 }
 
+/// An autoencoder layer of width 0 (a crafted checkpoint whose widths still chain, 6 -> 0
+/// -> 6) is refused where the checkpoint is read, naming the tensor, in both formats: it
+/// used to load, and the host head then divided by its width.
+#[test]
+fn a_zero_width_autoencoder_layer_is_refused_when_read() {
+    use stepp::weights::safetensors::serialize;
+    let st = serialize(
+        &[
+            ("layers.0.weight", &[0, 6], &[]),
+            ("layers.0.bias", &[0], &[]),
+            ("layers.1.weight", &[6, 0], &[]),
+            ("layers.1.bias", &[6], &[0.0; 6]),
+        ],
+        &[("format", stepp::autoencoder::FORMAT.to_string())],
+    );
+    let pth = pth_bytes(&[
+        ("model.0.weight", &[0, 6], &[]),
+        ("model.0.bias", &[0], &[]),
+        ("model.2.weight", &[6, 0], &[]),
+        ("model.2.bias", &[6], &[0.0; 6]),
+    ]);
+    for (name, bytes) in [("ae.safetensors", st), ("ae.pth", pth)] {
+        let e = Autoencoder::parse(Path::new(name), &bytes)
+            .err()
+            .unwrap_or_else(|| panic!("{name}: a zero-width layer loaded"))
+            .to_string();
+        assert!(e.contains("at least one feature") && e.contains("weight"), "{e}");
+    }
+}
+
 #[test]
 fn config_values_are_checked_for_sense() {
     use stepp::robot::pipeline::RunConfig;
@@ -373,7 +403,8 @@ fn fuzz_every_reader_with_a_fixed_budget() {
             "image",
             "dataset",
             "tum",
-            "config"
+            "config",
+            "stream"
         ]
     );
     for r in &reports {

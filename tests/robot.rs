@@ -432,6 +432,7 @@ fn memory_stays_flat_over_a_long_run() {
             depth: Arc::new(depth),
             camera_pose: pose,
             base_pose: base,
+            camera: None,
             depth_camera: None,
             epoch: 0,
         };
@@ -480,6 +481,7 @@ fn the_pipeline_can_be_shared_across_threads() {
                 depth: Arc::new(ground_depth(&cam, &pose, 64, 48)),
                 camera_pose: pose,
                 base_pose: Rigid::IDENTITY,
+                camera: None,
                 depth_camera: None,
                 epoch: 0,
             }
@@ -1011,6 +1013,7 @@ fn nan_and_infinite_costs_are_dropped_never_free() {
         depth: Arc::new(depth),
         camera_pose: pose,
         base_pose: Rigid::IDENTITY,
+        camera: None,
         depth_camera: None,
         epoch: 0,
     };
@@ -1685,4 +1688,333 @@ fn feed_world(
     }
     placed.extend(world.finish());
     (placed, world)
+}
+
+// ---- contained: stale stamps, far-future TF, CameraInfo checked at the edge ------------
+
+/// A synthetic walk's messages as the node hears them: (input, message, arrival time).
+fn walk_messages(bag: &std::path::Path) -> Vec<(stepp::robot::world::Input, Vec<u8>, u64)> {
+    use stepp::robot::world::Input;
+    Bag::open(bag)
+        .unwrap()
+        .messages()
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter_map(|m| {
+            let input = match m.topic() {
+                synth::IMAGE_TOPIC => Input::Image,
+                synth::DEPTH_TOPIC => Input::Depth,
+                synth::INFO_TOPIC => Input::CameraInfo,
+                synth::ODOM_TOPIC => Input::Odometry,
+                "/tf" => Input::Tf,
+                "/tf_static" => Input::TfStatic,
+                _ => return None,
+            };
+            Some((input, m.data.to_vec(), m.log_time))
+        })
+        .collect()
+}
+
+/// A World as the node sets it up for the synthetic walk (CameraInfo and TF from the
+/// messages, nothing given), fed `msgs`: the frames it placed.
+fn world_fed(
+    msgs: &[(stepp::robot::world::Input, Vec<u8>, u64)],
+) -> (Vec<stepp::robot::world::Placed>, stepp::robot::world::World) {
+    use stepp::robot::world::{World, WorldOptions};
+    let mut world = World::new(WorldOptions {
+        image_topic: synth::IMAGE_TOPIC.into(),
+        depth_topic: synth::DEPTH_TOPIC.into(),
+        camera_info_topic: synth::INFO_TOPIC.into(),
+        odom_topic: synth::ODOM_TOPIC.into(),
+        image_schema: Image::SCHEMA,
+        odom_schema: stepp::data::messages::Odometry::SCHEMA,
+        intrinsics: None,
+        depth_camera_info_topic: String::new(),
+        depth_intrinsics: None,
+        extrinsic: None,
+        tolerance_ns: 50_000_000,
+        wait_ns: 500_000_000,
+    });
+    let mut placed = vec![];
+    for (input, data, now) in msgs {
+        world.receive(*input, data, *now);
+        placed.extend(world.place(*now));
+    }
+    placed.extend(world.finish());
+    (placed, world)
+}
+
+/// `data` (a message starting with a Header) restamped `by_ns` later (earlier if < 0).
+fn restamped(data: &[u8], by_ns: i64) -> Vec<u8> {
+    let h = stepp::data::messages::header(&mut CdrReader::new(data, "msg").unwrap()).unwrap();
+    let t = h.stamp_ns.checked_add_signed(by_ns).unwrap();
+    let mut out = data.to_vec();
+    // sec (i32) and nanosec (u32) follow the 4-byte encapsulation header
+    out[4..8].copy_from_slice(&((t / 1_000_000_000) as i32).to_le_bytes());
+    out[8..12].copy_from_slice(&((t % 1_000_000_000) as u32).to_le_bytes());
+    out
+}
+
+fn ten_frame_walk(name: &str) -> PathBuf {
+    let bag = scratch(name);
+    synth::write_walk(
+        &bag,
+        &SynthConfig {
+            frames: 10,
+            width: 64,
+            height: 48,
+            ..Default::default()
+        },
+        |_| {},
+    )
+    .unwrap();
+    bag
+}
+
+/// One odometry sample 1 s behind mid-walk (a delayed message; a second publisher on the
+/// topic) is a stale sample: skipped, counted and said once, never a new timeline, so
+/// nothing is cleared and every image is placed. Three samples behind that agree are a
+/// jump back: the World clears then, and loses none of them (they start the new timeline).
+#[test]
+fn a_stale_odometry_sample_is_skipped_and_only_a_confirmed_jump_clears() {
+    use stepp::robot::world::{CONFIRM_BACK, Input};
+    let msgs = walk_messages(&ten_frame_walk("stale.mcap"));
+    let odom: Vec<usize> = (0..msgs.len())
+        .filter(|&i| msgs[i].0 == Input::Odometry)
+        .collect();
+    let mid = odom[odom.len() / 2];
+    let mut stale = msgs.clone();
+    let late = (Input::Odometry, restamped(&msgs[mid].1, -1_000_000_000), msgs[mid].2);
+    stale.insert(mid + 1, late);
+    let (placed, mut world) = world_fed(&stale);
+    let all = world.take_notes();
+    assert_eq!(world.counts.time_jumps, 0, "{all:?}");
+    assert_eq!(world.epoch, 0);
+    assert_eq!(placed.len(), 10, "{:?}", world.counts.skipped);
+    assert_eq!(
+        world
+            .counts
+            .skipped
+            .count("a stale sample (older than its topic's newest)"),
+        1,
+        "{:?}",
+        world.counts.skipped
+    );
+    let said: Vec<&String> = all
+        .iter()
+        .filter(|n| n.starts_with("a stale sample on /odom, 1.000 s behind"))
+        .collect();
+    assert_eq!(said.len(), 1, "said once: {all:?}");
+    // the walk again after it, from its start (a restarted driver): a new timeline, said
+    // once, and every frame of the second pass placed as in the first
+    let mut twice = msgs.clone();
+    let end = msgs.last().unwrap().2;
+    twice.extend(msgs.iter().map(|(i, d, t)| (*i, d.clone(), t + end)));
+    let (placed, mut world) = world_fed(&twice);
+    let notes = world.take_notes();
+    assert_eq!(world.counts.time_jumps, 1, "{notes:?}");
+    assert_eq!(placed.len(), 20, "{:?}", world.counts.skipped);
+    let first: Vec<u64> = placed[..10].iter().map(|p| p.frame.stamp_ns).collect();
+    let second: Vec<u64> = placed[10..].iter().map(|p| p.frame.stamp_ns).collect();
+    assert_eq!(first, second, "the second timeline's frames, none lost");
+    assert!(placed[10..].iter().all(|p| p.frame.epoch == 1));
+    assert!(CONFIRM_BACK >= 2);
+}
+
+/// A `/tf` sample a thousand seconds in the future is held as suspect, as any topic's
+/// far-ahead stamp: it does not forget every dynamic edge (here the camera's, published
+/// on /tf, which the next image needs), so no image is lost to it.
+#[test]
+fn a_far_future_tf_sample_keeps_every_dynamic_edge() {
+    use stepp::data::messages::{TfMessage, TransformStamped};
+    use stepp::robot::world::Input;
+    let msgs = walk_messages(&ten_frame_walk("future_tf.mcap"));
+    // the camera's edge on /tf at every odometry stamp, instead of on /tf_static
+    let (_, statics, _) = msgs.iter().find(|m| m.0 == Input::TfStatic).unwrap();
+    let camera_edge = TfMessage::decode(&mut CdrReader::new(statics, "tf").unwrap())
+        .unwrap()
+        .transforms
+        .remove(0);
+    let edge_at = |stamp_ns: u64, child: &str| {
+        let mut e: TransformStamped = camera_edge.clone();
+        e.header.stamp_ns = stamp_ns;
+        if child != e.child_frame_id {
+            e.header.frame_id = "odom".into();
+            e.child_frame_id = child.into();
+        }
+        TfMessage {
+            transforms: vec![e],
+        }
+        .encode()
+    };
+    let mut fed = vec![];
+    let mut images = 0;
+    for (input, data, now) in &msgs {
+        match input {
+            Input::TfStatic => continue,
+            Input::Odometry => {
+                let h = stepp::data::messages::header(&mut CdrReader::new(data, "o").unwrap());
+                fed.push((*input, data.clone(), *now));
+                let child = camera_edge.child_frame_id.clone();
+                fed.push((Input::Tf, edge_at(h.unwrap().stamp_ns, &child), *now));
+                continue;
+            }
+            Input::Image => {
+                images += 1;
+                if images == 5 {
+                    // between the TF at this image's stamp and the image
+                    let far = header_stamp(data) + 1_000_000_000_000;
+                    fed.push((Input::Tf, edge_at(far, "imu_link"), *now));
+                }
+            }
+            _ => {}
+        }
+        fed.push((*input, data.clone(), *now));
+    }
+    let (placed, mut world) = world_fed(&fed);
+    let notes = world.take_notes();
+    assert_eq!(world.counts.time_jumps, 0, "{notes:?}");
+    assert_eq!(placed.len(), 10, "{:?}", world.counts.skipped);
+    assert_eq!(
+        world
+            .counts
+            .skipped
+            .count("a header stamp far ahead of its topic's others (held until another agrees)"),
+        1,
+        "{:?}",
+        world.counts.skipped
+    );
+}
+
+fn header_stamp(data: &[u8]) -> u64 {
+    stepp::data::messages::header(&mut CdrReader::new(data, "msg").unwrap())
+        .unwrap()
+        .stamp_ns
+}
+
+/// A driver restarted with other intrinsics: the newest CameraInfo is the colour camera's,
+/// as for depth; each frame carries the camera it was taken with.
+#[test]
+fn the_newest_camera_info_is_the_colour_cameras() {
+    use stepp::data::messages::CameraInfo;
+    use stepp::robot::world::Input;
+    let mut msgs = walk_messages(&ten_frame_walk("newest_info.mcap"));
+    let mut infos = 0;
+    for m in msgs.iter_mut().filter(|m| m.0 == Input::CameraInfo) {
+        infos += 1;
+        if infos > 5 {
+            let mut info = CameraInfo::decode(&mut CdrReader::new(&m.1, "info").unwrap()).unwrap();
+            info.k[0] *= 2.0;
+            info.k[4] *= 2.0;
+            m.1 = info.encode();
+        }
+    }
+    let (placed, world) = world_fed(&msgs);
+    assert_eq!(placed.len(), 10, "{:?}", world.counts.skipped);
+    let fx: Vec<f64> = placed
+        .iter()
+        .map(|p| p.frame.camera.as_ref().unwrap().fx)
+        .collect();
+    assert_eq!(fx[9], 2.0 * fx[0], "{fx:?}");
+    assert_eq!(world.camera.as_ref().unwrap().fx, fx[9]);
+}
+
+/// Every size, count and matrix of a CameraInfo is checked where it is decoded: a side of
+/// 0 or past 16384 pixels (70000x70000 wrapped `width * height` in u32), a non-finite
+/// principal point or P, too many distortion coefficients are refused naming what is
+/// wrong, and the World keeps waiting for a good one. The future path's footprint of an
+/// unchecked huge camera neither wraps nor allocates its whole image.
+#[test]
+fn camera_info_is_checked_where_it_is_decoded() {
+    use stepp::data::messages::CameraInfo;
+    use stepp::robot::world::Input;
+    let msgs = walk_messages(&ten_frame_walk("bad_info.mcap"));
+    let good = msgs.iter().find(|m| m.0 == Input::CameraInfo).unwrap().1.clone();
+    let info = CameraInfo::decode(&mut CdrReader::new(&good, "info").unwrap()).unwrap();
+    type Edit = fn(&mut CameraInfo);
+    let cases: [(&str, Edit); 6] = [
+        ("width 70000", |i| (i.width, i.height) = (70000, 70000)),
+        ("width 0", |i| i.width = 0),
+        ("height 0", |i| i.height = 0),
+        ("camera matrix K", |i| i.k[2] = f64::NAN),
+        ("projection matrix P", |i| i.p[3] = f64::INFINITY),
+        ("distortion coefficients", |i| i.d = vec![0.0; 20]),
+    ];
+    for (want, edit) in cases {
+        let mut bad = info.clone();
+        edit(&mut bad);
+        let e = Camera::from_info(&bad).unwrap_err().to_string();
+        assert!(e.contains(want), "{want}: {e}");
+        // a bad first CameraInfo: refused and counted; the next good one is the camera
+        let mut fed = msgs.clone();
+        let first = fed.iter().position(|m| m.0 == Input::CameraInfo).unwrap();
+        fed.insert(first, (Input::CameraInfo, bad.encode(), fed[first].2));
+        let (placed, world) = world_fed(&fed);
+        assert_eq!(placed.len(), 10, "{want}: {:?}", world.counts.skipped);
+        assert_eq!(world.counts.bad_messages[&Input::CameraInfo].0, 1, "{want}");
+    }
+    let huge = Camera {
+        width: 70000,
+        height: 70000,
+        ..camera()
+    };
+    let path = stepp::data::path::PathConfig {
+        camera_height: 1.0,
+        footprint: 0.5,
+        ..Default::default()
+    };
+    let pose = camera_pose(1.0, 0.3, 0.0);
+    let ahead = |t: u64| {
+        Some(Rigid {
+            translation: pose.translation + DVec3::new(t as f64 * 1e-9, 0.0, 0.0),
+            ..pose
+        })
+    };
+    let future: Vec<u64> = (1..=20).map(|i| i * 200_000_000).collect();
+    let p = stepp::data::path::frame_path(&huge, &ahead, 0, &future, &path).unwrap();
+    assert!(!p.pixels.is_empty());
+    assert!(p.pixels.iter().all(|&[u, v]| u < 70000 && v < 70000));
+}
+
+/// A NaN depth (a 32FC1 camera's no-return) never reaches the cloud, which is published
+/// `is_dense`: the filters keep what passes them, and NaN passes none. A camera of no
+/// pixels scales by 1, not by infinity.
+#[test]
+fn nan_depth_never_reaches_the_cloud() {
+    let cam = camera();
+    let pose = camera_pose(1.6, 0.5, 0.0);
+    let base = Rigid {
+        rotation: DQuat::IDENTITY,
+        translation: DVec3::new(0.5, -0.2, 0.0),
+    };
+    let mut depth = ground_depth(&cam, &pose, 80, 60);
+    let mut planted = 0;
+    for (i, z) in depth.metres.iter_mut().enumerate() {
+        if *z > 0.0 && i % 7 == 0 {
+            *z = f32::NAN;
+            planted += 1;
+        }
+    }
+    assert!(planted > 100);
+    let cost = stepp::engine::CostFrame {
+        width: 160,
+        height: 120,
+        cost: vec![0.5; 160 * 120],
+        model: 0,
+    };
+    let cfg = CloudConfig::default();
+    let pts = depth_points(&depth, &cam, &cost, &pose, &base, &cfg, 0).unwrap();
+    assert!(!pts.is_empty());
+    assert!(
+        pts.iter().all(|p| p.p.is_finite()),
+        "{} of {} points are not finite",
+        pts.iter().filter(|p| !p.p.is_finite()).count(),
+        pts.len()
+    );
+    let none = Camera {
+        width: 0,
+        ..camera()
+    };
+    let s = scale_camera(&none, 80, 60);
+    assert!(s.fx.is_finite() && s.cx.is_finite(), "{s:?}");
 }

@@ -910,3 +910,178 @@ fn a_stalled_subscriber_never_delays_the_next_frame() {
         "clouds did not resume after the subscriber did:\n{log}"
     );
 }
+
+/// A panic in each of the node's workers (supervised: `STEPP_FAULT_PANIC`, which the
+/// library reads for tests only): the engine on its 4th frame, the publisher on its 6th,
+/// the reader on its 40th message, the adaptation trainer at its 3rd pass. Each is said
+/// once with what it was working on, counted as that unit's failure, and the worker goes
+/// on: the node keeps publishing, exits 0 when asked and says no time jump. A panic that
+/// repeats (`--max-failures 3` in a row) in the engine, the publisher (whose streak is its
+/// own: the engine's successes must not reset it), the reader or the trainer ends the node
+/// with exit 1 and a message naming it, for launch's `respawn` or systemd to take over.
+#[test]
+fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
+    if !in_loopback_namespace(
+        "a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node",
+    ) {
+        return;
+    }
+    let d = scratch("panics");
+    let f = tiny_walk(&d);
+    let dom = domain(23);
+    let (_net, reader) = subscriber(&dom);
+    let once = [(
+        "STEPP_FAULT_PANIC",
+        "engine:4,publisher:6,reader:40,trainer:3",
+    )];
+    let args = adapting_node_args(&f, &["--queue", "1000"]);
+    let mut node = Proc::start_with_env(&strs(&args), &dom, &once);
+    assert!(
+        node.wait_for_line("stepp node", Duration::from_secs(30)),
+        "{}",
+        node.stderr()
+    );
+    let mut play = Proc::start(&["play", f.walk.as_str(), "--delay-s", "1.5"], &dom);
+    let got = clouds(&reader, 28, Duration::from_secs(30));
+    play.wait(Duration::from_secs(30), "stepp play");
+    node.interrupt();
+    let (s, log) = node.wait(Duration::from_secs(20), "stepp node");
+    assert!(s.success(), "{log}");
+    for said in [
+        "stepp node: the engine panicked on the message of /camera/image_raw stamped",
+        "stepp node: the publisher panicked on the message of /stepp/cost stamped",
+        "stepp node: the reader panicked on the message of",
+        "stepp node: the adaptation trainer panicked: at step",
+    ] {
+        assert_eq!(log.matches(said).count(), 1, "{said}, once:\n{log}");
+    }
+    assert!(log.contains("injected by STEPP_FAULT_PANIC"), "{log}");
+    assert!(!log.contains("time jumped"), "{log}");
+    // 30 frames: one lost to the engine's panic, one to the publisher's, at most one to
+    // the reader's (when the message was an image or its depth)
+    assert!(
+        (26..=28).contains(&got.len()),
+        "{} clouds through four panics:\n{log}",
+        got.len()
+    );
+    assert!(log.contains("failed 1: processing the frame failed"), "{log}");
+    assert!(log.contains("failed 1: publishing the frame failed"), "{log}");
+    // a panic in a row of three: each worker's own streak ends the node (four nodes on one
+    // network, fed by one play)
+    let ends = [
+        ("engine:2+", "processing the frame failed: the engine panicked"),
+        ("publisher:1+", "publishing the frame failed: the publisher panicked"),
+        ("reader:20+", "reading a message failed: the reader panicked"),
+        ("trainer:1+", "the adaptation trainer panicked 3 steps in a row"),
+    ];
+    let dom = domain(24);
+    let mut nodes: Vec<Proc> = ends
+        .iter()
+        .map(|(spec, _)| {
+            let args = adapting_node_args(&f, &["--queue", "1000", "--max-failures", "3"]);
+            Proc::start_with_env(&strs(&args), &dom, &[("STEPP_FAULT_PANIC", spec)])
+        })
+        .collect();
+    for n in &nodes {
+        assert!(
+            n.wait_for_line("stepp node", Duration::from_secs(30)),
+            "{}",
+            n.stderr()
+        );
+    }
+    let mut play = Proc::start(&["play", f.walk.as_str(), "--loop", "--delay-s", "1.5"], &dom);
+    for (n, (spec, want)) in nodes.iter_mut().zip(ends) {
+        let (s, log) = n.wait(Duration::from_secs(30), spec);
+        assert_eq!(s.code(), Some(1), "{spec}:\n{log}");
+        assert!(log.contains(want), "{spec}: {want}:\n{log}");
+    }
+    play.interrupt();
+    play.wait(Duration::from_secs(10), "stepp play");
+}
+
+/// What the network does to stamps and CameraInfo, through the live node: a bogus first
+/// CameraInfo (70000x70000: it once wrapped the future path's mask and panicked the
+/// adapting engine), one odometry sample a second late in the middle of the walk, and one
+/// `/tf` sample a thousand seconds in the future. The CameraInfo is refused at the edge
+/// (the next one is the camera), the late sample and the far one are skipped and counted;
+/// every frame is published and no time jump is said.
+#[test]
+fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame() {
+    if !in_loopback_namespace(
+        "a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame",
+    ) {
+        return;
+    }
+    let d = scratch("stamps");
+    let f = tiny_walk(&d);
+    let bag = stepp::data::bag::Bag::open(Path::new(&f.walk)).unwrap();
+    let mut msgs: Vec<(String, String, Vec<u8>)> = bag
+        .messages()
+        .unwrap()
+        .map(|m| m.unwrap())
+        .map(|m| (m.topic().to_string(), m.schema().to_string(), m.data.to_vec()))
+        .collect();
+    let at = |topic: &str, n: usize| {
+        msgs.iter()
+            .enumerate()
+            .filter(|m| m.1.0 == topic)
+            .nth(n)
+            .unwrap()
+            .0
+    };
+    let info_i = at("/camera/camera_info", 0);
+    let mut info =
+        CameraInfo::decode(&mut stepp::data::cdr::CdrReader::new(&msgs[info_i].2, "i").unwrap())
+            .unwrap();
+    (info.width, info.height) = (70000, 70000);
+    let odom_i = at("/odom", 40);
+    let mut late =
+        Odometry::decode(&mut stepp::data::cdr::CdrReader::new(&msgs[odom_i].2, "o").unwrap())
+            .unwrap();
+    late.header.stamp_ns -= 1_000_000_000;
+    let tf_i = at("/tf", 50);
+    let mut far =
+        TfMessage::decode(&mut stepp::data::cdr::CdrReader::new(&msgs[tf_i].2, "t").unwrap())
+            .unwrap();
+    for t in &mut far.transforms {
+        t.header.stamp_ns += 1_000_000_000_000;
+        t.child_frame_id = "imu_link".into();
+    }
+    // later indices first, so the earlier ones stay put
+    msgs.insert(tf_i + 1, ("/tf".into(), TfMessage::SCHEMA.into(), far.encode()));
+    msgs.insert(odom_i + 1, ("/odom".into(), Odometry::SCHEMA.into(), late.encode()));
+    msgs.insert(info_i, ("/camera/camera_info".into(), CameraInfo::SCHEMA.into(), info.encode()));
+    let dom = domain(25);
+    let (_net, reader) = subscriber(&dom);
+    let args = adapting_node_args(&f, &["--queue", "1000"]);
+    let mut node = Proc::start(&strs(&args), &dom);
+    assert!(
+        node.wait_for_line("stepp node", Duration::from_secs(30)),
+        "{}",
+        node.stderr()
+    );
+    let mut p = Publisher::join(&dom);
+    let topics: std::collections::BTreeSet<(&str, &str)> =
+        msgs.iter().map(|m| (m.0.as_str(), m.1.as_str())).collect();
+    p.open(&topics.into_iter().collect::<Vec<_>>());
+    std::thread::sleep(Duration::from_secs(2)); // discovery
+    for (topic, schema, data) in &msgs {
+        p.send(topic, schema, data.clone());
+        std::thread::sleep(Duration::from_millis(3));
+    }
+    let got = clouds(&reader, 30, Duration::from_secs(30));
+    node.interrupt();
+    let (s, log) = node.wait(Duration::from_secs(20), "stepp node");
+    assert!(s.success(), "{log}");
+    assert_eq!(got.len(), 30, "every frame published:\n{log}");
+    assert!(!log.contains("time jumped"), "{log}");
+    assert!(
+        log.contains("camera: width 70000 must be between 1 and 16384 pixels"),
+        "{log}"
+    );
+    assert!(log.contains("a stale sample on /odom, 1.000 s behind"), "{log}");
+    assert!(
+        log.contains("skipped 1: a header stamp far ahead") && log.contains("/tf at "),
+        "{log}"
+    );
+}

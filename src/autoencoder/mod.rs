@@ -284,6 +284,17 @@ impl Autoencoder {
                 ));
             }
             let (out, inp) = (w.shape[0], w.shape[1]);
+            if out == 0 || inp == 0 {
+                // every kernel divides by a layer's width: refused here, where it is read
+                return Err(Error::tensor(
+                    &map.path,
+                    &wname,
+                    format!(
+                        "has shape {:?}: a layer needs at least one feature in and one out",
+                        w.shape
+                    ),
+                ));
+            }
             if let Some(prev) = layers.last()
                 && prev.out_features != inp
             {

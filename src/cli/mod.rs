@@ -98,7 +98,7 @@ impl WalkArgs {
 /// Pinhole intrinsics from a flag: "fx fy cx cy width height" (no distortion).
 pub fn pinhole(s: &str, flag: &str) -> Result<Camera> {
     let v = numbers(s, 6, flag)?;
-    Ok(Camera {
+    Camera {
         fx: v[0],
         fy: v[1],
         cx: v[2],
@@ -107,7 +107,9 @@ pub fn pinhole(s: &str, flag: &str) -> Result<Camera> {
         height: v[5] as u32,
         model: Distortion::None,
         d: vec![],
-    })
+    }
+    .check()
+    .map_err(|e| Error::Config(format!("{flag}: {e}")))
 }
 
 /// A flag's number of seconds, milliseconds or a rate: finite and >= 0 (clap parser).

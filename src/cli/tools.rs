@@ -194,7 +194,7 @@ impl BenchArgs {
 
 #[derive(clap::Args)]
 pub struct FuzzArgs {
-    /// Comma-separated targets, or "all": pth, pickle, safetensors, npy, mcap, cdr, image, dataset, tum, config.
+    /// Comma-separated targets, or "all": pth, pickle, safetensors, npy, mcap, cdr, image, dataset, tum, config, stream.
     #[arg(long, value_delimiter = ',', default_value = "all")]
     pub targets: Vec<String>,
     /// Executions per target.

@@ -245,7 +245,17 @@ pub struct Camera {
     pub d: Vec<f64>,
 }
 
+/// A camera's side at most, in pixels: more than any camera has, and small enough that
+/// `width * height` (and a mask of that many pixels) fits in 32 bits with room to spare.
+pub const MAX_CAMERA_SIDE: u32 = 16384;
+
+/// Distortion coefficients a model has at most (rational_polynomial: 8; OpenCV's most: 14).
+pub const MAX_DISTORTION_COEFFICIENTS: usize = 14;
+
 impl Camera {
+    /// The camera a CameraInfo describes, checked (`check`): a message off the network is
+    /// refused here, where it is decoded, never met later as a division by zero or an index
+    /// out of bounds. P is checked too (finite), although the projection uses K and D.
     pub fn from_info(info: &super::messages::CameraInfo) -> Result<Camera> {
         let model = match info.distortion_model.as_str() {
             "" if info.d.iter().all(|&v| v == 0.0) => Distortion::None,
@@ -260,10 +270,16 @@ impl Camera {
         let k = info.k;
         if !(k[0] > 0.0 && k[4] > 0.0) || k.iter().any(|v| !v.is_finite()) {
             return Err(Error::Input(format!(
-                "camera matrix K {k:?} has no positive focal lengths"
+                "camera matrix K {k:?} must be finite, with positive focal lengths"
             )));
         }
-        Ok(Camera {
+        if info.p.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input(format!(
+                "projection matrix P {:?} is not finite",
+                info.p
+            )));
+        }
+        Camera {
             width: info.width,
             height: info.height,
             fx: k[0],
@@ -272,7 +288,42 @@ impl Camera {
             cy: k[5],
             model,
             d: info.d.clone(),
-        })
+        }
+        .check()
+    }
+
+    /// The camera, if it can be used: 1..=`MAX_CAMERA_SIDE` pixels a side, positive finite
+    /// focal lengths, a finite principal point and finite distortion coefficients (at most
+    /// `MAX_DISTORTION_COEFFICIENTS`); else an error naming what is wrong.
+    pub fn check(self) -> Result<Camera> {
+        let bad = |what: String| Err(Error::Input(format!("camera: {what}")));
+        for (side, v) in [("width", self.width), ("height", self.height)] {
+            if v == 0 || v > MAX_CAMERA_SIDE {
+                return bad(format!(
+                    "{side} {v} must be between 1 and {MAX_CAMERA_SIDE} pixels"
+                ));
+            }
+        }
+        if !(self.fx.is_finite() && self.fx > 0.0 && self.fy.is_finite() && self.fy > 0.0) {
+            return bad(format!(
+                "focal lengths fx {} and fy {} must be finite and > 0",
+                self.fx, self.fy
+            ));
+        }
+        if !(self.cx.is_finite() && self.cy.is_finite()) {
+            return bad(format!(
+                "principal point ({}, {}) must be finite",
+                self.cx, self.cy
+            ));
+        }
+        if self.d.len() > MAX_DISTORTION_COEFFICIENTS || self.d.iter().any(|v| !v.is_finite()) {
+            return bad(format!(
+                "{} distortion coefficients {:?}: at most {MAX_DISTORTION_COEFFICIENTS}, each finite",
+                self.d.len(),
+                self.d
+            ));
+        }
+        Ok(self)
     }
 
     fn coef(&self, i: usize) -> f64 {

@@ -85,13 +85,43 @@ pub fn future_ground_points(
     }
 }
 
-/// Fill a convex polygon (pixel centres inside) into `mask`.
-fn fill_convex(poly: &[(f64, f64)], w: u32, h: u32, mask: &mut [bool]) {
+/// The pixels the footprint's quads can cover, clipped to the image: columns
+/// `x0..x0 + w`, rows `y0..y0 + h`. Its mask is this big, not the image's: a camera's
+/// size (from a message) sets no allocation or scan here.
+struct Window {
+    x0: i64,
+    y0: i64,
+    w: usize,
+    h: usize,
+}
+
+impl Window {
+    fn around(quads: &[Vec<(f64, f64)>], w: u32, h: u32) -> Option<Window> {
+        let (mut xmin, mut xmax, mut ymin, mut ymax) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+        for &(x, y) in quads.iter().flatten() {
+            (xmin, xmax, ymin, ymax) = (xmin.min(x), xmax.max(x), ymin.min(y), ymax.max(y));
+        }
+        let x0 = (xmin - 0.5).ceil().max(0.0) as i64;
+        let x1 = (xmax - 0.5).floor().min(w as f64 - 1.0) as i64;
+        let y0 = (ymin - 0.5).ceil().max(0.0) as i64;
+        let y1 = (ymax - 0.5).floor().min(h as f64 - 1.0) as i64;
+        (x1 >= x0 && y1 >= y0).then(|| Window {
+            x0,
+            y0,
+            w: (x1 - x0 + 1) as usize,
+            h: (y1 - y0 + 1) as usize,
+        })
+    }
+}
+
+/// Fill a convex polygon (pixel centres inside) into `mask` (the window's pixels).
+fn fill_convex(poly: &[(f64, f64)], win: &Window, mask: &mut [bool]) {
     let (ymin, ymax) = poly
         .iter()
         .fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-    let y0 = (ymin - 0.5).ceil().max(0.0) as i64;
-    let y1 = (ymax - 0.5).floor().min(h as f64 - 1.0) as i64;
+    let (wx1, wy1) = (win.x0 + win.w as i64 - 1, win.y0 + win.h as i64 - 1);
+    let y0 = ((ymin - 0.5).ceil() as i64).max(win.y0);
+    let y1 = ((ymax - 0.5).floor() as i64).min(wy1);
     for y in y0..=y1 {
         let yc = y as f64 + 0.5;
         let (mut lo, mut hi) = (f64::MAX, f64::MIN);
@@ -106,10 +136,11 @@ fn fill_convex(poly: &[(f64, f64)], w: u32, h: u32, mask: &mut [bool]) {
         if lo > hi {
             continue;
         }
-        let x0 = (lo - 0.5).ceil().max(0.0) as i64;
-        let x1 = (hi - 0.5).floor().min(w as f64 - 1.0) as i64;
+        let x0 = ((lo - 0.5).ceil() as i64).max(win.x0);
+        let x1 = ((hi - 0.5).floor() as i64).min(wx1);
+        let row = (y - win.y0) as usize * win.w;
         for x in x0..=x1 {
-            mask[y as usize * w as usize + x as usize] = true;
+            mask[row + (x - win.x0) as usize] = true;
         }
     }
 }
@@ -132,7 +163,7 @@ pub fn project(
         .collect();
     let mut pixels = vec![];
     if cfg.footprint > 0.0 && ground.len() >= 2 {
-        let mut mask = vec![false; (cam.width * cam.height) as usize];
+        let mut quads = vec![];
         for seg in ground.windows(2) {
             let dir = (seg[1] - seg[0]).truncate();
             if dir.length() < 1e-6 {
@@ -146,16 +177,19 @@ pub fn project(
                 seg[0] - lateral,
             ];
             let quad: Option<Vec<(f64, f64)>> = corners.iter().map(|&c| proj(c)).collect();
-            if let Some(quad) = quad {
-                fill_convex(&quad, cam.width, cam.height, &mut mask);
-            }
+            quads.extend(quad);
         }
-        for (i, &m) in mask.iter().enumerate() {
-            if m {
-                pixels.push([
-                    (i % cam.width as usize) as u32,
-                    (i / cam.width as usize) as u32,
-                ]);
+        if let Some(win) = Window::around(&quads, cam.width, cam.height) {
+            let mut mask = vec![false; win.w * win.h];
+            for quad in &quads {
+                fill_convex(quad, &win, &mut mask);
+            }
+            // row by row, as a mask of the whole image read in order
+            for (i, &m) in mask.iter().enumerate() {
+                if m {
+                    let (x, y) = (win.x0 as usize + i % win.w, win.y0 as usize + i / win.w);
+                    pixels.push([x as u32, y as u32]);
+                }
             }
         }
     }

@@ -17,6 +17,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
+use super::supervise;
 use crate::autoencoder::Autoencoder;
 use crate::data::geometry::{Camera, Rigid};
 use crate::data::path::{Horizon, PathConfig, frame_path};
@@ -172,12 +173,18 @@ pub struct AdaptStatus {
     /// Models the engine refused (non-finite weights): the old one stays.
     pub rejected: u64,
     pub last_error: Option<String>,
+    /// Trainer steps that panicked (supervised: each is lost, the trainer goes on), those
+    /// since its last good step, and the latest panic's message.
+    pub panics: u64,
+    pub panics_in_a_row: usize,
+    pub last_panic: Option<String>,
 }
 
-/// A frame waiting for its footprint.
+/// A frame waiting for its footprint, and the camera it was taken with.
 struct Pending {
     stamp_ns: u64,
     seg: SegmentFeatures,
+    camera: Camera,
 }
 
 /// The frames seen on the current timeline: their camera poses (the future path comes from
@@ -250,12 +257,16 @@ impl Shared {
     }
 
     /// The trainer's model, calibrated on the held-out rows, put up for the next frame.
+    /// The locks are held only to copy (the held-out rows, the weights) and to record the
+    /// errors: the calibration itself (every held-out row through the model) runs under
+    /// none, so the engine's `observe` never waits for it.
     fn hand_over(&self) {
-        // the buffer, then the trainer: `step`'s order (two frame threads may run both)
-        let model = {
-            let mut buf = hold(&self.buffer);
-            hold(&self.trainer).model(&mut buf)
-        };
+        let held = hold(&self.buffer).holdout_rows();
+        let mut model = hold(&self.trainer).current();
+        supervise::point("calibration");
+        let errors = held.errors(&model);
+        let sample = hold(&self.buffer).record_unseen_rows(&held, &errors);
+        OnlineTrainer::calibrate(&mut model, &sample);
         hold(&self.status).p95 = model.stats.as_ref().map(|s| s.p95);
         *hold(&self.handover) = Some(model);
     }
@@ -363,9 +374,22 @@ impl Adaptation {
         }
     }
 
-    /// One processed frame: its superpixels wait for the footprint; frames whose future is
-    /// now known become rows; with `Pace::Frames`, the trainer's steps for this frame.
+    /// One processed frame, taken with the camera `Adaptation::new` was given (`observe_in`).
     pub fn observe(&self, epoch: u64, stamp_ns: u64, camera_pose: &Rigid, seg: SegmentFeatures) {
+        self.observe_in(&self.camera, epoch, stamp_ns, camera_pose, seg);
+    }
+
+    /// One processed frame, taken with `camera`: its superpixels wait for the footprint
+    /// (projected with that camera, whatever later frames' is); frames whose future is now
+    /// known become rows; with `Pace::Frames`, the trainer's steps for this frame.
+    pub fn observe_in(
+        &self,
+        camera: &Camera,
+        epoch: u64,
+        stamp_ns: u64,
+        camera_pose: &Rigid,
+        seg: SegmentFeatures,
+    ) {
         let cfg = &self.shared.cfg;
         let mut fp = hold(&self.footprints);
         let mut expired = 0;
@@ -383,7 +407,11 @@ impl Adaptation {
         }
         fp.poses.insert(at, (stamp_ns, *camera_pose));
         if fp.seen.is_multiple_of(cfg.frame_stride as u64) {
-            fp.pending.push_back(Pending { stamp_ns, seg });
+            fp.pending.push_back(Pending {
+                stamp_ns,
+                seg,
+                camera: camera.clone(),
+            });
         }
         fp.seen += 1;
         while fp.pending.len() > cfg.max_pending {
@@ -410,13 +438,10 @@ impl Adaptation {
                 .range(poses.partition_point(|q| q.0 <= p.stamp_ns)..)
                 .map(|q| q.0)
                 .collect();
-            if let Some(path) = frame_path(&self.camera, &pose, p.stamp_ns, &future, &cfg.path) {
-                let (_, feats) = walked_rows(
-                    &p.seg,
-                    &path,
-                    self.camera.width as usize,
-                    self.camera.height as usize,
-                );
+            let cam = &p.camera;
+            if let Some(path) = frame_path(cam, &pose, p.stamp_ns, &future, &cfg.path) {
+                let (w, h) = (cam.width as usize, cam.height as usize);
+                let (_, feats) = walked_rows(&p.seg, &path, w, h);
                 rows.push((p.stamp_ns, feats));
             }
         }
@@ -431,7 +456,7 @@ impl Adaptation {
         let (buffered, held_out, added) = {
             let mut buf = hold(&self.shared.buffer);
             for (t, f) in &rows {
-                buf.add_frame(*t, f);
+                buf.add_frame_of(epoch, *t, f);
             }
             let (train, held) = buf.split();
             (train + held, held, buf.added)
@@ -475,7 +500,7 @@ impl Adaptation {
     pub fn current_model(&self) -> Option<Autoencoder> {
         let mut m = hold(&self.installed).clone()?;
         let st = self.status();
-        let span = hold(&self.shared.buffer).span();
+        let spans = hold(&self.shared.buffer).spans();
         let mut extractor = self.extractor.clone();
         if let Some(obj) = extractor.as_object_mut() {
             obj.insert(
@@ -485,7 +510,8 @@ impl Adaptation {
                     "frames_with_rows": st.frames_with_rows,
                     "rows_added": st.rows_added,
                     "rows_kept": st.rows,
-                    "kept_stamps_ns": span.map(|(a, b)| [a, b]),
+                    // one [first, last] per timeline the kept rows come from
+                    "kept_stamps_ns": spans.iter().map(|&(a, b)| [a, b]).collect::<Vec<_>>(),
                     "steps": st.steps,
                     "updates": st.updates,
                     "model_version": st.model_version,
@@ -570,11 +596,25 @@ fn trainer_thread(s: &Shared, steps_per_s: f64, update_s: f64) {
         if Instant::now() > next + every {
             next = Instant::now();
         }
-        stepped |= s.step();
-        if stepped && last_update.elapsed() >= every && !s.stopped() {
-            s.hand_over();
-            last_update = Instant::now();
-            stepped = false;
+        // supervised: a panicking step is lost and counted, and the trainer goes on (the
+        // node ends after `--max-failures` of them in a row)
+        let r = supervise::guard(|| {
+            supervise::point("trainer");
+            stepped |= s.step();
+            if stepped && last_update.elapsed() >= every && !s.stopped() {
+                s.hand_over();
+                last_update = Instant::now();
+                stepped = false;
+            }
+        });
+        let mut st = hold(&s.status);
+        match r {
+            Ok(()) => st.panics_in_a_row = 0,
+            Err(why) => {
+                st.panics += 1;
+                st.panics_in_a_row += 1;
+                st.last_panic = Some(format!("at step {}: {why}", st.steps + 1));
+            }
         }
     }
 }

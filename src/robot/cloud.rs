@@ -56,8 +56,11 @@ pub struct CostPoint {
 }
 
 /// Intrinsics rescaled to another image size (depth at a different resolution than RGB).
+/// A camera of no pixels (which `Camera::check` refuses at the edge) scales by 1, never
+/// by infinity.
 pub fn scale_camera(cam: &Camera, w: usize, h: usize) -> Camera {
-    let (sx, sy) = (w as f64 / cam.width as f64, h as f64 / cam.height as f64);
+    let ratio = |to: usize, from: u32| if from == 0 { 1.0 } else { to as f64 / from as f64 };
+    let (sx, sy) = (ratio(w, cam.width), ratio(h, cam.height));
     Camera {
         width: w as u32,
         height: h as u32,
@@ -146,7 +149,7 @@ pub fn cost_points(
     cfg: &CloudConfig,
     stamp_ns: u64,
 ) -> Result<(Vec<CostPoint>, Dropped)> {
-    if cost.cost.len() != cost.width * cost.height {
+    if cost.cost.len() != cost.width * cost.height || cost.cost.is_empty() {
         return Err(Error::Input(format!(
             "cost image holds {} values, expected {}x{}",
             cost.cost.len(),
@@ -175,13 +178,15 @@ struct Placing<'a> {
 }
 
 impl Placing<'_> {
-    /// Within the range ring and below the height limit (`p` in `odom`).
+    /// Within the range ring and below the height limit (`p` in `odom`). Said as what is
+    /// kept, so that a NaN point (NaN depth, a degenerate camera) fails every comparison
+    /// and is dropped: the cloud is published `is_dense`.
     fn keeps(&self, p: DVec3) -> bool {
         let (base, cfg) = (self.base, self.cfg);
         let horizontal = (p - base.translation).truncate().length();
-        !(horizontal < cfg.min_range
-            || horizontal > cfg.max_range
-            || p.z > base.translation.z + cfg.max_height)
+        horizontal >= cfg.min_range
+            && horizontal <= cfg.max_range
+            && p.z <= base.translation.z + cfg.max_height
     }
 }
 

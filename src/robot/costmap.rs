@@ -77,12 +77,7 @@ impl Grid {
                 continue;
             }
             let i = cy as usize * n as usize + cx as usize;
-            // a NaN cost counts as free, as the cast to the OccupancyGrid's i8 has it
-            let c = if p.cost.is_nan() {
-                0.0
-            } else {
-                p.cost.clamp(0.0, 1.0)
-            };
+            let c = p.cost.clamp(0.0, 1.0);
             let v = (c * 100.0).round() as i8;
             data[i] = data[i].max(v);
             cost[i] = cost[i].max(c);

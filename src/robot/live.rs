@@ -23,6 +23,7 @@ use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, RunConfig, percentile};
 use super::queue::FrameQueue;
+use super::supervise;
 use super::world::{INPUTS, Input, Placed, World, WorldOptions, image_schema};
 use super::writer::{
     ADAPT_TOPIC, CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, FrameMessages, GRID_MAP_TOPIC,
@@ -299,6 +300,16 @@ impl Outputs {
     }
 }
 
+/// The node's workers whose failures count toward `failure_limit`, each its own streak:
+/// one worker's successes must not hide another's failing every frame (a publisher
+/// failing while the engine succeeds would count 1, 0, 1, 0 on a shared streak).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Worker {
+    Engine = 0,
+    Publisher = 1,
+    Reader = 2,
+}
+
 /// What the engine and publisher threads share with the status line and the summary.
 #[derive(Default)]
 struct Progress {
@@ -306,7 +317,8 @@ struct Progress {
     latencies_ms: VecDeque<f64>,
     /// Since the last status line.
     window: Vec<f64>,
-    failures: Failures,
+    /// By `Worker`.
+    failures: [Failures; 3],
     /// The error that ended the node (unrecoverable, or too many failures in a row).
     fatal: Option<Error>,
     /// The pipeline's count of depth points the colour camera does not see, so far.
@@ -327,15 +339,34 @@ impl Progress {
         }
     }
 
-    /// A frame failed at `stage`: counted, or the node's end.
-    fn failed(&mut self, stage: &'static str, e: Error) -> bool {
-        match self.failures.failed(stage, e) {
+    /// A unit of `w`'s work succeeded: its streak of failures ends.
+    fn ok(&mut self, w: Worker) {
+        self.failures[w as usize].ok();
+    }
+
+    /// A unit of `w`'s work (a frame, a message) failed at `stage`: counted, or the node's
+    /// end.
+    fn failed(&mut self, w: Worker, stage: &'static str, e: Error) -> bool {
+        match self.failures[w as usize].failed(stage, e) {
             Ok(()) => false,
             Err(fatal) => {
                 self.fatal.get_or_insert(fatal);
                 true
             }
         }
+    }
+
+    /// Every worker's failures, by reason.
+    fn reasons(&self) -> Reasons {
+        let mut all = Reasons::default();
+        for f in &self.failures {
+            for (reason, (n, detail)) in &f.by_reason.0 {
+                let e = all.0.entry(reason).or_default();
+                e.0 += n;
+                e.1.clone_from(detail);
+            }
+        }
+        all
     }
 }
 
@@ -395,6 +426,7 @@ pub fn run_node(
     say: &(dyn Fn(&str) + Sync),
 ) -> Result<NodeSummary> {
     opts.check()?;
+    supervise::arm_from_env()?;
     let net = Network::join(net_opts)?;
     let mut readers = open_inputs(&net, &opts)?;
     let mut clock_reader = match opts.use_sim_time {
@@ -421,10 +453,12 @@ pub fn run_node(
         // two encoded frames may wait for the publisher; older ones are dropped
         messages: FrameQueue::new(2),
         progress: Mutex::new(Progress {
-            failures: Failures::new(opts.failure_limit),
+            failures: [(); 3].map(|_| Failures::new(opts.failure_limit)),
             ..Default::default()
         }),
         done: AtomicBool::new(false),
+        panics_said: Default::default(),
+        trainer_panic_said: AtomicBool::new(false),
         clock: Clock {
             start: Instant::now(),
             sim_ns: opts
@@ -482,11 +516,17 @@ pub fn run_node(
                 pipeline = Some(p);
             }
             let now = node.clock.now_ns();
-            let placed = hold(&node.world).place(now);
+            let placed = supervise::guard(|| hold(&node.world).place(now)).unwrap_or_else(|why| {
+                node.reader_failed(node.panicked(Worker::Reader, "placing frames", why));
+                vec![]
+            });
             for p in placed {
                 node.frames.offer(p);
             }
             lines.say(node, &gaps, say);
+            if let Err(e) = node.check_workers(&workers, pipeline.as_deref()) {
+                break Err(e);
+            }
         };
         node.frames.stop();
         node.frames.close();
@@ -521,6 +561,9 @@ struct Node {
     progress: Mutex<Progress>,
     /// Set when a thread ends the node (max_frames, a fatal failure).
     done: AtomicBool,
+    /// By `Worker`: its first panic has been said.
+    panics_said: [AtomicBool; 3],
+    trainer_panic_said: AtomicBool,
     clock: Clock,
     outputs: Outputs,
     view: Option<LiveView>,
@@ -540,10 +583,20 @@ impl Node {
                         if let (Some(v), Input::Image) = (&self.view, input) {
                             v.camera(&m.data);
                         }
-                        if let Some(e) = world.receive(*input, &m.data, now)
-                            && world.counts.bad_messages[input].0 == 1
-                        {
-                            log::warn!("stepp node: skipping a bad message: {e}");
+                        let received = supervise::guard(|| {
+                            supervise::point("reader");
+                            world.receive(*input, &m.data, now)
+                        });
+                        match received {
+                            Ok(r) => {
+                                hold(&self.progress).ok(Worker::Reader);
+                                if let Some(e) = r
+                                    && world.counts.bad_messages[input].0 == 1
+                                {
+                                    log::warn!("stepp node: skipping a bad message: {e}");
+                                }
+                            }
+                            Err(why) => self.reader_panicked(&world, *input, &m.data, why),
                         }
                     }
                 }
@@ -552,7 +605,61 @@ impl Node {
         }
     }
 
-    /// The newest `/clock` message, as the node's time.
+    /// The world panicked on a message: counted as the reader's failure (the node ends
+    /// after `failure_limit` in a row), said once with the topic and the message's stamp.
+    fn reader_panicked(&self, world: &World, input: Input, data: &[u8], why: String) {
+        let topic = world.opts.topic(input);
+        // the stamp where the message has a header first (every input but TF's)
+        let stamp = CdrReader::new(data, topic)
+            .and_then(|mut r| crate::data::messages::header(&mut r))
+            .map_or(0, |h| h.stamp_ns);
+        let e = self.panicked(Worker::Reader, &message(topic, stamp), why);
+        self.reader_failed(e);
+    }
+
+    /// The reader's failure: counted, or the node's end.
+    fn reader_failed(&self, e: Error) {
+        if hold(&self.progress).failed(Worker::Reader, "reading a message failed", e) {
+            self.done.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// Never alive and silent: a worker thread that ended while the node runs (a panic
+    /// past its guard) ends the node, and so does the adaptation trainer panicking
+    /// `failure_limit` steps in a row (said once at its first panic).
+    fn check_workers(
+        &self,
+        workers: &[std::thread::ScopedJoinHandle<()>],
+        pipeline: Option<&Pipeline>,
+    ) -> Result<()> {
+        if workers.iter().any(|w| w.is_finished()) && !self.done.load(Ordering::Relaxed) {
+            return Err(Error::Input(
+                "the engine or publisher thread ended while the node ran".into(),
+            ));
+        }
+        let Some(st) = pipeline.and_then(Pipeline::adaptation).map(Adaptation::status) else {
+            return Ok(());
+        };
+        let limit = self.opts.failure_limit;
+        let last = st.last_panic.as_deref().unwrap_or("");
+        if st.panics > 0 && !self.trainer_panic_said.swap(true, Ordering::Relaxed) {
+            log::warn!(
+                "stepp node: the adaptation trainer panicked: {last}; that step is lost and \
+                 the trainer goes on ({limit} in a row end the node; said once)"
+            );
+        }
+        if limit > 0 && st.panics_in_a_row >= limit {
+            return Err(Error::Input(format!(
+                "the adaptation trainer panicked {} steps in a row; the last: {last}",
+                st.panics_in_a_row
+            )));
+        }
+        Ok(())
+    }
+
+    /// The newest `/clock` message, as the node's time. `/clock` going back is a new
+    /// timeline at once (a simulator reset, a looped `ros2 bag play --clock`), as tf2 takes
+    /// it: no topic's samples need to confirm it.
     fn tick_clock(&self, r: &RawReader) {
         let Some(sim) = &self.clock.sim_ns else {
             return;
@@ -563,80 +670,137 @@ impl Node {
             && let (Ok(sec), Ok(nsec)) = (c.i32(), c.u32())
             && sec >= 0
         {
-            sim.store(sec as u64 * 1_000_000_000 + nsec as u64, Ordering::Relaxed);
+            let t = sec as u64 * 1_000_000_000 + nsec as u64;
+            let before = sim.swap(t, Ordering::Relaxed);
+            let mut world = hold(&self.world);
+            if before != super::world::UNKNOWN_TIME
+                && t.saturating_add(world.opts.tolerance_ns) < before
+            {
+                world.jumped_back(before - t, CLOCK_TOPIC, t);
+            }
         }
     }
 
     /// The engine's thread: the oldest waiting frame (the newest, at depth 1) through the
     /// pipeline, its messages encoded and handed to the publisher; a failed frame is
-    /// counted and skipped.
+    /// counted and skipped, and so is one that panicked (supervised: said once, with the
+    /// frame).
     fn engine_thread(&self, pipeline: &Pipeline, overlay: bool, threshold: f32) {
         while let Some(p) = self.frames.take(None) {
-            let (f, h) = (&p.frame, &p.header);
-            let encoded = pipeline.process(f).and_then(|(cost, cloud)| {
-                let grid = pipeline.costmap(f, &cloud);
-                let mut m = FrameMessages::encode(
-                    h,
-                    overlay.then_some((&f.rgb, threshold)),
-                    &cost,
-                    &cloud,
-                    &grid,
-                )?;
-                let adapt = pipeline.adaptation().map(|a| {
-                    let st = a.status();
-                    m.adapt = Some(adapt_message(h, &st, cost.model, a.knows(cost.model)));
-                    st
-                });
-                Ok((m, adapt))
+            let encoded = supervise::guard(|| {
+                supervise::point("engine");
+                Self::encode_frame(pipeline, &p, overlay, threshold)
+            })
+            .unwrap_or_else(|why| {
+                let unit = message(&self.opts.image_topic, p.header.stamp_ns);
+                Err(self.panicked(Worker::Engine, &unit, why))
             });
             match encoded {
                 Ok((m, adapt)) => {
                     let mut progress = hold(&self.progress);
-                    progress.failures.ok();
+                    progress.ok(Worker::Engine);
                     progress.outside_points = pipeline.outside_points();
                     progress.adapt = adapt;
                     drop(progress);
                     self.messages.offer((m, p.arrived));
                 }
                 Err(e) => {
-                    if hold(&self.progress).failed("processing the frame failed", e) {
+                    if hold(&self.progress).failed(
+                        Worker::Engine,
+                        "processing the frame failed",
+                        e,
+                    ) {
                         break;
                     }
                 }
             }
         }
-        self.frames.stop();
-        self.messages.close();
+        // `done` first: a worker seen ended while `done` is unset died (`check_workers`)
         if hold(&self.progress).fatal.is_some() {
             self.done.store(true, Ordering::Relaxed);
         }
+        self.frames.stop();
+        self.messages.close();
+    }
+
+    /// One frame through the pipeline, its messages encoded (and adaptation's status).
+    fn encode_frame(
+        pipeline: &Pipeline,
+        p: &Placed,
+        overlay: bool,
+        threshold: f32,
+    ) -> Result<(FrameMessages, Option<AdaptStatus>)> {
+        let (f, h) = (&p.frame, &p.header);
+        let (cost, cloud) = pipeline.process(f)?;
+        let grid = pipeline.costmap(f, &cloud);
+        let mut m = FrameMessages::encode(
+            h,
+            overlay.then_some((&f.rgb, threshold)),
+            &cost,
+            &cloud,
+            &grid,
+        )?;
+        let adapt = pipeline.adaptation().map(|a| {
+            let st = a.status();
+            m.adapt = Some(adapt_message(h, &st, cost.model, a.knows(cost.model)));
+            st
+        });
+        Ok((m, adapt))
+    }
+
+    /// A worker's unit of work panicked on `unit` (a message: its topic and stamp): said
+    /// once per worker (each later one is counted with the failures), and the failure to
+    /// count.
+    fn panicked(&self, w: Worker, unit: &str, why: String) -> Error {
+        let who = match w {
+            Worker::Engine => "the engine",
+            Worker::Publisher => "the publisher",
+            Worker::Reader => "the reader",
+        };
+        let what = format!("{who} panicked on {unit}: {why}");
+        if !self.panics_said[w as usize].swap(true, Ordering::Relaxed) {
+            log::warn!(
+                "stepp node: {what}; counted as a failure, and {who} goes on ({} failures \
+                 in a row end the node; said once)",
+                self.opts.failure_limit
+            );
+        }
+        Error::Input(what)
     }
 
     /// The publisher's thread: each encoded frame onto the network (and the live view). A
     /// reliable subscriber that stops acknowledging can hold this thread, never the engine.
     fn publisher_thread(&self) {
         while let Some((m, arrived)) = self.messages.take(None) {
-            if let Some(v) = &self.view {
-                v.frame(&m);
-            }
-            let r = self.outputs.publish(m);
+            let stamp = m.stamp_ns;
+            let r = supervise::guard(|| {
+                supervise::point("publisher");
+                if let Some(v) = &self.view {
+                    v.frame(&m);
+                }
+                self.outputs.publish(m)
+            })
+            .unwrap_or_else(|why| {
+                let unit = message(&self.opts.cost_topic, stamp);
+                Err(self.panicked(Worker::Publisher, &unit, why))
+            });
             let mut p = hold(&self.progress);
             let end = match r {
                 Ok(()) => {
-                    p.failures.ok();
+                    p.ok(Worker::Publisher);
                     p.published(arrived.elapsed().as_secs_f64() * 1e3);
                     self.opts.max_frames.is_some_and(|n| p.published >= n)
                 }
-                Err(e) => p.failed("publishing the frame failed", e),
+                Err(e) => p.failed(Worker::Publisher, "publishing the frame failed", e),
             };
             if end {
                 self.done.store(true, Ordering::Relaxed);
                 break;
             }
         }
+        self.done.store(true, Ordering::Relaxed);
         self.messages.stop();
         self.frames.stop();
-        self.done.store(true, Ordering::Relaxed);
     }
 
     fn summary(&self, gaps: &Gaps, pipeline: Option<&Pipeline>) -> NodeSummary {
@@ -659,7 +823,7 @@ impl Node {
             unpublished: self.messages.dropped(),
             undelivered: self.outputs.undelivered(),
             skipped,
-            failed: p.failures.by_reason.clone(),
+            failed: p.reasons(),
             bad_messages: world
                 .counts
                 .bad_messages
@@ -674,6 +838,14 @@ impl Node {
             saved_model: None,
         }
     }
+}
+
+/// A message, as a panic's line names it.
+fn message(topic: &str, stamp_ns: u64) -> String {
+    format!(
+        "the message on {topic} stamped {:.3} s",
+        stamp_ns as f64 * 1e-9
+    )
 }
 
 /// The readers of every input, with the QoS each kind of publisher needs to be heard.
@@ -890,7 +1062,7 @@ impl Status {
             (
                 std::mem::take(&mut p.window),
                 p.published,
-                p.failures.by_reason.clone(),
+                p.reasons(),
                 p.outside_points,
                 p.adapt.clone(),
             )

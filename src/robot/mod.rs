@@ -13,6 +13,7 @@ pub mod play;
 pub mod queue;
 pub mod runner;
 pub mod source;
+pub mod supervise;
 pub mod sync;
 pub mod world;
 pub mod writer;

@@ -117,6 +117,10 @@ pub struct Frame {
     pub camera_pose: Rigid,
     /// odom_T_base at the frame's stamp (filters are relative to the base).
     pub base_pose: Rigid,
+    /// The colour camera the image was taken with, when it is not the pipeline's own
+    /// (`World` gives the newest CameraInfo's when it placed the frame: a driver restarted
+    /// with other intrinsics is projected with its own). None: `Pipeline::camera`.
+    pub camera: Option<Camera>,
     /// The depth's own camera when it is not the colour camera's (another frame): its
     /// intrinsics and colour_T_depth at the frame's stamp. None: aligned depth.
     pub depth_camera: Option<DepthCamera>,
@@ -129,12 +133,13 @@ impl Frame {
     /// A paired image placed at its stamp: the base pose is the odometry interpolated there,
     /// the camera's is that composed with the camera's extrinsic (child_T_camera). One rule
     /// for the bag and the live node; None when the odometry does not cover the stamp.
-    /// `depth_camera`: the depth's own camera, when it is not the colour camera's.
+    /// `rig`: the colour camera, and the depth's own camera when it is not the colour
+    /// camera's.
     pub fn place(
         p: Paired,
         trajectory: &Trajectory,
         extrinsic: &Rigid,
-        depth_camera: Option<DepthCamera>,
+        rig: (Camera, Option<DepthCamera>),
         epoch: u64,
     ) -> Option<Frame> {
         let base_pose = trajectory.at(p.stamp_ns)?;
@@ -144,7 +149,8 @@ impl Frame {
             depth: p.depth,
             camera_pose: base_pose.then_after(extrinsic),
             base_pose,
-            depth_camera,
+            camera: Some(rig.0),
+            depth_camera: rig.1,
             epoch,
         })
     }
@@ -153,16 +159,26 @@ impl Frame {
 /// The embeddable per-frame pipeline: cost image and the remembered pointcloud.
 pub struct Pipeline {
     pub engine: Stepp,
+    /// The camera at the start (each frame carries its own: `Frame::camera`).
     pub camera: Camera,
     pub config: RunConfig,
+    terrain: Terrain,
+    /// Learning from the robot's footprints while it walks (`--adapt`).
+    adaptation: Option<Adaptation>,
+}
+
+/// The pipeline after the engine: a frame's depth projected with its cost image, the
+/// remembered terrain (of one timeline), and the rolling costmap. `Pipeline` runs it after
+/// its engine; it runs alone for a cost image from elsewhere (the stateful fuzz target
+/// feeds it hostile frames this way).
+pub struct Terrain {
+    config: RunConfig,
     /// The remembered terrain and the epoch (timeline) it belongs to.
     memory: Mutex<(u64, TerrainMemory)>,
     /// Points dropped because their cost was NaN or infinite, so far.
     nonfinite: std::sync::atomic::AtomicUsize,
     /// Depth points the colour camera does not see (a depth camera of its own), so far.
     outside: std::sync::atomic::AtomicUsize,
-    /// Learning from the robot's footprints while it walks (`--adapt`).
-    adaptation: Option<Adaptation>,
 }
 
 impl Pipeline {
@@ -170,10 +186,8 @@ impl Pipeline {
         Pipeline {
             engine,
             camera,
+            terrain: Terrain::new(config.clone()),
             config,
-            memory: Mutex::new((0, TerrainMemory::default())),
-            nonfinite: Default::default(),
-            outside: Default::default(),
             adaptation: None,
         }
     }
@@ -200,7 +214,7 @@ impl Pipeline {
             a.installed(m, v);
         }
         let (mut cost, seg) = self.engine.process_with_features(&f.rgb)?;
-        a.observe(f.epoch, f.stamp_ns, &f.camera_pose, seg);
+        a.observe_in(self.camera_of(f), f.epoch, f.stamp_ns, &f.camera_pose, seg);
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
         }
@@ -210,13 +224,13 @@ impl Pipeline {
     /// Points dropped so far because their cost was NaN or infinite (never given to the
     /// planner as free).
     pub fn nonfinite_points(&self) -> usize {
-        self.nonfinite.load(std::sync::atomic::Ordering::Relaxed)
+        self.terrain.nonfinite_points()
     }
 
     /// Points dropped so far because a depth camera of its own saw them where the colour
     /// camera does not (outside its image, or behind it): no cost to give them.
     pub fn outside_points(&self) -> usize {
-        self.outside.load(std::sync::atomic::Ordering::Relaxed)
+        self.terrain.outside_points()
     }
 
     /// The pointcloud of a frame whose cost image was computed elsewhere (and what
@@ -265,20 +279,65 @@ impl Pipeline {
 
     /// The rolling costmap around the frame's base, from the cloud `process` returned.
     pub fn costmap(&self, f: &Frame, cloud: &[CostPoint]) -> Grid {
-        Grid::from_points(cloud, f.base_pose.translation, &self.config.costmap)
+        self.terrain.costmap(f, cloud)
     }
 
     fn cloud(&self, f: &Frame, cost: CostFrame) -> Result<(CostFrame, Vec<CostPoint>)> {
-        let cfg = &self.config.cloud;
-        let rig = match &f.depth_camera {
-            None => DepthRig::Aligned(&self.camera),
-            Some(dc) => DepthRig::Own {
-                depth: dc,
-                colour: &self.camera,
-            },
-        };
         // a frame without a cost (adaptation's untrained start) adds no points
         let known = self.adaptation.as_ref().is_none_or(|a| a.knows(cost.model));
+        self.terrain.cloud(f, self.camera_of(f), cost, known)
+    }
+
+    /// The colour camera a frame was taken with: its own, else the pipeline's.
+    fn camera_of<'a>(&'a self, f: &'a Frame) -> &'a Camera {
+        f.camera.as_ref().unwrap_or(&self.camera)
+    }
+}
+
+impl Terrain {
+    pub fn new(config: RunConfig) -> Terrain {
+        Terrain {
+            config,
+            memory: Mutex::new((0, TerrainMemory::default())),
+            nonfinite: Default::default(),
+            outside: Default::default(),
+        }
+    }
+
+    /// Points dropped so far because their cost was NaN or infinite.
+    pub fn nonfinite_points(&self) -> usize {
+        self.nonfinite.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Points dropped so far because the colour camera does not see them.
+    pub fn outside_points(&self) -> usize {
+        self.outside.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The rolling costmap around the frame's base, from the cloud `cloud` returned.
+    pub fn costmap(&self, f: &Frame, cloud: &[CostPoint]) -> Grid {
+        Grid::from_points(cloud, f.base_pose.translation, &self.config.costmap)
+    }
+
+    /// The frame's depth with `cost` (the cost image of `camera`, the colour camera it was
+    /// taken with) into the remembered terrain, and the terrain's points (in `odom`);
+    /// `known`: false for a frame with no cost (it adds no points, and the terrain in its
+    /// view is kept).
+    pub fn cloud(
+        &self,
+        f: &Frame,
+        camera: &Camera,
+        cost: CostFrame,
+        known: bool,
+    ) -> Result<(CostFrame, Vec<CostPoint>)> {
+        let cfg = &self.config.cloud;
+        let rig = match &f.depth_camera {
+            None => DepthRig::Aligned(camera),
+            Some(dc) => DepthRig::Own {
+                depth: dc,
+                colour: camera,
+            },
+        };
         let (points, dropped) = if known {
             cost_points(
                 &f.depth,
@@ -296,7 +355,7 @@ impl Pipeline {
         self.nonfinite.fetch_add(dropped.nonfinite, relaxed);
         self.outside.fetch_add(dropped.outside, relaxed);
         let to_cam = f.camera_pose.inverse();
-        let cam = &self.camera;
+        let cam = camera;
         let base = f.base_pose.translation;
         let in_view = |p| {
             let q = to_cam.apply(p);

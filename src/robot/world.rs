@@ -23,7 +23,7 @@ use super::pipeline::{Frame, Reasons};
 use super::sync::{Paired, Synchroniser};
 use crate::data::cdr::CdrReader;
 use crate::data::frames::{decode_depth, decode_rgb};
-use crate::data::geometry::{Camera, Rigid, TfTree, Trajectory};
+use crate::data::geometry::{Camera, MAX_TF_FRAMES, Rigid, TfTree, Trajectory};
 use crate::data::messages::{
     CameraInfo, CompressedImage, Header, Image, Odometry, PoseStamped, TfMessage, header,
 };
@@ -144,48 +144,143 @@ pub const FUTURE_NS: u64 = 10_000_000_000;
 /// known time, so none is skipped for a wait the clock never measured.
 pub const UNKNOWN_TIME: u64 = u64::MAX;
 
-/// Per topic, the newest stamp, and a far-ahead stamp waiting for a second to agree.
+/// Samples behind their topic's newest (by more than the tolerance), in order among
+/// themselves, that confirm a jump back to a new timeline. Fewer are stale samples (a
+/// reordered or delayed message, a second publisher on the topic), each skipped and
+/// counted: one late message must not erase the robot's state.
+pub const CONFIRM_BACK: usize = 3;
+
+/// One stream's watermark: its newest stamp, a far-ahead stamp waiting for a second to
+/// agree, and the samples behind it since its last in-order one (a jump back waiting to be
+/// confirmed).
 #[derive(Default)]
-struct Watermarks {
-    newest: BTreeMap<Input, u64>,
-    suspect: BTreeMap<Input, u64>,
+struct Mark {
+    newest: Option<u64>,
+    ahead: Option<u64>,
+    behind: Vec<u64>,
 }
 
-/// What a stamp does to its topic's timeline.
+/// What a stamp does to its stream's timeline.
+#[derive(Debug, PartialEq)]
 enum Stamp {
     /// In order (or late by less than the tolerance).
     Ok,
-    /// Back by this many ns: a new timeline.
-    JumpedBack(u64),
-    /// Far ahead of the topic's newest, not (yet) confirmed by a second: skipped.
+    /// Behind the newest by this many ns, not (yet) confirmed as a new timeline: skipped.
+    Stale(u64),
+    /// Back by `by` ns, confirmed by `CONFIRM_BACK` samples, the first of them at
+    /// `first`: a new timeline.
+    JumpedBack { by: u64, first: u64 },
+    /// Far ahead of the stream's newest, not (yet) confirmed by a second: skipped.
     FarAhead,
 }
 
-impl Watermarks {
-    fn observe(&mut self, input: Input, t: u64, tolerance_ns: u64) -> Stamp {
-        let Some(&newest) = self.newest.get(&input) else {
-            self.newest.insert(input, t);
+impl Mark {
+    fn observe(&mut self, t: u64, tolerance_ns: u64) -> Stamp {
+        let Some(newest) = self.newest else {
+            self.newest = Some(t);
             return Stamp::Ok;
         };
-        if t + tolerance_ns < newest {
-            return Stamp::JumpedBack(newest - t);
+        if t.saturating_add(tolerance_ns) < newest {
+            // behind: another sample of a streak that agrees (in order, near the last),
+            // or the start of a new streak
+            match self.behind.last() {
+                Some(&l) if t.saturating_add(tolerance_ns) >= l && t <= l.saturating_add(FUTURE_NS) => {
+                    self.behind.push(t);
+                }
+                _ => {
+                    self.behind.clear();
+                    self.behind.push(t);
+                }
+            }
+            if self.behind.len() >= CONFIRM_BACK {
+                let first = self.behind[0];
+                return Stamp::JumpedBack {
+                    by: newest - first,
+                    first,
+                };
+            }
+            return Stamp::Stale(newest - t);
         }
+        self.behind.clear();
         if t > newest.saturating_add(FUTURE_NS) {
             // a second stamp near the first far one confirms a jump forward
-            match self.suspect.insert(input, t) {
+            match self.ahead.replace(t) {
                 Some(s) if t.abs_diff(s) <= FUTURE_NS => {
-                    self.suspect.remove(&input);
-                    self.newest.insert(input, t);
+                    self.ahead = None;
+                    self.newest = Some(t);
                     return Stamp::Ok;
                 }
                 _ => return Stamp::FarAhead,
             }
         }
-        self.suspect.remove(&input);
-        self.newest.insert(input, newest.max(t));
+        self.ahead = None;
+        self.newest = Some(newest.max(t));
         Stamp::Ok
     }
 }
+
+/// The watermarks: per topic, and per `/tf` edge (its child frame; tf2 also keeps a cache
+/// per frame, and TF publishers of different edges run at different delays).
+#[derive(Default)]
+struct Watermarks {
+    topics: BTreeMap<Input, Mark>,
+    edges: std::collections::HashMap<String, Mark>,
+    /// The newest `/tf` stamp on the timeline (what the TF buffer is bounded from).
+    tf_newest: u64,
+}
+
+/// What a stamp belongs to.
+#[derive(Clone, Copy)]
+enum Stream<'a> {
+    Topic(Input),
+    /// A `/tf` edge, by its child frame.
+    Edge(&'a str),
+}
+
+impl Watermarks {
+    fn observe(&mut self, s: Stream, t: u64, tolerance_ns: u64) -> Stamp {
+        match s {
+            Stream::Topic(input) => self.topics.entry(input).or_default().observe(t, tolerance_ns),
+            Stream::Edge(child) => {
+                let child = child.trim_start_matches('/');
+                if let Some(m) = self.edges.get_mut(child) {
+                    return m.observe(t, tolerance_ns);
+                }
+                // a network naming ever new frames must not grow this without bound
+                if self.edges.len() >= MAX_TF_FRAMES {
+                    self.edges.clear();
+                }
+                let mut m = Mark::default();
+                // a new edge's first stamp far ahead of every other edge's is held as
+                // suspect too (it would bound the TF buffer from there: every edge gone)
+                let stamp = if self.tf_newest > 0 && t > self.tf_newest.saturating_add(FUTURE_NS)
+                {
+                    m.ahead = Some(t);
+                    Stamp::FarAhead
+                } else {
+                    m.observe(t, tolerance_ns)
+                };
+                self.edges.insert(child.to_string(), m);
+                stamp
+            }
+        }
+    }
+}
+
+/// A stale sample held while its stream's jump back is unconfirmed.
+struct Held {
+    input: Input,
+    data: Vec<u8>,
+    /// When it arrived (the caller's time), its stamp, and how far behind its stream's
+    /// newest.
+    now_ns: u64,
+    stamp_ns: u64,
+    behind_ns: u64,
+}
+
+/// Stale samples a stream holds at most while its jump back is unconfirmed: once
+/// confirmed, they are read again on the new timeline, so a real jump loses nothing.
+const HELD_PER_INPUT: usize = CONFIRM_BACK - 1;
 
 pub struct World {
     pub opts: WorldOptions,
@@ -204,6 +299,14 @@ pub struct World {
     /// Inputs that have delivered at least one message.
     pub seen: HashSet<Input>,
     watermarks: Watermarks,
+    /// Stale samples of streams whose jump back is not yet confirmed, in arrival order:
+    /// read again when it is (`HELD_PER_INPUT` per input).
+    held: Vec<Held>,
+    /// The stamp of the message being decoded, and how far behind it is, when it was
+    /// skipped as stale (for `receive` to hold).
+    stale_now: Option<(u64, u64)>,
+    /// Inputs whose first stale sample has been said.
+    stale_said: HashSet<Input>,
     /// Bumped at every jump back: frames carry it, and the pipeline forgets the terrain
     /// of an older epoch.
     pub epoch: u64,
@@ -227,6 +330,9 @@ impl World {
             pending: vec![],
             seen: HashSet::new(),
             watermarks: Watermarks::default(),
+            held: vec![],
+            stale_now: None,
+            stale_said: HashSet::new(),
             epoch: 0,
             counts: WorldCounts::default(),
             notes: vec![],
@@ -258,7 +364,25 @@ impl World {
     pub fn receive(&mut self, input: Input, data: &[u8], now_ns: u64) -> Option<Error> {
         self.seen.insert(input);
         let what = format!("topic {}", self.opts.topic(input));
-        match self.decode(input, data, &what, now_ns) {
+        self.stale_now = None;
+        let r = self.decode(input, data, &what, now_ns);
+        if let Some((stamp_ns, behind_ns)) = self.stale_now.take() {
+            // it may be the first of a new timeline: kept until that is confirmed or not
+            if self.held.iter().filter(|h| h.input == input).count() >= HELD_PER_INPUT
+                && let Some(i) = self.held.iter().position(|h| h.input == input)
+            {
+                let h = self.held.remove(i);
+                self.stale(h.input, h.behind_ns);
+            }
+            self.held.push(Held {
+                input,
+                data: data.to_vec(),
+                now_ns,
+                stamp_ns,
+                behind_ns,
+            });
+        }
+        match r {
             Ok(()) => None,
             Err(e) => {
                 let entry = self.counts.bad_messages.entry(input).or_default();
@@ -269,11 +393,26 @@ impl World {
         }
     }
 
-    /// Whether a stamp on `input` belongs to the current timeline; a jump back clears the
-    /// buffers first (and says so), a lone far-ahead stamp is skipped.
-    fn on_timeline(&mut self, input: Input, t: u64) -> bool {
-        match self.watermarks.observe(input, t, self.opts.tolerance_ns) {
-            Stamp::Ok => true,
+    /// Whether a stamp on `input` (`edge`: the `/tf` edge's child frame) belongs to the
+    /// current timeline. A stale sample (behind its stream's newest) and a lone far-ahead
+    /// stamp are skipped and counted; a jump back confirmed by `CONFIRM_BACK` samples that
+    /// agree clears the buffers (and says so), and the stale samples held meanwhile are
+    /// read again on the new timeline.
+    fn on_timeline(&mut self, input: Input, edge: Option<&str>, t: u64) -> bool {
+        let stream = match edge {
+            Some(child) => Stream::Edge(child),
+            None => Stream::Topic(input),
+        };
+        match self.watermarks.observe(stream, t, self.opts.tolerance_ns) {
+            Stamp::Ok => {
+                // an in-order sample ends its input's streak: what it held was stale
+                if self.held.iter().any(|h| h.input == input) {
+                    for h in self.take_held(|h| h.input == input) {
+                        self.stale(h.input, h.behind_ns);
+                    }
+                }
+                true
+            }
             Stamp::FarAhead => {
                 self.counts.skipped.add(
                     "a header stamp far ahead of its topic's others (held until another agrees)",
@@ -281,18 +420,62 @@ impl World {
                 );
                 false
             }
-            Stamp::JumpedBack(by) => {
-                self.clear();
-                self.counts.time_jumps += 1;
-                self.notes.push(format!(
-                    "time jumped back by {:.1} s on {}: cleared buffers",
-                    by as f64 * 1e-9,
-                    self.opts.topic(input)
-                ));
-                self.watermarks.observe(input, t, self.opts.tolerance_ns);
+            Stamp::Stale(by) => {
+                // held, and counted as stale once that is sure (`stale`)
+                self.stale_now.get_or_insert((t, by));
+                false
+            }
+            Stamp::JumpedBack { by, first } => {
+                let topic = self.opts.topic(input).to_string();
+                self.jumped_back(by, &topic, first);
+                // this sample starts the new timeline's watermark
+                self.watermarks.observe(stream, t, self.opts.tolerance_ns);
                 true
             }
         }
+    }
+
+    /// The stamps jumped back by `by_ns` to a timeline starting at `start_ns` (confirmed on
+    /// `on`: a topic, or `/clock` going back): the buffers are cleared, said once, and the
+    /// held stale samples near its start (the new timeline's first) are read again on it.
+    pub fn jumped_back(&mut self, by_ns: u64, on: &str, start_ns: u64) {
+        self.clear();
+        self.counts.time_jumps += 1;
+        self.notes.push(format!(
+            "time jumped back by {:.1} s on {on}: cleared buffers",
+            by_ns as f64 * 1e-9
+        ));
+        for h in std::mem::take(&mut self.held) {
+            if h.stamp_ns.abs_diff(start_ns) <= FUTURE_NS {
+                self.receive(h.input, &h.data, h.now_ns);
+            } else {
+                // a lone stale sample of the old timeline stays dropped
+                self.stale(h.input, h.behind_ns);
+            }
+        }
+    }
+
+    /// The held samples `which` picks, out of the hold.
+    fn take_held(&mut self, which: impl Fn(&Held) -> bool) -> Vec<Held> {
+        let (out, keep) = std::mem::take(&mut self.held).into_iter().partition(which);
+        self.held = keep;
+        out
+    }
+
+    /// A sample on `input`, `behind_ns` behind its stream's newest, turned out stale (no
+    /// jump back followed): skipped and counted, the first on each topic said.
+    fn stale(&mut self, input: Input, behind_ns: u64) {
+        let topic = self.opts.topic(input);
+        let detail = format!("on {topic}, {:.3} s behind", behind_ns as f64 * 1e-9);
+        if self.stale_said.insert(input) {
+            self.notes.push(format!(
+                "a stale sample {detail} its newest: skipped, not a new timeline \
+                 ({CONFIRM_BACK} in a row that agree would be; counted, said once per topic)"
+            ));
+        }
+        self.counts
+            .skipped
+            .add("a stale sample (older than its topic's newest)", detail);
     }
 
     /// Forget the old timeline: pairing, odometry, TF (not /tf_static), the waiting images,
@@ -313,7 +496,7 @@ impl World {
                 self.counts.images_in += 1;
                 let (rgb, h) = decode_rgb(self.opts.image_schema, data, what)?;
                 note_frame(&mut self.image_frame, &h.frame_id);
-                if self.on_timeline(input, h.stamp_ns) {
+                if self.on_timeline(input, None, h.stamp_ns) {
                     self.headers
                         .insert(h.stamp_ns, (h.clone(), now_ns, Instant::now()));
                     self.sync.push_rgb(h.stamp_ns, rgb);
@@ -322,19 +505,22 @@ impl World {
             Input::Depth => {
                 let h = header(&mut CdrReader::new(data, what)?)?;
                 note_frame(&mut self.depth_frame, &h.frame_id);
-                if self.on_timeline(input, h.stamp_ns) && self.sync.wants_depth(h.stamp_ns) {
+                if self.on_timeline(input, None, h.stamp_ns) && self.sync.wants_depth(h.stamp_ns) {
                     let depth = decode_depth(data, what)?;
                     self.sync.push_depth(h.stamp_ns, depth);
                 }
             }
-            Input::CameraInfo => {
-                if self.camera.is_none() {
-                    let info = CameraInfo::decode(&mut CdrReader::new(data, what)?)?;
-                    let cam = Camera::from_info(&info)
-                        .map_err(|e| Error::Input(format!("{what}: {e}")))?;
+            // the newest wins, as for depth (a driver restarted with other intrinsics);
+            // given intrinsics are never replaced
+            Input::CameraInfo if self.opts.intrinsics.is_none() => {
+                let info = CameraInfo::decode(&mut CdrReader::new(data, what)?)?;
+                let cam =
+                    Camera::from_info(&info).map_err(|e| Error::Input(format!("{what}: {e}")))?;
+                if self.camera.as_ref() != Some(&cam) {
                     self.camera = Some(cam);
                 }
             }
+            Input::CameraInfo => {}
             // the newest wins (a driver restarted at another resolution); given
             // intrinsics are never replaced
             Input::DepthInfo if self.opts.depth_intrinsics.is_none() => {
@@ -355,7 +541,7 @@ impl World {
                 };
                 let pose =
                     Rigid::from_pose(&pose).map_err(|e| Error::Input(format!("{what}: {e}")))?;
-                if self.on_timeline(input, h.stamp_ns) {
+                if self.on_timeline(input, None, h.stamp_ns) {
                     self.trajectory.insert(h.stamp_ns, pose);
                     if child.is_some() {
                         self.child_frame = child;
@@ -369,16 +555,20 @@ impl World {
                 for t in TfMessage::decode(&mut CdrReader::new(data, what)?)?.transforms {
                     let tr = Rigid::from_pose(&t.transform)
                         .map_err(|e| Error::Input(format!("{what}: {e}")))?;
-                    self.tf.insert(
-                        &t.header.frame_id,
-                        &t.child_frame_id,
-                        t.header.stamp_ns,
-                        tr,
-                        is_static,
-                    );
+                    let stamp = t.header.stamp_ns;
+                    // static edges hold for all time; a dynamic one's stamp is watermarked
+                    // per edge, as the other topics' are
+                    if !is_static && !self.on_timeline(input, Some(&t.child_frame_id), stamp) {
+                        continue;
+                    }
+                    self.tf
+                        .insert(&t.header.frame_id, &t.child_frame_id, stamp, tr, is_static);
                     if !is_static {
-                        self.tf
-                            .forget_before(t.header.stamp_ns.saturating_sub(BUFFER_NS));
+                        // bounded from the newest stamp on the timeline: a far-future one
+                        // is held above, never trusted to forget every edge
+                        let w = &mut self.watermarks;
+                        w.tf_newest = w.tf_newest.max(stamp);
+                        self.tf.forget_before(w.tf_newest.saturating_sub(BUFFER_NS));
                     }
                 }
             }
@@ -514,8 +704,12 @@ impl World {
         self.place_pending(now_ns, false)
     }
 
-    /// The input ended (the end of a bag): decide and place everything still waiting.
+    /// The input ended (the end of a bag): decide and place everything still waiting (a
+    /// stale sample still held is stale for good).
     pub fn finish(&mut self) -> Vec<Placed> {
+        for h in std::mem::take(&mut self.held) {
+            self.stale(h.input, h.behind_ns);
+        }
         self.pair(true);
         self.place_pending(u64::MAX, true)
     }
@@ -538,7 +732,10 @@ impl World {
                 // `placement` checked that the odometry covers `t`
                 Ok((extrinsic, depth_camera)) => {
                     let (trajectory, epoch) = (&self.trajectory, self.epoch);
-                    match Frame::place(p.pair, trajectory, &extrinsic, depth_camera, epoch) {
+                    // `placement` checked that the camera is known
+                    let camera = self.camera.clone().expect("placement needs the camera");
+                    let rig = (camera, depth_camera);
+                    match Frame::place(p.pair, trajectory, &extrinsic, rig, epoch) {
                         Some(frame) => out.push(Placed {
                             frame,
                             header: p.header,

@@ -45,7 +45,14 @@ impl Default for ReplayConfig {
 
 /// One walked superpixel: its mean feature, and the frame it came from.
 struct Buffered {
+    /// Its place in the order rows were added (contiguous: the buffer drops the oldest).
+    id: u64,
     stamp_ns: u64,
+    /// Where the stamp lies on the buffer's own clock, which runs on across timelines (a
+    /// jump back in the stamps continues it from the newest row): ages are measured here.
+    time_ns: u64,
+    /// The timeline (the robot's epoch) the row was seen on.
+    timeline: u64,
     /// The frame's place in arrival order (rows of one frame share it).
     frame: u64,
     feature: Box<[f32]>,
@@ -60,8 +67,36 @@ pub struct ReplayBuffer {
     dim: usize,
     rows: VecDeque<Buffered>,
     frames: u64,
+    next_id: u64,
+    /// The current timeline, its first stamp and that stamp's time on the buffer's clock.
+    timeline: Option<(u64, u64, u64)>,
     /// Rows ever added (the buffer drops the oldest past its capacity).
     pub added: usize,
+}
+
+/// The held-out rows as a calibration saw them: a copy taken under the buffer's lock, so
+/// that the errors are computed under none (`ReplayBuffer::record_unseen_rows` puts them
+/// back on the same rows, whatever was added or dropped meanwhile).
+pub struct HeldOut {
+    first_id: u64,
+    rows: usize,
+    dim: usize,
+    features: Vec<f32>,
+}
+
+impl HeldOut {
+    /// The rows (rows x dim).
+    pub fn features(&self) -> &[f32] {
+        &self.features
+    }
+
+    /// Each row's reconstruction error under `m`.
+    pub fn errors(&self, m: &Autoencoder) -> Vec<f32> {
+        match self.rows {
+            0 => vec![],
+            rows => m.reconstruction_error_cpu(&self.features, rows),
+        }
+    }
 }
 
 impl ReplayBuffer {
@@ -71,24 +106,51 @@ impl ReplayBuffer {
             dim,
             rows: VecDeque::new(),
             frames: 0,
+            next_id: 0,
+            timeline: None,
             added: 0,
         }
     }
 
-    /// One frame's walked rows (`features`: rows x dim), newer than every row before.
+    /// One frame's walked rows (`features`: rows x dim) on the current timeline, newer than
+    /// every row before.
     pub fn add_frame(&mut self, stamp_ns: u64, features: &[f32]) {
+        let timeline = self.timeline.map_or(0, |t| t.0);
+        self.add_frame_of(timeline, stamp_ns, features);
+    }
+
+    /// One frame's walked rows seen on `timeline` (the robot's epoch: it changes when the
+    /// stamps jump back). A new timeline's stamps are placed on the buffer's clock after
+    /// the newest row's, so an old timeline's rows age (by the time since, as the new
+    /// stamps count it) instead of all looking as new as the newest.
+    pub fn add_frame_of(&mut self, timeline: u64, stamp_ns: u64, features: &[f32]) {
         if features.is_empty() {
             return;
         }
+        let start = match self.timeline {
+            Some(t) if t.0 == timeline => t,
+            _ => {
+                let newest = self.rows.back().map_or(0, |r| r.time_ns);
+                let t = (timeline, stamp_ns, newest);
+                self.timeline = Some(t);
+                t
+            }
+        };
+        // within a timeline stamps only move on (the world skips stale ones)
+        let time_ns = start.2 + stamp_ns.saturating_sub(start.1);
         self.frames += 1;
         for f in features.chunks_exact(self.dim) {
             if f.iter().all(|v| v.is_finite()) {
                 self.rows.push_back(Buffered {
+                    id: self.next_id,
                     stamp_ns,
+                    time_ns,
+                    timeline,
                     frame: self.frames,
                     feature: f.into(),
                     unseen_error: None,
                 });
+                self.next_id += 1;
                 self.added += 1;
             }
         }
@@ -124,12 +186,12 @@ impl ReplayBuffer {
         if end == 0 {
             return vec![];
         }
-        let newest = self.rows[end - 1].stamp_ns;
+        let newest = self.rows[end - 1].time_ns;
         let half = (self.cfg.half_life_s * 1e9).max(1.0);
         let mut cum = Vec::with_capacity(end);
         let mut total = 0.0f64;
         for r in self.rows.range(..end) {
-            total += 0.5f64.powf(newest.saturating_sub(r.stamp_ns) as f64 / half);
+            total += 0.5f64.powf(newest.saturating_sub(r.time_ns) as f64 / half);
             cum.push(total);
         }
         let mut out = Vec::with_capacity(n * self.dim);
@@ -150,13 +212,38 @@ impl ReplayBuffer {
             .collect()
     }
 
+    /// The held-out rows, copied (for `record_unseen_rows`).
+    pub fn holdout_rows(&self) -> HeldOut {
+        let h = self.holdout_start();
+        HeldOut {
+            first_id: self.rows.get(h).map_or(self.next_id, |r| r.id),
+            rows: self.rows.len() - h,
+            dim: self.dim,
+            features: self.holdout(),
+        }
+    }
+
     /// Record the held-out rows' errors (one per row of `holdout()`, same order) by a model
     /// that has not trained on them, and return the newest `calibration_rows` errors so
     /// measured, newest first: the calibration sample.
     pub fn record_unseen(&mut self, errors: &[f32]) -> Vec<f32> {
-        let h = self.holdout_start();
-        for (r, &e) in self.rows.range_mut(h..).zip(errors) {
-            r.unseen_error = Some(e);
+        let held = self.holdout_rows();
+        self.record_unseen_rows(&held, errors)
+    }
+
+    /// `record_unseen` for rows copied earlier (`holdout_rows`): each error goes to its own
+    /// row, which may have been dropped since (then it is not recorded).
+    pub fn record_unseen_rows(&mut self, held: &HeldOut, errors: &[f32]) -> Vec<f32> {
+        debug_assert_eq!(held.dim, self.dim);
+        let front = self.rows.front().map_or(self.next_id, |r| r.id);
+        for (i, &e) in errors.iter().enumerate().take(held.rows) {
+            let id = held.first_id + i as u64;
+            if let Some(r) = id
+                .checked_sub(front)
+                .and_then(|k| self.rows.get_mut(k as usize))
+            {
+                r.unseen_error = Some(e);
+            }
         }
         self.rows
             .iter()
@@ -166,9 +253,17 @@ impl ReplayBuffer {
             .collect()
     }
 
-    /// The stamps of the oldest and newest rows kept.
-    pub fn span(&self) -> Option<(u64, u64)> {
-        Some((self.rows.front()?.stamp_ns, self.rows.back()?.stamp_ns))
+    /// The stamps of the oldest and newest rows kept of each timeline, oldest first (one
+    /// span per timeline: stamps of two timelines do not compare).
+    pub fn spans(&self) -> Vec<(u64, u64)> {
+        let mut out: Vec<(u64, u64, u64)> = vec![];
+        for r in &self.rows {
+            match out.last_mut() {
+                Some(s) if s.0 == r.timeline => s.2 = r.stamp_ns,
+                _ => out.push((r.timeline, r.stamp_ns, r.stamp_ns)),
+            }
+        }
+        out.into_iter().map(|(_, a, b)| (a, b)).collect()
     }
 }
 
@@ -242,25 +337,31 @@ impl OnlineTrainer {
     /// and earlier models saw them before training on them (`record_unseen`); with no such
     /// row yet it carries no statistics (the paper's fixed normalisation then applies).
     pub fn model(&self, buf: &mut ReplayBuffer) -> Autoencoder {
-        let mut m = Autoencoder {
+        let held = buf.holdout_rows();
+        let mut m = self.current();
+        let sample = buf.record_unseen_rows(&held, &held.errors(&m));
+        Self::calibrate(&mut m, &sample);
+        m
+    }
+
+    /// The model as it stands, uncalibrated (a copy of the weights).
+    pub fn current(&self) -> Autoencoder {
+        Autoencoder {
             layers: self.layers.clone(),
             source: "<adapted online>".into(),
             stats: None,
             extractor: None,
-        };
-        let holdout = buf.holdout();
-        let dim = m.input_dim();
-        let errors = match holdout.len() / dim {
-            0 => vec![],
-            rows => m.reconstruction_error_cpu(&holdout, rows),
-        };
-        let sample = buf.record_unseen(&errors);
+        }
+    }
+
+    /// `m` calibrated by the p95 rule on `sample` (`record_unseen`'s); an empty sample
+    /// leaves it without statistics.
+    pub fn calibrate(m: &mut Autoencoder, sample: &[f32]) {
         if !sample.is_empty() {
             m.stats = Some(ErrorStats {
                 rule: Calibration::P95,
-                ..ErrorStats::from_errors(&sample)
+                ..ErrorStats::from_errors(sample)
             });
         }
-        m
     }
 }
