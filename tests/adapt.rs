@@ -663,7 +663,7 @@ fn observe_never_waits_for_the_calibration() {
     let cam = pinhole(60.0, 64, 48);
     let cfg = AdaptConfig {
         path: PathConfig {
-            horizon: Horizon::Frames(2),
+            horizon: Horizon::Frames(10),
             camera_height: 1.0,
             ..Default::default()
         },
@@ -700,16 +700,17 @@ fn observe_never_waits_for_the_calibration() {
             ok.store(got.is_ok(), Ordering::SeqCst);
         }
     });
-    // the camera walks 0.5 m a frame, looking ahead: frames' futures are known 2 frames on
+    // the camera walks 0.25 m a frame, looking ahead and down: a frame's footprint is
+    // known 10 frames on
     let look = glam::DQuat::from_mat3(&glam::DMat3::from_cols(
         glam::DVec3::new(0.0, -1.0, 0.0),
         glam::DVec3::new(0.0, 0.0, -1.0),
         glam::DVec3::new(1.0, 0.0, 0.0),
-    ));
+    )) * glam::DQuat::from_rotation_x(-0.3);
     let frame = |i: u64| {
         let pose = stepp::data::geometry::Rigid {
             rotation: look,
-            translation: glam::DVec3::new(0.5 * i as f64, 0.0, 1.0),
+            translation: glam::DVec3::new(0.25 * i as f64, 0.0, 1.0),
         };
         a.observe(0, 1_000_000_000 + i * 100_000_000, &pose, quadrants(i, dim));
     };
