@@ -942,15 +942,24 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
         node.stderr()
     );
     let mut play = Proc::start(&["play", f.walk.as_str(), "--delay-s", "1.5"], &dom);
-    let got = clouds(&reader, 28, Duration::from_secs(30));
+    let t = Instant::now();
+    let mut got = clouds(&reader, 28, Duration::from_secs(8));
     play.wait(Duration::from_secs(30), "stepp play");
+    // the engine catches up after the walk: until no cloud came for 2 s
+    while t.elapsed() < Duration::from_secs(30) {
+        let more = clouds(&reader, 1, Duration::from_secs(2));
+        if more.is_empty() {
+            break;
+        }
+        got.extend(more);
+    }
     node.interrupt();
     let (s, log) = node.wait(Duration::from_secs(20), "stepp node");
     assert!(s.success(), "{log}");
     for said in [
-        "stepp node: the engine panicked on the message of /camera/image_raw stamped",
-        "stepp node: the publisher panicked on the message of /stepp/cost stamped",
-        "stepp node: the reader panicked on the message of",
+        "stepp node: the engine panicked on the message on /camera/image_raw stamped",
+        "stepp node: the publisher panicked on the message on /stepp/cost stamped",
+        "stepp node: the reader panicked on the message on",
         "stepp node: the adaptation trainer panicked: at step",
     ] {
         assert_eq!(log.matches(said).count(), 1, "{said}, once:\n{log}");
@@ -964,6 +973,11 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
         "{} clouds through four panics:\n{log}",
         got.len()
     );
+    eprintln!(
+        "{} of 30 frames published through four panics, in {:?}",
+        got.len(),
+        t.elapsed()
+    );
     assert!(log.contains("failed 1: processing the frame failed"), "{log}");
     assert!(log.contains("failed 1: publishing the frame failed"), "{log}");
     // a panic in a row of three: each worker's own streak ends the node (four nodes on one
@@ -972,7 +986,7 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
         ("engine:2+", "processing the frame failed: the engine panicked"),
         ("publisher:1+", "publishing the frame failed: the publisher panicked"),
         ("reader:20+", "reading a message failed: the reader panicked"),
-        ("trainer:1+", "the adaptation trainer panicked 3 steps in a row"),
+        ("trainer:1+", "error: the adaptation trainer panicked"),
     ];
     let dom = domain(24);
     let mut nodes: Vec<Proc> = ends

@@ -300,6 +300,7 @@ impl NodeArgs {
         .options()?;
         let net = self.ros.options("stepp")?;
         let stop = stop_on_signals();
+        super::signals::panics_in_one_line();
         let adapt = match (self.adapt.adapt, self.camera_height) {
             (false, _) => None,
             (true, None) => {

@@ -26,3 +26,25 @@ pub fn stop_on_signals() -> &'static AtomicBool {
     }
     &STOP
 }
+
+/// Panics as the node says them: one line each, the message and where (its workers are
+/// supervised: the node also says each worker's first panic with the frame it was on, and
+/// goes on). The default hook's backtrace, with `RUST_BACKTRACE` set, takes seconds to
+/// resolve on the panicking thread while that worker stands still (the reader's holds
+/// the world: images then pile up unpaired); `STEPP_LOG=debug` still prints it.
+pub fn panics_in_one_line() {
+    if std::env::var("STEPP_LOG").is_ok_and(|v| v == "debug" || v == "trace") {
+        return;
+    }
+    std::panic::set_hook(Box::new(|info| {
+        let at = info
+            .location()
+            .map_or(String::new(), |l| format!(" at {}:{}", l.file(), l.line()));
+        let thread = std::thread::current();
+        let name = thread.name().unwrap_or("a worker");
+        eprintln!(
+            "panic in {name}{at}: {}",
+            stepp::robot::supervise::panic_message(info.payload())
+        );
+    }));
+}
