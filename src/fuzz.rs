@@ -293,7 +293,15 @@ fn run_stream(b: &[u8]) -> Result<()> {
         tolerance_ns: 50_000_000,
         wait_ns: 200_000_000,
     });
-    let terrain = crate::robot::pipeline::Terrain::new(Default::default());
+    // a 2 m costmap window (the default 20 m one is 40,000 cells to fill and encode for
+    // every frame; the grid's code is the same at any size)
+    let terrain = crate::robot::pipeline::Terrain::new(crate::robot::pipeline::RunConfig {
+        costmap: crate::robot::costmap::CostmapConfig {
+            resolution: 0.1,
+            size_m: 2.0,
+        },
+        ..Default::default()
+    });
     let adapt = crate::robot::adapt::Adaptation::new(
         crate::robot::adapt::AdaptConfig {
             path: crate::data::path::PathConfig {
@@ -335,7 +343,11 @@ fn run_stream(b: &[u8]) -> Result<()> {
         stream_frame(&terrain, &adapt, p)?;
     }
     let _ = adapt.current_model();
-    Ok(())
+    // a sequence with a message the World refused counts as refused (its error named)
+    match world.counts.bad_messages.values().next() {
+        Some((_, e)) => Err(crate::Error::Input(e.clone())),
+        None => Ok(()),
+    }
 }
 
 /// The camera the adaptation starts with (frames bring their own).
@@ -386,7 +398,12 @@ fn stream_frame(
     )?;
     // four superpixels (quadrants of an 8x8 SLIC grid) with features from the cost
     let labels = (0..64u32).map(|i| (i / 32) * 2 + (i % 8) / 4).collect();
-    let mean = cost.cost.iter().copied().find(|c| c.is_finite()).unwrap_or(0.5);
+    let mean = cost
+        .cost
+        .iter()
+        .copied()
+        .find(|c| c.is_finite())
+        .unwrap_or(0.5);
     let seg = crate::engine::SegmentFeatures {
         size: 8,
         labels,
@@ -426,10 +443,12 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
     let walked = (stamp_ns % 100_000_000_000) as f64 * 1e-9 * 0.5;
     match kind {
         0 => {
-            let (enc, bpp) = [("rgb8", 3), ("bgr8", 3), ("mono8", 1), ("rgba8", 4)]
-                [((flags >> 2) & 3) as usize];
+            let (enc, bpp) =
+                [("rgb8", 3), ("bgr8", 3), ("mono8", 1), ("rgba8", 4)][((flags >> 2) & 3) as usize];
             let step = iw * bpp + u32::from(a % 3);
-            let data = (0..step * ih).map(|i| (i as u8).wrapping_mul(bb | 1)).collect();
+            let data = (0..step * ih)
+                .map(|i| (i as u8).wrapping_mul(bb | 1))
+                .collect();
             let m = Image {
                 header,
                 height: ih,
@@ -445,7 +464,11 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
             let (enc, bpp) = [("32FC1", 4), ("16UC1", 2)][((flags >> 2) & 1) as usize];
             let mut data = vec![];
             for i in 0..iw * ih {
-                let z = if i % u32::from(a | 1) == 0 { v as f32 } else { 2.5 };
+                let z = if i % u32::from(a | 1) == 0 {
+                    v as f32
+                } else {
+                    2.5
+                };
                 match bpp {
                     4 => data.extend_from_slice(&z.to_le_bytes()),
                     _ => data.extend_from_slice(&((z * 1000.0) as u16).to_le_bytes()),
@@ -466,7 +489,11 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
             // a side may be any u16, or a thousand times one (past any camera)
             let scale = if flags & 0x40 != 0 { 1000 } else { 1 };
             let (cw, ch) = (u32::from(w % 2048) * scale, u32::from(h % 2048) * scale);
-            let f = if flags & 0x10 != 0 { v } else { 20.0 + v.abs() % 100.0 };
+            let f = if flags & 0x10 != 0 {
+                v
+            } else {
+                20.0 + v.abs() % 100.0
+            };
             let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
             let m = CameraInfo {
                 header,
@@ -478,7 +505,20 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
                 d: vec![v * 1e-3; (a % 16) as usize],
                 k: [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
                 r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                p: [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, v * (bb % 2) as f64],
+                p: [
+                    f,
+                    0.0,
+                    cx,
+                    0.0,
+                    0.0,
+                    f,
+                    cy,
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                    v * (bb % 2) as f64,
+                ],
             };
             let input = [Input::CameraInfo, Input::DepthInfo][(kind - 2) as usize];
             (input, m.encode())
@@ -500,8 +540,18 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
             let optical = [-0.5, 0.5, -0.5, 0.5];
             let edges = [
                 ("base_link", "camera", [0.0, 0.0, 1.0], optical),
-                ("camera", "depth_cam", [0.05, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
-                ("odom", "base_link", [walked, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]),
+                (
+                    "camera",
+                    "depth_cam",
+                    [0.05, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ),
+                (
+                    "odom",
+                    "base_link",
+                    [walked, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0],
+                ),
             ];
             let transforms = (0..1 + (a % 2) as usize)
                 .map(|i| {

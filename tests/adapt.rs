@@ -629,10 +629,7 @@ fn the_replay_buffer_ages_old_timelines_rows_across_a_jump_back() {
     let spans = buf.spans();
     assert_eq!(
         spans,
-        vec![
-            (100_000_000_000, 100_900_000_000),
-            (0, 9_900_000_000)
-        ]
+        vec![(100_000_000_000, 100_900_000_000), (0, 9_900_000_000)]
     );
 }
 
@@ -716,7 +713,11 @@ fn observe_never_waits_for_the_calibration() {
     };
     let mut i = 0;
     while wait.try_recv().is_err() {
-        assert!(i < 2000, "no calibration after {i} frames: {:?}", a.status());
+        assert!(
+            i < 2000,
+            "no calibration after {i} frames: {:?}",
+            a.status()
+        );
         frame(i);
         i += 1;
         std::thread::sleep(Duration::from_millis(2));

@@ -340,7 +340,10 @@ fn a_zero_width_autoencoder_layer_is_refused_when_read() {
             .err()
             .unwrap_or_else(|| panic!("{name}: a zero-width layer loaded"))
             .to_string();
-        assert!(e.contains("at least one feature") && e.contains("weight"), "{e}");
+        assert!(
+            e.contains("at least one feature") && e.contains("weight"),
+            "{e}"
+        );
     }
 }
 

@@ -1784,7 +1784,11 @@ fn a_stale_odometry_sample_is_skipped_and_only_a_confirmed_jump_clears() {
         .collect();
     let mid = odom[odom.len() / 2];
     let mut stale = msgs.clone();
-    let late = (Input::Odometry, restamped(&msgs[mid].1, -1_000_000_000), msgs[mid].2);
+    let late = (
+        Input::Odometry,
+        restamped(&msgs[mid].1, -1_000_000_000),
+        msgs[mid].2,
+    );
     stale.insert(mid + 1, late);
     let (placed, mut world) = world_fed(&stale);
     let all = world.take_notes();
@@ -1929,7 +1933,12 @@ fn camera_info_is_checked_where_it_is_decoded() {
     use stepp::data::messages::CameraInfo;
     use stepp::robot::world::Input;
     let msgs = walk_messages(&ten_frame_walk("bad_info.mcap"));
-    let good = msgs.iter().find(|m| m.0 == Input::CameraInfo).unwrap().1.clone();
+    let good = msgs
+        .iter()
+        .find(|m| m.0 == Input::CameraInfo)
+        .unwrap()
+        .1
+        .clone();
     let info = CameraInfo::decode(&mut CdrReader::new(&good, "info").unwrap()).unwrap();
     type Edit = fn(&mut CameraInfo);
     let cases: [(&str, Edit); 6] = [

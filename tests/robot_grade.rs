@@ -921,9 +921,8 @@ fn a_stalled_subscriber_never_delays_the_next_frame() {
 /// with exit 1 and a message naming it, for launch's `respawn` or systemd to take over.
 #[test]
 fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
-    if !in_loopback_namespace(
-        "a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node",
-    ) {
+    if !in_loopback_namespace("a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node")
+    {
         return;
     }
     let d = scratch("panics");
@@ -978,14 +977,29 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
         got.len(),
         t.elapsed()
     );
-    assert!(log.contains("failed 1: processing the frame failed"), "{log}");
-    assert!(log.contains("failed 1: publishing the frame failed"), "{log}");
+    assert!(
+        log.contains("failed 1: processing the frame failed"),
+        "{log}"
+    );
+    assert!(
+        log.contains("failed 1: publishing the frame failed"),
+        "{log}"
+    );
     // a panic in a row of three: each worker's own streak ends the node (four nodes on one
     // network, fed by one play)
     let ends = [
-        ("engine:2+", "processing the frame failed: the engine panicked"),
-        ("publisher:1+", "publishing the frame failed: the publisher panicked"),
-        ("reader:20+", "reading a message failed: the reader panicked"),
+        (
+            "engine:2+",
+            "processing the frame failed: the engine panicked",
+        ),
+        (
+            "publisher:1+",
+            "publishing the frame failed: the publisher panicked",
+        ),
+        (
+            "reader:20+",
+            "reading a message failed: the reader panicked",
+        ),
         ("trainer:1+", "error: the adaptation trainer panicked"),
     ];
     let dom = domain(24);
@@ -1003,7 +1017,10 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
             n.stderr()
         );
     }
-    let mut play = Proc::start(&["play", f.walk.as_str(), "--loop", "--delay-s", "1.5"], &dom);
+    let mut play = Proc::start(
+        &["play", f.walk.as_str(), "--loop", "--delay-s", "1.5"],
+        &dom,
+    );
     for (n, (spec, want)) in nodes.iter_mut().zip(ends) {
         let (s, log) = n.wait(Duration::from_secs(30), spec);
         assert_eq!(s.code(), Some(1), "{spec}:\n{log}");
@@ -1033,7 +1050,13 @@ fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame
         .messages()
         .unwrap()
         .map(|m| m.unwrap())
-        .map(|m| (m.topic().to_string(), m.schema().to_string(), m.data.to_vec()))
+        .map(|m| {
+            (
+                m.topic().to_string(),
+                m.schema().to_string(),
+                m.data.to_vec(),
+            )
+        })
         .collect();
     let at = |topic: &str, n: usize| {
         msgs.iter()
@@ -1062,9 +1085,22 @@ fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame
         t.child_frame_id = "imu_link".into();
     }
     // later indices first, so the earlier ones stay put
-    msgs.insert(tf_i + 1, ("/tf".into(), TfMessage::SCHEMA.into(), far.encode()));
-    msgs.insert(odom_i + 1, ("/odom".into(), Odometry::SCHEMA.into(), late.encode()));
-    msgs.insert(info_i, ("/camera/camera_info".into(), CameraInfo::SCHEMA.into(), info.encode()));
+    msgs.insert(
+        tf_i + 1,
+        ("/tf".into(), TfMessage::SCHEMA.into(), far.encode()),
+    );
+    msgs.insert(
+        odom_i + 1,
+        ("/odom".into(), Odometry::SCHEMA.into(), late.encode()),
+    );
+    msgs.insert(
+        info_i,
+        (
+            "/camera/camera_info".into(),
+            CameraInfo::SCHEMA.into(),
+            info.encode(),
+        ),
+    );
     let dom = domain(25);
     let (_net, reader) = subscriber(&dom);
     let args = adapting_node_args(&f, &["--queue", "1000"]);
@@ -1093,7 +1129,10 @@ fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame
         log.contains("camera: width 70000 must be between 1 and 16384 pixels"),
         "{log}"
     );
-    assert!(log.contains("a stale sample on /odom, 1.000 s behind"), "{log}");
+    assert!(
+        log.contains("a stale sample on /odom, 1.000 s behind"),
+        "{log}"
+    );
     assert!(
         log.contains("skipped 1: a header stamp far ahead") && log.contains("/tf at "),
         "{log}"

@@ -47,6 +47,28 @@ fn layout_fits(w: usize, h: usize, step: usize, bpp: usize, len: usize) -> bool 
             .is_some_and(|need| need <= len)
 }
 
+/// Why `layout_fits` refused a layout, in words: no pixels, a step shorter than a row, or
+/// fewer bytes than the rows need.
+fn layout_error(
+    what: &str,
+    kind: &str,
+    w: usize,
+    h: usize,
+    step: usize,
+    bpp: usize,
+    len: usize,
+) -> Error {
+    let row = w.saturating_mul(bpp);
+    Error::Input(if w == 0 || h == 0 {
+        format!("{what}: a {w}x{h} {kind} has no pixels")
+    } else if step < row {
+        format!("{what}: {w}x{h} {kind} with step {step}: a row of {w} pixels takes {row} bytes")
+    } else {
+        let need = step.saturating_mul(h - 1).saturating_add(row);
+        format!("{what}: {w}x{h} {kind} with step {step} needs {need} bytes, has {len}")
+    })
+}
+
 fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
     let (w, h) = (m.width as usize, m.height as usize);
     let ch = match m.encoding.as_str() {
@@ -61,12 +83,8 @@ fn raw_to_rgb(m: &Image, what: &str) -> Result<RgbImage> {
     };
     let step = m.step as usize;
     if !layout_fits(w, h, step, ch, m.data.len()) {
-        return Err(Error::Input(format!(
-            "{what}: {w}x{h} {} image with step {step} needs {} bytes, has {}",
-            m.encoding,
-            step * h,
-            m.data.len()
-        )));
+        let kind = format!("{} image", m.encoding);
+        return Err(layout_error(what, &kind, w, h, step, ch, m.data.len()));
     }
     let mut data = Vec::with_capacity(w * h * 3);
     for y in 0..h {
@@ -109,9 +127,8 @@ pub fn decode_depth(data: &[u8], what: &str) -> Result<Depth> {
         }
     };
     if !layout_fits(w, h, step, bpp, m.data.len()) {
-        return Err(Error::Input(format!(
-            "{what}: {w}x{h} depth image is truncated"
-        )));
+        let kind = format!("{} depth image", m.encoding);
+        return Err(layout_error(what, &kind, w, h, step, bpp, m.data.len()));
     }
     let mut metres = Vec::with_capacity(w * h);
     for y in 0..h {

@@ -59,7 +59,13 @@ pub struct CostPoint {
 /// A camera of no pixels (which `Camera::check` refuses at the edge) scales by 1, never
 /// by infinity.
 pub fn scale_camera(cam: &Camera, w: usize, h: usize) -> Camera {
-    let ratio = |to: usize, from: u32| if from == 0 { 1.0 } else { to as f64 / from as f64 };
+    let ratio = |to: usize, from: u32| {
+        if from == 0 {
+            1.0
+        } else {
+            to as f64 / from as f64
+        }
+    };
     let (sx, sy) = (ratio(w, cam.width), ratio(h, cam.height));
     Camera {
         width: w as u32,

@@ -637,7 +637,10 @@ impl Node {
                 "the engine or publisher thread ended while the node ran".into(),
             ));
         }
-        let Some(st) = pipeline.and_then(Pipeline::adaptation).map(Adaptation::status) else {
+        let Some(st) = pipeline
+            .and_then(Pipeline::adaptation)
+            .map(Adaptation::status)
+        else {
             return Ok(());
         };
         let limit = self.opts.failure_limit;
@@ -705,11 +708,8 @@ impl Node {
                     self.messages.offer((m, p.arrived));
                 }
                 Err(e) => {
-                    if hold(&self.progress).failed(
-                        Worker::Engine,
-                        "processing the frame failed",
-                        e,
-                    ) {
+                    if hold(&self.progress).failed(Worker::Engine, "processing the frame failed", e)
+                    {
                         break;
                     }
                 }

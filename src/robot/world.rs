@@ -184,7 +184,9 @@ impl Mark {
             // behind: another sample of a streak that agrees (in order, near the last),
             // or the start of a new streak
             match self.behind.last() {
-                Some(&l) if t.saturating_add(tolerance_ns) >= l && t <= l.saturating_add(FUTURE_NS) => {
+                Some(&l)
+                    if t.saturating_add(tolerance_ns) >= l && t <= l.saturating_add(FUTURE_NS) =>
+                {
                     self.behind.push(t);
                 }
                 _ => {
@@ -240,7 +242,11 @@ enum Stream<'a> {
 impl Watermarks {
     fn observe(&mut self, s: Stream, t: u64, tolerance_ns: u64) -> Stamp {
         match s {
-            Stream::Topic(input) => self.topics.entry(input).or_default().observe(t, tolerance_ns),
+            Stream::Topic(input) => self
+                .topics
+                .entry(input)
+                .or_default()
+                .observe(t, tolerance_ns),
             Stream::Edge(child) => {
                 let child = child.trim_start_matches('/');
                 if let Some(m) = self.edges.get_mut(child) {
@@ -253,8 +259,7 @@ impl Watermarks {
                 let mut m = Mark::default();
                 // a new edge's first stamp far ahead of every other edge's is held as
                 // suspect too (it would bound the TF buffer from there: every edge gone)
-                let stamp = if self.tf_newest > 0 && t > self.tf_newest.saturating_add(FUTURE_NS)
-                {
+                let stamp = if self.tf_newest > 0 && t > self.tf_newest.saturating_add(FUTURE_NS) {
                     m.ahead = Some(t);
                     Stamp::FarAhead
                 } else {
