@@ -646,8 +646,9 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     );
 }
 
-/// ROS_DISTRO=humble (or `--ros-distro humble`): the same binary lists the node with
-/// Humble's 24-byte entity ids; an unknown distribution is refused by name.
+/// ROS_DISTRO=humble (or `--ros-distro humble`, which beats ROS_DISTRO): the same binary
+/// lists the node with Humble's 24-byte entity ids; an unknown distribution is refused by
+/// name.
 #[test]
 fn humble_or_jazzy_is_chosen_at_run_time() {
     if !in_loopback_namespace("humble_or_jazzy_is_chosen_at_run_time") || !cyclone() {
@@ -656,10 +657,10 @@ fn humble_or_jazzy_is_chosen_at_run_time() {
     let d = scratch("distro");
     let f = tiny_walk_of(&d, 4);
     let dom = domain(43);
+    // (Jazzy, the default, is what the citizen test above decodes)
     for (env, flag, distro) in [
         ("humble", None, "humble"),
-        ("", Some("humble"), "humble"),
-        ("jazzy", None, "jazzy"),
+        ("jazzy", Some("humble"), "humble"),
     ] {
         let mut peer = cyclone_peer(&["citizen", "/stepp_play", distro, "6"], &dom, Some(30))
             .spawn()

@@ -289,6 +289,7 @@ impl NodeArgs {
         .options()?;
         let net = self.ros.options("stepp", &ros.args)?;
         let stop = stop_on_signals();
+        super::signals::panics_in_one_line();
         // without --camera-height the height comes from TF once the node runs: checked
         // here with a stand-in (it only has to be positive)
         let adapt = match self.adapt.adapt {

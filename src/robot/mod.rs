@@ -14,6 +14,7 @@ pub mod queue;
 pub mod ros;
 pub mod runner;
 pub mod source;
+pub mod supervise;
 pub mod sync;
 pub mod world;
 pub mod writer;
