@@ -111,6 +111,7 @@ pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
         }
     };
     cli::logger::install();
+    cli::signals::end_quietly_on_a_closed_pipe();
     cli::progress::set_quiet(cli.quiet);
     let result = match cli.command {
         Command::Adapters => tools::adapters(&cli.adapter),

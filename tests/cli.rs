@@ -632,3 +632,23 @@ fn the_adaptive_demo_learns_from_nothing_beside_the_offline_model() {
         .count();
     assert_eq!(adapt_msgs, 60);
 }
+
+/// A reader that leaves (`stepp weights list | grep -q x`) ends the command as it ends any
+/// Unix tool, by SIGPIPE and with nothing said; Rust ignores SIGPIPE, and the next print
+/// panicked with a backtrace (the wheel's check failed on it with `set -o pipefail`).
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_command_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let (reader, writer) = std::io::pipe().unwrap();
+    // the reader is gone before the command writes a byte: its first print meets EPIPE
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_stepp"))
+        .args(["weights", "list"])
+        .stdout(writer)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_eq!(out.status.signal(), Some(libc::SIGPIPE), "{:?}: {stderr}", out.status);
+}

@@ -27,6 +27,18 @@ pub fn stop_on_signals() -> &'static AtomicBool {
     &STOP
 }
 
+/// A closed stdout ends the command quietly, as it does any Unix tool (`stepp weights list |
+/// head -1`, `| grep -q`): Rust ignores SIGPIPE, so the next `println!` after the reader
+/// left panicked with "failed printing to stdout: Broken pipe" and a backtrace. The
+/// default disposition ends the process on that write, with the shell's status 141.
+pub fn end_quietly_on_a_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: resetting a signal's disposition to the default; no handler runs.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 /// Panics as the node says them: one line each, the message and where (its workers are
 /// supervised: the node also says each worker's first panic with the frame it was on, and
 /// goes on). The default hook's backtrace, with `RUST_BACKTRACE` set, takes seconds to
