@@ -249,6 +249,7 @@ pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
     if let Some(l) = ros.log_level {
         log::set_max_level(l.filter());
     }
+    cli::signals::end_quietly_on_a_closed_pipe();
     cli::progress::set_quiet(cli.quiet);
     let result = match cli.command {
         Command::Adapters => tools::adapters(&cli.adapter),

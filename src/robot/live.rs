@@ -836,7 +836,7 @@ impl Node {
             dropped: self.frames.dropped(),
             lost_in_dds: gaps.lost,
             skipped: world.counts.skipped.clone(),
-            failed: p.failures.by_reason.clone(),
+            failed: p.reasons(),
             latencies_ms: p.latencies_ms.iter().copied().collect(),
             adapt: p.adapt.clone(),
             adapt_on: self.ros.live.adapt(),

@@ -801,7 +801,7 @@ impl World {
 
     /// The newest stamp seen on `input` (in the current timeline).
     pub fn newest(&self, input: Input) -> Option<u64> {
-        self.watermarks.newest.get(&input).copied()
+        self.watermarks.topics.get(&input).and_then(|m| m.newest)
     }
 
     /// The newest image's frame id.
