@@ -7,8 +7,9 @@
 // public for the wheel, whose module compiles this file (python/src/cli.rs)
 pub mod cli;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 use cli::{image, offline, robot, tools};
+use stepp::robot::ros::args::RosArgs;
 
 #[derive(Parser)]
 #[command(
@@ -100,17 +101,155 @@ fn version() -> &'static str {
     }
 }
 
+/// What a command line said: the command, its `--ros-args` (rcl's grammar; for `node`
+/// and `play`) and, for `node`, its parameters as resolved.
+struct Parsed {
+    cli: Cli,
+    ros: RosArgs,
+    node: Option<robot::NodeRos>,
+}
+
+/// Why parsing ended without a command: clap's error (its own message and status), a
+/// sentence (status 1), or a request answered (printed; status 0).
+enum Stop {
+    Clap(clap::Error),
+    Error(stepp::Error),
+    Done,
+}
+
+impl From<clap::Error> for Stop {
+    fn from(e: clap::Error) -> Stop {
+        Stop::Clap(e)
+    }
+}
+
+impl From<stepp::Error> for Stop {
+    fn from(e: stepp::Error) -> Stop {
+        Stop::Error(e)
+    }
+}
+
+/// The subcommand: the first argument after the program that is neither a global flag
+/// nor its value.
+fn subcommand(argv: &[String]) -> Option<&str> {
+    let mut it = argv.iter().skip(1);
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--adapter" => {
+                it.next();
+            }
+            a if a.starts_with('-') => {}
+            a => return Some(a),
+        }
+    }
+    None
+}
+
+/// The command line, ROS arguments set apart. For `node`, parameters from `-p` and params
+/// files become the flags they stand for, unless the flag itself is given, and the whole
+/// is parsed again (cli/ros.rs).
+fn parse(argv: &[String]) -> Result<Parsed, Stop> {
+    let (mine, ros_argv) = stepp::robot::ros::args::split(argv);
+    let sub = subcommand(&mine);
+    if !ros_argv.is_empty() && !matches!(sub, Some("node" | "play")) {
+        return Err(Stop::Error(stepp::Error::Config(
+            "--ros-args is for `stepp node` and `stepp play`".into(),
+        )));
+    }
+    if sub != Some("node") {
+        let cli = Cli::try_parse_from(&mine)?;
+        let ros = stepp::robot::ros::args::parse(&ros_argv)?;
+        return Ok(Parsed {
+            cli,
+            ros,
+            node: None,
+        });
+    }
+    let ros = stepp::robot::ros::args::parse(&ros_argv)?;
+    let required: Vec<String> = Cli::command()
+        .find_subcommand("node")
+        .map(|n| {
+            n.get_arguments()
+                .filter(|a| a.is_required_set())
+                .map(|a| a.get_id().to_string())
+                .collect()
+        })
+        .unwrap_or_default();
+    // first with nothing required: the flags given, and the parameters' names
+    let relaxed = Cli::command().mut_subcommand("node", |c| c.mut_args(|a| a.required(false)));
+    let m = relaxed.clone().try_get_matches_from(&mine)?;
+    let specs = relaxed
+        .find_subcommand("node")
+        .map(cli::ros::specs)
+        .unwrap_or_default();
+    let Some(("node", n)) = m.subcommand() else {
+        // --help, --version
+        return Ok(Parsed {
+            cli: Cli::try_parse_from(&mine)?,
+            ros,
+            node: None,
+        });
+    };
+    let merged = cli::ros::merge(&mine, n, &specs, &ros)?;
+    if n.get_flag("print_params_file") {
+        let m = relaxed.try_get_matches_from(&merged)?;
+        if let Some(n) = m.subcommand_matches("node") {
+            print!(
+                "{}",
+                cli::ros::params_file(&cli::ros::declared(n, &specs), &required)
+            );
+        }
+        return Err(Stop::Done);
+    }
+    let m = Cli::command().try_get_matches_from(&merged)?;
+    let cli = Cli::from_arg_matches(&m)?;
+    let declared = m
+        .subcommand_matches("node")
+        .map(|n| cli::ros::declared(n, &specs))
+        .unwrap_or_default();
+    Ok(Parsed {
+        cli,
+        ros: ros.clone(),
+        node: Some(robot::NodeRos {
+            args: ros,
+            declared,
+        }),
+    })
+}
+
 /// The command line on `args` (the program's name first): its exit status (0, 1 for an
 /// error, said in one sentence; clap's own for bad arguments, 0 for --help and --version).
 pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
-    let cli = match Cli::try_parse_from(args) {
-        Ok(cli) => cli,
-        Err(e) => {
+    let args: Vec<std::ffi::OsString> = args.into_iter().collect();
+    let utf8: Option<Vec<String>> = args.iter().map(|a| a.to_str().map(String::from)).collect();
+    let parsed = match utf8 {
+        Some(argv) => parse(&argv),
+        // an argument that is not UTF-8 (a path): no ROS arguments to find, clap alone
+        None => Cli::try_parse_from(&args)
+            .map_err(Stop::Clap)
+            .map(|cli| Parsed {
+                cli,
+                ros: RosArgs::default(),
+                node: None,
+            }),
+    };
+    let Parsed { cli, ros, node } = match parsed {
+        Ok(p) => p,
+        Err(Stop::Clap(e)) => {
             let _ = e.print();
             return e.exit_code();
         }
+        Err(Stop::Error(e)) => {
+            eprintln!("error: {e}");
+            return 1;
+        }
+        Err(Stop::Done) => return 0,
     };
     cli::logger::install();
+    if let Some(l) = ros.log_level {
+        log::set_max_level(l.filter());
+    }
+    cli::signals::end_quietly_on_a_closed_pipe();
     cli::progress::set_quiet(cli.quiet);
     let result = match cli.command {
         Command::Adapters => tools::adapters(&cli.adapter),
@@ -127,8 +266,13 @@ pub fn run(args: impl IntoIterator<Item = std::ffi::OsString>) -> i32 {
         Command::Train(a) => a.run(&cli.adapter),
         Command::Eval(a) => a.run(&cli.adapter),
         Command::Run(a) => a.run(&cli.adapter),
-        Command::Node(a) => a.run(&cli.adapter),
-        Command::Play(a) => a.run(),
+        Command::Node(a) => match node {
+            Some(ros) => a.run(&cli.adapter, ros),
+            None => Err(stepp::Error::Config(
+                "node's parameters were not resolved".into(),
+            )),
+        },
+        Command::Play(a) => a.run(&ros),
         Command::Demo(a) => robot::demo(&cli.adapter, &a),
         Command::Bench(a) => a.run(&cli.adapter),
         Command::Tune(a) => tools::tune(&cli.adapter, &a),

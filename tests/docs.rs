@@ -348,6 +348,13 @@ fn commands_in(code: &str) -> Vec<String> {
             if before.is_some_and(|c| c.is_alphanumeric() || matches!(c, '_' | '-' | '.' | ':')) {
                 continue;
             }
+            // the ROS 2 package's name (`ros2 run stepp stepp node`), not the command
+            if ["ros2 run ", "ros2 launch ", "ros2 pkg prefix "]
+                .iter()
+                .any(|p| line[..at].ends_with(p))
+            {
+                continue;
+            }
             let rest = &line[at + 6..];
             if !rest.starts_with(|c: char| c.is_ascii_lowercase()) {
                 continue;

@@ -9,6 +9,7 @@ pub mod logger;
 pub mod offline;
 pub mod progress;
 pub mod robot;
+pub mod ros;
 pub mod signals;
 pub mod tools;
 
@@ -110,7 +111,7 @@ impl WalkArgs {
 /// Pinhole intrinsics from a flag: "fx fy cx cy width height" (no distortion).
 pub fn pinhole(s: &str, flag: &str) -> Result<Camera> {
     let v = numbers(s, 6, flag)?;
-    Ok(Camera {
+    Camera {
         fx: v[0],
         fy: v[1],
         cx: v[2],
@@ -119,7 +120,9 @@ pub fn pinhole(s: &str, flag: &str) -> Result<Camera> {
         height: v[5] as u32,
         model: Distortion::None,
         d: vec![],
-    })
+    }
+    .check()
+    .map_err(|e| Error::Config(format!("{flag}: {e}")))
 }
 
 /// A flag's number of seconds, milliseconds or a rate: finite and >= 0 (clap parser).
@@ -171,6 +174,7 @@ pub struct ModelArgs {
     /// else 700).
     #[arg(long)]
     pub size: Option<usize>,
+    /// Arithmetic of the backbone's matmuls and attention: f16 or f32.
     #[arg(long, default_value = "f16")]
     pub precision: Precision,
     /// SLIC superpixels (default: the checkpoint's extraction setting, else 400).
@@ -179,6 +183,7 @@ pub struct ModelArgs {
     /// SLIC compactness (default: the checkpoint's extraction setting, else 15, the paper's).
     #[arg(long)]
     pub compactness: Option<f32>,
+    /// Who runs the backbone: auto (the fastest here), wgpu, onnx or cpu.
     #[arg(long, default_value = "auto")]
     pub backend: BackendChoice,
 }

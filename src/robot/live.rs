@@ -18,16 +18,17 @@ use std::time::{Duration, Instant};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 
 use super::adapt::{AdaptConfig, AdaptStatus, Adaptation};
-use super::costmap::{GRID_MAP_SCHEMA, OCCUPANCY_GRID_SCHEMA};
+use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, RunConfig, percentile};
 use super::queue::FrameQueue;
+use super::ros::diagnostics::Snapshot;
+use super::ros::names::private;
+use super::ros::node::{RosNode, RosSetup, camera_info, in_output_frame};
+use super::supervise;
 use super::world::{INPUTS, Input, Placed, World, WorldOptions, image_schema};
-use super::writer::{
-    ADAPT_TOPIC, CLOUD_TOPIC, COST_TOPIC, COSTMAP_TOPIC, FrameMessages, GRID_MAP_TOPIC,
-    OVERLAY_TOPIC, POINTCLOUD2_SCHEMA, adapt_message,
-};
+use super::writer::{FrameMessages, POINTCLOUD2_SCHEMA, adapt_message};
 use crate::autoencoder::Autoencoder;
 use crate::data::cdr::CdrReader;
 use crate::data::geometry::{Camera, Rigid};
@@ -77,6 +78,11 @@ pub struct NodeOptions {
     pub failure_limit: usize,
     /// Online adaptation (`--adapt`), and `/stepp/adapt` with it.
     pub adapt: Option<NodeAdapt>,
+    /// Publish the cloud and maps in this frame (through TF from the odometry's frame)
+    /// instead of the odometry's own.
+    pub map_frame: Option<String>,
+    /// The node's parameters and reporting (None: its live settings' values only).
+    pub ros: Option<RosSetup>,
 }
 
 /// What the node adapts with: the settings, the model the engine runs at the start
@@ -88,6 +94,9 @@ pub struct NodeAdapt {
     pub start: Autoencoder,
     pub untrained: bool,
     pub extractor: serde_json::Value,
+    /// Take the camera's height above the ground from TF, this frame (REP 120's
+    /// `base_footprint`) to the camera's, instead of `config`'s (`--camera-height`).
+    pub ground_frame: Option<String>,
 }
 
 impl NodeOptions {
@@ -121,11 +130,11 @@ impl NodeOptions {
             camera_info_topic: Self::camera_info_beside(image),
             depth_camera_info_topic: Self::camera_info_beside(depth),
             odom_topic: odom.into(),
-            cost_topic: COST_TOPIC.into(),
-            cloud_topic: CLOUD_TOPIC.into(),
-            costmap_topic: COSTMAP_TOPIC.into(),
-            grid_map_topic: GRID_MAP_TOPIC.into(),
-            overlay_topic: OVERLAY_TOPIC.into(),
+            cost_topic: private("cost"),
+            cloud_topic: private("cloud"),
+            costmap_topic: private("costmap"),
+            grid_map_topic: private("grid_map"),
+            overlay_topic: private("overlay"),
             overlay: false,
             queue_depth: 1,
             wait_ms: 500.0,
@@ -138,6 +147,8 @@ impl NodeOptions {
             use_sim_time: false,
             failure_limit: DEFAULT_FAILURE_LIMIT,
             adapt: None,
+            map_frame: None,
+            ros: None,
         }
     }
 
@@ -216,11 +227,12 @@ struct Outputs {
     grid_map: RawWriter,
     overlay: Option<RawWriter>,
     adapt: Option<RawWriter>,
-    /// cost, overlay, cloud, costmap, grid_map, adapt
-    topics: [String; 6],
+    camera_info: RawWriter,
+    /// cost, overlay, cloud, costmap, grid_map, adapt, camera_info
+    topics: [String; 7],
     /// Messages dropped because a reader left the writer's window unacknowledged, by
     /// topic (in `topics`' order).
-    undelivered: [std::sync::atomic::AtomicUsize; 6],
+    undelivered: [std::sync::atomic::AtomicUsize; 7],
 }
 
 impl Outputs {
@@ -231,28 +243,35 @@ impl Outputs {
             // planners read maps latched, as Nav2's StaticLayer does: the newest at once
             costmap: net.writer(&opts.costmap_topic, OCCUPANCY_GRID_SCHEMA, Qos::LatestMap)?,
             grid_map: net.writer(&opts.grid_map_topic, GRID_MAP_SCHEMA, Qos::LatestMap)?,
-            overlay: match opts.overlay {
-                true => Some(net.writer(
-                    &opts.overlay_topic,
-                    CompressedImage::SCHEMA,
-                    Qos::Reliable(10),
-                )?),
-                false => None,
-            },
+            // always there: `overlay` can be switched on while the node runs
+            overlay: Some(net.writer(
+                &opts.overlay_topic,
+                CompressedImage::SCHEMA,
+                Qos::Reliable(10),
+            )?),
             // one message per frame, as the cost image it describes
             adapt: match opts.adapt {
-                Some(_) => {
-                    Some(net.writer(ADAPT_TOPIC, DiagnosticArray::SCHEMA, Qos::Reliable(10))?)
-                }
+                Some(_) => Some(net.writer(
+                    &private("adapt"),
+                    DiagnosticArray::SCHEMA,
+                    Qos::Reliable(10),
+                )?),
                 None => None,
             },
+            // beside the cost image (image_transport's convention), same stamp
+            camera_info: net.writer(
+                &camera_info_beside(&opts.cost_topic),
+                CameraInfo::SCHEMA,
+                Qos::Reliable(10),
+            )?,
             topics: [
-                opts.cost_topic.clone(),
-                opts.overlay_topic.clone(),
-                opts.cloud_topic.clone(),
-                opts.costmap_topic.clone(),
-                opts.grid_map_topic.clone(),
-                ADAPT_TOPIC.to_string(),
+                net.resolve(&opts.cost_topic)?,
+                net.resolve(&opts.overlay_topic)?,
+                net.resolve(&opts.cloud_topic)?,
+                net.resolve(&opts.costmap_topic)?,
+                net.resolve(&opts.grid_map_topic)?,
+                net.resolve(&private("adapt"))?,
+                net.resolve(&camera_info_beside(&opts.cost_topic))?,
             ],
             undelivered: Default::default(),
         })
@@ -261,8 +280,17 @@ impl Outputs {
     /// Every message of a frame; those a stalled subscriber's full window dropped are
     /// counted by topic (and said once per topic).
     fn publish(&self, m: FrameMessages) -> Result<()> {
-        let [cost_t, overlay_t, cloud_t, costmap_t, grid_map_t, adapt_t] = &self.topics;
+        let [
+            cost_t,
+            overlay_t,
+            cloud_t,
+            costmap_t,
+            grid_map_t,
+            adapt_t,
+            info_t,
+        ] = &self.topics;
         let out = [
+            (Some(&self.camera_info), m.camera_info, info_t, 6),
             (Some(&self.cost), Some(m.cost), cost_t, 0),
             (self.overlay.as_ref(), m.overlay, overlay_t, 1),
             (Some(&self.cloud), Some(m.cloud), cloud_t, 2),
@@ -299,6 +327,16 @@ impl Outputs {
     }
 }
 
+/// The node's workers whose failures count toward `failure_limit`, each its own streak:
+/// one worker's successes must not hide another's failing every frame (a publisher
+/// failing while the engine succeeds would count 1, 0, 1, 0 on a shared streak).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Worker {
+    Engine = 0,
+    Publisher = 1,
+    Reader = 2,
+}
+
 /// What the engine and publisher threads share with the status line and the summary.
 #[derive(Default)]
 struct Progress {
@@ -306,7 +344,8 @@ struct Progress {
     latencies_ms: VecDeque<f64>,
     /// Since the last status line.
     window: Vec<f64>,
-    failures: Failures,
+    /// By `Worker`.
+    failures: [Failures; 3],
     /// The error that ended the node (unrecoverable, or too many failures in a row).
     fatal: Option<Error>,
     /// The pipeline's count of depth points the colour camera does not see, so far.
@@ -327,15 +366,34 @@ impl Progress {
         }
     }
 
-    /// A frame failed at `stage`: counted, or the node's end.
-    fn failed(&mut self, stage: &'static str, e: Error) -> bool {
-        match self.failures.failed(stage, e) {
+    /// A unit of `w`'s work succeeded: its streak of failures ends.
+    fn ok(&mut self, w: Worker) {
+        self.failures[w as usize].ok();
+    }
+
+    /// A unit of `w`'s work (a frame, a message) failed at `stage`: counted, or the node's
+    /// end.
+    fn failed(&mut self, w: Worker, stage: &'static str, e: Error) -> bool {
+        match self.failures[w as usize].failed(stage, e) {
             Ok(()) => false,
             Err(fatal) => {
                 self.fatal.get_or_insert(fatal);
                 true
             }
         }
+    }
+
+    /// Every worker's failures, by reason.
+    fn reasons(&self) -> Reasons {
+        let mut all = Reasons::default();
+        for f in &self.failures {
+            for (reason, (n, detail)) in &f.by_reason.0 {
+                let e = all.0.entry(reason).or_default();
+                e.0 += n;
+                e.1.clone_from(detail);
+            }
+        }
+        all
     }
 }
 
@@ -362,6 +420,8 @@ impl Clock {
 struct Gaps {
     last: HashMap<(Input, ros2_client::dds::rustdds::GUID), i64>,
     lost: usize,
+    /// Messages taken per input (the diagnostics' input rates).
+    taken: BTreeMap<Input, usize>,
 }
 
 /// Publishers remembered for gap counting at most (publishers come and go).
@@ -369,6 +429,7 @@ const GAP_WRITERS_KEPT: usize = 64;
 
 impl Gaps {
     fn saw(&mut self, input: Input, writer: ros2_client::dds::rustdds::GUID, seq: i64) {
+        *self.taken.entry(input).or_default() += 1;
         if !self.last.contains_key(&(input, writer)) && self.last.len() >= GAP_WRITERS_KEPT {
             self.last.clear();
         }
@@ -395,6 +456,7 @@ pub fn run_node(
     say: &(dyn Fn(&str) + Sync),
 ) -> Result<NodeSummary> {
     opts.check()?;
+    supervise::arm_from_env()?;
     let net = Network::join(net_opts)?;
     let mut readers = open_inputs(&net, &opts)?;
     let mut clock_reader = match opts.use_sim_time {
@@ -402,7 +464,19 @@ pub fn run_node(
         false => None,
     };
     let outputs = Outputs::open(&net, &opts)?;
-    let view = start_view(&opts, say)?;
+    let setup = opts.ros.clone().unwrap_or_else(|| {
+        let threshold = engine.config().cost.threshold();
+        let status_s = opts.status_every.as_secs_f64();
+        RosSetup::minimal(threshold, opts.overlay, status_s, opts.adapt.is_some())
+    });
+    let ros = Arc::new(RosNode::open(&net, setup)?);
+    let rosout = ros.clone();
+    let said = move |line: &str| {
+        say(line);
+        rosout.info(line);
+    };
+    let say: &(dyn Fn(&str) + Sync) = &said;
+    let view = start_view(&net, &opts, say)?;
     let mut poll = Poll::new().map_err(|e| Error::Network(format!("mio poll: {e}")))?;
     for (i, (_, r)) in readers.iter_mut().enumerate() {
         poll.registry()
@@ -415,16 +489,20 @@ pub fn run_node(
             .map_err(|e| Error::Network(format!("registering the /clock reader: {e}")))?;
     }
     say(&announcement(&net, &opts));
+    let mut world = World::new(opts.world((config.tolerance_ms * 1e6) as u64));
+    world.map_frame = opts.map_frame.clone();
     let node = Node {
-        world: Mutex::new(World::new(opts.world((config.tolerance_ms * 1e6) as u64))),
+        world: Mutex::new(world),
         frames: FrameQueue::new(opts.queue_depth),
         // two encoded frames may wait for the publisher; older ones are dropped
         messages: FrameQueue::new(2),
         progress: Mutex::new(Progress {
-            failures: Failures::new(opts.failure_limit),
+            failures: [(); 3].map(|_| Failures::new(opts.failure_limit)),
             ..Default::default()
         }),
         done: AtomicBool::new(false),
+        panics_said: Default::default(),
+        trainer_panic_said: AtomicBool::new(false),
         clock: Clock {
             start: Instant::now(),
             sim_ns: opts
@@ -435,8 +513,8 @@ pub fn run_node(
         outputs,
         view,
         net,
+        ros,
     };
-    let threshold = engine.config().cost.threshold();
     let mut engine = Some(engine);
     std::thread::scope(|scope| -> Result<NodeSummary> {
         let node = &node;
@@ -458,35 +536,41 @@ pub fn run_node(
                 node.tick_clock(r);
             }
             node.receive_all(&readers, &mut gaps);
-            // The pipeline needs the camera model: it starts once CameraInfo is known.
-            if pipeline.is_none()
-                && let Some(cam) = hold(&node.world).camera.clone()
+            node.ros.spin(|| node.snapshot(&gaps));
+            // The pipeline needs the camera model (and, adapting, the camera's height
+            // above the ground): it starts once CameraInfo (and TF) is known.
+            let camera = match pipeline {
+                None => hold(&node.world).camera.clone(),
+                Some(_) => None,
+            };
+            if let Some(cam) = camera
+                && let Some(adapt_config) = node.adapt_config(&mut lines, say)
             {
                 let mut p = Pipeline::new(engine.take().unwrap(), cam.clone(), config.clone());
-                if let Some(a) = &node.opts.adapt {
-                    match Adaptation::new(
-                        a.config.clone(),
-                        cam,
-                        &a.start,
-                        a.untrained,
-                        a.extractor.clone(),
-                    ) {
+                if let (Some(a), Some(c)) = (&node.opts.adapt, adapt_config) {
+                    match Adaptation::new(c, cam, &a.start, a.untrained, a.extractor.clone()) {
                         Ok(a) => p = p.with_adaptation(a),
                         Err(e) => break Err(e),
                     }
                 }
                 let p = Arc::new(p);
-                let (w, overlay) = (p.clone(), node.opts.overlay);
-                workers.push(scope.spawn(move || node.engine_thread(&w, overlay, threshold)));
+                let w = p.clone();
+                workers.push(scope.spawn(move || node.engine_thread(&w)));
                 workers.push(scope.spawn(move || node.publisher_thread()));
                 pipeline = Some(p);
             }
             let now = node.clock.now_ns();
-            let placed = hold(&node.world).place(now);
+            let placed = supervise::guard(|| hold(&node.world).place(now)).unwrap_or_else(|why| {
+                node.reader_failed(node.panicked(Worker::Reader, "placing frames", why));
+                vec![]
+            });
             for p in placed {
                 node.frames.offer(p);
             }
             lines.say(node, &gaps, say);
+            if let Err(e) = node.check_workers(&workers, pipeline.as_deref()) {
+                break Err(e);
+            }
         };
         node.frames.stop();
         node.frames.close();
@@ -521,10 +605,15 @@ struct Node {
     progress: Mutex<Progress>,
     /// Set when a thread ends the node (max_frames, a fatal failure).
     done: AtomicBool,
+    /// By `Worker`: its first panic has been said.
+    panics_said: [AtomicBool; 3],
+    trainer_panic_said: AtomicBool,
     clock: Clock,
     outputs: Outputs,
     view: Option<LiveView>,
     net: Network,
+    /// Parameters, `/rosout`, `/diagnostics`.
+    ros: Arc<RosNode>,
 }
 
 impl Node {
@@ -540,10 +629,20 @@ impl Node {
                         if let (Some(v), Input::Image) = (&self.view, input) {
                             v.camera(&m.data);
                         }
-                        if let Some(e) = world.receive(*input, &m.data, now)
-                            && world.counts.bad_messages[input].0 == 1
-                        {
-                            log::warn!("stepp node: skipping a bad message: {e}");
+                        let received = supervise::guard(|| {
+                            supervise::point("reader");
+                            world.receive(*input, &m.data, now)
+                        });
+                        match received {
+                            Ok(r) => {
+                                hold(&self.progress).ok(Worker::Reader);
+                                if let Some(e) = r
+                                    && world.counts.bad_messages[input].0 == 1
+                                {
+                                    log::warn!("stepp node: skipping a bad message: {e}");
+                                }
+                            }
+                            Err(why) => self.reader_panicked(&world, *input, &m.data, why),
                         }
                     }
                 }
@@ -552,7 +651,64 @@ impl Node {
         }
     }
 
-    /// The newest `/clock` message, as the node's time.
+    /// The world panicked on a message: counted as the reader's failure (the node ends
+    /// after `failure_limit` in a row), said once with the topic and the message's stamp.
+    fn reader_panicked(&self, world: &World, input: Input, data: &[u8], why: String) {
+        let topic = world.opts.topic(input);
+        // the stamp where the message has a header first (every input but TF's)
+        let stamp = CdrReader::new(data, topic)
+            .and_then(|mut r| crate::data::messages::header(&mut r))
+            .map_or(0, |h| h.stamp_ns);
+        let e = self.panicked(Worker::Reader, &message(topic, stamp), why);
+        self.reader_failed(e);
+    }
+
+    /// The reader's failure: counted, or the node's end.
+    fn reader_failed(&self, e: Error) {
+        if hold(&self.progress).failed(Worker::Reader, "reading a message failed", e) {
+            self.done.store(true, Ordering::Relaxed);
+        }
+    }
+
+    /// Never alive and silent: a worker thread that ended while the node runs (a panic
+    /// past its guard) ends the node, and so does the adaptation trainer panicking
+    /// `failure_limit` steps in a row (said once at its first panic).
+    fn check_workers(
+        &self,
+        workers: &[std::thread::ScopedJoinHandle<()>],
+        pipeline: Option<&Pipeline>,
+    ) -> Result<()> {
+        if workers.iter().any(|w| w.is_finished()) && !self.done.load(Ordering::Relaxed) {
+            return Err(Error::Input(
+                "the engine or publisher thread ended while the node ran".into(),
+            ));
+        }
+        let Some(st) = pipeline
+            .and_then(Pipeline::adaptation)
+            .map(Adaptation::status)
+        else {
+            return Ok(());
+        };
+        let limit = self.opts.failure_limit;
+        let last = st.last_panic.as_deref().unwrap_or("");
+        if st.panics > 0 && !self.trainer_panic_said.swap(true, Ordering::Relaxed) {
+            log::warn!(
+                "stepp node: the adaptation trainer panicked: {last}; that step is lost and \
+                 the trainer goes on ({limit} in a row end the node; said once)"
+            );
+        }
+        if limit > 0 && st.panics_in_a_row >= limit {
+            return Err(Error::Input(format!(
+                "the adaptation trainer panicked {} steps in a row; the last: {last}",
+                st.panics_in_a_row
+            )));
+        }
+        Ok(())
+    }
+
+    /// The newest `/clock` message, as the node's time. `/clock` going back is a new
+    /// timeline at once (a simulator reset, a looped `ros2 bag play --clock`), as tf2 takes
+    /// it: no topic's samples need to confirm it.
     fn tick_clock(&self, r: &RawReader) {
         let Some(sim) = &self.clock.sim_ns else {
             return;
@@ -563,52 +719,175 @@ impl Node {
             && let (Ok(sec), Ok(nsec)) = (c.i32(), c.u32())
             && sec >= 0
         {
-            sim.store(sec as u64 * 1_000_000_000 + nsec as u64, Ordering::Relaxed);
+            let t = sec as u64 * 1_000_000_000 + nsec as u64;
+            let before = sim.swap(t, Ordering::Relaxed);
+            let mut world = hold(&self.world);
+            if before != super::world::UNKNOWN_TIME
+                && t.saturating_add(world.opts.tolerance_ns) < before
+            {
+                world.jumped_back(before - t, CLOCK_TOPIC, t);
+            }
         }
     }
 
     /// The engine's thread: the oldest waiting frame (the newest, at depth 1) through the
     /// pipeline, its messages encoded and handed to the publisher; a failed frame is
-    /// counted and skipped.
-    fn engine_thread(&self, pipeline: &Pipeline, overlay: bool, threshold: f32) {
+    /// counted and skipped, and so is one that panicked (supervised: said once, with the
+    /// frame).
+    fn engine_thread(&self, pipeline: &Pipeline) {
         while let Some(p) = self.frames.take(None) {
-            let (f, h) = (&p.frame, &p.header);
-            let encoded = pipeline.process(f).and_then(|(cost, cloud)| {
-                let grid = pipeline.costmap(f, &cloud);
-                let mut m = FrameMessages::encode(
-                    h,
-                    overlay.then_some((&f.rgb, threshold)),
-                    &cost,
-                    &cloud,
-                    &grid,
-                )?;
-                let adapt = pipeline.adaptation().map(|a| {
-                    let st = a.status();
-                    m.adapt = Some(adapt_message(h, &st, cost.model, a.knows(cost.model)));
-                    st
-                });
-                Ok((m, adapt))
+            let encoded = supervise::guard(|| {
+                supervise::point("engine");
+                self.encode_frame(pipeline, &p)
+            })
+            .unwrap_or_else(|why| {
+                let unit = message(&self.opts.image_topic, p.header.stamp_ns);
+                Err(self.panicked(Worker::Engine, &unit, why))
             });
             match encoded {
                 Ok((m, adapt)) => {
                     let mut progress = hold(&self.progress);
-                    progress.failures.ok();
+                    progress.ok(Worker::Engine);
                     progress.outside_points = pipeline.outside_points();
                     progress.adapt = adapt;
                     drop(progress);
                     self.messages.offer((m, p.arrived));
                 }
                 Err(e) => {
-                    if hold(&self.progress).failed("processing the frame failed", e) {
+                    if hold(&self.progress).failed(Worker::Engine, "processing the frame failed", e)
+                    {
                         break;
                     }
                 }
             }
         }
-        self.frames.stop();
-        self.messages.close();
+        // `done` first: a worker seen ended while `done` is unset died (`check_workers`)
         if hold(&self.progress).fatal.is_some() {
             self.done.store(true, Ordering::Relaxed);
+        }
+        self.frames.stop();
+        self.messages.close();
+    }
+
+    /// One frame through the pipeline with the live parameters as they stand for it, its
+    /// messages encoded in the output frame (and adaptation's status).
+    fn encode_frame(
+        &self,
+        pipeline: &Pipeline,
+        p: &Placed,
+    ) -> Result<(FrameMessages, Option<AdaptStatus>)> {
+        let (f, h) = (&p.frame, &p.header);
+        let live = &self.ros.live;
+        pipeline.set_learning(live.adapt());
+        let (cost, cloud) = pipeline.process(f)?;
+        let (frame, map_t_odom) = &p.output_frame;
+        let base = f.base_pose.translation;
+        let (cloud, base) = in_output_frame(cloud, base, map_t_odom.as_ref());
+        let grid = Grid::from_points(&cloud, base, &pipeline.config.costmap);
+        let mut m = FrameMessages::encode(
+            h,
+            frame,
+            live.overlay().then_some((&f.rgb, live.threshold())),
+            &cost,
+            &cloud,
+            &grid,
+        )?;
+        m.camera_info = Some(camera_info(pipeline.camera_of(f), h));
+        let adapt = pipeline.adaptation().map(|a| {
+            let st = a.status();
+            m.adapt = Some(adapt_message(h, &st, cost.model, a.knows(cost.model)));
+            st
+        });
+        Ok((m, adapt))
+    }
+
+    /// A worker's unit of work panicked on `unit` (a message: its topic and stamp): said
+    /// once per worker (each later one is counted with the failures), and the failure to
+    /// count.
+    fn panicked(&self, w: Worker, unit: &str, why: String) -> Error {
+        let who = match w {
+            Worker::Engine => "the engine",
+            Worker::Publisher => "the publisher",
+            Worker::Reader => "the reader",
+        };
+        let what = format!("{who} panicked on {unit}: {why}");
+        if !self.panics_said[w as usize].swap(true, Ordering::Relaxed) {
+            log::warn!(
+                "stepp node: {what}; counted as a failure, and {who} goes on ({} failures \
+                 in a row end the node; said once)",
+                self.opts.failure_limit
+            );
+        }
+        Error::Input(what)
+    }
+
+    /// The counters `/diagnostics` reports, now.
+    fn snapshot(&self, gaps: &Gaps) -> Snapshot {
+        let world = hold(&self.world);
+        let p = hold(&self.progress);
+        let topic = |i: Input| {
+            let t = world.opts.topic(i);
+            self.net.resolve(t).unwrap_or_else(|_| t.to_string())
+        };
+        Snapshot {
+            inputs: gaps.taken.iter().map(|(i, n)| (topic(*i), *n)).collect(),
+            images_in: world.counts.images_in,
+            published: p.published,
+            dropped: self.frames.dropped(),
+            lost_in_dds: gaps.lost,
+            skipped: world.counts.skipped.clone(),
+            failed: p.reasons(),
+            latencies_ms: p.latencies_ms.iter().copied().collect(),
+            adapt: p.adapt.clone(),
+            adapt_on: self.ros.live.adapt(),
+        }
+    }
+
+    /// The adaptation's settings once they can be had: Some(None) without `--adapt`;
+    /// with a ground frame (no `--camera-height`), None until TF gives the camera's
+    /// height above it (REP 120's `base_footprint` is the robot's projection on the
+    /// ground), said once while it waits.
+    fn adapt_config(
+        &self,
+        lines: &mut Lines,
+        say: &(dyn Fn(&str) + Sync),
+    ) -> Option<Option<AdaptConfig>> {
+        let Some(a) = &self.opts.adapt else {
+            return Some(None);
+        };
+        let Some(ground) = &a.ground_frame else {
+            return Some(Some(a.config.clone()));
+        };
+        let world = hold(&self.world);
+        let image = world.image_frame()?.to_string();
+        let t = world.newest(Input::Image)?;
+        match world.lookup(ground, &image, t) {
+            Some(g) if g.translation.z > 0.0 => {
+                let mut c = a.config.clone();
+                c.path.camera_height = g.translation.z;
+                say(&format!(
+                    "adaptation: the camera ('{image}') is {:.3} m above the ground ('{ground}', from TF)",
+                    g.translation.z
+                ));
+                Some(Some(c))
+            }
+            found => {
+                if lines.said.insert("camera height".into()) {
+                    say(&format!(
+                        "waiting: {} for the camera's height above the ground, which \
+                         adaptation needs (--camera-height gives it instead)",
+                        match found {
+                            Some(g) => format!(
+                                "TF puts the camera ('{image}') {:.3} m above '{ground}', not above it",
+                                g.translation.z
+                            ),
+                            None =>
+                                format!("no TF from '{ground}' to the camera's frame '{image}'"),
+                        }
+                    ));
+                }
+                None
+            }
         }
     }
 
@@ -616,27 +895,35 @@ impl Node {
     /// reliable subscriber that stops acknowledging can hold this thread, never the engine.
     fn publisher_thread(&self) {
         while let Some((m, arrived)) = self.messages.take(None) {
-            if let Some(v) = &self.view {
-                v.frame(&m);
-            }
-            let r = self.outputs.publish(m);
+            let stamp = m.stamp_ns;
+            let r = supervise::guard(|| {
+                supervise::point("publisher");
+                if let Some(v) = &self.view {
+                    v.frame(&m);
+                }
+                self.outputs.publish(m)
+            })
+            .unwrap_or_else(|why| {
+                let unit = message(&self.opts.cost_topic, stamp);
+                Err(self.panicked(Worker::Publisher, &unit, why))
+            });
             let mut p = hold(&self.progress);
             let end = match r {
                 Ok(()) => {
-                    p.failures.ok();
+                    p.ok(Worker::Publisher);
                     p.published(arrived.elapsed().as_secs_f64() * 1e3);
                     self.opts.max_frames.is_some_and(|n| p.published >= n)
                 }
-                Err(e) => p.failed("publishing the frame failed", e),
+                Err(e) => p.failed(Worker::Publisher, "publishing the frame failed", e),
             };
             if end {
                 self.done.store(true, Ordering::Relaxed);
                 break;
             }
         }
+        self.done.store(true, Ordering::Relaxed);
         self.messages.stop();
         self.frames.stop();
-        self.done.store(true, Ordering::Relaxed);
     }
 
     fn summary(&self, gaps: &Gaps, pipeline: Option<&Pipeline>) -> NodeSummary {
@@ -659,7 +946,7 @@ impl Node {
             unpublished: self.messages.dropped(),
             undelivered: self.outputs.undelivered(),
             skipped,
-            failed: p.failures.by_reason.clone(),
+            failed: p.reasons(),
             bad_messages: world
                 .counts
                 .bad_messages
@@ -674,6 +961,14 @@ impl Node {
             saved_model: None,
         }
     }
+}
+
+/// A message, as a panic's line names it.
+fn message(topic: &str, stamp_ns: u64) -> String {
+    format!(
+        "the message on {topic} stamped {:.3} s",
+        stamp_ns as f64 * 1e-9
+    )
 }
 
 /// The readers of every input, with the QoS each kind of publisher needs to be heard.
@@ -722,19 +1017,26 @@ fn open_inputs(net: &Network, opts: &NodeOptions) -> Result<Vec<(Input, RawReade
 }
 
 /// The live view, when asked for, and the line that says where to find it.
-fn start_view(opts: &NodeOptions, say: &(dyn Fn(&str) + Sync)) -> Result<Option<LiveView>> {
+fn start_view(
+    net: &Network,
+    opts: &NodeOptions,
+    say: &(dyn Fn(&str) + Sync),
+) -> Result<Option<LiveView>> {
     let Some(addr) = opts.foxglove else {
         return Ok(None);
     };
+    // the names as on the network (`~/cost` is `/stepp/cost`)
+    let [image, cost, overlay, cloud, costmap] = [
+        &opts.image_topic,
+        &opts.cost_topic,
+        &opts.overlay_topic,
+        &opts.cloud_topic,
+        &opts.costmap_topic,
+    ]
+    .map(|t| net.resolve(t));
     let v = LiveView::start(
         addr,
-        [
-            opts.image_topic.as_str(),
-            &opts.cost_topic,
-            &opts.overlay_topic,
-            &opts.cloud_topic,
-            &opts.costmap_topic,
-        ],
+        [&image?, &cost?, &overlay?, &cloud?, &costmap?].map(String::as_str),
         opts.image_schema(),
     )?;
     say(&format!(
@@ -747,9 +1049,11 @@ fn start_view(opts: &NodeOptions, say: &(dyn Fn(&str) + Sync)) -> Result<Option<
 
 /// The node's first line: who it is, where, and what it turns into what.
 fn announcement(net: &Network, opts: &NodeOptions) -> String {
+    // the names as on the network (remapped, `~/cost` under the node's name)
+    let name = |t: &str| net.resolve(t).unwrap_or_else(|_| t.to_string());
     format!(
         "stepp node '{}' on ROS domain {}{}{}: {} + {} -> {}, {}{}",
-        net.options.node_name,
+        net.node_name(),
         net.options.domain_id,
         if net.options.localhost_only {
             " (localhost only)"
@@ -761,12 +1065,12 @@ fn announcement(net: &Network, opts: &NodeOptions) -> String {
         } else {
             ""
         },
-        opts.image_topic,
-        opts.depth_topic,
-        opts.cost_topic,
-        opts.cloud_topic,
+        name(&opts.image_topic),
+        name(&opts.depth_topic),
+        name(&opts.cost_topic),
+        name(&opts.cloud_topic),
         if opts.overlay {
-            format!(", {}", opts.overlay_topic)
+            format!(", {}", name(&opts.overlay_topic))
         } else {
             String::new()
         },
@@ -799,7 +1103,7 @@ impl Lines {
         if self.started.elapsed() >= Duration::from_secs(3) {
             say_waiting(&hold(&node.world), &node.net, &mut self.said, say);
         }
-        if self.status.due(node.opts.status_every) {
+        if self.status.due(node.ros.live.status_every()) {
             self.status.say(node, gaps, &mut self.said, say);
         }
     }
@@ -890,7 +1194,7 @@ impl Status {
             (
                 std::mem::take(&mut p.window),
                 p.published,
-                p.failures.by_reason.clone(),
+                p.reasons(),
                 p.outside_points,
                 p.adapt.clone(),
             )
