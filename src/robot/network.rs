@@ -580,3 +580,27 @@ pub fn take_all(r: &RawReader, topic: &str) -> Result<Vec<Received>> {
 
 /// How long a reader waits between polls when nothing is registered to wake it.
 pub const POLL: Duration = Duration::from_millis(2);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The writers the node publishes frames and maps through never wait for a reader: a
+    /// full window gives `WouldBlock` at once (`publish` counts it as dropped), so a
+    /// stalled planner cannot hold the engine. (tests/live.rs checks the behaviour on the
+    /// network; this is the design it rests on, checked without a clock.)
+    #[test]
+    fn frame_and_map_writers_never_block() {
+        for q in [Qos::Reliable(10), Qos::LatestMap] {
+            let p = q.policies();
+            assert!(p.is_reliable(), "{q:?}");
+            assert_eq!(
+                p.reliable_max_blocking_time(),
+                Some(rustdds::Duration::ZERO),
+                "{q:?} would wait for a reader"
+            );
+            let limit = p.resource_limits().expect("a bounded window").max_samples;
+            assert!((1..=RELIABLE_WINDOW).contains(&limit), "{q:?}: window {limit}");
+        }
+    }
+}
