@@ -741,7 +741,7 @@ impl Node {
                 self.encode_frame(pipeline, &p)
             })
             .unwrap_or_else(|why| {
-                let unit = message(&self.opts.image_topic, p.header.stamp_ns);
+                let unit = message(&self.on_network(&self.opts.image_topic), p.header.stamp_ns);
                 Err(self.panicked(Worker::Engine, &unit, why))
             });
             match encoded {
@@ -821,14 +821,17 @@ impl Node {
         Error::Input(what)
     }
 
+    /// A topic as it is named on the network (relative and `~/` names resolved, remaps
+    /// applied), for what the node says.
+    fn on_network(&self, topic: &str) -> String {
+        self.net.resolve(topic).unwrap_or_else(|_| topic.to_string())
+    }
+
     /// The counters `/diagnostics` reports, now.
     fn snapshot(&self, gaps: &Gaps) -> Snapshot {
         let world = hold(&self.world);
         let p = hold(&self.progress);
-        let topic = |i: Input| {
-            let t = world.opts.topic(i);
-            self.net.resolve(t).unwrap_or_else(|_| t.to_string())
-        };
+        let topic = |i: Input| self.on_network(world.opts.topic(i));
         Snapshot {
             inputs: gaps.taken.iter().map(|(i, n)| (topic(*i), *n)).collect(),
             images_in: world.counts.images_in,
@@ -904,7 +907,7 @@ impl Node {
                 self.outputs.publish(m)
             })
             .unwrap_or_else(|why| {
-                let unit = message(&self.opts.cost_topic, stamp);
+                let unit = message(&self.on_network(&self.opts.cost_topic), stamp);
                 Err(self.panicked(Worker::Publisher, &unit, why))
             });
             let mut p = hold(&self.progress);
