@@ -568,7 +568,10 @@ fn the_map_writer_keeps_a_bounded_history() {
     eprintln!("40 maps with no subscriber: slowest publish {worst:?}");
     // that a publish never waits is the writer's QoS (a max_blocking_time of zero: a unit
     // test in robot/network.rs); here only that none hung, on however busy a machine
-    assert!(worst < Duration::from_secs(5), "a publish hung for {worst:?}");
+    assert!(
+        worst < Duration::from_secs(5),
+        "a publish hung for {worst:?}"
+    );
     // past the first cache cleaning
     std::thread::sleep(Duration::from_secs(8).saturating_sub(created.elapsed()));
     let b = join("maps_late");
@@ -659,7 +662,9 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
         healthy_dropped += !sent as usize;
         k += 1;
         let t = Instant::now();
-        while sent && newest(&got).is_none_or(|n| n < stamp) && t.elapsed() < Duration::from_secs(20)
+        while sent
+            && newest(&got).is_none_or(|n| n < stamp)
+            && t.elapsed() < Duration::from_secs(20)
         {
             std::thread::sleep(Duration::from_millis(5));
         }
@@ -692,7 +697,10 @@ fn a_stalled_planner_does_not_hold_up_the_map_writer() {
     assert_eq!(sent + dropped, 60);
     // dropped at once, never waited for: the writer's QoS (robot/network.rs's unit test);
     // here only that no publish hung
-    assert!(worst < Duration::from_secs(5), "a publish hung for {worst:?}");
+    assert!(
+        worst < Duration::from_secs(5),
+        "a publish hung for {worst:?}"
+    );
     // SAFETY: as above.
     unsafe { libc::kill(peer.0.id() as i32, libc::SIGCONT) };
     let resumed = t0 + k;

@@ -824,7 +824,9 @@ impl Node {
     /// A topic as it is named on the network (relative and `~/` names resolved, remaps
     /// applied), for what the node says.
     fn on_network(&self, topic: &str) -> String {
-        self.net.resolve(topic).unwrap_or_else(|_| topic.to_string())
+        self.net
+            .resolve(topic)
+            .unwrap_or_else(|_| topic.to_string())
     }
 
     /// The counters `/diagnostics` reports, now.

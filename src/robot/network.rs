@@ -600,7 +600,10 @@ mod tests {
                 "{q:?} would wait for a reader"
             );
             let limit = p.resource_limits().expect("a bounded window").max_samples;
-            assert!((1..=RELIABLE_WINDOW).contains(&limit), "{q:?}: window {limit}");
+            assert!(
+                (1..=RELIABLE_WINDOW).contains(&limit),
+                "{q:?}: window {limit}"
+            );
         }
     }
 }
