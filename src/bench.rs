@@ -80,51 +80,7 @@ pub fn run(
     } else {
         None
     };
-    let (m, n, k) = (2500, 1536, 384);
-    let mut matmuls = vec![];
-    let mut best = 0.0f64;
-    for &p in &opts.precisions {
-        let p = gpu.resolve_precision(p);
-        // the cooperative-matrix kernel where the adapter has it (f16 storage)
-        for kernel in MatmulKernel::candidates(&gpu, p) {
-            let g = matmul_gflops(&gpu, kernel, p, m, n, k, 3)?;
-            shown.line(&format!(
-                "matmul {m}x{k}x{n} {:<8} {}: {g:7.1} GFLOP/s",
-                kernel.name(),
-                p.name()
-            ));
-            best = best.max(g);
-            matmuls.push(
-                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
-            );
-        }
-    }
-    // Attention at the paper's 700 (2501 tokens with the class token, 6 heads of 64).
-    let mut attentions = vec![];
-    for &p in &opts.precisions {
-        let p = gpu.resolve_precision(p);
-        for kernel in AttentionKernel::candidates(&gpu, p) {
-            let g = attention_gflops(
-                &gpu,
-                kernel,
-                MatmulKernel::for_adapter(&gpu, p, Some(700))?,
-                p,
-                2501,
-                384,
-                // (4: single runs of split attention scatter by 10-20% on this machine)
-                4,
-            )?;
-            shown.line(&format!(
-                "attention 2501 tokens x 6 heads {:<5} {}: {g:7.1} GFLOP/s ({:.0}% of the best matmul)",
-                kernel.name(),
-                p.name(),
-                100.0 * g / best
-            ));
-            attentions.push(
-                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
-            );
-        }
-    }
+    let (matmuls, attentions, best) = kernel_rows(&gpu, opts, shown)?;
     let slic = slic_rows(&gpu, &opts.sizes, shown)?;
     let ae = Autoencoder::seeded(&Autoencoder::PAPER_WIDTHS);
     let (cw, ch) = (1280, 720);
@@ -225,6 +181,61 @@ pub fn run(
         "weights": weights_label, "coop_shape": coop, "matmul": matmuls, "best_matmul_gflops": best, "slic": slic, "attention": attentions,
         "results": rows, "cpu_only": cpu_only, "batched": batched,
     }))
+}
+
+/// The matmul of a ViT-S/14 MLP layer at the paper's 700 and attention there, per kernel
+/// and precision: the figures each backend's rows are compared with (the best matmul).
+fn kernel_rows(
+    gpu: &Arc<Gpu>,
+    opts: &BenchOptions,
+    shown: &mut dyn crate::progress::Report,
+) -> Result<(Vec<serde_json::Value>, Vec<serde_json::Value>, f64)> {
+    let (m, n, k) = (2500, 1536, 384);
+    let mut matmuls = vec![];
+    let mut best = 0.0f64;
+    for &p in &opts.precisions {
+        let p = gpu.resolve_precision(p);
+        // the cooperative-matrix kernel where the adapter has it (f16 storage)
+        for kernel in MatmulKernel::candidates(gpu, p) {
+            let g = matmul_gflops(gpu, kernel, p, m, n, k, 3)?;
+            shown.line(&format!(
+                "matmul {m}x{k}x{n} {:<8} {}: {g:7.1} GFLOP/s",
+                kernel.name(),
+                p.name()
+            ));
+            best = best.max(g);
+            matmuls.push(
+                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
+            );
+        }
+    }
+    // Attention at the paper's 700 (2501 tokens with the class token, 6 heads of 64).
+    let mut attentions = vec![];
+    for &p in &opts.precisions {
+        let p = gpu.resolve_precision(p);
+        for kernel in AttentionKernel::candidates(gpu, p) {
+            let g = attention_gflops(
+                gpu,
+                kernel,
+                MatmulKernel::for_adapter(gpu, p, Some(700))?,
+                p,
+                2501,
+                384,
+                // (4: single runs of split attention scatter by 10-20% on this machine)
+                4,
+            )?;
+            shown.line(&format!(
+                "attention 2501 tokens x 6 heads {:<5} {}: {g:7.1} GFLOP/s ({:.0}% of the best matmul)",
+                kernel.name(),
+                p.name(),
+                100.0 * g / best
+            ));
+            attentions.push(
+                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
+            );
+        }
+    }
+    Ok((matmuls, attentions, best))
 }
 
 /// Frames per second over `n` frames: one by one (`process`), then two in flight

@@ -496,6 +496,9 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
                 20.0 + v.abs() % 100.0
             };
             let (cx, cy) = (cw as f64 / 2.0, ch as f64 / 2.0);
+            // the projection of K, with a baseline term from the bytes
+            let mut p = [0.0; 12];
+            (p[0], p[2], p[5], p[6], p[10], p[11]) = (f, cx, f, cy, 1.0, v * (bb % 2) as f64);
             let m = CameraInfo {
                 header,
                 height: ch,
@@ -506,20 +509,7 @@ fn stream_message(step: &[u8], stamp_ns: u64) -> (crate::robot::world::Input, Ve
                 d: vec![v * 1e-3; (a % 16) as usize],
                 k: [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
                 r: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                p: [
-                    f,
-                    0.0,
-                    cx,
-                    0.0,
-                    0.0,
-                    f,
-                    cy,
-                    0.0,
-                    0.0,
-                    0.0,
-                    1.0,
-                    v * (bb % 2) as f64,
-                ],
+                p,
             };
             let input = [Input::CameraInfo, Input::DepthInfo][(kind - 2) as usize];
             (input, m.encode())

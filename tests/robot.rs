@@ -1823,7 +1823,7 @@ fn a_stale_odometry_sample_is_skipped_and_only_a_confirmed_jump_clears() {
     let second: Vec<u64> = placed[10..].iter().map(|p| p.frame.stamp_ns).collect();
     assert_eq!(first, second, "the second timeline's frames, none lost");
     assert!(placed[10..].iter().all(|p| p.frame.epoch == 1));
-    assert!(CONFIRM_BACK >= 2);
+    const { assert!(CONFIRM_BACK >= 2) };
 }
 
 /// A `/tf` sample a thousand seconds in the future is held as suspect, as any topic's
