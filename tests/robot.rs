@@ -435,6 +435,7 @@ fn memory_stays_flat_over_a_long_run() {
             camera: None,
             depth_camera: None,
             epoch: 0,
+            camera_index: 0,
         };
         let (_, cloud) = pipeline.process(&f).unwrap();
         assert!(
@@ -484,6 +485,7 @@ fn the_pipeline_can_be_shared_across_threads() {
                 camera: None,
                 depth_camera: None,
                 epoch: 0,
+                camera_index: 0,
             }
         })
         .collect();
@@ -1017,6 +1019,7 @@ fn nan_and_infinite_costs_are_dropped_never_free() {
         camera: None,
         depth_camera: None,
         epoch: 0,
+        camera_index: 0,
     };
     let (w, h) = (cam.width as usize, cam.height as usize);
     // the left half NaN, a column of +inf, the rest a finite 0.2

@@ -63,10 +63,14 @@ impl WeightsArgs {
 
 #[derive(clap::Args, Clone, Default)]
 pub struct WalkArgs {
+    /// The camera image (default: the only colour image topic); `stepp run` takes it
+    /// repeated, one per camera.
     #[arg(long)]
-    pub image_topic: Option<String>,
+    pub image_topic: Vec<String>,
+    /// The camera's CameraInfo (default: the only one, else the one beside the image);
+    /// `stepp run` takes it repeated, one per camera.
     #[arg(long)]
-    pub camera_info_topic: Option<String>,
+    pub camera_info_topic: Vec<String>,
     #[arg(long)]
     pub odom_topic: Option<String>,
     /// Camera height above the ground, m (default: from TF).
@@ -81,7 +85,28 @@ pub struct WalkArgs {
 }
 
 impl WalkArgs {
+    /// The options of the one camera a command reads (`--image-topic` at most once).
     pub fn options(&self) -> Result<WalkOptions> {
+        for (flag, n) in [
+            ("--image-topic", self.image_topic.len()),
+            ("--camera-info-topic", self.camera_info_topic.len()),
+        ] {
+            if n > 1 {
+                return Err(Error::Config(format!(
+                    "{flag} is given {n} times: this command reads one camera (stepp run takes several)"
+                )));
+            }
+        }
+        self.camera_options(self.image_topic.first(), self.camera_info_topic.first())
+    }
+
+    /// The walk options of one camera of several: its image and CameraInfo topics, the
+    /// rest shared. `--extrinsic` and `--intrinsics` describe one camera only.
+    pub fn camera_options(
+        &self,
+        image_topic: Option<&String>,
+        camera_info_topic: Option<&String>,
+    ) -> Result<WalkOptions> {
         let extrinsic = match &self.extrinsic {
             Some(s) => {
                 let v = numbers(s, 7, "--extrinsic")?;
@@ -98,8 +123,8 @@ impl WalkArgs {
             None => None,
         };
         Ok(WalkOptions {
-            image_topic: self.image_topic.clone(),
-            camera_info_topic: self.camera_info_topic.clone(),
+            image_topic: image_topic.cloned(),
+            camera_info_topic: camera_info_topic.cloned(),
             odom_topic: self.odom_topic.clone(),
             extrinsic,
             camera_height: self.camera_height,
@@ -276,6 +301,19 @@ pub fn print_run_summary(s: &RunSummary, out: &Path) {
         s.percentile(0.95),
         s.percentile(0.99)
     );
+    if s.cameras.len() > 1 {
+        let each: Vec<String> = s
+            .cameras
+            .iter()
+            .map(|c| {
+                format!(
+                    "{} {} of {} processed, {} dropped",
+                    c.name, c.processed, c.frames_in, c.dropped
+                )
+            })
+            .collect();
+        println!("cameras: {}", each.join("; "));
+    }
     print_reasons("skipped", &s.skipped);
     for (topic, n, e) in &s.bad_messages {
         println!("{n} undecodable messages on {topic} (last: {e})");

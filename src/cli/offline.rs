@@ -37,6 +37,10 @@ pub struct SynthArgs {
     /// Bare flat ground: no boxes, posts or trees.
     #[arg(long)]
     pub flat: bool,
+    /// Also a backward-looking camera (/rear/image_raw, /rear/depth/image_raw aligned,
+    /// /rear/camera_info; frame rear_optical, 20 cm behind the base), for several cameras.
+    #[arg(long)]
+    pub rear_camera: bool,
 }
 
 impl SynthArgs {
@@ -48,6 +52,7 @@ impl SynthArgs {
             seed,
             depth_camera,
             flat,
+            rear_camera,
         } = self;
         let (w, h) = size
             .split_once('x')
@@ -63,6 +68,7 @@ impl SynthArgs {
                 _ => stepp::data::synth::SynthDepth::Aligned,
             },
             flat,
+            rear: rear_camera,
             ..Default::default()
         };
         let t = std::time::Instant::now();

@@ -16,7 +16,7 @@ use stepp::robot::play::{PlayOptions, play};
 use stepp::robot::ros::args::RosArgs;
 use stepp::robot::ros::node::RosSetup;
 use stepp::robot::ros::params::{Declared, LiveSettings};
-use stepp::robot::runner::{RunOptions, run_bag};
+use stepp::robot::runner::{RunCamera, RunOptions, run_cameras};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -29,11 +29,21 @@ pub struct RunArgs {
     #[command(flatten)]
     pub walk: WalkArgs,
     /// Depth image, 16UC1 mm or 32FC1 m (default: the only such topic). Aligned to the
-    /// colour camera (its frame), or a camera of its own, reprojected into it.
+    /// colour camera (its frame), or a camera of its own, reprojected into it. Repeated
+    /// with --image-topic: one per camera, paired in order.
     #[arg(long)]
-    pub depth_topic: Option<String>,
+    pub depth_topic: Vec<String>,
     #[command(flatten)]
     pub depth_camera: DepthCameraArgs,
+    /// A camera's name, repeated in --image-topic's order (default: the image topic's
+    /// first segment, /front/color/image_raw -> front). With several cameras its outputs
+    /// are /stepp/<name>/cost, /stepp/<name>/cloud and /stepp/<name>/overlay.
+    #[arg(long)]
+    pub camera_name: Vec<String>,
+    /// With --realtime and several cameras: each camera's share of the engine (repeated in
+    /// --image-topic's order, integers >= 1; default all 1: round-robin).
+    #[arg(long)]
+    pub camera_weight: Vec<u32>,
     /// TOML: tolerance_ms and a [cloud] table (see README).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -63,6 +73,8 @@ impl RunArgs {
             walk,
             depth_topic,
             depth_camera,
+            camera_name,
+            camera_weight,
             config,
             out,
             no_copy,
@@ -75,8 +87,13 @@ impl RunArgs {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
         };
+        let cams = RunCameras::new(&walk, &depth_topic, &depth_camera, &camera_name)?;
         let (engine, start) = super::adapt::engine(&m, &adapt, adapter)?;
-        let wk = Walk::open(&bag, &walk.options()?)?;
+        let mut walks = vec![];
+        for o in &cams.walks {
+            walks.push(Walk::open(&bag, o)?);
+        }
+        let wk = &walks[0];
         let adaptation = match &start {
             Some((model, untrained)) => Some(Adaptation::new(
                 adapt.config(wk.require_camera_height()?, realtime),
@@ -93,18 +110,25 @@ impl RunArgs {
         }
         let pipeline = Arc::new(pipeline);
         let opts = RunOptions {
-            depth_topic,
-            depth_camera_info_topic: depth_camera.depth_camera_info_topic.clone(),
-            depth_intrinsics: depth_camera.intrinsics()?,
             copy_input: !no_copy,
             overlay,
             realtime,
-            skip_frames: 0,
-            keep_costs: false,
             failure_limit: max_failures,
+            camera_weights: camera_weight,
+            ..Default::default()
         };
+        let names = stepp::robot::cameras::camera_names(
+            &walks.iter().map(|w| w.image_topic.clone()).collect::<Vec<_>>(),
+            &camera_name,
+        )?;
+        let cameras: Vec<RunCamera> = walks
+            .iter()
+            .zip(names)
+            .zip(cams.depth)
+            .map(|((walk, name), depth)| RunCamera { name, walk, depth })
+            .collect();
         let mut bar: Option<super::progress::Progress> = None;
-        let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
+        let s = run_cameras(&bag, &out, pipeline, &cameras, &opts, |done, total| {
             bar.get_or_insert_with(|| {
                 super::progress::Progress::new("run: frames", Some(total as u64), false, false)
             })
@@ -121,6 +145,76 @@ impl RunArgs {
             println!("adapted model -> {}", p.display());
         }
         Ok(())
+    }
+}
+
+/// `stepp run`'s cameras from its flags: each camera's walk options and depth, paired in
+/// `--image-topic`'s order.
+struct RunCameras {
+    walks: Vec<stepp::data::walk::WalkOptions>,
+    depth: Vec<stepp::robot::source::DepthOptions>,
+}
+
+impl RunCameras {
+    fn new(
+        walk: &WalkArgs,
+        depth_topic: &[String],
+        depth_camera: &DepthCameraArgs,
+        names: &[String],
+    ) -> Result<RunCameras> {
+        let n = walk.image_topic.len().max(1);
+        let one_camera = [
+            ("--extrinsic", walk.extrinsic.is_some()),
+            ("--intrinsics", walk.intrinsics.is_some()),
+            (
+                "--depth-camera-info-topic",
+                depth_camera.depth_camera_info_topic.is_some(),
+            ),
+            ("--depth-intrinsics", depth_camera.depth_intrinsics.is_some()),
+        ];
+        for (flag, given) in one_camera {
+            if given && n > 1 {
+                return Err(stepp::Error::Config(format!(
+                    "{flag} describes one camera: with several cameras each one's comes from TF and its CameraInfo (beside its image or depth topic)"
+                )));
+            }
+        }
+        if n > 1 && depth_topic.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for {n} --image-topic: with several cameras give each its depth, in the same order",
+                depth_topic.len()
+            )));
+        }
+        if depth_topic.len() > n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for one camera: give one per --image-topic",
+                depth_topic.len()
+            )));
+        }
+        if !names.is_empty() && names.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --camera-name for {n} cameras: give one name per --image-topic, in the same order",
+                names.len()
+            )));
+        }
+        let images = stepp::robot::cameras::paired(&walk.image_topic, n, "--image-topic")?;
+        let infos =
+            stepp::robot::cameras::paired(&walk.camera_info_topic, n, "--camera-info-topic")?;
+        let depths = stepp::robot::cameras::paired(depth_topic, n, "--depth-topic")?;
+        let mut cams = RunCameras {
+            walks: vec![],
+            depth: vec![],
+        };
+        for i in 0..n {
+            cams.walks
+                .push(walk.camera_options(images[i].as_ref(), infos[i].as_ref())?);
+            cams.depth.push(stepp::robot::source::DepthOptions {
+                topic: depths[i].clone(),
+                camera_info_topic: depth_camera.depth_camera_info_topic.clone(),
+                intrinsics: depth_camera.intrinsics()?,
+            });
+        }
+        Ok(cams)
     }
 }
 

@@ -32,6 +32,10 @@ pub struct SynthConfig {
     pub depth: SynthDepth,
     /// Bare ground: no boxes, posts or trees (trail, grass and water, all at z = 0).
     pub flat: bool,
+    /// A second, backward-looking camera (`rear_in_base`): its colour image, aligned depth
+    /// and CameraInfo on `REAR_IMAGE_TOPIC`, `REAR_DEPTH_TOPIC` and `REAR_INFO_TOPIC`, in
+    /// `REAR_FRAME`, at the front camera's stamps.
+    pub rear: bool,
 }
 
 /// The depth camera of a synthetic walk.
@@ -61,6 +65,7 @@ impl Default for SynthConfig {
             pitch_deg: 18.0,
             depth: SynthDepth::Aligned,
             flat: false,
+            rear: false,
         }
     }
 }
@@ -71,6 +76,12 @@ pub const INFO_TOPIC: &str = "/camera/camera_info";
 pub const ODOM_TOPIC: &str = "/odom";
 /// The colour camera's optical frame.
 pub const CAMERA_FRAME: &str = "camera_optical";
+/// `SynthConfig::rear`'s camera: its topics (image_transport's layout: the CameraInfo
+/// beside the image) and optical frame.
+pub const REAR_IMAGE_TOPIC: &str = "/rear/image_raw";
+pub const REAR_DEPTH_TOPIC: &str = "/rear/depth/image_raw";
+pub const REAR_INFO_TOPIC: &str = "/rear/camera_info";
+pub const REAR_FRAME: &str = "rear_optical";
 /// `SynthDepth::Raw`: the depth camera's image, CameraInfo and optical frame.
 pub const RAW_DEPTH_TOPIC: &str = "/camera/depth/image_rect_raw";
 pub const RAW_DEPTH_INFO_TOPIC: &str = "/camera/depth/camera_info";
@@ -392,6 +403,16 @@ pub fn camera_in_base(cfg: &SynthConfig) -> Rigid {
     }
 }
 
+/// base_T_rear-optical: the front camera turned to look back (half a turn about the
+/// base's z axis), 20 cm behind the base.
+pub fn rear_in_base(cfg: &SynthConfig) -> Rigid {
+    let front = camera_in_base(cfg);
+    Rigid {
+        rotation: DQuat::from_rotation_z(std::f64::consts::PI) * front.rotation,
+        translation: DVec3::new(-0.2, 0.0, cfg.camera_height),
+    }
+}
+
 pub fn intrinsics(cfg: &SynthConfig) -> (f64, f64, f64, f64) {
     let f = cfg.width as f64 * 0.78;
     (f, f, cfg.width as f64 / 2.0, cfg.height as f64 / 2.0)
@@ -460,8 +481,9 @@ pub struct Rendered {
     pub class: Vec<u8>,
 }
 
-fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64) -> Rendered {
-    let cam = base_pose(cfg, t).then_after(&camera_in_base(cfg));
+/// The scene at time t through the camera at `in_base` (base_T_optical).
+fn render_in(scene: &Scene, cfg: &SynthConfig, t: f64, in_base: &Rigid) -> Rendered {
+    let cam = base_pose(cfg, t).then_after(in_base);
     let (fx, fy, cx, cy) = intrinsics(cfg);
     let (w, h) = (cfg.width as usize, cfg.height as usize);
     let mut out = Rendered {
@@ -562,12 +584,23 @@ fn depth_image(header: &Header, (w, h): (u32, u32), mm: &[u16]) -> Vec<u8> {
     .encode()
 }
 
-fn camera_messages(scene: &Scene, cfg: &SynthConfig, t: f64, stamp: u64) -> CameraMessages {
-    let r = render_in(scene, cfg, t);
+/// `rear`: the backward-looking camera's (aligned depth only).
+fn camera_messages(
+    scene: &Scene,
+    cfg: &SynthConfig,
+    t: f64,
+    stamp: u64,
+    rear: bool,
+) -> CameraMessages {
+    let (in_base, frame) = match rear {
+        false => (camera_in_base(cfg), CAMERA_FRAME),
+        true => (rear_in_base(cfg), REAR_FRAME),
+    };
+    let r = render_in(scene, cfg, t, &in_base);
     let (w, h) = (cfg.width, cfg.height);
     let header = Header {
         stamp_ns: stamp,
-        frame_id: CAMERA_FRAME.into(),
+        frame_id: frame.into(),
     };
     let img = |enc: &str, step: u32, data: Vec<u8>| {
         Image {
@@ -589,7 +622,7 @@ fn camera_messages(scene: &Scene, cfg: &SynthConfig, t: f64, stamp: u64) -> Came
         info: camera_info(&header, (w, h), intrinsics(cfg)),
         depth_info: None,
     };
-    if cfg.depth == SynthDepth::Raw {
+    if cfg.depth == SynthDepth::Raw && !rear {
         let pose = base_pose(cfg, t)
             .then_after(&camera_in_base(cfg))
             .then_after(&raw_depth_in_colour());
@@ -645,6 +678,14 @@ fn write_to<W: Write + Seek>(
         true => Some(ch(&mut out, RAW_DEPTH_INFO_TOPIC, info_s).map_err(mcap_err)?),
         false => None,
     };
+    let rear_c = match cfg.rear {
+        true => Some([
+            ch(&mut out, REAR_IMAGE_TOPIC, image_s).map_err(mcap_err)?,
+            ch(&mut out, REAR_DEPTH_TOPIC, image_s).map_err(mcap_err)?,
+            ch(&mut out, REAR_INFO_TOPIC, info_s).map_err(mcap_err)?,
+        ]),
+        false => None,
+    };
     let mut seq = 0u32;
     let mut put = |out: &mut mcap::Writer<W>, c: u16, t: u64, data: &[u8]| -> Result<()> {
         seq += 1;
@@ -670,6 +711,13 @@ fn write_to<W: Write + Seek>(
         child_frame_id: CAMERA_FRAME.into(),
         transform: pose_msg(&cam),
     }];
+    if cfg.rear {
+        statics.push(TransformStamped {
+            header: hdr(t0, "base_link"),
+            child_frame_id: REAR_FRAME.into(),
+            transform: pose_msg(&rear_in_base(cfg)),
+        });
+    }
     if raw {
         statics.push(TransformStamped {
             header: hdr(t0, CAMERA_FRAME),
@@ -716,7 +764,7 @@ fn write_to<W: Write + Seek>(
             next_odom += 1;
         }
         let stamp = t0 + (t * 1e9).round() as u64;
-        let m = camera_messages(&scene, cfg, t, stamp);
+        let m = camera_messages(&scene, cfg, t, stamp, false);
         for (c, data) in [
             (image_c, m.rgb),
             (depth_c, m.depth),
@@ -728,6 +776,12 @@ fn write_to<W: Write + Seek>(
         }
         if let (Some(c), Some(data)) = (depth_info_c, m.depth_info) {
             put(&mut out, c, stamp, &data)?;
+        }
+        if let Some([image_c, depth_c, info_c]) = rear_c {
+            let r = camera_messages(&scene, cfg, t, stamp, true);
+            for (c, data) in [(image_c, r.rgb), (depth_c, r.depth), (info_c, r.info)] {
+                put(&mut out, c, stamp, &data)?;
+            }
         }
         progress(f + 1);
     }

@@ -305,7 +305,8 @@ fn reprojected_points(
 /// with memory of what is out of view.
 #[derive(Default)]
 pub struct TerrainMemory {
-    voxels: HashMap<(i64, i64, i64), CostPoint>,
+    /// Each voxel's newest observation and the camera (its index) that made it.
+    voxels: HashMap<(i64, i64, i64), (CostPoint, usize)>,
 }
 
 impl TerrainMemory {
@@ -325,8 +326,24 @@ impl TerrainMemory {
         now_ns: u64,
         cfg: &CloudConfig,
     ) {
+        self.update_from(0, points, in_view, base, now_ns, cfg)
+    }
+
+    /// `update` with camera `camera`'s observation. Several cameras share one memory: what
+    /// a camera sees replaces what is in its view, whichever camera saw it before, so a
+    /// voxel two cameras see holds the newer look (the terrain as it is now: a footprint
+    /// made since, an object moved); out of its view the other cameras' terrain stays.
+    pub fn update_from(
+        &mut self,
+        camera: usize,
+        points: &[CostPoint],
+        in_view: impl Fn(DVec3) -> bool,
+        base: DVec3,
+        now_ns: u64,
+        cfg: &CloudConfig,
+    ) {
         let decay_ns = (cfg.decay_s * 1e9) as u64;
-        self.voxels.retain(|_, q| {
+        self.voxels.retain(|_, (q, _)| {
             !in_view(q.p)
                 && now_ns.saturating_sub(q.stamp_ns) <= decay_ns
                 && (q.p - base).truncate().length() <= cfg.clearing_distance
@@ -339,25 +356,34 @@ impl TerrainMemory {
             )
         };
         let max = cfg.voxel_cost == "max";
-        let mut fresh: HashMap<(i64, i64, i64), CostPoint> = HashMap::new();
+        let mut fresh: HashMap<(i64, i64, i64), (CostPoint, usize)> = HashMap::new();
         for &pt in points {
             fresh
                 .entry(key(pt.p))
-                .and_modify(|e| {
+                .and_modify(|(e, _)| {
                     if !max || pt.cost > e.cost {
                         *e = pt;
                     }
                 })
-                .or_insert(pt);
+                .or_insert((pt, camera));
         }
         self.voxels.extend(fresh);
     }
 
     /// The cloud, sorted by voxel for a stable output.
     pub fn points(&self) -> Vec<CostPoint> {
-        let mut v: Vec<(&(i64, i64, i64), &CostPoint)> = self.voxels.iter().collect();
+        self.points_where(|_| true)
+    }
+
+    /// The voxels camera `camera` made the newest observation of, sorted by voxel.
+    pub fn points_of(&self, camera: usize) -> Vec<CostPoint> {
+        self.points_where(|c| c == camera)
+    }
+
+    fn points_where(&self, which: impl Fn(usize) -> bool) -> Vec<CostPoint> {
+        let mut v: Vec<_> = self.voxels.iter().filter(|(_, (_, c))| which(*c)).collect();
         v.sort_by_key(|(k, _)| **k);
-        v.into_iter().map(|(_, p)| *p).collect()
+        v.into_iter().map(|(_, (p, _))| *p).collect()
     }
 }
 

@@ -3,6 +3,7 @@
 //! bag playback onto the network (`play`).
 
 pub mod adapt;
+pub mod cameras;
 pub mod cloud;
 pub mod costmap;
 pub mod foxglove;

@@ -127,6 +127,9 @@ pub struct Frame {
     /// The timeline the frame belongs to: it changes when stamps jump back, and the
     /// pipeline then forgets the terrain remembered from the old one.
     pub epoch: u64,
+    /// Which of the run's cameras took it (its index, 0 with one camera): its points are
+    /// that camera's in the shared terrain memory.
+    pub camera_index: usize,
 }
 
 impl Frame {
@@ -152,6 +155,7 @@ impl Frame {
             camera: Some(rig.0),
             depth_camera: rig.1,
             epoch,
+            camera_index: 0,
         })
     }
 }
@@ -301,6 +305,11 @@ impl Pipeline {
         self.terrain.costmap(f, cloud)
     }
 
+    /// Every camera's terrain in the shared memory (see `Terrain::fused_points`).
+    pub fn fused_points(&self) -> Vec<CostPoint> {
+        self.terrain.fused_points()
+    }
+
     fn cloud(&self, f: &Frame, cost: CostFrame) -> Result<(CostFrame, Vec<CostPoint>)> {
         // a frame without a cost (adaptation's untrained start) adds no points
         let known = self.adaptation.as_ref().is_none_or(|a| a.knows(cost.model));
@@ -387,8 +396,15 @@ impl Terrain {
         if mem.0 != f.epoch {
             *mem = (f.epoch, TerrainMemory::default());
         }
-        mem.1.update(&points, in_view, base, f.stamp_ns, cfg);
-        Ok((cost, mem.1.points()))
+        mem.1
+            .update_from(f.camera_index, &points, in_view, base, f.stamp_ns, cfg);
+        Ok((cost, mem.1.points_of(f.camera_index)))
+    }
+
+    /// Every camera's terrain in the memory (of the newest timeline): what the one
+    /// costmap is made of when several cameras share it.
+    pub fn fused_points(&self) -> Vec<CostPoint> {
+        hold(&self.memory).1.points()
     }
 }
 

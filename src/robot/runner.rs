@@ -12,8 +12,8 @@ use std::time::{Duration, Instant};
 use super::adapt::AdaptStatus;
 use super::costmap::Grid;
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, percentile};
-use super::queue::{FrameQueue, Offer};
-use super::source::{BagSource, DepthOptions, SourceStats};
+use super::cameras::CameraQueue;
+use super::source::{BagSource, DepthOptions, SourceStats, stream_cameras};
 use super::world::Placed;
 use super::writer::{FrameMessages, RunWriter, adapt_message};
 use crate::data::bag::BagMessage;
@@ -52,6 +52,27 @@ pub struct RunSummary {
     /// Online adaptation's state at the end (`--adapt`), and where its model was saved.
     pub adapt: Option<AdaptStatus>,
     pub saved_model: Option<std::path::PathBuf>,
+    /// Per camera, in the order given.
+    pub cameras: Vec<CameraCounts>,
+}
+
+/// One camera's share of a run.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CameraCounts {
+    pub name: String,
+    /// Its images within the odometry's range.
+    pub frames_in: usize,
+    pub processed: usize,
+    /// Frames dropped because a newer one of the same camera arrived first (`--realtime`).
+    pub dropped: usize,
+}
+
+/// One camera of a run: its name (its outputs' topics with several cameras), its walk (the
+/// images, their CameraInfo and extrinsic) and its depth.
+pub struct RunCamera<'a> {
+    pub name: String,
+    pub walk: &'a Walk,
+    pub depth: DepthOptions,
 }
 
 impl RunSummary {
@@ -77,6 +98,9 @@ pub struct RunOptions {
     pub keep_costs: bool,
     /// Consecutive failed frames that end the run (`Failures`).
     pub failure_limit: usize,
+    /// With several cameras and `realtime`: each camera's share of the engine
+    /// (`cameras::Turns`; empty: all equal).
+    pub camera_weights: Vec<u32>,
 }
 
 impl Default for RunOptions {
@@ -91,6 +115,7 @@ impl Default for RunOptions {
             skip_frames: 0,
             keep_costs: false,
             failure_limit: DEFAULT_FAILURE_LIMIT,
+            camera_weights: vec![],
         }
     }
 }
@@ -106,6 +131,8 @@ struct Results {
     costs: Vec<(u64, CostFrame)>,
     stage_ms: BTreeMap<&'static str, f64>,
     last_costmap: Option<(Grid, glam::DVec3)>,
+    /// Frames processed per camera.
+    per_camera: Vec<usize>,
 }
 
 /// Run a bag through the pipeline into `out` (written to a temporary file, then renamed):
@@ -119,20 +146,57 @@ pub fn run_bag(
     pipeline: Arc<Pipeline>,
     walk: &Walk,
     opts: &RunOptions,
+    progress: impl FnMut(usize, usize),
+) -> Result<RunSummary> {
+    let camera = RunCamera {
+        name: super::cameras::default_name(&walk.image_topic),
+        walk,
+        depth: DepthOptions {
+            topic: opts.depth_topic.clone(),
+            camera_info_topic: opts.depth_camera_info_topic.clone(),
+            intrinsics: opts.depth_intrinsics.clone(),
+        },
+    };
+    run_cameras(input, out, pipeline, &[camera], opts, progress)
+}
+
+/// `run_bag` for several cameras in one pass over the bag and one pipeline (one model, one
+/// terrain memory): each camera's cost, overlay and cloud on its own topics, one costmap
+/// and grid map fused from all of them. `--realtime` gives each camera a slot for its
+/// newest frame, served in turn (`cameras::CameraQueue`). `opts`' depth fields are
+/// unused: each camera has its own.
+pub fn run_cameras(
+    input: &Path,
+    out: &Path,
+    pipeline: Arc<Pipeline>,
+    cameras: &[RunCamera],
+    opts: &RunOptions,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<RunSummary> {
     let tolerance_ns = (pipeline.config.tolerance_ms * 1e6) as u64;
-    let depth = DepthOptions {
-        topic: opts.depth_topic.clone(),
-        camera_info_topic: opts.depth_camera_info_topic.clone(),
-        intrinsics: opts.depth_intrinsics.clone(),
-    };
-    let source = BagSource::open(input, walk, &depth, tolerance_ns, opts.skip_frames)?;
-    let total = walk.image_stamps.len().saturating_sub(opts.skip_frames);
+    let mut sources = vec![];
+    for c in cameras {
+        sources.push(BagSource::open(
+            input,
+            c.walk,
+            &c.depth,
+            tolerance_ns,
+            opts.skip_frames,
+        )?);
+    }
+    let names: Vec<String> = cameras.iter().map(|c| c.name.clone()).collect();
+    let several = cameras.len() > 1;
+    let weights = super::cameras::weights(&opts.camera_weights, cameras.len())?;
+    let frames_in: Vec<usize> = cameras
+        .iter()
+        .map(|c| c.walk.image_stamps.len().saturating_sub(opts.skip_frames))
+        .collect();
+    let total = frames_in.iter().sum();
     let tmp = crate::io::temporary(out);
     let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
     let result = (|| -> Result<RunSummary> {
-        let writer = Mutex::new(RunWriter::new(std::io::BufWriter::new(file), out)?);
+        let sink = std::io::BufWriter::new(file);
+        let writer = Mutex::new(RunWriter::with_cameras(sink, out, &names)?);
         let copy = |m: &BagMessage| -> Result<()> {
             if opts.copy_input {
                 hold(&writer).copy(m)?;
@@ -142,11 +206,12 @@ pub fn run_bag(
         let threshold = pipeline.engine.config().cost.threshold();
         let mut res = Results {
             failures: Failures::new(opts.failure_limit),
+            per_camera: vec![0; cameras.len()],
             ..Default::default()
         };
         // The pipeline's side: one frame in, its outputs written; a frame that fails is
         // counted and skipped (`Failures`), as on the robot.
-        let mut work = |p: Placed, arrived: Instant, res: &mut Results| -> Result<()> {
+        let mut work = |i: usize, p: Placed, arrived: Instant, res: &mut Results| -> Result<()> {
             let (f, h, frame) = (p.frame, p.header, p.output_frame.0);
             let done = if opts.realtime {
                 pipeline.process(&f)
@@ -161,7 +226,11 @@ pub fn run_bag(
             res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
-            let grid = pipeline.costmap(&f, &cloud);
+            // one costmap from every camera's terrain
+            let grid = match several {
+                true => pipeline.costmap(&f, &pipeline.fused_points()),
+                false => pipeline.costmap(&f, &cloud),
+            };
             let mut messages = FrameMessages::encode(&h, &frame, overlay, &cost, &cloud, &grid)?;
             if let Some(a) = pipeline.adaptation() {
                 messages.adapt = Some(adapt_message(
@@ -171,22 +240,24 @@ pub fn run_bag(
                     a.knows(cost.model),
                 ));
             }
-            hold(&writer).frame(&messages)?;
+            hold(&writer).camera_frame(i, &messages)?;
             res.last_costmap = Some((grid, f.base_pose.translation));
             *res.stage_ms.entry("mcap write").or_default() += t0.elapsed().as_secs_f64() * 1e3;
             if opts.keep_costs {
                 res.costs.push((f.stamp_ns, cost));
             }
             res.processed += 1;
+            res.per_camera[i] += 1;
             progress(res.processed, total);
             Ok(())
         };
         let start = Instant::now();
         let (stats, dropped) = if opts.realtime {
-            realtime(&source, copy, |p, t| work(p, t, &mut res))?
+            realtime(&sources, weights, copy, |i, p, t| work(i, p, t, &mut res))?
         } else {
-            let stats = source.stream(copy, |p| work(p, Instant::now(), &mut res))?;
-            (stats, 0)
+            let on_frame = |i, p| work(i, p, Instant::now(), &mut res);
+            let stats = stream_cameras(&sources, copy, on_frame)?;
+            (stats, vec![0; cameras.len()])
         };
         writer
             .into_inner()
@@ -203,8 +274,19 @@ pub fn run_bag(
             e.0 += n;
             e.1 = detail.clone();
         }
+        let per_camera = (0..cameras.len())
+            .map(|i| CameraCounts {
+                name: names[i].clone(),
+                frames_in: frames_in[i],
+                processed: res.per_camera[i],
+                dropped: dropped[i],
+            })
+            .collect();
         Ok(RunSummary {
-            frames_in: walk.image_stamps.len() + walk.skipped,
+            frames_in: cameras
+                .iter()
+                .map(|c| c.walk.image_stamps.len() + c.walk.skipped)
+                .sum(),
             processed: res.processed,
             unmatched: stats.unmatched + stats.unplaced.total(),
             skipped,
@@ -213,7 +295,7 @@ pub fn run_bag(
             notes: stats.notes,
             nonfinite_points: pipeline.nonfinite_points(),
             outside_points: pipeline.outside_points(),
-            dropped,
+            dropped: dropped.iter().sum(),
             wall_s: start.elapsed().as_secs_f64(),
             latencies_ms: res.latencies_ms,
             costs: res.costs,
@@ -221,6 +303,7 @@ pub fn run_bag(
             last_costmap: res.last_costmap,
             adapt: pipeline.adaptation().map(|a| a.status()),
             saved_model,
+            cameras: per_camera,
         })
     })();
     match result {
@@ -235,38 +318,40 @@ pub fn run_bag(
     }
 }
 
-/// The source on a feeder thread, offering each frame at its recorded time (relative to
-/// the first) to a queue of one; `work` takes the newest on this thread. Returns the
-/// source's statistics and the frames dropped because the worker was still busy.
+/// The sources on a feeder thread, offering each frame at its recorded time (relative to
+/// the first) to its camera's slot of one (`CameraQueue`: the newest frame of each camera,
+/// served in turn); `work` takes them on this thread. Returns the sources' statistics and
+/// the frames dropped per camera because the worker was still busy.
 fn realtime(
-    source: &BagSource,
+    sources: &[BagSource],
+    weights: Vec<u32>,
     copy: impl FnMut(&BagMessage) -> Result<()> + Send,
-    mut work: impl FnMut(Placed, Instant) -> Result<()>,
-) -> Result<(SourceStats, usize)> {
-    let queue = FrameQueue::new(1);
+    mut work: impl FnMut(usize, Placed, Instant) -> Result<()>,
+) -> Result<(SourceStats, Vec<usize>)> {
+    let queue = CameraQueue::new(weights);
     std::thread::scope(|scope| {
         let feeder = scope.spawn(|| {
             let replay_start = Instant::now();
             let mut first: Option<u64> = None;
             // paced by the bag's log time, which only moves forward even where the
             // stamps jump back
-            let stats = source.stream(copy, |p| {
+            let stats = stream_cameras(sources, copy, |i, p| {
                 let t0 = *first.get_or_insert(p.arrived_ns);
                 let due = replay_start + Duration::from_nanos(p.arrived_ns.saturating_sub(t0));
                 if let Some(wait) = due.checked_duration_since(Instant::now()) {
                     std::thread::sleep(wait);
                 }
-                match queue.offer((p, due)) {
-                    Offer::Refused => Err(Error::Input("the pipeline stopped".into())),
-                    _ => Ok(()),
+                match queue.offer(i, (p, due)) {
+                    false => Err(Error::Input("the pipeline stopped".into())),
+                    true => Ok(()),
                 }
             });
             queue.close();
             stats
         });
         let worked = (|| -> Result<()> {
-            while let Some((p, arrived)) = queue.take(None) {
-                work(p, arrived)?;
+            while let Some((i, (p, arrived))) = queue.take(None) {
+                work(i, p, arrived)?;
             }
             Ok(())
         })();

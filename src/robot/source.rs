@@ -211,51 +211,110 @@ impl<'a> BagSource<'a> {
     /// skipped and counted.
     pub fn stream(
         &self,
-        mut on_message: impl FnMut(&BagMessage) -> Result<()>,
+        on_message: impl FnMut(&BagMessage) -> Result<()>,
         mut on_frame: impl FnMut(Placed) -> Result<()>,
     ) -> Result<SourceStats> {
-        let mut world = self.world();
-        let mut frames = FrameCheck::default();
-        for m in self.bag.messages()? {
-            let m = m?;
-            on_message(&m)?;
-            let Some(input) = self.input(&m) else {
-                continue; // only copied
+        stream_cameras(std::slice::from_ref(self), on_message, |_, p| on_frame(p))
+    }
+
+    /// One bag message into this camera's world (`pass`), the frames it placed to
+    /// `on_frame`.
+    fn feed(
+        &self,
+        pass: &mut Pass,
+        m: &BagMessage,
+        on_frame: &mut impl FnMut(Placed) -> Result<()>,
+    ) -> Result<()> {
+        let Some(input) = self.input(m) else {
+            return Ok(()); // only copied
+        };
+        let world = &mut pass.world;
+        if input == Input::Image || input == Input::Depth {
+            let what = format!("{}: {}", self.bag.path.display(), m.describe());
+            let Ok(h) = CdrReader::new(&m.data, &what).and_then(|mut r| header(&mut r)) else {
+                world.receive(input, &m.data, m.log_time); // counted as a bad message
+                return Ok(());
             };
-            if input == Input::Image || input == Input::Depth {
-                let what = format!("{}: {}", self.bag.path.display(), m.describe());
-                let Ok(h) = CdrReader::new(&m.data, &what).and_then(|mut r| header(&mut r)) else {
-                    world.receive(input, &m.data, m.log_time); // counted as a bad message
-                    continue;
-                };
-                // images before the first frame asked for (`skip`) are only copied
-                if input == Input::Image && !self.wanted.contains(&h.stamp_ns) {
-                    continue;
-                }
-                frames.saw(input, &h.frame_id);
-                frames.check(self)?;
+            // images before the first frame asked for (`skip`) are only copied
+            if input == Input::Image && !self.wanted.contains(&h.stamp_ns) {
+                return Ok(());
             }
-            world.receive(input, &m.data, m.log_time);
-            for p in world.place(m.log_time) {
-                on_frame(p)?;
-            }
+            pass.frames.saw(input, &h.frame_id);
+            pass.frames.check(self)?;
         }
-        for p in world.finish() {
+        world.receive(input, &m.data, m.log_time);
+        for p in world.place(m.log_time) {
             on_frame(p)?;
         }
-        Ok(SourceStats {
-            unmatched: world.unpaired(),
-            unplaced: world.counts.skipped.clone(),
-            bad_messages: world
-                .counts
-                .bad_messages
-                .iter()
-                .map(|(i, (n, e))| (world.opts.topic(*i).to_string(), *n, e.clone()))
-                .collect(),
-            time_jumps: world.counts.time_jumps,
-            notes: world.take_notes(),
-        })
+        Ok(())
     }
+}
+
+/// One camera's state in a pass.
+struct Pass {
+    world: World,
+    frames: FrameCheck,
+}
+
+/// One pass over the bag for every camera (`sources`, each reading the same bag): each
+/// message to `on_message` once, then into every camera's own `World` (the odometry and TF
+/// into each), each placed frame to `on_frame` with its camera's index, in log order.
+/// The statistics add up the cameras' (the shared topics' counted once).
+pub fn stream_cameras(
+    sources: &[BagSource],
+    mut on_message: impl FnMut(&BagMessage) -> Result<()>,
+    mut on_frame: impl FnMut(usize, Placed) -> Result<()>,
+) -> Result<SourceStats> {
+    let Some(first) = sources.first() else {
+        return Err(Error::Config("no camera to read".into()));
+    };
+    let mut passes: Vec<Pass> = sources
+        .iter()
+        .map(|s| Pass {
+            world: s.world(),
+            frames: FrameCheck::default(),
+        })
+        .collect();
+    for m in first.bag.messages()? {
+        let m = m?;
+        on_message(&m)?;
+        for (i, (s, pass)) in sources.iter().zip(&mut passes).enumerate() {
+            s.feed(pass, &m, &mut |mut p: Placed| {
+                p.frame.camera_index = i;
+                on_frame(i, p)
+            })?;
+        }
+    }
+    let mut stats = SourceStats::default();
+    let mut bad: std::collections::BTreeMap<String, (usize, String)> = Default::default();
+    for (i, pass) in passes.iter_mut().enumerate() {
+        for mut p in pass.world.finish() {
+            p.frame.camera_index = i;
+            on_frame(i, p)?;
+        }
+        let world = &mut pass.world;
+        stats.unmatched += world.unpaired();
+        for (reason, (n, detail)) in &world.counts.skipped.0 {
+            let e = stats.unplaced.0.entry(reason).or_default();
+            e.0 += n;
+            e.1 = detail.clone();
+        }
+        // odometry and TF go into every camera's world: counted once, by topic
+        for (input, (n, e)) in &world.counts.bad_messages {
+            let b = bad.entry(world.opts.topic(*input).to_string()).or_default();
+            if *n > b.0 {
+                *b = (*n, e.clone());
+            }
+        }
+        stats.time_jumps = stats.time_jumps.max(world.counts.time_jumps);
+        for note in world.take_notes() {
+            if !stats.notes.contains(&note) {
+                stats.notes.push(note);
+            }
+        }
+    }
+    stats.bad_messages = bad.into_iter().map(|(t, (n, e))| (t, n, e)).collect();
+    Ok(stats)
 }
 
 /// The image and depth frames a pass has seen, checked once both are known: the depth

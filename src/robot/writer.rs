@@ -9,6 +9,7 @@ use std::io::{Seek, Write};
 use std::path::{Path, PathBuf};
 
 use super::adapt::AdaptStatus;
+use super::cameras::camera_topic;
 use super::cloud::{CostPoint, pointcloud2};
 use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use crate::data::bag::BagMessage;
@@ -152,9 +153,10 @@ impl FrameMessages {
 pub struct RunWriter<W: Write + Seek> {
     w: mcap::Writer<W>,
     out: PathBuf,
-    cost_c: u16,
-    overlay_c: u16,
-    cloud_c: u16,
+    /// Per camera (one with one camera, on today's names).
+    cost_c: Vec<u16>,
+    overlay_c: Vec<u16>,
+    cloud_c: Vec<u16>,
     costmap_c: u16,
     grid_map_c: u16,
     /// `/stepp/adapt`, made with its first message (runs that do not adapt have none).
@@ -167,6 +169,13 @@ pub struct RunWriter<W: Write + Seek> {
 impl<W: Write + Seek> RunWriter<W> {
     /// `out` names the file in errors.
     pub fn new(sink: W, out: &Path) -> Result<RunWriter<W>> {
+        Self::with_cameras(sink, out, &["camera".to_string()])
+    }
+
+    /// A writer for the cameras `names`: with one camera the topics are `COST_TOPIC`,
+    /// `OVERLAY_TOPIC` and `CLOUD_TOPIC`; with several each camera's are
+    /// `/stepp/<name>/cost`, `.../overlay` and `.../cloud`. One costmap and grid map.
+    pub fn with_cameras(sink: W, out: &Path, names: &[String]) -> Result<RunWriter<W>> {
         let mut w = mcap::Writer::new(sink).map_err(|e| write_error(out, e))?;
         // one schema and one channel per output topic, schemas embedded for Foxglove and ROS
         let mut channel = |schema: &str, text: String, topic: &str| -> Result<u16> {
@@ -182,13 +191,22 @@ impl<W: Write + Seek> RunWriter<W> {
             COSTMAP_TOPIC,
         )?;
         let grid_map_c = channel(GRID_MAP_SCHEMA, schemas::grid_map(), GRID_MAP_TOPIC)?;
-        let cost_c = channel(Image::SCHEMA, schemas::image(), COST_TOPIC)?;
-        let overlay_c = channel(
-            CompressedImage::SCHEMA,
-            schemas::compressed_image(),
-            OVERLAY_TOPIC,
-        )?;
-        let cloud_c = channel(POINTCLOUD2_SCHEMA, schemas::pointcloud2(), CLOUD_TOPIC)?;
+        let several = names.len() > 1;
+        let topic = |leaf: &str, name: &str| camera_topic("/stepp", leaf, name, several);
+        let (mut cost_c, mut overlay_c, mut cloud_c) = (vec![], vec![], vec![]);
+        for name in names {
+            cost_c.push(channel(Image::SCHEMA, schemas::image(), &topic("cost", name))?);
+            overlay_c.push(channel(
+                CompressedImage::SCHEMA,
+                schemas::compressed_image(),
+                &topic("overlay", name),
+            )?);
+            cloud_c.push(channel(
+                POINTCLOUD2_SCHEMA,
+                schemas::pointcloud2(),
+                &topic("cloud", name),
+            )?);
+        }
         Ok(RunWriter {
             w,
             out: out.to_path_buf(),
@@ -236,12 +254,18 @@ impl<W: Write + Seek> RunWriter<W> {
 
     /// One frame's outputs, stamped with the camera image's stamp (never the wall clock).
     pub fn frame(&mut self, m: &FrameMessages) -> Result<()> {
+        self.camera_frame(0, m)
+    }
+
+    /// Camera `camera`'s frame (its index in `with_cameras`' names): its cost, overlay
+    /// and cloud on its topics, the fused maps on the one costmap and grid map.
+    pub fn camera_frame(&mut self, camera: usize, m: &FrameMessages) -> Result<()> {
         let t = m.stamp_ns;
-        self.put(self.cost_c, t, t, &m.cost)?;
+        self.put(self.cost_c[camera], t, t, &m.cost)?;
         if let Some(o) = &m.overlay {
-            self.put(self.overlay_c, t, t, o)?;
+            self.put(self.overlay_c[camera], t, t, o)?;
         }
-        self.put(self.cloud_c, t, t, &m.cloud)?;
+        self.put(self.cloud_c[camera], t, t, &m.cloud)?;
         self.put(self.costmap_c, t, t, &m.costmap)?;
         self.put(self.grid_map_c, t, t, &m.grid_map)?;
         if let Some(a) = &m.adapt {
