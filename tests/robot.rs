@@ -2031,3 +2031,165 @@ fn nan_depth_never_reaches_the_cloud() {
     let s = scale_camera(&none, 80, 60);
     assert!(s.fx.is_finite() && s.cx.is_finite(), "{s:?}");
 }
+
+/// A synthetic walk on flat ground with a front and a backward-looking camera (`rear`),
+/// opened as two walks (each camera's images, CameraInfo beside them, extrinsic from TF).
+fn two_camera_walk(name: &str, cfg: &SynthConfig) -> (PathBuf, Walk, Walk) {
+    let bag = scratch(name);
+    synth::write_walk(&bag, cfg, |_| {}).unwrap();
+    let open = |image: &str| {
+        let o = WalkOptions {
+            image_topic: Some(image.into()),
+            ..Default::default()
+        };
+        Walk::open(&bag, &o).unwrap()
+    };
+    let (front, rear) = (open(synth::IMAGE_TOPIC), open(synth::REAR_IMAGE_TOPIC));
+    (bag, front, rear)
+}
+
+fn two_cameras<'a>(front: &'a Walk, rear: &'a Walk) -> Vec<runner::RunCamera<'a>> {
+    let depth = |t: &str| stepp::robot::source::DepthOptions {
+        topic: Some(t.into()),
+        ..Default::default()
+    };
+    vec![
+        runner::RunCamera {
+            name: "front".into(),
+            walk: front,
+            depth: depth(synth::DEPTH_TOPIC),
+        },
+        runner::RunCamera {
+            name: "rear".into(),
+            walk: rear,
+            depth: depth(synth::REAR_DEPTH_TOPIC),
+        },
+    ]
+}
+
+/// Two cameras through one pipeline: each camera's cost and cloud on its own topics (no
+/// single-camera topic left), each cloud on the ground on its own side of the robot (in
+/// the base's frame at the cloud's stamp: ahead for the front camera, behind for the
+/// rear), and one costmap per frame holding both sides: cells only the rear camera saw
+/// (behind the walk's start, where the front camera never looked) beside the front's.
+#[test]
+fn two_cameras_write_their_own_clouds_and_one_fused_costmap() {
+    let Some(gpu) = gpu() else { return };
+    let cfg = SynthConfig {
+        frames: 5,
+        width: 64,
+        height: 48,
+        flat: true,
+        rear: true,
+        ..Default::default()
+    };
+    let (bag, front, rear) = two_camera_walk("two.mcap", &cfg);
+    assert_eq!(rear.image_frame, synth::REAR_FRAME);
+    let pipeline = Arc::new(tiny_pipeline(gpu, front.camera.clone()));
+    let out = scratch("two-run.mcap");
+    let opts = RunOptions {
+        copy_input: false,
+        ..Default::default()
+    };
+    let cams = two_cameras(&front, &rear);
+    let s = runner::run_cameras(&bag, &out, pipeline, &cams, &opts, |_, _| {}).unwrap();
+    assert_eq!(s.processed, 10);
+    let per: Vec<(String, usize)> = s
+        .cameras
+        .iter()
+        .map(|c| (c.name.clone(), c.processed))
+        .collect();
+    assert_eq!(per, [("front".to_string(), 5), ("rear".to_string(), 5)]);
+    let mut topics = std::collections::BTreeMap::<String, usize>::new();
+    let (mut behind_start, mut both) = (0, 0);
+    for m in Bag::open(&out).unwrap().messages().unwrap() {
+        let m = m.unwrap();
+        *topics.entry(m.topic().to_string()).or_default() += 1;
+        let side = match m.topic() {
+            "/stepp/front/cloud" => 1.0,
+            "/stepp/rear/cloud" => -1.0,
+            runner::COSTMAP_TOPIC => {
+                let (g, _) = stepp::robot::costmap::Grid::decode(&m.data, "costmap").unwrap();
+                let (mut back, mut ahead) = (false, false);
+                for j in 0..g.height {
+                    for i in 0..g.width {
+                        if g.data[(j * g.width + i) as usize] >= 0 {
+                            let (x, _) = g.centre(i, j);
+                            back |= x < -1.0;
+                            ahead |= x > 2.0;
+                        }
+                    }
+                }
+                behind_start += back as usize;
+                both += (back && ahead) as usize;
+                continue;
+            }
+            _ => continue,
+        };
+        let base = front.trajectory.at(m.log_time).unwrap().inverse();
+        let pts = decode_pointcloud2(&m.data).unwrap();
+        assert!(!pts.is_empty(), "{} at {}", m.topic(), m.log_time);
+        for p in &pts {
+            let q = base.apply(DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+            assert!(
+                q.z.abs() < 0.1 && q.x * side > 1.0,
+                "{}: point {q} (base frame) must lie on the ground on its camera's side",
+                m.topic()
+            );
+        }
+    }
+    for t in [
+        "/stepp/front/cost",
+        "/stepp/rear/cost",
+        "/stepp/front/cloud",
+        "/stepp/rear/cloud",
+    ] {
+        assert_eq!(topics.get(t), Some(&5), "{t}: {topics:?}");
+    }
+    assert_eq!(topics.get(runner::COSTMAP_TOPIC), Some(&10), "{topics:?}");
+    assert!(!topics.contains_key(runner::COST_TOPIC) && !topics.contains_key(runner::CLOUD_TOPIC));
+    // every costmap after the rear camera's first frame holds its cells, beside the front's
+    assert!(behind_start >= 9 && both >= 9, "{behind_start} {both}");
+}
+
+/// `--realtime` with two cameras published faster than the engine serves them (50 Hz
+/// each, both at every stamp): the newest frame of each camera in turn, so their shares
+/// stay within 20% of each other however fast the machine (a queue of one shared by both
+/// would hand the engine whichever camera's frame came last).
+#[test]
+fn two_cameras_in_realtime_share_the_engine() {
+    let Some(gpu) = gpu() else { return };
+    let cfg = SynthConfig {
+        frames: 60,
+        width: 64,
+        height: 48,
+        rate: 50.0,
+        flat: true,
+        rear: true,
+        ..Default::default()
+    };
+    let (bag, front, rear) = two_camera_walk("two-rt.mcap", &cfg);
+    let pipeline = Arc::new(tiny_pipeline(gpu, front.camera.clone()));
+    let out = scratch("two-rt-run.mcap");
+    let opts = RunOptions {
+        copy_input: false,
+        realtime: true,
+        ..Default::default()
+    };
+    let cams = two_cameras(&front, &rear);
+    let s = runner::run_cameras(&bag, &out, pipeline, &cams, &opts, |_, _| {}).unwrap();
+    let (a, b) = (s.cameras[0].processed as f64, s.cameras[1].processed as f64);
+    assert!(a > 0.0 && b > 0.0, "{:?}", s.cameras);
+    assert!(
+        (a - b).abs() <= 0.2 * (a + b) / 2.0 + 1.0,
+        "{:?}",
+        s.cameras
+    );
+    for c in &s.cameras {
+        assert_eq!(
+            c.processed + c.dropped,
+            60,
+            "every frame served or dropped: {c:?}"
+        );
+    }
+}

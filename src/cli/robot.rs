@@ -118,7 +118,10 @@ impl RunArgs {
             ..Default::default()
         };
         let names = stepp::robot::cameras::camera_names(
-            &walks.iter().map(|w| w.image_topic.clone()).collect::<Vec<_>>(),
+            &walks
+                .iter()
+                .map(|w| w.image_topic.clone())
+                .collect::<Vec<_>>(),
             &camera_name,
         )?;
         let cameras: Vec<RunCamera> = walks
@@ -170,7 +173,10 @@ impl RunCameras {
                 "--depth-camera-info-topic",
                 depth_camera.depth_camera_info_topic.is_some(),
             ),
-            ("--depth-intrinsics", depth_camera.depth_intrinsics.is_some()),
+            (
+                "--depth-intrinsics",
+                depth_camera.depth_intrinsics.is_some(),
+            ),
         ];
         for (flag, given) in one_camera {
             if given && n > 1 {

@@ -37,7 +37,10 @@ pub fn camera_names(image_topics: &[String], given: &[String]) -> Result<Vec<Str
         false => given.to_vec(),
     };
     for (i, n) in names.iter().enumerate() {
-        let token = n.chars().next().is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
+        let token = n
+            .chars()
+            .next()
+            .is_some_and(|c| c.is_ascii_alphabetic() || c == '_')
             && n.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
         if !token {
             return Err(Error::Config(format!(
@@ -80,11 +83,16 @@ pub fn camera_topic(base: &str, leaf: &str, name: &str, several: bool) -> String
 /// The cameras' turns: smooth weighted round-robin (nginx's) over the cameras that have a
 /// frame waiting. Each turn every waiting camera gains its weight, the one ahead is
 /// served and pays back the waiting cameras' total; over any run of turns where all wait,
-/// camera i is served weight_i / sum of weights of them, each within one turn.
+/// camera i is served weight_i / sum of weights of them, each within one turn. A tie goes
+/// to the camera served longest ago (a camera served alone while the others had nothing
+/// does not also win the next tie).
 #[derive(Clone, Debug)]
 pub struct Turns {
     weights: Vec<u32>,
     credit: Vec<i64>,
+    /// The turn each camera was last served in (0: never).
+    served: Vec<u64>,
+    turn: u64,
 }
 
 impl Turns {
@@ -93,6 +101,8 @@ impl Turns {
         let weights: Vec<u32> = weights.into_iter().map(|w| w.max(1)).collect();
         Turns {
             credit: vec![0; weights.len()],
+            served: vec![0; weights.len()],
+            turn: 0,
             weights,
         }
     }
@@ -107,12 +117,18 @@ impl Turns {
             }
             self.credit[i] += self.weights[i] as i64;
             total += self.weights[i] as i64;
-            if best.is_none_or(|b| self.credit[i] > self.credit[b]) {
+            let ahead = |b: usize| {
+                (self.credit[i], std::cmp::Reverse(self.served[i]))
+                    > (self.credit[b], std::cmp::Reverse(self.served[b]))
+            };
+            if best.is_none_or(ahead) {
                 best = Some(i);
             }
         }
         let b = best?;
         self.credit[b] -= total;
+        self.turn += 1;
+        self.served[b] = self.turn;
         Some(b)
     }
 }
@@ -301,8 +317,14 @@ mod tests {
         assert!(e.to_string().contains("1 --camera-name for 2"), "{e}");
         let e = camera_names(&t(&["/a"]), &t(&["no-dash"])).unwrap_err();
         assert!(e.to_string().contains("not a ROS name token"), "{e}");
-        assert_eq!(camera_topic("/stepp", "cost", "front", false), "/stepp/cost");
-        assert_eq!(camera_topic("/stepp", "cost", "front", true), "/stepp/front/cost");
+        assert_eq!(
+            camera_topic("/stepp", "cost", "front", false),
+            "/stepp/cost"
+        );
+        assert_eq!(
+            camera_topic("/stepp", "cost", "front", true),
+            "/stepp/front/cost"
+        );
         assert!(weights(&[0, 1], 2).is_err());
         assert_eq!(weights(&[], 2).unwrap(), vec![1, 1]);
     }

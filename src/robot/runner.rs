@@ -10,9 +10,9 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use super::adapt::AdaptStatus;
+use super::cameras::CameraQueue;
 use super::costmap::Grid;
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, percentile};
-use super::cameras::CameraQueue;
 use super::source::{BagSource, DepthOptions, SourceStats, stream_cameras};
 use super::world::Placed;
 use super::writer::{FrameMessages, RunWriter, adapt_message};

@@ -195,7 +195,11 @@ impl<W: Write + Seek> RunWriter<W> {
         let topic = |leaf: &str, name: &str| camera_topic("/stepp", leaf, name, several);
         let (mut cost_c, mut overlay_c, mut cloud_c) = (vec![], vec![], vec![]);
         for name in names {
-            cost_c.push(channel(Image::SCHEMA, schemas::image(), &topic("cost", name))?);
+            cost_c.push(channel(
+                Image::SCHEMA,
+                schemas::image(),
+                &topic("cost", name),
+            )?);
             overlay_c.push(channel(
                 CompressedImage::SCHEMA,
                 schemas::compressed_image(),
