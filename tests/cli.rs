@@ -657,3 +657,92 @@ fn a_closed_stdout_ends_the_command_quietly() {
         out.status
     );
 }
+
+/// `stepp run` with two cameras (`stepp synth --rear-camera`): repeated `--image-topic` and
+/// `--depth-topic` paired in order, names from the topics' first segments, each camera's
+/// outputs on `/stepp/<name>/...`, the summary per camera; flags that do not pair refuse
+/// before any work, naming the flag.
+#[test]
+fn run_takes_several_cameras_paired_in_order() {
+    if gpu().is_none() {
+        return;
+    }
+    let d = scratch("twocams");
+    std::fs::create_dir_all(&d).unwrap();
+    let f = tiny_walk_with(&d, 3, &["--rear-camera"]);
+    let out = d.join("out.mcap");
+    let base = |extra: &[&str]| {
+        let mut a = vec!["run".to_string(), "--bag".into(), f.walk.clone()];
+        a.extend(common::live::model_args(&f));
+        a.extend(["--out".to_string(), out.to_string_lossy().into()]);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        a
+    };
+    let two = [
+        "--image-topic",
+        "/camera/image_raw",
+        "--image-topic",
+        "/rear/image_raw",
+        "--depth-topic",
+        "/camera/depth/image_raw",
+        "--depth-topic",
+        "/rear/depth/image_raw",
+        "--overlay",
+    ];
+    let (ok, log) = stepp(&base(&two));
+    assert!(ok, "{log}");
+    assert!(
+        log.contains("cameras: camera 3 of 3 processed, 0 dropped; rear 3 of 3 processed"),
+        "{log}"
+    );
+    let bag = stepp::data::bag::Bag::open(&out).unwrap();
+    let topics: Vec<String> = bag.topics().unwrap().into_iter().map(|t| t.topic).collect();
+    for t in [
+        "/stepp/camera/cost",
+        "/stepp/camera/cloud",
+        "/stepp/camera/overlay",
+        "/stepp/rear/cost",
+        "/stepp/rear/cloud",
+        "/stepp/rear/overlay",
+        "/stepp/costmap",
+        "/stepp/grid_map",
+    ] {
+        assert!(topics.iter().any(|x| x == t), "{t}: {topics:?}");
+    }
+    assert!(!topics.iter().any(|x| x == "/stepp/cost"), "{topics:?}");
+    std::fs::remove_file(&out).unwrap();
+    let refusals: [(&[&str], &str); 4] = [
+        (&two[..6], "1 --depth-topic for 2 --image-topic"),
+        (
+            &[&two[..], &["--camera-name", "a", "--camera-name", "a"]].concat(),
+            "two cameras are named 'a'",
+        ),
+        (
+            &[&two[..], &["--camera-name", "front"]].concat(),
+            "--camera-name",
+        ),
+        (
+            &[&two[..], &["--extrinsic", "0 0 0 0 0 0 1"]].concat(),
+            "--extrinsic describes one camera",
+        ),
+    ];
+    for (args, want) in refusals {
+        let (ok, log) = stepp(&base(args));
+        assert!(!ok && log.contains(want) && !out.exists(), "{want}: {log}");
+    }
+    // a command that reads one camera says so
+    let (ok, log) = stepp(&[
+        "extract",
+        "--bag",
+        &f.walk,
+        "--weights",
+        &f.weights,
+        "--image-topic",
+        "/camera/image_raw",
+        "--image-topic",
+        "/rear/image_raw",
+        "--out",
+        d.join("x").to_str().unwrap(),
+    ]);
+    assert!(!ok && log.contains("reads one camera"), "{log}");
+}
