@@ -9,7 +9,7 @@ use std::path::Path;
 use std::process::Command;
 use std::sync::Arc;
 
-use common::{Need, gpu, skip, tiny_engine_config, tiny_vit, tiny_walk_of};
+use common::{Need, gpu, skip, tiny_engine_config, tiny_vit, tiny_walk_of, tiny_walk_with};
 use stepp::autoencoder::{Autoencoder, Calibration, ErrorStats};
 use stepp::data::bag::Bag;
 use stepp::data::cdr::CdrReader;
@@ -735,4 +735,77 @@ fn observe_never_waits_for_the_calibration() {
         "observe waited for the calibration to end (it ran under the buffer's lock)"
     );
     assert!(a.status().rows_added > 0);
+}
+
+/// A backward-looking camera learns from the footprints already made: every walked pose
+/// the horizon reaches on either side of a frame is projected, and the rear camera (which
+/// never sees where the robot goes next) gets rows from where it has been. Fed beside the
+/// front camera at the same stamps, each camera keeps its own path: the rows are the two
+/// cameras' alone, added up (a shared path would mix the two cameras' positions, and
+/// drop the second frame of each stamp).
+#[test]
+fn a_rear_camera_learns_from_the_footprints_already_made() {
+    let d = scratch("rear");
+    let w = tiny_walk_with(&d, 40, &["--rear-camera"]);
+    let open = |topic: &str| {
+        let o = WalkOptions {
+            image_topic: Some(topic.into()),
+            ..Default::default()
+        };
+        Walk::open(Path::new(&w.walk), &o).unwrap()
+    };
+    let front = open(stepp::data::synth::IMAGE_TOPIC);
+    let rear = open(stepp::data::synth::REAR_IMAGE_TOPIC);
+    let dim = 16;
+    let cfg = AdaptConfig {
+        path: PathConfig {
+            horizon: Horizon::Frames(20),
+            camera_height: front.require_camera_height().unwrap(),
+            ..Default::default()
+        },
+        ..frames_pace(0)
+    };
+    let start = Autoencoder::seeded(&[dim, 8, dim]);
+    let adapt = || {
+        let j = serde_json::json!({});
+        Adaptation::new(cfg.clone(), front.camera.clone(), &start, false, j).unwrap()
+    };
+    let feed = |a: &Adaptation, index: usize, walk: &Walk| {
+        for (i, &t) in walk.image_stamps.iter().enumerate() {
+            let seg = quadrants(i as u64 + 1000 * index as u64, dim);
+            a.observe_from(
+                index,
+                &walk.camera,
+                0,
+                t,
+                &walk.camera_pose(t).unwrap(),
+                seg,
+            );
+        }
+    };
+    let alone = |index: usize, walk: &Walk| {
+        let a = adapt();
+        feed(&a, index, walk);
+        a.status().rows_added
+    };
+    let (front_rows, rear_rows) = (alone(0, &front), alone(1, &rear));
+    assert!(front_rows > 0, "the front camera sees the path ahead");
+    assert!(rear_rows > 0, "the rear camera sees the footprints behind");
+    // both, interleaved frame by frame as a run delivers them
+    let a = adapt();
+    for (i, &t) in front.image_stamps.iter().enumerate() {
+        for (index, walk) in [(0, &front), (1, &rear)] {
+            let seg = quadrants(i as u64 + 1000 * index as u64, dim);
+            a.observe_from(
+                index,
+                &walk.camera,
+                0,
+                t,
+                &walk.camera_pose(t).unwrap(),
+                seg,
+            );
+        }
+    }
+    assert_eq!(a.status().rows_added, front_rows + rear_rows);
+    let _ = std::fs::remove_dir_all(&d);
 }

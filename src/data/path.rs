@@ -85,6 +85,41 @@ pub fn future_ground_points(
     }
 }
 
+/// Ground points under the camera's past positions, oldest first: the horizon's stamps (or
+/// metres) before `now`, as `future_ground_points` takes them after it.
+pub fn past_ground_points(
+    camera_pose: &dyn Fn(u64) -> Option<Rigid>,
+    now: u64,
+    stamps: &[u64],
+    horizon: Horizon,
+    height: f64,
+) -> Vec<DVec3> {
+    let ground = |p: Rigid| p.translation - DVec3::Z * height;
+    let mut out = vec![];
+    let mut walked = 0.0;
+    let mut last: Option<DVec3> = camera_pose(now).map(ground);
+    for &t in stamps.iter().rev().filter(|&&t| t < now) {
+        if let Horizon::Frames(n) = horizon
+            && out.len() >= n
+        {
+            break;
+        }
+        let Some(g) = camera_pose(t).map(ground) else {
+            break;
+        };
+        if let (Horizon::Metres(m), Some(l)) = (horizon, last) {
+            walked += (g - l).truncate().length();
+            if walked > m {
+                break;
+            }
+        }
+        out.push(g);
+        last = Some(g);
+    }
+    out.reverse();
+    out
+}
+
 /// The pixels the footprint's quads can cover, clipped to the image: columns
 /// `x0..x0 + w`, rows `y0..y0 + h`. Its mask is this big, not the image's: a camera's
 /// size (from a message) sets no allocation or scan here.
@@ -143,6 +178,31 @@ fn fill_convex(poly: &[(f64, f64)], win: &Window, mask: &mut [bool]) {
             mask[row + (x - win.x0) as usize] = true;
         }
     }
+}
+
+/// The walked path of the image at `t`, past and future: the walker's ground points at the
+/// horizon's `stamps` on either side of `t` (oldest first), projected into the camera as it
+/// was at `t`. A forward camera sees only the future part (the past lies behind it, and
+/// is dropped as `project` drops every point behind the camera): `frame_path`'s rows. A
+/// backward-looking camera sees the past: the footprints already made. None when `pose`
+/// does not know `t`.
+pub fn walked_path(
+    cam: &Camera,
+    pose: &dyn Fn(u64) -> Option<Rigid>,
+    t: u64,
+    stamps: &[u64],
+    cfg: &PathConfig,
+) -> Option<FramePath> {
+    let now = pose(t)?;
+    let mut ground = past_ground_points(pose, t, stamps, cfg.horizon, cfg.camera_height);
+    ground.extend(future_ground_points(
+        pose,
+        t,
+        stamps,
+        cfg.horizon,
+        cfg.camera_height,
+    ));
+    Some(project(cam, &now, &ground, cfg, t))
 }
 
 /// Project the ground points into the camera at `camera_now` (world_T_camera).

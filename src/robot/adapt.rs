@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use super::supervise;
 use crate::autoencoder::Autoencoder;
 use crate::data::geometry::{Camera, Rigid};
-use crate::data::path::{Horizon, PathConfig, frame_path};
+use crate::data::path::{Horizon, PathConfig, walked_path};
 use crate::engine::SegmentFeatures;
 use crate::error::{Error, Result};
 use crate::gpu::hold;
@@ -226,6 +226,31 @@ impl Footprints {
     }
 }
 
+/// How many of `poses` before index `at` a frame's past path reaches: the horizon's frames,
+/// or its metres walked.
+fn past_reach(poses: &VecDeque<(u64, Rigid)>, at: usize, horizon: Horizon) -> usize {
+    match horizon {
+        Horizon::Frames(n) => n.min(at),
+        Horizon::Metres(m) => {
+            let mut walked = 0.0;
+            let mut n = 0;
+            let mut last = poses.get(at).map(|p| p.1.translation);
+            for i in (0..at).rev() {
+                let p = poses[i].1.translation;
+                if let Some(l) = last {
+                    walked += (p - l).truncate().length();
+                }
+                if walked > m {
+                    break;
+                }
+                n += 1;
+                last = Some(p);
+            }
+            n
+        }
+    }
+}
+
 /// What the trainer thread and the pipeline share.
 struct Shared {
     cfg: AdaptConfig,
@@ -280,7 +305,9 @@ impl Shared {
 pub struct Adaptation {
     shared: Arc<Shared>,
     camera: Camera,
-    footprints: Mutex<Footprints>,
+    /// Per camera (its index in the run), each its own poses and waiting frames: a
+    /// camera's path is its own positions.
+    footprints: Mutex<std::collections::BTreeMap<usize, Footprints>>,
     thread: Option<std::thread::JoinHandle<()>>,
     /// The model frames run now, once one has been installed (what `save` writes).
     installed: Mutex<Option<Autoencoder>>,
@@ -334,7 +361,7 @@ impl Adaptation {
         Ok(Adaptation {
             shared,
             camera,
-            footprints: Mutex::new(Footprints::default()),
+            footprints: Mutex::new(Default::default()),
             thread,
             installed: Mutex::new((!untrained).then(|| start.clone())),
             untrained_start: untrained,
@@ -390,8 +417,27 @@ impl Adaptation {
         camera_pose: &Rigid,
         seg: SegmentFeatures,
     ) {
+        self.observe_from(0, camera, epoch, stamp_ns, camera_pose, seg);
+    }
+
+    /// `observe_in` for camera `index` of several: each camera keeps its own poses, and a
+    /// frame's walked path is every one of that camera's positions the horizon reaches on
+    /// either side of the frame, moved down to the ground: a forward camera sees the
+    /// footprints the robot will make, a backward one those it has made. A frame becomes
+    /// rows once its future is known (a backward camera's future is out of its view, but
+    /// is waited for all the same: one rule for every camera).
+    pub fn observe_from(
+        &self,
+        index: usize,
+        camera: &Camera,
+        epoch: u64,
+        stamp_ns: u64,
+        camera_pose: &Rigid,
+        seg: SegmentFeatures,
+    ) {
         let cfg = &self.shared.cfg;
-        let mut fp = hold(&self.footprints);
+        let mut all = hold(&self.footprints);
+        let fp = all.entry(index).or_default();
         let mut expired = 0;
         if fp.epoch != epoch {
             // a new timeline: the old frames' futures will never come
@@ -434,24 +480,22 @@ impl Adaptation {
                 let i = poses.partition_point(|q| q.0 < t);
                 poses.get(i).filter(|q| q.0 == t).map(|q| q.1)
             };
-            let future: Vec<u64> = poses
-                .range(poses.partition_point(|q| q.0 <= p.stamp_ns)..)
-                .map(|q| q.0)
-                .collect();
+            let stamps: Vec<u64> = poses.iter().map(|q| q.0).collect();
             let cam = &p.camera;
-            if let Some(path) = frame_path(cam, &pose, p.stamp_ns, &future, &cfg.path) {
+            if let Some(path) = walked_path(cam, &pose, p.stamp_ns, &stamps, &cfg.path) {
                 let (w, h) = (cam.width as usize, cam.height as usize);
                 let (_, feats) = walked_rows(&p.seg, &path, w, h);
                 rows.push((p.stamp_ns, feats));
             }
         }
-        // Poses older than the oldest waiting frame are needed no more.
+        // Poses further back than the horizon before the oldest waiting frame are needed
+        // no more (that frame's past path reaches back that far).
         let keep_from = fp.pending.front().map_or(stamp_ns, |p| p.stamp_ns);
-        while fp.poses.front().is_some_and(|p| p.0 < keep_from) {
-            fp.poses.pop_front();
-        }
+        let oldest = fp.poses.partition_point(|p| p.0 < keep_from);
+        let keep = oldest - past_reach(&fp.poses, oldest, cfg.path.horizon);
+        fp.poses.drain(..keep);
         let (seen, pending) = (fp.seen, fp.pending.len());
-        drop(fp);
+        drop(all);
         let with_rows = rows.iter().filter(|r| !r.1.is_empty()).count() as u64;
         let (buffered, held_out, added) = {
             let mut buf = hold(&self.shared.buffer);

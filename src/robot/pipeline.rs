@@ -235,7 +235,15 @@ impl Pipeline {
             out.features.expect("asked for"),
         );
         if learning {
-            a.observe_in(self.camera_of(f), f.epoch, f.stamp_ns, &f.camera_pose, seg);
+            let cam = self.camera_of(f);
+            a.observe_from(
+                f.camera_index,
+                cam,
+                f.epoch,
+                f.stamp_ns,
+                &f.camera_pose,
+                seg,
+            );
         }
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
