@@ -81,6 +81,7 @@ fn next_frame(i: u64, cam: &Camera) -> Frame {
         camera: None,
         depth_camera: None,
         epoch: 0,
+        camera_index: 0,
     }
 }
 
