@@ -349,12 +349,18 @@ fn a_burst_is_counted_whole_and_a_deep_queue_loses_nothing() {
                 .parse()
                 .unwrap()
         };
+        // the images' own losses (on a busy machine a burst overran the other inputs'
+        // histories while every image was taken; the stopped line counts all inputs')
+        let images_lost = log
+            .lines()
+            .find_map(|l| l.strip_suffix(" messages on /camera/image_raw lost in DDS (overwritten before the node took them)"))
+            .map_or(0, |n| n.parse::<usize>().unwrap());
         (
             n(" images in"),
             n(" frames published"),
             n(" dropped"),
-            n(" lost in DDS"),
-            line,
+            images_lost,
+            line + "\n" + &log,
         )
     };
     let (taken, published, dropped, lost, line) = burst(&[]);

@@ -359,6 +359,9 @@ impl NodeArgs {
             s.percentile(0.95),
             s.percentile(0.99)
         );
+        for (topic, n) in &s.lost_by_topic {
+            println!("{n} messages on {topic} lost in DDS (overwritten before the node took them)");
+        }
         super::print_reasons("skipped", &s.skipped);
         super::print_reasons("failed", &s.failed);
         for (topic, (n, e)) in &s.bad_messages {

@@ -188,6 +188,8 @@ pub struct NodeSummary {
     /// Messages DDS overwrote or lost before the node took them (sequence gaps per
     /// publisher): with `dropped`, the whole of what never reached the engine.
     pub lost_in_dds: usize,
+    /// `lost_in_dds` by input topic (as named on the network), those with losses only.
+    pub lost_by_topic: BTreeMap<String, usize>,
     /// Encoded frames dropped because publishing fell behind the engine.
     pub unpublished: usize,
     /// Messages a stalled subscriber's full send window dropped, by topic.
@@ -420,6 +422,10 @@ impl Clock {
 struct Gaps {
     last: HashMap<(Input, ros2_client::dds::rustdds::GUID), i64>,
     lost: usize,
+    /// The same, per input: a burst can overrun another input's history (depth, odometry,
+    /// TF) while every image is taken, and "every image accounted for" needs the images'
+    /// own.
+    lost_by: BTreeMap<Input, usize>,
     /// Messages taken per input (the diagnostics' input rates).
     taken: BTreeMap<Input, usize>,
 }
@@ -437,6 +443,7 @@ impl Gaps {
             && seq > prev + 1
         {
             self.lost += (seq - prev - 1) as usize;
+            *self.lost_by.entry(input).or_default() += (seq - prev - 1) as usize;
         }
     }
 }
@@ -948,6 +955,11 @@ impl Node {
             published: p.published,
             dropped: self.frames.dropped(),
             lost_in_dds: gaps.lost,
+            lost_by_topic: gaps
+                .lost_by
+                .iter()
+                .map(|(i, n)| (self.on_network(world.opts.topic(*i)), *n))
+                .collect(),
             unpublished: self.messages.dropped(),
             undelivered: self.outputs.undelivered(),
             skipped,
