@@ -230,9 +230,10 @@ fn kernel_rows(
                 p.name(),
                 100.0 * g / best
             ));
-            attentions.push(
-                serde_json::json!({"kernel": kernel.name(), "precision": p.name(), "gflops": g}),
-            );
+            attentions.push(serde_json::json!({
+                "kernel": kernel.name(), "precision": p.name(), "gflops": g,
+                "fraction_of_best_matmul": g / best,
+            }));
         }
     }
     Ok((matmuls, attentions, best))

@@ -194,12 +194,75 @@ impl BenchArgs {
             &mut super::progress::Bars::default(),
         )?;
         if let Some(p) = json {
+            let mut report = report;
+            // what makes the file a results file (benches/results/, the book's tables)
+            report["machine"] = serde_json::json!(machine());
+            report["date"] = serde_json::json!(utc_date(std::time::SystemTime::now()));
+            report["command"] = serde_json::json!(command_line());
             stepp::io::write_atomic(
                 &p,
                 serde_json::to_string_pretty(&report).unwrap().as_bytes(),
             )?;
         }
         Ok(())
+    }
+}
+
+/// The CPU this ran on, as the book's tables name it: the model and the cores the process
+/// may use (the adapter and driver are the report's own fields).
+fn machine() -> String {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let model = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|c| {
+            c.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, m)| m.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string());
+    format!("{model}, {cores} cores")
+}
+
+/// The command as typed (the program's name shortened to `stepp`), so that the run can be
+/// repeated from the results file.
+fn command_line() -> String {
+    let mut args: Vec<String> = std::env::args().collect();
+    if let Some(first) = args.first_mut() {
+        *first = "stepp".into();
+    }
+    args.join(" ")
+}
+
+/// A time's UTC date, YYYY-MM-DD (days since 1970 to the civil calendar, Hinnant's
+/// algorithm: no dependency for one date).
+fn utc_date(t: std::time::SystemTime) -> String {
+    let secs = t
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let z = (secs / 86_400) as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}-{month:02}-{day:02}")
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn utc_dates_across_leap_years_and_month_ends() {
+        let at = |s| super::utc_date(std::time::UNIX_EPOCH + std::time::Duration::from_secs(s));
+        assert_eq!(at(0), "1970-01-01");
+        assert_eq!(at(951_782_400), "2000-02-29");
+        assert_eq!(at(951_868_799), "2000-02-29");
+        assert_eq!(at(951_868_800), "2000-03-01");
+        assert_eq!(at(1_798_675_200), "2026-12-31");
+        assert_eq!(at(1_798_761_600), "2027-01-01");
     }
 }
 
