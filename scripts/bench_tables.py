@@ -255,10 +255,44 @@ def live(runs):
                   "latency p50 / p95 / p99"], rows)
 
 
+def slic_compare(runs):
+    """stepp's SLIC against fast_slic and scikit-image (scripts/compare_slic.py --json)."""
+    (name, run), = runs
+    sc = need(run, "slic_compare", name)
+    rows = []
+    for i, r in enumerate(need(sc, "rows", name + " slic_compare")):
+        w = f"{name}: slic_compare.rows[{i}]"
+        rows.append([need(r, "photo", w), need(r, "method", w), str(need(r, "segments", w)),
+                     "yes" if need(r, "all_connected", w) else "no",
+                     f(need(r, "explained_variation", w), 4), f(need(r, "ms", w), 1)])
+    return table(["photo", "method", "segments", "all connected", "explained variation", "ms"],
+                 rows)
+
+
+def fuzz(runs):
+    """Fuzz campaigns, one row per target (`stepp fuzz --json`'s reports, under `fuzz`), the
+    runs' rows one after another in the marker's order."""
+    rows = []
+    for name, run in runs:
+        for i, r in enumerate(need(run, "fuzz", name)):
+            w = f"{name}: fuzz[{i}]"
+            kib, secs = opt(r, "peak_rss_kib"), opt(r, "seconds")
+            mib = kib / 1024 if kib is not None else need(r, "peak_rss_mib", w)
+            rate = need(r, "execs", w) / secs if secs else need(r, "execs_per_s", w)
+            rows.append([need(r, "target", w), str(r["execs"]), str(need(r, "refused", w)),
+                         str(need(r, "accepted", w)), str(len(need(r, "panics", w))),
+                         opt(r, "died") or "0", f(need(r, "max_exec_ms", w), 1), f(mib, 0),
+                         f(rate, 0)])
+    return table(["target", "executions", "refused", "accepted", "panics", "aborts/hangs",
+                  "slowest ms", "peak RSS MiB", "execs/s"], rows)
+
+
 KINDS = {"backbone": backbone, "kernels": kernels, "slic": slic, "cpu-only": cpu_only,
-         "adaptation": adaptation, "kernel-runs": kernel_runs, "live": live}
+         "adaptation": adaptation, "kernel-runs": kernel_runs, "live": live,
+         "slic-compare": slic_compare, "fuzz": fuzz}
 # the kinds made from what `stepp bench --json` writes (live: scripts/live_latency.sh's
-# figures, which it prints and does not write)
+# figures, which it prints and does not write; slic-compare: scripts/compare_slic.py's;
+# fuzz: `stepp fuzz --json`'s reports)
 FROM_BENCH = {"backbone", "kernels", "slic", "cpu-only", "adaptation", "kernel-runs"}
 BENCH_FIELDS = set()
 PROVENANCE = ("machine", "date", "command")

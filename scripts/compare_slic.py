@@ -4,11 +4,15 @@ cv2.resize(INTER_LINEAR) as the pipeline does.
 
 Needs: pip install numpy scipy scikit-image opencv-python-headless cython
        pip install --no-build-isolation fast-slic==0.4.0
-Run:   cargo build --release && python3 scripts/compare_slic.py [--stepp target/release/stepp]
-Prints a Markdown table (the README's) of segments, connectivity, explained colour variation
-(1 - within-segment variance / total variance, RGB) and ms per image.
+Run:   cargo build --release && python3 scripts/compare_slic.py [--stepp target/release/stepp] [--json OUT]
+Prints a Markdown table of segments, connectivity, explained colour variation
+(1 - within-segment variance / total variance, RGB) and ms per image; --json writes the same
+rows with the machine, date and command, a results file for benches/results/ (the book's
+table in numerics.md is written from one by scripts/bench_tables.py).
 """
 import argparse
+import datetime
+import json
 import os
 import subprocess
 import tempfile
@@ -59,6 +63,7 @@ def timed(fn, reps=5):
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--stepp", default=os.path.join(os.path.dirname(__file__), "..", "target", "release", "stepp"))
+    ap.add_argument("--json", help="write the rows, machine, date and command here")
     args = ap.parse_args()
     rows = []
     tmp = tempfile.mkdtemp()
@@ -79,6 +84,22 @@ def main():
     print("|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {'yes' if r[3] else 'no'} | {r[4]:.4f} | {r[5]:.1f} |")
+    if args.json:
+        model = next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo")
+                      if l.startswith("model name")), os.uname().machine)
+        adapter = subprocess.run([args.stepp, "adapters"], capture_output=True, text=True).stdout
+        report = {
+            "machine": f"{model}, {os.cpu_count()} cores",
+            "date": datetime.datetime.now(datetime.timezone.utc).date().isoformat(),
+            "command": "python3 scripts/compare_slic.py",
+            "adapter": adapter.splitlines()[0] if adapter else "",
+            "slic_compare": {"size": 700, "rows": [
+                {"photo": r[0], "method": r[1], "segments": r[2], "all_connected": bool(r[3]),
+                 "explained_variation": r[4], "ms": r[5]} for r in rows]},
+        }
+        with open(args.json, "w") as f:
+            json.dump(report, f, indent=2)
+            f.write("\n")
 
 
 if __name__ == "__main__":

@@ -596,3 +596,150 @@ fn the_book_builds_without_warnings() {
     );
     assert!(out.join("architecture.html").is_file(), "{log}");
 }
+
+/// Runs `scripts/bench_tables.py` (Python 3's standard library only) on a repository.
+fn bench_tables(root: &Path, args: &[&str]) -> (i32, String, String) {
+    let o = Command::new("python3")
+        .arg(root.join("scripts/bench_tables.py"))
+        .args(args)
+        .arg("--root")
+        .arg(root)
+        .output()
+        .expect("python3 (scripts/bench_tables.py writes the book's benchmark tables)");
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// Every benchmark table of the book is what `scripts/bench_tables.py` writes from the
+/// results files its marker names: a figure typed into a table, or a results file changed
+/// without its table, fails here.
+#[test]
+fn the_benchmark_tables_are_what_the_results_files_make() {
+    let (rc, out, err) = bench_tables(&root(), &["--check"]);
+    assert_eq!(
+        rc, 0,
+        "the book's benchmark tables differ from benches/results (run python3 \
+         scripts/bench_tables.py; change a figure by re-measuring):\n{out}{err}"
+    );
+    let tables: usize = out
+        .split_whitespace()
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(tables >= 7, "{out}");
+}
+
+/// A figure, wherever a chapter shows one in a table with a unit in its header (ms,
+/// GFLOP/s, frames/s), sits in a generated table: a benchmark table typed by hand fails
+/// here, even one with no marker around it.
+#[test]
+fn no_benchmark_table_is_typed_by_hand() {
+    let mut typed = vec![];
+    for doc in documents() {
+        let text = std::fs::read_to_string(&doc).unwrap();
+        let mut generated = false;
+        let mut header = true;
+        for (i, line) in text.lines().enumerate() {
+            if line.starts_with("<!-- bench-table ") {
+                generated = true;
+            } else if line == "<!-- /bench-table -->" {
+                generated = false;
+            }
+            let row = line.starts_with('|');
+            let unit = ["ms", "GFLOP/s", "frames/s"]
+                .iter()
+                .any(|u| line.split(['|', ' ', '(', ')']).any(|w| w == *u));
+            if row && header && unit && !generated {
+                typed.push(format!("{}:{}: {line}", doc.display(), i + 1));
+            }
+            header = !row;
+        }
+    }
+    assert!(
+        typed.is_empty(),
+        "benchmark tables typed by hand (put the figures in benches/results/*.json and mark \
+         the table for scripts/bench_tables.py):\n{}",
+        typed.join("\n")
+    );
+}
+
+/// The check finds what it is for, on a copy of the book and the results: a figure edited
+/// in a table (exit 1, the diff shown), which the generator then writes back; a figure
+/// changed in a results file; and a results file without its date (exit 2, named).
+#[test]
+fn the_table_check_catches_an_edited_figure_and_a_file_without_its_date() {
+    let copy = std::env::temp_dir().join(format!("stepp-docs-tables-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&copy);
+    for dir in ["docs/src", "benches/results", "scripts"] {
+        let to = copy.join(dir);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(root().join(dir)).unwrap() {
+            let p = e.unwrap().path();
+            let keep = p.extension().is_some_and(|x| x == "md" || x == "json")
+                || p.ends_with("bench_tables.py");
+            if p.is_file() && keep {
+                std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+    let chapter = copy.join("docs/src/performance.md");
+    let results = copy.join("benches/results/cpu-lavapipe-2026-12-14.json");
+    let (text, json) = (
+        std::fs::read_to_string(&chapter).unwrap(),
+        std::fs::read_to_string(&results).unwrap(),
+    );
+    assert_eq!(bench_tables(&copy, &["--check"]).0, 0);
+
+    let row = "| wgpu | 224 | f16 | 741 | 16.5 |";
+    assert!(text.contains(row), "the 2026-12-14 table's first row moved");
+    std::fs::write(&chapter, text.replace(row, "| wgpu | 224 | f16 | 700 | 16.5 |")).unwrap();
+    let (rc, out, err) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 1, "{out}{err}");
+    assert!(out.contains("-| wgpu | 224 | f16 | 700 |"), "{out}");
+    assert!(out.contains("+| wgpu | 224 | f16 | 741 |"), "{out}");
+    assert!(err.contains("docs/src/performance.md"), "{err}");
+    assert_eq!(bench_tables(&copy, &[]).0, 0);
+    assert_eq!(std::fs::read_to_string(&chapter).unwrap(), text);
+
+    let figure = "\"backbone_min_ms\": 741,";
+    assert!(json.contains(figure), "{json}");
+    std::fs::write(&results, json.replace(figure, "\"backbone_min_ms\": 702.4,")).unwrap();
+    let (rc, out, _) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 1, "{out}");
+    assert!(out.contains("+| wgpu | 224 | f16 | 702 |"), "{out}");
+
+    let date = "\"date\": \"2026-12-14\",";
+    assert!(json.contains(date), "{json}");
+    std::fs::write(&results, json.replace(date, "")).unwrap();
+    let (rc, out, err) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 2, "{out}{err}");
+    assert!(
+        err.contains("cpu-lavapipe-2026-12-14.json has no `date`"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&copy).unwrap();
+}
+
+/// The tables read only fields that `stepp bench --json` writes (src/bench.rs, and the CLI's
+/// machine, date and command), so that a re-measured run's file drops into
+/// benches/results as it is: renaming a field there fails here.
+#[test]
+fn the_tables_read_fields_stepp_bench_writes() {
+    let (rc, out, err) = bench_tables(&root(), &["--fields"]);
+    assert_eq!(rc, 0, "{err}");
+    let written = std::fs::read_to_string(root().join("src/bench.rs")).unwrap()
+        + &std::fs::read_to_string(root().join("src/cli/tools.rs")).unwrap();
+    let fields: Vec<&str> = out.lines().collect();
+    assert!(fields.len() > 20, "{out}");
+    let missing: Vec<&&str> = fields
+        .iter()
+        .filter(|f| !written.contains(&format!("\"{f}\"")))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "fields the tables read that stepp bench --json does not write: {missing:?}"
+    );
+}
