@@ -365,7 +365,7 @@ def main(argv=None):
             if new == text:
                 continue
             stale.append(rel)
-            if args.check:
+            if args.check and not args.fields:
                 sys.stdout.writelines(difflib.unified_diff(
                     text.splitlines(True), new.splitlines(True), rel, rel + " (generated)"))
             else:
