@@ -4,7 +4,8 @@
 // and V as they are), so an invocation's 16 columns are 4 contiguous vec4 and each step
 // over K is a broadcast of A's value into 4 vec4 multiply-adds, no horizontal sums. Each
 // invocation owns 12 rows x 16 columns (the largest block lavapipe keeps in registers:
-// 12 x 16 ran at 19.7 GFLOP/s, 16 x 16 spilled to 4.8, matmul_reg's 16 x 4 at 15.6).
+// 16 x 16 spilled, and 12 x 16 beat matmul_reg's 16 x 4; the figures are in the book's
+// Performance chapter, "Figures behind the code's choices").
 // Needs K, lda, a_off, ldb and b_off multiples of 4 and ldb >= N rounded up to 4 (the
 // host checks); columns past N are read from the row's padding and never stored.
 

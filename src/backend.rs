@@ -51,8 +51,8 @@ impl BackendChoice {
 
     /// The backend to run, and one line saying which and why. `auto`: the WGSL backbone on
     /// a real GPU; on a CPU adapter (lavapipe), ONNX Runtime when its library can be loaded
-    /// (its CPU kernels run the backbone ~12x faster than WGSL on lavapipe, README
-    /// "Performance"), else WGSL.
+    /// (its CPU kernels run the backbone an order of magnitude faster than WGSL on lavapipe:
+    /// the book's Performance chapter), else WGSL.
     pub fn resolve(self, gpu: &Gpu) -> (BackendKind, String) {
         let adapter = &gpu.info.name;
         let chosen = |k: BackendKind, why: String| (k, format!("backend: {} ({why})", k.name()));

@@ -221,7 +221,8 @@ fn kernel_rows(
                 p,
                 2501,
                 384,
-                // (4: single runs of split attention scatter by 10-20% on this machine)
+                // (4: single runs of split attention scatter on a shared CPU; the book's
+                // Performance chapter has by how much)
                 4,
             )?;
             shown.line(&format!(
@@ -378,8 +379,8 @@ fn cpu_only_row(
     let input = normalize(&resize_view(cam.view(), s, s));
     let rounds = frames.max(3);
     // Each engine in turns with the backbone alone, one pair at a time: in one rotation of
-    // all three, the frame after the lavapipe-head engine's ran up to 1.2x slower than the
-    // same engine's frames in the onnx rows above (the same run, 2026-12-17).
+    // all three, the frame after the lavapipe-head engine's ran slower than the same
+    // engine's frames in the onnx rows above (the figure: the book's Performance chapter).
     let pair = |engine: &Stepp| -> Result<(f64, f64)> {
         let mut runs: Vec<Run> = vec![
             Box::new(|| engine.process(cam, Want::COST).map(|_| ())),

@@ -661,7 +661,8 @@ fn adapt_run(
         min_rows: 16,
         pace: Pace::Frames {
             // few steps per frame: a short walk's rows are few, and more steps overfit
-            // them (measured: 40 a frame let off-trail terrain through 2-4x as often)
+            // them, letting off-trail terrain through (the book's Online adaptation chapter
+            // has the figures for 40 a frame)
             steps: 4,
             update_frames: 2,
         },

@@ -1,8 +1,9 @@
 //! The head on the host, for CPU adapters: segment pooling, the autoencoder's reconstruction
 //! error per segment, the cost normalisation and painting the cost image at the camera's
-//! resolution, with no GPU dispatch. On lavapipe the GPU head cost a fixed 20-60 ms a frame
-//! (most of it painting a 1280x720 image through the software rasteriser's dispatch), which
-//! at 224 px was half of ONNX Runtime's backbone; here the same work is a few ms. The
+//! resolution, with no GPU dispatch. On lavapipe the GPU head cost a fixed time a frame
+//! (most of it painting a 1280x720 image through the software rasteriser's dispatch) that
+//! at 224 px was half of ONNX Runtime's backbone; here the same work is a few ms (the
+//! book's Performance chapter, "The CPU-only frame", has the figures). The
 //! numbers are the GPU head's within f32 rounding (tested against it and against the CPU
 //! twins); each camera size keeps its buffers between frames (`HeadFrame`).
 //!

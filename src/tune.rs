@@ -450,7 +450,7 @@ pub fn min_ms(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
 /// then rounds of one run of each): variants compared side by side, so a machine that slows
 /// down or speeds up during the measurement (a shared CPU, a clock that changes) moves all
 /// of them alike. Timed one variant after another, the same variants swapped places from
-/// run to run by 1.3-1.5x on lavapipe here.
+/// run to run on a shared machine (the book's Performance chapter, "Kernel tuning").
 pub fn interleaved_min_ms(reps: usize, runs: &mut [Run]) -> Result<Vec<f64>> {
     for r in runs.iter_mut() {
         r()?;

@@ -695,7 +695,11 @@ fn the_table_check_catches_an_edited_figure_and_a_file_without_its_date() {
 
     let row = "| wgpu | 224 | f16 | 741 | 16.5 |";
     assert!(text.contains(row), "the 2026-12-14 table's first row moved");
-    std::fs::write(&chapter, text.replace(row, "| wgpu | 224 | f16 | 700 | 16.5 |")).unwrap();
+    std::fs::write(
+        &chapter,
+        text.replace(row, "| wgpu | 224 | f16 | 700 | 16.5 |"),
+    )
+    .unwrap();
     let (rc, out, err) = bench_tables(&copy, &["--check"]);
     assert_eq!(rc, 1, "{out}{err}");
     assert!(out.contains("-| wgpu | 224 | f16 | 700 |"), "{out}");
@@ -706,7 +710,11 @@ fn the_table_check_catches_an_edited_figure_and_a_file_without_its_date() {
 
     let figure = "\"backbone_min_ms\": 741,";
     assert!(json.contains(figure), "{json}");
-    std::fs::write(&results, json.replace(figure, "\"backbone_min_ms\": 702.4,")).unwrap();
+    std::fs::write(
+        &results,
+        json.replace(figure, "\"backbone_min_ms\": 702.4,"),
+    )
+    .unwrap();
     let (rc, out, _) = bench_tables(&copy, &["--check"]);
     assert_eq!(rc, 1, "{out}");
     assert!(out.contains("+| wgpu | 224 | f16 | 702 |"), "{out}");
@@ -741,5 +749,116 @@ fn the_tables_read_fields_stepp_bench_writes() {
     assert!(
         missing.is_empty(),
         "fields the tables read that stepp bench --json does not write: {missing:?}"
+    );
+}
+
+/// Why a comment names a measured figure: a date, a rate, a time against another time, a
+/// ratio of speeds, a memory use seen. None: the line holds none of these.
+fn measured_figure(comment: &str) -> Option<&'static str> {
+    let words: Vec<&str> = comment
+        .split(|c: char| c.is_whitespace() || "(),;:".contains(c))
+        .map(|w| w.trim_end_matches('.'))
+        .filter(|w| !w.is_empty())
+        .collect();
+    let number = |w: &str| {
+        let w = w.trim_start_matches('~');
+        !w.is_empty()
+            && w.chars().next().unwrap().is_ascii_digit()
+            && w.chars().all(|c| c.is_ascii_digit() || ".-".contains(c))
+    };
+    let date = |w: &str| {
+        let p: Vec<&str> = w.split('-').collect();
+        p.len() == 3 && p[0].len() == 4 && p.iter().all(|x| x.parse::<u32>().is_ok())
+    };
+    for (i, w) in words.iter().enumerate() {
+        let next = words.get(i + 1).copied().unwrap_or("");
+        let after = words.get(i + 2).copied().unwrap_or("");
+        if date(w) && w.starts_with("20") {
+            return Some("a date");
+        }
+        if number(w) && next == "GFLOP/s" {
+            return Some("a rate in GFLOP/s");
+        }
+        let soon = &words[(i + 2).min(words.len())..(i + 5).min(words.len())];
+        if number(w) && next == "ms" && soon.iter().any(|x| ["against", "vs"].contains(x)) {
+            return Some("a time against another");
+        }
+        if ["against", "vs"].contains(w) && number(next) && after == "ms" {
+            return Some("a time against another");
+        }
+        let ratio = w.strip_suffix('x').is_some_and(number);
+        if ratio && ["faster", "slower"].contains(&next) {
+            return Some("a ratio of speeds");
+        }
+        if *w == "about" && number(next) && ["MB", "MiB", "GB"].contains(&after) {
+            return Some("a memory use seen");
+        }
+    }
+    None
+}
+
+/// Comments in src/ and shaders/ say why; the measurements behind them live in the book
+/// (Performance, "Figures behind the code's choices") or in benches/results, where a
+/// re-measurement changes them. A dated or measured figure in a comment fails here; the
+/// probe lines check that the patterns find what they are for.
+#[test]
+fn source_comments_keep_reasons_not_measured_figures() {
+    for (line, found) in [
+        (
+            "// 262-277 ms per layer against 296-300 on the register kernel",
+            true,
+        ),
+        ("/// the same run, 2026-12-17)", true),
+        ("// 12 x 16 ran at 19.7 GFLOP/s, 16 x 16 spilled", true),
+        ("// native SLIC was 7x slower beside them", true),
+        (
+            "/// 400 maps with nobody subscribed held about 400 MB",
+            true,
+        ),
+        (
+            "/// the window pass, the faster on lavapipe: 215 vs 387 ms",
+            true,
+        ),
+        (
+            "/// TF, image and depth every 100 ms; one seed aligned",
+            false,
+        ),
+        (
+            "/// cost = 0.35 x error / p95: an error 2.9x that of walked terrain costs 1",
+            false,
+        ),
+        ("/// under 100 MiB, safetensors' own limit", false),
+    ] {
+        assert_eq!(measured_figure(line).is_some(), found, "{line}");
+    }
+    let mut found = vec![];
+    let mut files = vec![];
+    fn walk(d: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else if p.extension().is_some_and(|x| x == "rs" || x == "wgsl") {
+                out.push(p);
+            }
+        }
+    }
+    walk(&root().join("src"), &mut files);
+    walk(&root().join("shaders"), &mut files);
+    files.sort();
+    for f in &files {
+        for (i, line) in std::fs::read_to_string(f).unwrap().lines().enumerate() {
+            let Some(at) = line.find("//") else { continue };
+            if let Some(why) = measured_figure(&line[at..]) {
+                let rel = f.strip_prefix(root()).unwrap().display();
+                found.push(format!("{rel}:{}: {why}: {}", i + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "measured figures in comments (move them to docs/src/performance.md or \
+         benches/results and keep the reason):\n{}",
+        found.join("\n")
     );
 }

@@ -3,8 +3,8 @@
 //! of each number of frames alternate between the two ways (both give the same results),
 //! and after a warm-up and `TIMED` calls of each the faster is kept, said in the log with
 //! its figures. `Placement::batch` or `STEPP_BATCH=on|off` decide instead, measuring
-//! nothing. On this machine's lavapipe and ONNX Runtime the two ways measure alike (README
-//! "Performance"), so where a backend gains nothing its frames run in turn; on a GPU that
+//! nothing. On lavapipe and ONNX Runtime on the CPU the two ways measure alike (`stepp
+//! bench`'s batch rows), so where a backend gains nothing its frames run in turn; on a GPU that
 //! launches faster than it computes a small input, a batch fills it.
 
 use std::collections::BTreeMap;

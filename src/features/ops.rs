@@ -440,8 +440,9 @@ pub fn attention_split_image(
     Ok(steps)
 }
 
-/// Score rows per workgroup of the subgroup softmax: measured at 700 on lavapipe, 4 rows
-/// ran softmax in 83-89 ms per layer against 96-103 for one (fewer, longer workgroups).
+/// Score rows per workgroup of the subgroup softmax: fewer, longer workgroups, which
+/// measured faster than one row each at 700 on lavapipe (the figures: the book's
+/// Performance chapter, "Figures behind the code's choices").
 const SOFTMAX_ROWS: usize = 4;
 
 #[repr(C)]

@@ -283,9 +283,10 @@ pub fn matmul_capped(gpu: &Gpu, op: MatmulOp, io: &MatmulIo, rows: &wgpu::Buffer
         MatmulKernel::Tiled
     };
     // The outer kernel's lanes go along the rows when N is narrower than one 8-lane group
-    // of 16-column invocations (lavapipe's SIMD width; a warp on real GPUs is wider still).
-    // Measured for attention's p v at 700 (N = 64): 262-277 ms per layer against 296-300
-    // on the register kernel; for N >= 384 the column layout stays 3-6% faster.
+    // of 16-column invocations (lavapipe's SIMD width; a warp on real GPUs is wider still):
+    // with so few columns the lanes would idle. Measured faster so for attention's p v
+    // (N = 64), and slower for wide products, where the column layout stays (the figures:
+    // the book's Performance chapter, "Figures behind the code's choices").
     let row_lanes = kernel == MatmulKernel::Outer && shape.n < 8 * 16;
     let (shader, groups) = match kernel {
         // 16x4 invocations of 16 rows x 4 columns each: a 64 x 64 tile per workgroup

@@ -158,7 +158,8 @@ impl OrtBackbone {
                 .map_err(|e| ort_err("GPU provider", e))?;
         }
         // No spinning: ORT's idle worker threads otherwise busy-wait after each run and take
-        // the cores from the stages that follow it (native SLIC was 7x slower beside them).
+        // the cores from the stages that follow it (native SLIC beside them measured several
+        // times slower: the book's Performance chapter).
         let session = builder
             .with_intra_threads(threads)
             .map_err(|e| ort_err("threads", e))?

@@ -120,7 +120,8 @@ pub enum Qos {
 /// How many maps a `Qos::LatestMap` writer holds. RustDDS keeps a transient-local writer's
 /// samples, whatever its KeepLast depth, until every reader has acknowledged them, and
 /// with no reader at all up to 8192 (its default ResourceLimits), trimming only on a 6 s
-/// cache-cleaning timer: 400 one-megabyte maps with nobody subscribed held about 400 MB.
+/// cache-cleaning timer, so maps published with nobody subscribed pile up in memory (the
+/// book's Performance chapter has the measurement).
 /// Its `max_samples` bounds that (each cleaning leaves this many + 1; in between, what was
 /// published since) and is also the reliable send window (how many maps a reader may leave
 /// unacknowledged before the writer is full), so it is small but not 1: one slow

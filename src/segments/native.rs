@@ -1,5 +1,6 @@
 //! SLIC run natively on the host, for CPU adapters: there the "GPU" is the same cores, and
-//! lavapipe runs SLIC's atomic window pass ~50x slower than fast_slic runs it. The same
+//! lavapipe runs SLIC's atomic window pass many times slower than fast_slic runs it (the
+//! book's Performance chapter has the figures). The same
 //! integer arithmetic as the twin (`cpu.rs`) and the WGSL kernels, so the labels are the
 //! same label for label, but shaped for a CPU: Lab in separate planes, each centre's
 //! window as contiguous row runs against a precomputed spatial patch (so the inner loop
@@ -240,7 +241,8 @@ impl NativeSlic {
 
 /// Runs one job per band: the first on the caller's thread, the others on threads of their
 /// own (so one band spawns nothing: SLIC beside a host backbone runs on one thread, and a
-/// spawn per pass was ~0.7 ms of its 8 at 224). Results in band order.
+/// thread spawned per pass was a measurable part of SLIC's time at 224; the figure is in
+/// the book's Performance chapter). Results in band order.
 fn on_bands<T: Send, F: FnOnce() -> T + Send>(jobs: Vec<F>) -> Vec<T> {
     let mut jobs = jobs.into_iter();
     let Some(first) = jobs.next() else {
@@ -261,8 +263,8 @@ fn on_bands<T: Send, F: FnOnce() -> T + Send>(jobs: Vec<F>) -> Vec<T> {
 
 /// `cpu::connectivity`'s result, label for label, over runs of equal raw labels in each row
 /// instead of pixels: at 224 with 400 superpixels (grid step 11) a row is ~20 runs for 224
-/// pixels, and the pixel union-find was about a quarter of native SLIC's time there (1.9 of
-/// 8.3 ms on one thread). The twin's rules carry over because
+/// pixels, and the pixel union-find was about a quarter of native SLIC's time there (the
+/// book's Performance chapter has the figures). The twin's rules carry over because
 /// runs are numbered in raster order of their first pixel: a component's smallest run holds
 /// its first pixel (the twin's root), the pixel left of a run's start lies in the run before
 /// it, and the pixel above a row's first pixel in the previous row's first run.

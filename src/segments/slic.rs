@@ -124,8 +124,8 @@ pub fn pack_rgb(rgb: &[u8]) -> Vec<u32> {
 
 impl GpuSlic {
     /// GPU SLIC with the adapter's assignment kernel; where that is native, the faster GPU
-    /// kernel as tuned (else the window pass, the faster on lavapipe: 215 vs 387 ms at
-    /// 700): this object always runs on the GPU.
+    /// kernel as tuned (else the window pass, which measured faster than the gather pass on
+    /// lavapipe, the CPU adapter where native is chosen): this object always runs on the GPU.
     pub fn new(gpu: Arc<Gpu>, params: SlicParams) -> Result<GpuSlic> {
         Self::for_side(gpu, params, None)
     }
