@@ -3,7 +3,9 @@
 //! the book (what `mdbook build` publishes), SUMMARY.md lists every chapter, and every
 //! `stepp ...` command shown is one the CLI accepts: its subcommand exists and each flag it
 //! uses is one that subcommand's `--help` lists. And `mdbook build docs` builds it without
-//! a warning.
+//! a warning. The benchmark tables are what `scripts/bench_tables.py` writes from
+//! benches/results (none typed by hand), and comments in src/ and shaders/ hold reasons, not
+//! measured figures.
 
 mod common;
 
@@ -861,4 +863,51 @@ fn source_comments_keep_reasons_not_measured_figures() {
          benches/results and keep the reason):\n{}",
         found.join("\n")
     );
+}
+
+/// What `stepp bench --json` writes makes the tables as it is: the fixture is a real run's
+/// file (`stepp bench --seeded-weights --backends wgpu,onnx --sizes 224 --precision f32
+/// --frames 2 --batch-sizes 0`, debug build on a loaded 2-core machine: a format, not a
+/// figure anyone reads), dropped into a copy's benches/results and named by markers.
+#[test]
+fn a_stepp_bench_json_makes_the_tables_as_it_is() {
+    let copy = std::env::temp_dir().join(format!("stepp-docs-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&copy);
+    for dir in ["docs/src", "benches/results", "scripts"] {
+        std::fs::create_dir_all(copy.join(dir)).unwrap();
+    }
+    std::fs::copy(
+        root().join("scripts/bench_tables.py"),
+        copy.join("scripts/bench_tables.py"),
+    )
+    .unwrap();
+    let run = "benches/results/run.json";
+    std::fs::copy(
+        root().join("tests/fixtures/bench/stepp-bench-224-f32.json"),
+        copy.join(run),
+    )
+    .unwrap();
+    let chapter = copy.join("docs/src/t.md");
+    let kinds = ["backbone", "kernels", "slic", "adaptation", "cpu-only"];
+    let text: String = kinds
+        .iter()
+        .map(|k| format!("<!-- bench-table {k} {run} -->\n<!-- /bench-table -->\n\n"))
+        .collect();
+    std::fs::write(&chapter, text).unwrap();
+    let (rc, out, err) = bench_tables(&copy, &[]);
+    assert_eq!(rc, 0, "{out}{err}");
+    let tables = std::fs::read_to_string(&chapter).unwrap();
+    for row in [
+        "| wgpu | 224 | f32 | 3260 | 3.8 | 122% | 3321 | 20.78x | 0.39 | 0.22 |",
+        "| onnx | 224 | f32 | 160 | 76.6 |  | 181 | 1.13x | 2.80 | 2.80 |",
+        "| matmul, outer product, B as K x N, 12x16 per invocation (the best) | 3.1 |",
+        "| attention, flash (online softmax) | 2.9 (93% of the best matmul) |",
+        "| native, host (2 threads) | 17.3 ms |",
+        "| 224 | 5241.5 / 4658.6 ms (1.13x) | 6036.6 / 4922.8 ms (1.23x) | 0, 0, 50 |",
+        "| 224 | 252.3 | 229.2 | 0.909x | 1.554x | 3.9 | 16.4 |",
+    ] {
+        assert!(tables.contains(row), "{row}\nnot in:\n{tables}");
+    }
+    assert_eq!(bench_tables(&copy, &["--check"]).0, 0);
+    std::fs::remove_dir_all(&copy).unwrap();
 }
