@@ -298,6 +298,22 @@ BENCH_FIELDS = set()
 PROVENANCE = ("machine", "date", "command")
 
 
+def measured(runs):
+    """A line per results file under its table: when, where and how it was measured."""
+    lines = []
+    for rel, run in runs:
+        where = [run["machine"]]
+        if run.get("adapter"):
+            where.append(run["adapter"] + (f", {run['driver']}" if run.get("driver") else ""))
+        if run.get("onnxruntime"):
+            where.append(f"ONNX Runtime {run['onnxruntime']}")
+        how = "; transcribed from the run's printed figures" if str(
+            run.get("provenance", "")).startswith("transcribed") else ""
+        lines.append(f"- Measured {run['date']}, {'; '.join(where)}: `{run['command']}` "
+                     f"(`{rel}`{how}).")
+    return lines
+
+
 def load(root, rel, where):
     path = root / rel
     if not path.is_file():
@@ -339,7 +355,7 @@ def render(root, text, where):
             raise TableError(f"{at}: {e}") from None
         if kind in FROM_BENCH:
             BENCH_FIELDS.update(READ)
-        out += [lines[i], ""] + body + ["", CLOSE]
+        out += [lines[i], ""] + body + [""] + measured(runs) + ["", CLOSE]
         i = end + 1
     return "\n".join(out)
 
