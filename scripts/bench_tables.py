@@ -9,11 +9,14 @@ the results files it is made from:
     <!-- /bench-table -->
 
 A results file is what `stepp bench --json OUT` writes (it records the machine, the date and
-the command beside the figures), or, for figures measured before that, the same fields
-transcribed from the run's printed tables, with `provenance` saying so. To change a figure,
-re-measure: run the command, put its JSON in benches/results/, point the marker at it and
-run this script. Nothing here computes a figure the run did not report, except the
-on/off ratios of the adaptation table (two of the run's figures divided).
+the command beside the figures; `scripts/compare_slic.py --json` likewise), a report of
+`stepp fuzz --json` or the figures `scripts/live_latency.sh` prints put beside the three,
+or, for figures measured before that, the same fields transcribed from the run's printed
+tables, with `provenance` saying so. To change a figure, re-measure: run the command, put
+its JSON in benches/results/, point the marker at it and run this script. Nothing here
+computes a figure the run did not report, but for the adaptation table's on/off ratios (two
+of the run's figures divided) and the fuzz table's MiB and executions per second (from
+`stepp fuzz`'s KiB and seconds).
 
     python3 scripts/bench_tables.py          # rewrite the tables in docs/src
     python3 scripts/bench_tables.py --check  # exit 1, with a diff, where a table differs
