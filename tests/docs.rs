@@ -3,7 +3,9 @@
 //! the book (what `mdbook build` publishes), SUMMARY.md lists every chapter, and every
 //! `stepp ...` command shown is one the CLI accepts: its subcommand exists and each flag it
 //! uses is one that subcommand's `--help` lists. And `mdbook build docs` builds it without
-//! a warning.
+//! a warning. The benchmark tables are what `scripts/bench_tables.py` writes from
+//! benches/results (none typed by hand), and comments in src/ and shaders/ hold reasons, not
+//! measured figures.
 
 mod common;
 
@@ -595,4 +597,317 @@ fn the_book_builds_without_warnings() {
         warnings.join("\n")
     );
     assert!(out.join("architecture.html").is_file(), "{log}");
+}
+
+/// Runs `scripts/bench_tables.py` (Python 3's standard library only) on a repository.
+fn bench_tables(root: &Path, args: &[&str]) -> (i32, String, String) {
+    let o = Command::new("python3")
+        .arg(root.join("scripts/bench_tables.py"))
+        .args(args)
+        .arg("--root")
+        .arg(root)
+        .output()
+        .expect("python3 (scripts/bench_tables.py writes the book's benchmark tables)");
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// Every benchmark table of the book is what `scripts/bench_tables.py` writes from the
+/// results files its marker names: a figure typed into a table, or a results file changed
+/// without its table, fails here.
+#[test]
+fn the_benchmark_tables_are_what_the_results_files_make() {
+    let (rc, out, err) = bench_tables(&root(), &["--check"]);
+    assert_eq!(
+        rc, 0,
+        "the book's benchmark tables differ from benches/results (run python3 \
+         scripts/bench_tables.py; change a figure by re-measuring):\n{out}{err}"
+    );
+    let tables: usize = out
+        .split_whitespace()
+        .nth(1)
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("{out}"));
+    assert!(tables >= 7, "{out}");
+}
+
+/// A figure, wherever a chapter shows one in a table with a unit in its header (ms,
+/// GFLOP/s, frames/s), sits in a generated table: a benchmark table typed by hand fails
+/// here, even one with no marker around it.
+#[test]
+fn no_benchmark_table_is_typed_by_hand() {
+    let mut typed = vec![];
+    for doc in documents() {
+        let text = std::fs::read_to_string(&doc).unwrap();
+        let mut generated = false;
+        let mut header = true;
+        for (i, line) in text.lines().enumerate() {
+            if line.starts_with("<!-- bench-table ") {
+                generated = true;
+            } else if line == "<!-- /bench-table -->" {
+                generated = false;
+            }
+            let row = line.starts_with('|');
+            let unit = ["ms", "GFLOP/s", "frames/s"]
+                .iter()
+                .any(|u| line.split(['|', ' ', '(', ')']).any(|w| w == *u));
+            if row && header && unit && !generated {
+                typed.push(format!("{}:{}: {line}", doc.display(), i + 1));
+            }
+            header = !row;
+        }
+    }
+    assert!(
+        typed.is_empty(),
+        "benchmark tables typed by hand (put the figures in benches/results/*.json and mark \
+         the table for scripts/bench_tables.py):\n{}",
+        typed.join("\n")
+    );
+}
+
+/// The check finds what it is for, on a copy of the book and the results: a figure edited
+/// in a table (exit 1, the diff shown), which the generator then writes back; a figure
+/// changed in a results file; and a results file without its date (exit 2, named).
+#[test]
+fn the_table_check_catches_an_edited_figure_and_a_file_without_its_date() {
+    let copy = std::env::temp_dir().join(format!("stepp-docs-tables-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&copy);
+    for dir in ["docs/src", "benches/results", "scripts"] {
+        let to = copy.join(dir);
+        std::fs::create_dir_all(&to).unwrap();
+        for e in std::fs::read_dir(root().join(dir)).unwrap() {
+            let p = e.unwrap().path();
+            let keep = p.extension().is_some_and(|x| x == "md" || x == "json")
+                || p.ends_with("bench_tables.py");
+            if p.is_file() && keep {
+                std::fs::copy(&p, to.join(p.file_name().unwrap())).unwrap();
+            }
+        }
+    }
+    let chapter = copy.join("docs/src/performance.md");
+    let results = copy.join("benches/results/cpu-lavapipe-2026-12-14.json");
+    let (text, json) = (
+        std::fs::read_to_string(&chapter).unwrap(),
+        std::fs::read_to_string(&results).unwrap(),
+    );
+    assert_eq!(bench_tables(&copy, &["--check"]).0, 0);
+
+    let row = "| wgpu | 224 | f16 | 741 | 16.5 |";
+    assert!(text.contains(row), "the 2026-12-14 table's first row moved");
+    std::fs::write(
+        &chapter,
+        text.replace(row, "| wgpu | 224 | f16 | 700 | 16.5 |"),
+    )
+    .unwrap();
+    let (rc, out, err) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 1, "{out}{err}");
+    assert!(out.contains("-| wgpu | 224 | f16 | 700 |"), "{out}");
+    assert!(out.contains("+| wgpu | 224 | f16 | 741 |"), "{out}");
+    assert!(err.contains("docs/src/performance.md"), "{err}");
+    assert_eq!(bench_tables(&copy, &[]).0, 0);
+    assert_eq!(std::fs::read_to_string(&chapter).unwrap(), text);
+
+    let figure = "\"backbone_min_ms\": 741,";
+    assert!(json.contains(figure), "{json}");
+    std::fs::write(
+        &results,
+        json.replace(figure, "\"backbone_min_ms\": 702.4,"),
+    )
+    .unwrap();
+    let (rc, out, _) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 1, "{out}");
+    assert!(out.contains("+| wgpu | 224 | f16 | 702 |"), "{out}");
+
+    let date = "\"date\": \"2026-12-14\",";
+    assert!(json.contains(date), "{json}");
+    std::fs::write(&results, json.replace(date, "")).unwrap();
+    let (rc, out, err) = bench_tables(&copy, &["--check"]);
+    assert_eq!(rc, 2, "{out}{err}");
+    assert!(
+        err.contains("cpu-lavapipe-2026-12-14.json has no `date`"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&copy).unwrap();
+}
+
+/// The tables read only fields that `stepp bench --json` writes (src/bench.rs, and the CLI's
+/// machine, date and command), so that a re-measured run's file drops into
+/// benches/results as it is: renaming a field there fails here.
+#[test]
+fn the_tables_read_fields_stepp_bench_writes() {
+    let (rc, out, err) = bench_tables(&root(), &["--fields"]);
+    assert_eq!(rc, 0, "{err}");
+    let written = std::fs::read_to_string(root().join("src/bench.rs")).unwrap()
+        + &std::fs::read_to_string(root().join("src/cli/tools.rs")).unwrap();
+    let fields: Vec<&str> = out.lines().collect();
+    assert!(fields.len() > 20, "{out}");
+    let missing: Vec<&&str> = fields
+        .iter()
+        .filter(|f| !written.contains(&format!("\"{f}\"")))
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "fields the tables read that stepp bench --json does not write: {missing:?}"
+    );
+}
+
+/// Why a comment names a measured figure: a date, a rate, a time against another time, a
+/// ratio of speeds, a memory use seen. None: the line holds none of these.
+fn measured_figure(comment: &str) -> Option<&'static str> {
+    let words: Vec<&str> = comment
+        .split(|c: char| c.is_whitespace() || "(),;:".contains(c))
+        .map(|w| w.trim_end_matches('.'))
+        .filter(|w| !w.is_empty())
+        .collect();
+    let number = |w: &str| {
+        let w = w.trim_start_matches('~');
+        !w.is_empty()
+            && w.chars().next().unwrap().is_ascii_digit()
+            && w.chars().all(|c| c.is_ascii_digit() || ".-".contains(c))
+    };
+    let date = |w: &str| {
+        let p: Vec<&str> = w.split('-').collect();
+        p.len() == 3 && p[0].len() == 4 && p.iter().all(|x| x.parse::<u32>().is_ok())
+    };
+    for (i, w) in words.iter().enumerate() {
+        let next = words.get(i + 1).copied().unwrap_or("");
+        let after = words.get(i + 2).copied().unwrap_or("");
+        if date(w) && w.starts_with("20") {
+            return Some("a date");
+        }
+        if number(w) && next == "GFLOP/s" {
+            return Some("a rate in GFLOP/s");
+        }
+        let soon = &words[(i + 2).min(words.len())..(i + 5).min(words.len())];
+        if number(w) && next == "ms" && soon.iter().any(|x| ["against", "vs"].contains(x)) {
+            return Some("a time against another");
+        }
+        if ["against", "vs"].contains(w) && number(next) && after == "ms" {
+            return Some("a time against another");
+        }
+        let ratio = w.strip_suffix('x').is_some_and(number);
+        if ratio && ["faster", "slower"].contains(&next) {
+            return Some("a ratio of speeds");
+        }
+        if *w == "about" && number(next) && ["MB", "MiB", "GB"].contains(&after) {
+            return Some("a memory use seen");
+        }
+    }
+    None
+}
+
+/// Comments in src/ and shaders/ say why; the measurements behind them live in the book
+/// (Performance, "Figures behind the code's choices") or in benches/results, where a
+/// re-measurement changes them. A dated or measured figure in a comment fails here; the
+/// probe lines check that the patterns find what they are for.
+#[test]
+fn source_comments_keep_reasons_not_measured_figures() {
+    for (line, found) in [
+        (
+            "// 262-277 ms per layer against 296-300 on the register kernel",
+            true,
+        ),
+        ("/// the same run, 2026-12-17)", true),
+        ("// 12 x 16 ran at 19.7 GFLOP/s, 16 x 16 spilled", true),
+        ("// native SLIC was 7x slower beside them", true),
+        (
+            "/// 400 maps with nobody subscribed held about 400 MB",
+            true,
+        ),
+        (
+            "/// the window pass, the faster on lavapipe: 215 vs 387 ms",
+            true,
+        ),
+        (
+            "/// TF, image and depth every 100 ms; one seed aligned",
+            false,
+        ),
+        (
+            "/// cost = 0.35 x error / p95: an error 2.9x that of walked terrain costs 1",
+            false,
+        ),
+        ("/// under 100 MiB, safetensors' own limit", false),
+    ] {
+        assert_eq!(measured_figure(line).is_some(), found, "{line}");
+    }
+    let mut found = vec![];
+    let mut files = vec![];
+    fn walk(d: &Path, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                walk(&p, out);
+            } else if p.extension().is_some_and(|x| x == "rs" || x == "wgsl") {
+                out.push(p);
+            }
+        }
+    }
+    walk(&root().join("src"), &mut files);
+    walk(&root().join("shaders"), &mut files);
+    files.sort();
+    for f in &files {
+        for (i, line) in std::fs::read_to_string(f).unwrap().lines().enumerate() {
+            let Some(at) = line.find("//") else { continue };
+            if let Some(why) = measured_figure(&line[at..]) {
+                let rel = f.strip_prefix(root()).unwrap().display();
+                found.push(format!("{rel}:{}: {why}: {}", i + 1, line.trim()));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "measured figures in comments (move them to docs/src/performance.md or \
+         benches/results and keep the reason):\n{}",
+        found.join("\n")
+    );
+}
+
+/// What `stepp bench --json` writes makes the tables as it is: the fixture is a real run's
+/// file (`stepp bench --seeded-weights --backends wgpu,onnx --sizes 224 --precision f32
+/// --frames 2 --batch-sizes 0`, debug build on a loaded 2-core machine: a format, not a
+/// figure anyone reads), dropped into a copy's benches/results and named by markers.
+#[test]
+fn a_stepp_bench_json_makes_the_tables_as_it_is() {
+    let copy = std::env::temp_dir().join(format!("stepp-docs-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&copy);
+    for dir in ["docs/src", "benches/results", "scripts"] {
+        std::fs::create_dir_all(copy.join(dir)).unwrap();
+    }
+    std::fs::copy(
+        root().join("scripts/bench_tables.py"),
+        copy.join("scripts/bench_tables.py"),
+    )
+    .unwrap();
+    let run = "benches/results/run.json";
+    std::fs::copy(
+        root().join("tests/fixtures/bench/stepp-bench-224-f32.json"),
+        copy.join(run),
+    )
+    .unwrap();
+    let chapter = copy.join("docs/src/t.md");
+    let kinds = ["backbone", "kernels", "slic", "adaptation", "cpu-only"];
+    let text: String = kinds
+        .iter()
+        .map(|k| format!("<!-- bench-table {k} {run} -->\n<!-- /bench-table -->\n\n"))
+        .collect();
+    std::fs::write(&chapter, text).unwrap();
+    let (rc, out, err) = bench_tables(&copy, &[]);
+    assert_eq!(rc, 0, "{out}{err}");
+    let tables = std::fs::read_to_string(&chapter).unwrap();
+    for row in [
+        "| wgpu | 224 | f32 | 3260 | 3.8 | 122% | 3321 | 20.78x | 0.39 | 0.22 |",
+        "| onnx | 224 | f32 | 160 | 76.6 |  | 181 | 1.13x | 2.80 | 2.80 |",
+        "| matmul, outer product, B as K x N, 12x16 per invocation (the best) | 3.1 |",
+        "| attention, flash (online softmax) | 2.9 (93% of the best matmul) |",
+        "| native, host (2 threads) | 17.3 ms |",
+        "| 224 | 5241.5 / 4658.6 ms (1.13x) | 6036.6 / 4922.8 ms (1.23x) | 0, 0, 50 |",
+        "| 224 | 252.3 | 229.2 | 0.909x | 1.554x | 3.9 | 16.4 |",
+    ] {
+        assert!(tables.contains(row), "{row}\nnot in:\n{tables}");
+    }
+    assert_eq!(bench_tables(&copy, &["--check"]).0, 0);
+    std::fs::remove_dir_all(&copy).unwrap();
 }
