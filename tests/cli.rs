@@ -711,7 +711,15 @@ fn run_takes_several_cameras_paired_in_order() {
     }
     assert!(!topics.iter().any(|x| x == "/stepp/cost"), "{topics:?}");
     std::fs::remove_file(&out).unwrap();
-    let refusals: [(&[&str], &str); 4] = [
+    let refusals: [(&[&str], &str); 6] = [
+        (
+            &[&two[..], &["--camera-weight", "2", "--camera-weight", "1"]].concat(),
+            "--camera-weight shares the engine under --realtime",
+        ),
+        (
+            &[&two[..2], &two[..]].concat(),
+            "--image-topic /camera/image_raw is given twice",
+        ),
         (&two[..6], "1 --depth-topic for 2 --image-topic"),
         (
             &[&two[..], &["--camera-name", "a", "--camera-name", "a"]].concat(),

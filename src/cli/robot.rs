@@ -88,6 +88,11 @@ impl RunArgs {
             None => RunConfig::default(),
         };
         let cams = RunCameras::new(&walk, &depth_topic, &depth_camera, &camera_name)?;
+        if !camera_weight.is_empty() && !realtime {
+            return Err(stepp::Error::Config(
+                "--camera-weight shares the engine under --realtime; without it every frame of every camera is processed".into(),
+            ));
+        }
         let (engine, start) = super::adapt::engine(&m, &adapt, adapter)?;
         let mut walks = vec![];
         for o in &cams.walks {
@@ -166,6 +171,13 @@ impl RunCameras {
         names: &[String],
     ) -> Result<RunCameras> {
         let n = walk.image_topic.len().max(1);
+        for (i, t) in walk.image_topic.iter().enumerate() {
+            if walk.image_topic[..i].contains(t) {
+                return Err(stepp::Error::Config(format!(
+                    "--image-topic {t} is given twice: each camera once"
+                )));
+            }
+        }
         let one_camera = [
             ("--extrinsic", walk.extrinsic.is_some()),
             ("--intrinsics", walk.intrinsics.is_some()),
