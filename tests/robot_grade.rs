@@ -1148,3 +1148,152 @@ fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame
         "{log}"
     );
 }
+
+/// One node, two cameras (a walk over flat ground with a front and a backward-looking
+/// camera, `stepp synth --rear-camera`, played by `stepp play`): each camera's clouds on
+/// `~/<name>/cloud` lie on the ground on its own side of the robot (in the base frame at
+/// the cloud's stamp, from the walk's odometry), neither camera is starved, the one
+/// `~/costmap` holds cells only the rear camera saw (behind the walk's start) beside the
+/// front camera's, the status line and `/diagnostics` speak per camera, and nothing is
+/// published on the single-camera names.
+#[test]
+fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
+    if !in_loopback_namespace("one_node_serves_a_front_and_a_rear_camera_into_one_costmap") {
+        return;
+    }
+    use stepp::data::messages::DiagnosticArray;
+    use stepp::robot::costmap::{Grid, OCCUPANCY_GRID_SCHEMA};
+    use stepp::robot::writer::{COSTMAP_TOPIC, POINTCLOUD2_SCHEMA};
+    let d = scratch("twocams");
+    let f = tiny_walk_with(&d, 16, &["--rear-camera", "--flat"]);
+    let front_walk = stepp::data::walk::Walk::open(
+        Path::new(&f.walk),
+        &stepp::data::walk::WalkOptions {
+            image_topic: Some("/camera/image_raw".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let dom = domain(31);
+    let net = Network::join(NetworkOptions {
+        domain_id: dom.parse().unwrap(),
+        localhost_only: true,
+        node_name: "stepp_test".into(),
+        namespace: "/".into(),
+        ..Default::default()
+    })
+    .unwrap();
+    let reader = |t: &str, schema: &str, qos: Qos| net.reader(t, schema, qos).unwrap();
+    let cloud_of = [
+        reader(
+            "/stepp/front/cloud",
+            POINTCLOUD2_SCHEMA,
+            Qos::Reliable(1000),
+        ),
+        reader("/stepp/rear/cloud", POINTCLOUD2_SCHEMA, Qos::Reliable(1000)),
+    ];
+    let single = reader(CLOUD_TOPIC, POINTCLOUD2_SCHEMA, Qos::Reliable(10));
+    let costmaps = reader(COSTMAP_TOPIC, OCCUPANCY_GRID_SCHEMA, Qos::Reliable(1000));
+    let diags = reader("/diagnostics", DiagnosticArray::SCHEMA, Qos::Reliable(100));
+    let mut args = vec!["node".to_string()];
+    args.extend(model_args(&f));
+    args.extend(
+        [
+            "--image-topic",
+            "/camera/image_raw",
+            "--image-topic",
+            "/rear/image_raw",
+            "--depth-topic",
+            "/camera/depth/image_raw",
+            "--depth-topic",
+            "/rear/depth/image_raw",
+            "--camera-name",
+            "front",
+            "--camera-name",
+            "rear",
+            "--odom-topic",
+            "/odom",
+            "--status-s",
+            "1",
+        ]
+        .map(String::from),
+    );
+    let mut node = Proc::start(&strs(&args), &dom);
+    assert!(
+        node.wait_for_line("stepp node", Duration::from_secs(30)),
+        "{}",
+        node.stderr()
+    );
+    let mut play = Proc::start(
+        &["play", f.walk.as_str(), "--rate", "0.5", "--delay-s", "1.5"],
+        &dom,
+    );
+    let (ps, plog) = play.wait(Duration::from_secs(60), "stepp play");
+    assert!(ps.success(), "{plog}");
+    // what the engine still has in hand, then the last status line
+    std::thread::sleep(Duration::from_secs(3));
+    // the front camera's remembered terrain slides behind the base as the robot walks on,
+    // until the rear camera's view (from 1.9 m behind) takes it over: its points lie ahead
+    // on average and never behind that; the rear's always behind
+    let mut counts = [0usize; 2];
+    let mut mean_x = [0.0f64; 2];
+    for (side, r) in cloud_of.iter().enumerate() {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for m in take_all(r, "cloud").unwrap() {
+            let t = cloud_stamp(&m.data);
+            let base = front_walk.trajectory.at(t).unwrap().inverse();
+            let pts = decode_pointcloud2(&m.data).unwrap();
+            counts[side] += !pts.is_empty() as usize;
+            for p in pts {
+                let q = base.apply(glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let own_side = match side {
+                    0 => q.x > -2.0,
+                    _ => q.x < -1.0,
+                };
+                assert!(
+                    q.z.abs() < 0.1 && own_side,
+                    "camera {side}: {q} (base frame) off the ground or on the other side"
+                );
+                sum += q.x;
+                n += 1;
+            }
+        }
+        mean_x[side] = sum / n.max(1) as f64;
+    }
+    assert!(mean_x[0] > 1.0 && mean_x[1] < -1.0, "{mean_x:?}");
+    let log = node.stderr();
+    assert!(
+        counts[0] > 0 && counts[1] > 0,
+        "a camera was starved: {counts:?}\n{log}"
+    );
+    assert!(take_all(&single, CLOUD_TOPIC).unwrap().is_empty());
+    let both = take_all(&costmaps, COSTMAP_TOPIC)
+        .unwrap()
+        .iter()
+        .filter(|m| {
+            let (g, _) = Grid::decode(&m.data, "costmap").unwrap();
+            let xs: Vec<f64> = (0..g.width * g.height)
+                .filter(|&k| g.data[k as usize] >= 0)
+                .map(|k| g.centre(k % g.width, k / g.width).0)
+                .collect();
+            xs.iter().any(|&x| x < -1.0) && xs.iter().any(|&x| x > 2.0)
+        })
+        .count();
+    assert!(both > 0, "no costmap holds both cameras' terrain\n{log}");
+    assert!(log.contains("cameras: front in"), "{log}");
+    let named: Vec<String> = take_all(&diags, "/diagnostics")
+        .unwrap()
+        .iter()
+        .flat_map(|m| {
+            let mut r = stepp::data::cdr::CdrReader::new(&m.data, "diag").unwrap();
+            DiagnosticArray::decode(&mut r).unwrap().status
+        })
+        .map(|s| s.name)
+        .collect();
+    for want in ["stepp: camera front", "stepp: camera rear"] {
+        assert!(named.iter().any(|n| n == want), "{want}: {named:?}");
+    }
+    node.terminate();
+    let (s, out) = node.wait(Duration::from_secs(10), "stepp node after SIGTERM");
+    assert!(s.success(), "{out}");
+}

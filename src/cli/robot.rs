@@ -290,13 +290,24 @@ impl Ros2Args {
 pub struct NodeArgs {
     #[command(flatten)]
     pub m: ModelArgs,
-    /// Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage).
-    #[arg(long)]
-    pub image_topic: String,
+    /// Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage);
+    /// repeated (or comma-separated; as a parameter a string array) for several cameras,
+    /// one engine serving them all.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub image_topic: Vec<String>,
     /// Depth image (16UC1 mm or 32FC1 m): aligned to the camera (its frame), or a camera
-    /// of its own, reprojected into it.
-    #[arg(long)]
-    pub depth_topic: String,
+    /// of its own, reprojected into it; one per --image-topic, paired in order.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub depth_topic: Vec<String>,
+    /// A camera's name, one per --image-topic (default: the image topic's first segment);
+    /// with several cameras its outputs are ~/<name>/cost, ~/<name>/cloud,
+    /// ~/<name>/overlay and ~/<name>/camera_info.
+    #[arg(long, value_delimiter = ',')]
+    pub camera_name: Vec<String>,
+    /// With several cameras: each camera's share of the engine, one per --image-topic
+    /// (integers >= 1; default all 1: round-robin over each camera's newest frame).
+    #[arg(long, value_delimiter = ',')]
+    pub camera_weight: Vec<u32>,
     #[command(flatten)]
     pub depth_camera: DepthCameraArgs,
     /// CameraInfo (default: camera_info beside the image topic, image_transport's way).
@@ -426,11 +437,12 @@ impl NodeArgs {
             _ => None,
         };
         let setup = self.ros_setup(&engine, &net, ros, adapt.is_some())?;
+        let (first, more, names) = self.cameras()?;
         let opts = NodeOptions {
             camera_info_topic: self
                 .camera_info_topic
                 .clone()
-                .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.image_topic)),
+                .unwrap_or_else(|| NodeOptions::camera_info_beside(&first.image_topic)),
             cost_topic: self.cost_topic,
             cloud_topic: self.cloud_topic,
             costmap_topic: self.costmap_topic,
@@ -445,7 +457,7 @@ impl NodeArgs {
                 .depth_camera
                 .depth_camera_info_topic
                 .clone()
-                .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.depth_topic)),
+                .unwrap_or_else(|| NodeOptions::camera_info_beside(&first.depth_topic)),
             depth_intrinsics: self.depth_camera.intrinsics()?,
             extrinsic: walk.extrinsic,
             max_frames: self.frames,
@@ -455,7 +467,10 @@ impl NodeArgs {
             adapt,
             map_frame: self.map_frame.clone(),
             ros: Some(setup),
-            ..NodeOptions::with_topics(&self.image_topic, &self.depth_topic, &self.odom_topic)
+            more_cameras: more,
+            camera_names: names,
+            camera_weights: self.camera_weight.clone(),
+            ..NodeOptions::with_topics(&first.image_topic, &first.depth_topic, &self.odom_topic)
         };
         let s = run_node(engine, run_cfg, net, opts, stop, &|line: &str| {
             eprintln!("{line}")
@@ -513,6 +528,67 @@ impl NodeArgs {
 }
 
 impl NodeArgs {
+    /// The cameras from the flags: the first, the others, every name. Flags that describe
+    /// one camera are refused with several.
+    fn cameras(
+        &self,
+    ) -> Result<(
+        stepp::robot::live::NodeCamera,
+        Vec<stepp::robot::live::NodeCamera>,
+        Vec<String>,
+    )> {
+        let n = self.image_topic.len();
+        if self.depth_topic.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for {n} --image-topic: give each camera its depth, in the same order",
+                self.depth_topic.len()
+            )));
+        }
+        let one_camera = [
+            ("--camera-info-topic", self.camera_info_topic.is_some()),
+            ("--extrinsic", self.extrinsic.is_some()),
+            ("--intrinsics", self.intrinsics.is_some()),
+            (
+                "--depth-camera-info-topic",
+                self.depth_camera.depth_camera_info_topic.is_some(),
+            ),
+            (
+                "--depth-intrinsics",
+                self.depth_camera.depth_intrinsics.is_some(),
+            ),
+            ("--foxglove", self.foxglove.is_some()),
+        ];
+        for (flag, given) in one_camera {
+            if given && n > 1 {
+                return Err(stepp::Error::Config(format!(
+                    "{flag} describes one camera: with several cameras each one's comes from TF and the CameraInfo beside its image or depth topic"
+                )));
+            }
+        }
+        for (i, t) in self.image_topic.iter().enumerate() {
+            if self.image_topic[..i].contains(t) {
+                return Err(stepp::Error::Config(format!(
+                    "--image-topic {t} is given twice: each camera once"
+                )));
+            }
+        }
+        let names = stepp::robot::cameras::camera_names(&self.image_topic, &self.camera_name)?;
+        stepp::robot::cameras::weights(&self.camera_weight, n)?;
+        let mut cams: Vec<stepp::robot::live::NodeCamera> = self
+            .image_topic
+            .iter()
+            .zip(&self.depth_topic)
+            .map(|(image, depth)| stepp::robot::live::NodeCamera {
+                image_topic: image.clone(),
+                depth_topic: depth.clone(),
+                camera_info_topic: NodeOptions::camera_info_beside(image),
+                depth_camera_info_topic: NodeOptions::camera_info_beside(depth),
+            })
+            .collect();
+        let first = cams.remove(0);
+        Ok((first, cams, names))
+    }
+
     /// The node's parameters and reporting: the resolved parameters with the threshold's
     /// value filled in, the live settings, `/rosout`'s level (`--log-level [logger:=]level`,
     /// the logger being rcl's name for the node).

@@ -48,6 +48,11 @@ fn type_of(a: &clap::Arg) -> u8 {
         TypeId::of::<i64>(),
         TypeId::of::<i32>(),
     ];
+    let several = matches!(a.get_action(), ArgAction::Append);
+    if several {
+        // a flag given once per camera: a list parameter (one value: one camera)
+        return if ints.iter().any(|i| t == *i) { 7 } else { 9 };
+    }
     if ints.iter().any(|i| t == *i) {
         2
     } else if t == TypeId::of::<f64>() || t == TypeId::of::<f32>() {
@@ -116,6 +121,9 @@ pub fn merge(
             )));
         };
         match typed {
+            // a list: its flag once per value
+            Value::StringArray(v) => out.extend(v.iter().map(|x| format!("--{}={x}", s.long))),
+            Value::IntegerArray(v) => out.extend(v.iter().map(|x| format!("--{}={x}", s.long))),
             Value::Bool(true) => out.push(format!("--{}", s.long)),
             // false is the flags' default (and a flag cannot be given as false)
             Value::Bool(false) => {}
@@ -138,8 +146,24 @@ pub fn declared(node: &clap::ArgMatches, specs: &[ParamSpec]) -> Vec<Declared> {
             let raw: Option<Vec<String>> = node
                 .get_raw(&s.id)
                 .map(|vs| vs.map(|v| v.to_string_lossy().into_owned()).collect());
+            let list = raw.as_ref().map(|v| {
+                v.iter()
+                    .flat_map(|x| x.split(','))
+                    .map(str::to_string)
+                    .collect::<Vec<String>>()
+            });
             let text = raw.map(|v| v.join(" "));
             let value = match (s.ty, text) {
+                (9, Some(_)) => Value::StringArray(list.unwrap_or_default()),
+                (7, Some(t)) => match list
+                    .unwrap_or_default()
+                    .iter()
+                    .map(|x| x.parse())
+                    .collect::<std::result::Result<Vec<i64>, _>>()
+                {
+                    Ok(v) => Value::IntegerArray(v),
+                    Err(_) => Value::String(t),
+                },
                 (1, _) => Value::Bool(node.get_flag(&s.id)),
                 (_, None) => Value::NotSet,
                 (2, Some(t)) => t.parse().map_or(Value::String(t), Value::Integer),
@@ -173,6 +197,17 @@ fn yaml_value(v: &Value) -> String {
         Value::Double(d) if d.is_finite() && d.fract() == 0.0 => format!("{d:.1}"),
         Value::Double(d) => d.to_string(),
         Value::String(s) => quote(s),
+        Value::StringArray(v) => format!(
+            "[{}]",
+            v.iter().map(|x| quote(x)).collect::<Vec<_>>().join(", ")
+        ),
+        Value::IntegerArray(v) => format!(
+            "[{}]",
+            v.iter()
+                .map(|x| x.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
         other => quote(&other.as_flag_text().unwrap_or_default()),
     }
 }

@@ -18,11 +18,13 @@ use std::time::{Duration, Instant};
 use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 
 use super::adapt::{AdaptConfig, AdaptStatus, Adaptation};
+use super::cameras::CameraQueue;
 use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, RunConfig, percentile};
 use super::queue::FrameQueue;
+pub use super::ros::diagnostics::CameraCounts;
 use super::ros::diagnostics::Snapshot;
 use super::ros::names::private;
 use super::ros::node::{RosNode, RosSetup, camera_info, in_output_frame};
@@ -83,6 +85,23 @@ pub struct NodeOptions {
     pub map_frame: Option<String>,
     /// The node's parameters and reporting (None: its live settings' values only).
     pub ros: Option<RosSetup>,
+    /// Cameras after the first (whose topics are the fields above), served by the one
+    /// engine: each its own pairing and placing, outputs `~/<name>/cost` and so on.
+    pub more_cameras: Vec<NodeCamera>,
+    /// Every camera's name, the first's first (`cameras::camera_names`); used with several
+    /// cameras only (one keeps today's output names).
+    pub camera_names: Vec<String>,
+    /// Each camera's share of the engine (`cameras::Turns`; empty: all 1).
+    pub camera_weights: Vec<u32>,
+}
+
+/// One more camera's inputs.
+#[derive(Clone, Debug)]
+pub struct NodeCamera {
+    pub image_topic: String,
+    pub depth_topic: String,
+    pub camera_info_topic: String,
+    pub depth_camera_info_topic: String,
 }
 
 /// What the node adapts with: the settings, the model the engine runs at the start
@@ -149,6 +168,44 @@ impl NodeOptions {
             adapt: None,
             map_frame: None,
             ros: None,
+            more_cameras: vec![],
+            camera_names: vec![],
+            camera_weights: vec![],
+        }
+    }
+
+    /// Whether several cameras share the node.
+    pub fn several(&self) -> bool {
+        !self.more_cameras.is_empty()
+    }
+
+    /// Every camera's inputs, the first's first.
+    pub fn cameras(&self) -> Vec<NodeCamera> {
+        let first = NodeCamera {
+            image_topic: self.image_topic.clone(),
+            depth_topic: self.depth_topic.clone(),
+            camera_info_topic: self.camera_info_topic.clone(),
+            depth_camera_info_topic: self.depth_camera_info_topic.clone(),
+        };
+        std::iter::once(first)
+            .chain(self.more_cameras.iter().cloned())
+            .collect()
+    }
+
+    /// Camera `i`'s name (with one camera: the image topic's first segment).
+    pub fn camera_name(&self, i: usize) -> String {
+        match self.camera_names.get(i) {
+            Some(n) => n.clone(),
+            None => super::cameras::default_name(&self.cameras()[i].image_topic),
+        }
+    }
+
+    /// Camera `i`'s output `leaf` (cost, cloud, overlay): `given` with one camera,
+    /// `~/<name>/<leaf>` with several.
+    fn camera_output(&self, i: usize, leaf: &str, given: &str) -> String {
+        match self.several() {
+            false => given.to_string(),
+            true => super::ros::names::camera_private(&self.camera_name(i), leaf),
         }
     }
 
@@ -156,16 +213,18 @@ impl NodeOptions {
         image_schema(&self.image_topic)
     }
 
-    fn world(&self, tolerance_ns: u64) -> WorldOptions {
+    /// Camera `i`'s world.
+    fn world(&self, i: usize, tolerance_ns: u64) -> WorldOptions {
+        let c = &self.cameras()[i];
         WorldOptions {
-            image_topic: self.image_topic.clone(),
-            depth_topic: self.depth_topic.clone(),
-            camera_info_topic: self.camera_info_topic.clone(),
+            image_topic: c.image_topic.clone(),
+            depth_topic: c.depth_topic.clone(),
+            camera_info_topic: c.camera_info_topic.clone(),
             odom_topic: self.odom_topic.clone(),
-            image_schema: self.image_schema(),
+            image_schema: image_schema(&c.image_topic),
             odom_schema: Odometry::SCHEMA,
             intrinsics: self.intrinsics.clone(),
-            depth_camera_info_topic: self.depth_camera_info_topic.clone(),
+            depth_camera_info_topic: c.depth_camera_info_topic.clone(),
             depth_intrinsics: self.depth_intrinsics.clone(),
             extrinsic: self.extrinsic,
             tolerance_ns,
@@ -212,6 +271,8 @@ pub struct NodeSummary {
     /// Online adaptation's state at the end, and where its model was saved.
     pub adapt: Option<AdaptStatus>,
     pub saved_model: Option<std::path::PathBuf>,
+    /// Per camera, with several cameras (empty with one).
+    pub cameras: Vec<CameraCounts>,
 }
 
 impl NodeSummary {
@@ -221,91 +282,94 @@ impl NodeSummary {
     }
 }
 
-/// The node's outputs on the network.
+/// The node's outputs on the network: per camera its cost, overlay, cloud and CameraInfo,
+/// and one costmap, grid map and (adapting) `~/adapt`.
 struct Outputs {
-    cost: RawWriter,
-    cloud: RawWriter,
-    costmap: RawWriter,
-    grid_map: RawWriter,
-    overlay: Option<RawWriter>,
-    adapt: Option<RawWriter>,
-    camera_info: RawWriter,
-    /// cost, overlay, cloud, costmap, grid_map, adapt, camera_info
-    topics: [String; 7],
-    /// Messages dropped because a reader left the writer's window unacknowledged, by
-    /// topic (in `topics`' order).
-    undelivered: [std::sync::atomic::AtomicUsize; 7],
+    /// (topic as on the network, writer, messages a stalled subscriber's full window
+    /// dropped).
+    writers: Vec<(String, RawWriter, std::sync::atomic::AtomicUsize)>,
+    /// Per camera: its cost, overlay, cloud and camera_info writers (indices).
+    cameras: Vec<[usize; 4]>,
+    costmap: usize,
+    grid_map: usize,
+    adapt: Option<usize>,
 }
 
 impl Outputs {
     fn open(net: &Network, opts: &NodeOptions) -> Result<Outputs> {
+        let mut writers = vec![];
+        let mut add = |topic: &str, schema: &str, qos: Qos| -> Result<usize> {
+            let w = net.writer(topic, schema, qos)?;
+            writers.push((net.resolve(topic)?, w, Default::default()));
+            Ok(writers.len() - 1)
+        };
+        let mut cameras = vec![];
+        for i in 0..opts.cameras().len() {
+            let cost = opts.camera_output(i, "cost", &opts.cost_topic);
+            cameras.push([
+                add(&cost, Image::SCHEMA, Qos::Reliable(10))?,
+                // always there: `overlay` can be switched on while the node runs
+                add(
+                    &opts.camera_output(i, "overlay", &opts.overlay_topic),
+                    CompressedImage::SCHEMA,
+                    Qos::Reliable(10),
+                )?,
+                add(
+                    &opts.camera_output(i, "cloud", &opts.cloud_topic),
+                    POINTCLOUD2_SCHEMA,
+                    Qos::Reliable(10),
+                )?,
+                // beside the cost image (image_transport's convention), same stamp
+                add(
+                    &camera_info_beside(&cost),
+                    CameraInfo::SCHEMA,
+                    Qos::Reliable(10),
+                )?,
+            ]);
+        }
         Ok(Outputs {
-            cost: net.writer(&opts.cost_topic, Image::SCHEMA, Qos::Reliable(10))?,
-            cloud: net.writer(&opts.cloud_topic, POINTCLOUD2_SCHEMA, Qos::Reliable(10))?,
+            cameras,
             // planners read maps latched, as Nav2's StaticLayer does: the newest at once
-            costmap: net.writer(&opts.costmap_topic, OCCUPANCY_GRID_SCHEMA, Qos::LatestMap)?,
-            grid_map: net.writer(&opts.grid_map_topic, GRID_MAP_SCHEMA, Qos::LatestMap)?,
-            // always there: `overlay` can be switched on while the node runs
-            overlay: Some(net.writer(
-                &opts.overlay_topic,
-                CompressedImage::SCHEMA,
-                Qos::Reliable(10),
-            )?),
+            costmap: add(&opts.costmap_topic, OCCUPANCY_GRID_SCHEMA, Qos::LatestMap)?,
+            grid_map: add(&opts.grid_map_topic, GRID_MAP_SCHEMA, Qos::LatestMap)?,
             // one message per frame, as the cost image it describes
             adapt: match opts.adapt {
-                Some(_) => Some(net.writer(
+                Some(_) => Some(add(
                     &private("adapt"),
                     DiagnosticArray::SCHEMA,
                     Qos::Reliable(10),
                 )?),
                 None => None,
             },
-            // beside the cost image (image_transport's convention), same stamp
-            camera_info: net.writer(
-                &camera_info_beside(&opts.cost_topic),
-                CameraInfo::SCHEMA,
-                Qos::Reliable(10),
-            )?,
-            topics: [
-                net.resolve(&opts.cost_topic)?,
-                net.resolve(&opts.overlay_topic)?,
-                net.resolve(&opts.cloud_topic)?,
-                net.resolve(&opts.costmap_topic)?,
-                net.resolve(&opts.grid_map_topic)?,
-                net.resolve(&private("adapt"))?,
-                net.resolve(&camera_info_beside(&opts.cost_topic))?,
-            ],
-            undelivered: Default::default(),
+            writers,
         })
     }
 
-    /// Every message of a frame; those a stalled subscriber's full window dropped are
-    /// counted by topic (and said once per topic).
-    fn publish(&self, m: FrameMessages) -> Result<()> {
-        let [
-            cost_t,
-            overlay_t,
-            cloud_t,
-            costmap_t,
-            grid_map_t,
-            adapt_t,
-            info_t,
-        ] = &self.topics;
+    /// Camera `camera`'s cost topic, as on the network.
+    fn cost_topic(&self, camera: usize) -> &str {
+        &self.writers[self.cameras[camera][0]].0
+    }
+
+    /// Every message of camera `camera`'s frame; those a stalled subscriber's full window
+    /// dropped are counted by topic (and said once per topic).
+    fn publish(&self, camera: usize, m: FrameMessages) -> Result<()> {
+        let [cost, overlay, cloud, info] = self.cameras[camera];
         let out = [
-            (Some(&self.camera_info), m.camera_info, info_t, 6),
-            (Some(&self.cost), Some(m.cost), cost_t, 0),
-            (self.overlay.as_ref(), m.overlay, overlay_t, 1),
-            (Some(&self.cloud), Some(m.cloud), cloud_t, 2),
-            (Some(&self.costmap), Some(m.costmap), costmap_t, 3),
-            (Some(&self.grid_map), Some(m.grid_map), grid_map_t, 4),
-            (self.adapt.as_ref(), m.adapt, adapt_t, 5),
+            (Some(info), m.camera_info),
+            (Some(cost), Some(m.cost)),
+            (Some(overlay), m.overlay),
+            (Some(cloud), Some(m.cloud)),
+            (Some(self.costmap), Some(m.costmap)),
+            (Some(self.grid_map), Some(m.grid_map)),
+            (self.adapt, m.adapt),
         ];
-        for (w, data, topic, i) in out {
-            let (Some(w), Some(data)) = (w, data) else {
+        for (i, data) in out {
+            let (Some(i), Some(data)) = (i, data) else {
                 continue;
             };
+            let (topic, w, undelivered) = &self.writers[i];
             if !publish(w, data, topic)? {
-                let n = self.undelivered[i].fetch_add(1, Ordering::Relaxed);
+                let n = undelivered.fetch_add(1, Ordering::Relaxed);
                 if n == 0 {
                     log::warn!(
                         "stepp node: a subscriber of {topic} left the writer's send window \
@@ -320,12 +384,59 @@ impl Outputs {
 
     /// Messages dropped because a subscriber's window was full, by topic.
     fn undelivered(&self) -> BTreeMap<String, usize> {
-        self.topics
+        self.writers
             .iter()
-            .zip(&self.undelivered)
-            .map(|(t, n)| (t.clone(), n.load(Ordering::Relaxed)))
+            .map(|(t, _, n)| (t.clone(), n.load(Ordering::Relaxed)))
             .filter(|(_, n)| *n > 0)
             .collect()
+    }
+}
+
+/// Between the sources and the engine: with one camera a `FrameQueue` of the node's
+/// depth; with several a slot per camera for its newest frame, served in turn.
+enum Frames {
+    One(FrameQueue<Placed>),
+    Several(CameraQueue<Placed>),
+}
+
+impl Frames {
+    fn offer(&self, camera: usize, p: Placed) {
+        match self {
+            Frames::One(q) => {
+                q.offer(p);
+            }
+            Frames::Several(q) => {
+                q.offer(camera, p);
+            }
+        }
+    }
+    fn take(&self) -> Option<Placed> {
+        match self {
+            Frames::One(q) => q.take(None),
+            Frames::Several(q) => q.take(None).map(|(_, p)| p),
+        }
+    }
+    fn stop(&self) {
+        match self {
+            Frames::One(q) => q.stop(),
+            Frames::Several(q) => q.stop(),
+        }
+    }
+    fn close(&self) {
+        match self {
+            Frames::One(q) => q.close(),
+            Frames::Several(q) => q.close(),
+        }
+    }
+    /// Frames dropped per camera.
+    fn dropped_per(&self) -> Vec<usize> {
+        match self {
+            Frames::One(q) => vec![q.dropped()],
+            Frames::Several(q) => q.dropped(),
+        }
+    }
+    fn dropped(&self) -> usize {
+        self.dropped_per().iter().sum()
     }
 }
 
@@ -354,6 +465,8 @@ struct Progress {
     outside_points: usize,
     /// Online adaptation's state after the latest frame.
     adapt: Option<AdaptStatus>,
+    /// Frames published per camera.
+    published_by: Vec<usize>,
 }
 
 impl Progress {
@@ -485,7 +598,7 @@ pub fn run_node(
     let say: &(dyn Fn(&str) + Sync) = &said;
     let view = start_view(&net, &opts, say)?;
     let mut poll = Poll::new().map_err(|e| Error::Network(format!("mio poll: {e}")))?;
-    for (i, (_, r)) in readers.iter_mut().enumerate() {
+    for (i, (_, _, r)) in readers.iter_mut().enumerate() {
         poll.registry()
             .register(r, Token(i), Interest::READABLE)
             .map_err(|e| Error::Network(format!("registering a reader: {e}")))?;
@@ -496,15 +609,28 @@ pub fn run_node(
             .map_err(|e| Error::Network(format!("registering the /clock reader: {e}")))?;
     }
     say(&announcement(&net, &opts));
-    let mut world = World::new(opts.world((config.tolerance_ms * 1e6) as u64));
-    world.map_frame = opts.map_frame.clone();
+    let tolerance_ns = (config.tolerance_ms * 1e6) as u64;
+    let mut worlds = vec![];
+    for i in 0..opts.cameras().len() {
+        let mut world = World::new(opts.world(i, tolerance_ns));
+        world.map_frame = opts.map_frame.clone();
+        worlds.push(Mutex::new(world));
+    }
+    let frames = match opts.several() {
+        false => Frames::One(FrameQueue::new(opts.queue_depth)),
+        true => Frames::Several(CameraQueue::new(super::cameras::weights(
+            &opts.camera_weights,
+            worlds.len(),
+        )?)),
+    };
     let node = Node {
-        world: Mutex::new(world),
-        frames: FrameQueue::new(opts.queue_depth),
+        worlds,
+        frames,
         // two encoded frames may wait for the publisher; older ones are dropped
         messages: FrameQueue::new(2),
         progress: Mutex::new(Progress {
             failures: [(); 3].map(|_| Failures::new(opts.failure_limit)),
+            published_by: vec![0; opts.cameras().len()],
             ..Default::default()
         }),
         done: AtomicBool::new(false),
@@ -547,7 +673,7 @@ pub fn run_node(
             // The pipeline needs the camera model (and, adapting, the camera's height
             // above the ground): it starts once CameraInfo (and TF) is known.
             let camera = match pipeline {
-                None => hold(&node.world).camera.clone(),
+                None => hold(&node.worlds[0]).camera.clone(),
                 Some(_) => None,
             };
             if let Some(cam) = camera
@@ -567,12 +693,15 @@ pub fn run_node(
                 pipeline = Some(p);
             }
             let now = node.clock.now_ns();
-            let placed = supervise::guard(|| hold(&node.world).place(now)).unwrap_or_else(|why| {
-                node.reader_failed(node.panicked(Worker::Reader, "placing frames", why));
-                vec![]
-            });
-            for p in placed {
-                node.frames.offer(p);
+            for (i, world) in node.worlds.iter().enumerate() {
+                let placed = supervise::guard(|| hold(world).place(now)).unwrap_or_else(|why| {
+                    node.reader_failed(node.panicked(Worker::Reader, "placing frames", why));
+                    vec![]
+                });
+                for mut p in placed {
+                    p.frame.camera_index = i;
+                    node.frames.offer(i, p);
+                }
             }
             lines.say(node, &gaps, say);
             if let Err(e) = node.check_workers(&workers, pipeline.as_deref()) {
@@ -606,9 +735,11 @@ pub fn run_node(
 /// threads, and what they count.
 struct Node {
     opts: NodeOptions,
-    world: Mutex<World>,
-    frames: FrameQueue<Placed>,
-    messages: FrameQueue<(FrameMessages, Instant)>,
+    /// Per camera: its pairing and placing (each fed the shared odometry and TF).
+    worlds: Vec<Mutex<World>>,
+    frames: Frames,
+    /// (camera, its frame's messages, when its image arrived)
+    messages: FrameQueue<(usize, FrameMessages, Instant)>,
     progress: Mutex<Progress>,
     /// Set when a thread ends the node (max_frames, a fatal failure).
     done: AtomicBool,
@@ -625,35 +756,45 @@ struct Node {
 
 impl Node {
     /// Every message waiting on every reader, into the world (and the camera to the view).
-    fn receive_all(&self, readers: &[(Input, RawReader)], gaps: &mut Gaps) {
+    fn receive_all(&self, readers: &[(usize, Input, RawReader)], gaps: &mut Gaps) {
         let now = self.clock.now_ns();
-        let mut world = hold(&self.world);
-        for (input, r) in readers {
-            match take_all(r, world.opts.topic(*input)) {
-                Ok(msgs) => {
-                    for m in &msgs {
-                        gaps.saw(*input, m.writer, m.sequence);
-                        if let (Some(v), Input::Image) = (&self.view, input) {
-                            v.camera(&m.data);
-                        }
-                        let received = supervise::guard(|| {
-                            supervise::point("reader");
-                            world.receive(*input, &m.data, now)
-                        });
-                        match received {
-                            Ok(r) => {
-                                hold(&self.progress).ok(Worker::Reader);
-                                if let Some(e) = r
-                                    && world.counts.bad_messages[input].0 == 1
-                                {
-                                    log::warn!("stepp node: skipping a bad message: {e}");
-                                }
+        for (camera, input, r) in readers {
+            let topic = hold(&self.worlds[*camera]).opts.topic(*input).to_string();
+            let msgs = match take_all(r, &topic) {
+                Ok(msgs) => msgs,
+                Err(e) => {
+                    log::warn!("stepp node: {e}");
+                    continue;
+                }
+            };
+            // odometry and TF go into every camera's world, the rest into its camera's
+            let shared = matches!(input, Input::Odometry | Input::Tf | Input::TfStatic);
+            for m in &msgs {
+                gaps.saw(*input, m.writer, m.sequence);
+                if let (Some(v), Input::Image, 0) = (&self.view, input, camera) {
+                    v.camera(&m.data);
+                }
+                for (i, world) in self.worlds.iter().enumerate() {
+                    if !shared && i != *camera {
+                        continue;
+                    }
+                    let mut world = hold(world);
+                    let received = supervise::guard(|| {
+                        supervise::point("reader");
+                        world.receive(*input, &m.data, now)
+                    });
+                    match received {
+                        Ok(r) => {
+                            hold(&self.progress).ok(Worker::Reader);
+                            if let Some(e) = r
+                                && world.counts.bad_messages[input].0 == 1
+                            {
+                                log::warn!("stepp node: skipping a bad message: {e}");
                             }
-                            Err(why) => self.reader_panicked(&world, *input, &m.data, why),
                         }
+                        Err(why) => self.reader_panicked(&world, *input, &m.data, why),
                     }
                 }
-                Err(e) => log::warn!("stepp node: {e}"),
             }
         }
     }
@@ -728,11 +869,13 @@ impl Node {
         {
             let t = sec as u64 * 1_000_000_000 + nsec as u64;
             let before = sim.swap(t, Ordering::Relaxed);
-            let mut world = hold(&self.world);
-            if before != super::world::UNKNOWN_TIME
-                && t.saturating_add(world.opts.tolerance_ns) < before
-            {
-                world.jumped_back(before - t, CLOCK_TOPIC, t);
+            for world in &self.worlds {
+                let mut world = hold(world);
+                if before != super::world::UNKNOWN_TIME
+                    && t.saturating_add(world.opts.tolerance_ns) < before
+                {
+                    world.jumped_back(before - t, CLOCK_TOPIC, t);
+                }
             }
         }
     }
@@ -742,13 +885,14 @@ impl Node {
     /// counted and skipped, and so is one that panicked (supervised: said once, with the
     /// frame).
     fn engine_thread(&self, pipeline: &Pipeline) {
-        while let Some(p) = self.frames.take(None) {
+        while let Some(p) = self.frames.take() {
             let encoded = supervise::guard(|| {
                 supervise::point("engine");
                 self.encode_frame(pipeline, &p)
             })
             .unwrap_or_else(|why| {
-                let unit = message(&self.on_network(&self.opts.image_topic), p.header.stamp_ns);
+                let image = &self.opts.cameras()[p.frame.camera_index].image_topic;
+                let unit = message(&self.on_network(image), p.header.stamp_ns);
                 Err(self.panicked(Worker::Engine, &unit, why))
             });
             match encoded {
@@ -758,7 +902,7 @@ impl Node {
                     progress.outside_points = pipeline.outside_points();
                     progress.adapt = adapt;
                     drop(progress);
-                    self.messages.offer((m, p.arrived));
+                    self.messages.offer((p.frame.camera_index, m, p.arrived));
                 }
                 Err(e) => {
                     if hold(&self.progress).failed(Worker::Engine, "processing the frame failed", e)
@@ -790,7 +934,14 @@ impl Node {
         let (frame, map_t_odom) = &p.output_frame;
         let base = f.base_pose.translation;
         let (cloud, base) = in_output_frame(cloud, base, map_t_odom.as_ref());
-        let grid = Grid::from_points(&cloud, base, &pipeline.config.costmap);
+        // one costmap from every camera's terrain
+        let grid = match self.opts.several() {
+            true => {
+                let (all, _) = in_output_frame(pipeline.fused_points(), base, map_t_odom.as_ref());
+                Grid::from_points(&all, base, &pipeline.config.costmap)
+            }
+            false => Grid::from_points(&cloud, base, &pipeline.config.costmap),
+        };
         let mut m = FrameMessages::encode(
             h,
             frame,
@@ -838,21 +989,64 @@ impl Node {
 
     /// The counters `/diagnostics` reports, now.
     fn snapshot(&self, gaps: &Gaps) -> Snapshot {
-        let world = hold(&self.world);
+        let merged = self.merged();
+        let cameras = self.per_camera();
+        let world = hold(&self.worlds[0]);
         let p = hold(&self.progress);
         let topic = |i: Input| self.on_network(world.opts.topic(i));
         Snapshot {
             inputs: gaps.taken.iter().map(|(i, n)| (topic(*i), *n)).collect(),
-            images_in: world.counts.images_in,
+            images_in: merged.images_in,
             published: p.published,
             dropped: self.frames.dropped(),
             lost_in_dds: gaps.lost,
-            skipped: world.counts.skipped.clone(),
+            skipped: merged.skipped,
             failed: p.reasons(),
             latencies_ms: p.latencies_ms.iter().copied().collect(),
             adapt: p.adapt.clone(),
             adapt_on: self.ros.live.adapt(),
+            cameras,
         }
+    }
+
+    /// Every camera's world's counts together (the shared inputs' bad messages once).
+    fn merged(&self) -> Merged {
+        let mut m = Merged::default();
+        for w in &self.worlds {
+            let w = hold(w);
+            m.images_in += w.counts.images_in;
+            m.unpaired += w.unpaired();
+            for (reason, (n, detail)) in &w.counts.skipped.0 {
+                let e = m.skipped.0.entry(reason).or_default();
+                e.0 += n;
+                e.1.clone_from(detail);
+            }
+            for (i, (n, e)) in &w.counts.bad_messages {
+                let b = m.bad.entry(w.opts.topic(*i).to_string()).or_default();
+                if *n > b.0 {
+                    *b = (*n, e.clone());
+                }
+            }
+            m.time_jumps = m.time_jumps.max(w.counts.time_jumps);
+        }
+        m
+    }
+
+    /// Per camera, with several (empty with one).
+    fn per_camera(&self) -> Vec<CameraCounts> {
+        if !self.opts.several() {
+            return vec![];
+        }
+        let dropped = self.frames.dropped_per();
+        let published = hold(&self.progress).published_by.clone();
+        (0..self.worlds.len())
+            .map(|i| CameraCounts {
+                name: self.opts.camera_name(i),
+                images_in: hold(&self.worlds[i]).counts.images_in,
+                published: published[i],
+                dropped: dropped[i],
+            })
+            .collect()
     }
 
     /// The adaptation's settings once they can be had: Some(None) without `--adapt`;
@@ -870,7 +1064,7 @@ impl Node {
         let Some(ground) = &a.ground_frame else {
             return Some(Some(a.config.clone()));
         };
-        let world = hold(&self.world);
+        let world = hold(&self.worlds[0]);
         let image = world.image_frame()?.to_string();
         let t = world.newest(Input::Image)?;
         match world.lookup(ground, &image, t) {
@@ -906,17 +1100,17 @@ impl Node {
     /// The publisher's thread: each encoded frame onto the network (and the live view). A
     /// reliable subscriber that stops acknowledging can hold this thread, never the engine.
     fn publisher_thread(&self) {
-        while let Some((m, arrived)) = self.messages.take(None) {
+        while let Some((camera, m, arrived)) = self.messages.take(None) {
             let stamp = m.stamp_ns;
             let r = supervise::guard(|| {
                 supervise::point("publisher");
-                if let Some(v) = &self.view {
+                if let (Some(v), 0) = (&self.view, camera) {
                     v.frame(&m);
                 }
-                self.outputs.publish(m)
+                self.outputs.publish(camera, m)
             })
             .unwrap_or_else(|why| {
-                let unit = message(&self.on_network(&self.opts.cost_topic), stamp);
+                let unit = message(self.outputs.cost_topic(camera), stamp);
                 Err(self.panicked(Worker::Publisher, &unit, why))
             });
             let mut p = hold(&self.progress);
@@ -924,6 +1118,7 @@ impl Node {
                 Ok(()) => {
                     p.ok(Worker::Publisher);
                     p.published(arrived.elapsed().as_secs_f64() * 1e3);
+                    p.published_by[camera] += 1;
                     self.opts.max_frames.is_some_and(|n| p.published >= n)
                 }
                 Err(e) => p.failed(Worker::Publisher, "publishing the frame failed", e),
@@ -939,10 +1134,12 @@ impl Node {
     }
 
     fn summary(&self, gaps: &Gaps, pipeline: Option<&Pipeline>) -> NodeSummary {
-        let world = hold(&self.world);
+        let merged = self.merged();
+        let cameras = self.per_camera();
+        let world = hold(&self.worlds[0]);
         let p = hold(&self.progress);
-        let mut skipped = world.counts.skipped.clone();
-        let unpaired = world.unpaired();
+        let mut skipped = merged.skipped;
+        let unpaired = merged.unpaired;
         if unpaired > 0 {
             let e = skipped
                 .0
@@ -951,7 +1148,7 @@ impl Node {
             e.0 += unpaired;
         }
         NodeSummary {
-            images_in: world.counts.images_in,
+            images_in: merged.images_in,
             published: p.published,
             dropped: self.frames.dropped(),
             lost_in_dds: gaps.lost,
@@ -964,20 +1161,26 @@ impl Node {
             undelivered: self.outputs.undelivered(),
             skipped,
             failed: p.reasons(),
-            bad_messages: world
-                .counts
-                .bad_messages
-                .iter()
-                .map(|(i, v)| (world.opts.topic(*i).to_string(), v.clone()))
-                .collect(),
-            time_jumps: world.counts.time_jumps,
+            bad_messages: merged.bad,
+            time_jumps: merged.time_jumps,
             nonfinite_points: pipeline.map_or(0, Pipeline::nonfinite_points),
             outside_points: pipeline.map_or(0, Pipeline::outside_points),
             latencies_ms: p.latencies_ms.iter().copied().collect(),
             adapt: None,
             saved_model: None,
+            cameras,
         }
     }
+}
+
+/// The cameras' worlds' counts together.
+#[derive(Default)]
+struct Merged {
+    images_in: usize,
+    unpaired: usize,
+    skipped: Reasons,
+    bad: BTreeMap<String, (usize, String)>,
+    time_jumps: usize,
 }
 
 /// A message, as a panic's line names it.
@@ -989,46 +1192,50 @@ fn message(topic: &str, stamp_ns: u64) -> String {
 }
 
 /// The readers of every input, with the QoS each kind of publisher needs to be heard.
-fn open_inputs(net: &Network, opts: &NodeOptions) -> Result<Vec<(Input, RawReader)>> {
+fn open_inputs(net: &Network, opts: &NodeOptions) -> Result<Vec<(usize, Input, RawReader)>> {
     let mut readers = vec![];
-    for input in INPUTS {
-        let (topic, schema, qos) = match input {
-            // as deep as the engine's queue: a burst of up to that many frames is not
-            // overwritten in DDS before the node takes it
-            Input::Image => (
-                opts.image_topic.as_str(),
-                opts.image_schema(),
-                Qos::SensorData(opts.queue_depth),
-            ),
-            Input::Depth => (
-                opts.depth_topic.as_str(),
-                Image::SCHEMA,
-                Qos::SensorData(opts.queue_depth),
-            ),
-            Input::CameraInfo => (
-                opts.camera_info_topic.as_str(),
-                CameraInfo::SCHEMA,
-                Qos::BestEffort(10),
-            ),
-            Input::DepthInfo => (
-                opts.depth_camera_info_topic.as_str(),
-                CameraInfo::SCHEMA,
-                Qos::BestEffort(10),
-            ),
-            Input::Odometry => (
-                opts.odom_topic.as_str(),
-                Odometry::SCHEMA,
-                Qos::BestEffort(100),
-            ),
-            Input::Tf => ("/tf", TfMessage::SCHEMA, Qos::BestEffort(100)),
-            Input::TfStatic => ("/tf_static", TfMessage::SCHEMA, Qos::Latched),
-        };
-        if (input == Input::CameraInfo && opts.intrinsics.is_some())
-            || (input == Input::DepthInfo && opts.depth_intrinsics.is_some())
-        {
-            continue;
+    for (i, c) in opts.cameras().iter().enumerate() {
+        for input in INPUTS {
+            let (topic, schema, qos) = match input {
+                // as deep as the engine's queue: a burst of up to that many frames is not
+                // overwritten in DDS before the node takes it
+                Input::Image => (
+                    c.image_topic.as_str(),
+                    image_schema(&c.image_topic),
+                    Qos::SensorData(opts.queue_depth),
+                ),
+                Input::Depth => (
+                    c.depth_topic.as_str(),
+                    Image::SCHEMA,
+                    Qos::SensorData(opts.queue_depth),
+                ),
+                Input::CameraInfo => (
+                    c.camera_info_topic.as_str(),
+                    CameraInfo::SCHEMA,
+                    Qos::BestEffort(10),
+                ),
+                Input::DepthInfo => (
+                    c.depth_camera_info_topic.as_str(),
+                    CameraInfo::SCHEMA,
+                    Qos::BestEffort(10),
+                ),
+                Input::Odometry => (
+                    opts.odom_topic.as_str(),
+                    Odometry::SCHEMA,
+                    Qos::BestEffort(100),
+                ),
+                Input::Tf => ("/tf", TfMessage::SCHEMA, Qos::BestEffort(100)),
+                Input::TfStatic => ("/tf_static", TfMessage::SCHEMA, Qos::Latched),
+            };
+            let shared = matches!(input, Input::Odometry | Input::Tf | Input::TfStatic);
+            if (input == Input::CameraInfo && opts.intrinsics.is_some())
+                || (input == Input::DepthInfo && opts.depth_intrinsics.is_some())
+                || (shared && i > 0)
+            {
+                continue;
+            }
+            readers.push((i, input, net.reader(topic, schema, qos)?));
         }
-        readers.push((input, net.reader(topic, schema, qos)?));
     }
     Ok(readers)
 }
@@ -1068,8 +1275,32 @@ fn start_view(
 fn announcement(net: &Network, opts: &NodeOptions) -> String {
     // the names as on the network (remapped, `~/cost` under the node's name)
     let name = |t: &str| net.resolve(t).unwrap_or_else(|_| t.to_string());
+    let cameras: Vec<String> = opts
+        .cameras()
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let out = |leaf: &str, given: &str| name(&opts.camera_output(i, leaf, given));
+            format!(
+                "{}{} + {} -> {}, {}{}",
+                match opts.several() {
+                    true => format!("camera {}: ", opts.camera_name(i)),
+                    false => String::new(),
+                },
+                name(&c.image_topic),
+                name(&c.depth_topic),
+                out("cost", &opts.cost_topic),
+                out("cloud", &opts.cloud_topic),
+                if opts.overlay {
+                    format!(", {}", out("overlay", &opts.overlay_topic))
+                } else {
+                    String::new()
+                },
+            )
+        })
+        .collect();
     format!(
-        "stepp node '{}' on ROS domain {}{}{}: {} + {} -> {}, {}{}",
+        "stepp node '{}' on ROS domain {}{}{}: {}{}",
         net.node_name(),
         net.options.domain_id,
         if net.options.localhost_only {
@@ -1082,15 +1313,11 @@ fn announcement(net: &Network, opts: &NodeOptions) -> String {
         } else {
             ""
         },
-        name(&opts.image_topic),
-        name(&opts.depth_topic),
-        name(&opts.cost_topic),
-        name(&opts.cloud_topic),
-        if opts.overlay {
-            format!(", {}", name(&opts.overlay_topic))
-        } else {
-            String::new()
-        },
+        cameras.join("; "),
+        match opts.several() {
+            true => format!("; one {} from all", name(&opts.costmap_topic)),
+            false => String::new(),
+        }
     )
 }
 
@@ -1113,12 +1340,23 @@ impl Lines {
     }
 
     fn say(&mut self, node: &Node, gaps: &Gaps, say: &(dyn Fn(&str) + Sync)) {
-        let notes = hold(&node.world).take_notes();
+        // the shared inputs' notes (a time jump) come from every camera's world at once:
+        // said once
+        let mut notes: Vec<String> = vec![];
+        for world in &node.worlds {
+            for n in hold(world).take_notes() {
+                if !notes.contains(&n) {
+                    notes.push(n);
+                }
+            }
+        }
         for n in notes {
             say(&n);
         }
         if self.started.elapsed() >= Duration::from_secs(3) {
-            say_waiting(&hold(&node.world), &node.net, &mut self.said, say);
+            for world in &node.worlds {
+                say_waiting(&hold(world), &node.net, &mut self.said, say);
+            }
         }
         if self.status.due(node.ros.live.status_every()) {
             self.status.say(node, gaps, &mut self.said, say);
@@ -1183,6 +1421,8 @@ struct Status {
     last: Instant,
     images_in: usize,
     published: usize,
+    /// Per camera at the last line (several cameras).
+    cameras: Vec<CameraCounts>,
 }
 
 impl Status {
@@ -1191,6 +1431,7 @@ impl Status {
             last: Instant::now(),
             images_in: 0,
             published: 0,
+            cameras: vec![],
         }
     }
 
@@ -1223,8 +1464,29 @@ impl Status {
             }
             _ => "no frame published".into(),
         };
-        let world = hold(&node.world);
-        let images_in = world.counts.images_in;
+        let merged = node.merged();
+        let images_in = merged.images_in;
+        let cameras = node.per_camera();
+        let each: Vec<String> = cameras
+            .iter()
+            .map(|c| {
+                let before = self.cameras.iter().find(|p| p.name == c.name);
+                let d = |f: fn(&CameraCounts) -> usize| {
+                    f(c).saturating_sub(before.map_or(0, f)) as f64 / dt
+                };
+                format!(
+                    "{} in {:.1}/s, processed {:.1}/s, {} dropped",
+                    c.name,
+                    d(|c| c.images_in),
+                    d(|c| c.published),
+                    c.dropped
+                )
+            })
+            .collect();
+        let per_camera = match each.is_empty() {
+            true => String::new(),
+            false => format!("; cameras: {}", each.join(", ")),
+        };
         let outside = match outside {
             0 => String::new(),
             n => format!(", {n} depth points outside the colour image"),
@@ -1246,20 +1508,17 @@ impl Status {
             ),
         };
         say(&format!(
-            "in {:.1} images/s, processed {:.1} frames/s, {} dropped (engine busy), {} lost in DDS, {} skipped, {} unpaired, {} failed, {} undelivered (stalled subscriber){outside}; {latency}{adapt}",
+            "in {:.1} images/s, processed {:.1} frames/s, {} dropped (engine busy), {} lost in DDS, {} skipped, {} unpaired, {} failed, {} undelivered (stalled subscriber){outside}; {latency}{adapt}{per_camera}",
             (images_in - self.images_in) as f64 / dt,
             (published - self.published) as f64 / dt,
             node.frames.dropped(),
             gaps.lost,
-            world.counts.skipped.total(),
-            world.unpaired(),
+            merged.skipped.total(),
+            merged.unpaired,
             failed.total(),
             node.outputs.undelivered().values().sum::<usize>(),
         ));
-        for (kind, reasons) in [
-            ("skipping frames", &world.counts.skipped),
-            ("failed", &failed),
-        ] {
+        for (kind, reasons) in [("skipping frames", &merged.skipped), ("failed", &failed)] {
             for (reason, (n, detail)) in &reasons.0 {
                 if said.insert(format!("{kind}:{reason}")) {
                     say(&format!("{kind}: {reason} ({n} so far; latest: {detail})"));
@@ -1270,6 +1529,7 @@ impl Status {
             last: Instant::now(),
             images_in,
             published,
+            cameras,
         };
     }
 }

@@ -30,6 +30,18 @@ pub struct Snapshot {
     pub adapt: Option<AdaptStatus>,
     /// Whether adaptation is learning (the `adapt` parameter).
     pub adapt_on: bool,
+    /// Per camera, with several cameras (empty with one).
+    pub cameras: Vec<CameraCounts>,
+}
+
+/// One camera's counters in a node serving several.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CameraCounts {
+    pub name: String,
+    pub images_in: usize,
+    pub published: usize,
+    /// Frames replaced by a newer one of the same camera before the engine took them.
+    pub dropped: usize,
 }
 
 /// The status of the second between two snapshots.
@@ -133,8 +145,49 @@ impl Diagnostics {
         }
     }
 
-    /// The array to publish, stamped `stamp_ns`.
+    /// One status per camera since the previous call, `{node}: camera <name>`: WARN when
+    /// its images stopped or none of them was served (starved), else OK.
+    fn camera_statuses(&self, now: Instant, s: &Snapshot) -> Vec<DiagnosticStatus> {
+        let (t0, prev) = (&self.last.0, &self.last.1);
+        let dt = now.duration_since(*t0).as_secs_f64().max(1e-3);
+        let node = self.name.trim_end_matches(": traversability");
+        s.cameras
+            .iter()
+            .map(|c| {
+                let before = prev.cameras.iter().find(|p| p.name == c.name);
+                let d =
+                    |f: fn(&CameraCounts) -> usize| f(c).saturating_sub(before.map_or(0, f)) as f64;
+                let (images, published) = (d(|c| c.images_in), d(|c| c.published));
+                let (level, message) = if images == 0.0 {
+                    (1, format!("no camera frames in the last {dt:.1} s"))
+                } else if published == 0.0 {
+                    (1, format!("no frame served in the last {dt:.1} s"))
+                } else {
+                    (0, format!("{:.1} frames/s", published / dt))
+                };
+                DiagnosticStatus {
+                    level,
+                    name: format!("{node}: camera {}", c.name),
+                    message,
+                    hardware_id: "stepp".into(),
+                    values: vec![
+                        ("input rate (Hz)".into(), format!("{:.1}", images / dt)),
+                        (
+                            "processed rate (Hz)".into(),
+                            format!("{:.1}", published / dt),
+                        ),
+                        ("frames published".into(), c.published.to_string()),
+                        ("dropped (a newer frame came)".into(), c.dropped.to_string()),
+                    ],
+                }
+            })
+            .collect()
+    }
+
+    /// The array to publish, stamped `stamp_ns`: the node's status, then one per camera
+    /// when it serves several.
     pub fn message(&mut self, now: Instant, stamp_ns: u64, s: Snapshot) -> (u8, Vec<u8>) {
+        let cameras = self.camera_statuses(now, &s);
         let st = self.status(now, s);
         let level = st.level;
         let m = DiagnosticArray {
@@ -142,7 +195,7 @@ impl Diagnostics {
                 stamp_ns,
                 frame_id: String::new(),
             },
-            status: vec![st],
+            status: std::iter::once(st).chain(cameras).collect(),
         };
         (level, m.encode())
     }

@@ -129,6 +129,9 @@ impl Value {
                 self.as_flag_text().map(Value::String)
             }
             (4, Value::Integer(_) | Value::Double(_)) => self.as_flag_text().map(Value::String),
+            // a list parameter given one value: a list of one (one camera)
+            (9, Value::String(s)) => Some(Value::StringArray(vec![s.clone()])),
+            (7, Value::Integer(i)) => Some(Value::IntegerArray(vec![*i])),
             _ => None,
         }
     }
