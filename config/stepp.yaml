@@ -13,8 +13,10 @@
     segments: ""                            # SLIC superpixels (default: the checkpoint's extraction setting, else 400)
     compactness: ""                         # SLIC compactness (default: the checkpoint's extraction setting, else 15, the paper's)
     backend: "auto"                         # Who runs the backbone: auto (the fastest here), wgpu, onnx or cpu
-    image_topic: ""                         # required. Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage)
-    depth_topic: ""                         # required. Depth image (16UC1 mm or 32FC1 m): aligned to the camera (its frame), or a camera of its own, reprojected into it
+    image_topic: ""                         # required. Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage); repeated (or comma-separated; as a parameter a string array) for several cameras, one engine serving them all
+    depth_topic: ""                         # required. Depth image (16UC1 mm or 32FC1 m): aligned to the camera (its frame), or a camera of its own, reprojected into it; one per --image-topic, paired in order
+    camera_name: ""                         # A camera's name, one per --image-topic (default: the image topic's first segment); with several cameras its outputs are ~/<name>/cost, ~/<name>/cloud, ~/<name>/overlay and ~/<name>/camera_info
+    camera_weight: ""                       # With several cameras: each camera's share of the engine, one per --image-topic (integers >= 1; default all 1: round-robin over each camera's newest frame)
     depth_camera_info_topic: ""             # The depth camera's CameraInfo (default: camera_info beside the depth topic)
     depth_intrinsics: ""                    # The depth camera's pinhole intrinsics instead: "fx fy cx cy width height"
     camera_info_topic: ""                   # CameraInfo (default: camera_info beside the image topic, image_transport's way)

@@ -582,6 +582,7 @@ def pvalue(v):
     """A ParameterValue as text: the set member of its type."""
     return {
         0: "unset", 1: v.bool_value, 2: v.integer_value, 3: v.double_value, 4: repr(v.string_value),
+        9: repr(list(v.string_array_value)),
     }.get(v.type, f"type{v.type}")
 
 

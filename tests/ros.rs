@@ -130,7 +130,8 @@ fn parameters_come_from_flags_then_p_rules_then_params_files() {
         "\"100 100 32 24 64 48\"",
         "a list for a flag of numbers"
     );
-    assert_eq!(value_in(&out, "image_topic"), "\"/camera/color/image_raw\"");
+    // a list parameter (one camera per entry)
+    assert_eq!(value_in(&out, "image_topic"), "[\"/camera/color/image_raw\"]");
     let (_, out) = resolved(&strs(&argv));
     assert_eq!(
         value_in(&out, "queue"),
@@ -579,10 +580,10 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     for want in [
         "event new threshold=0.4",
         "event new queue=1000",
-        "event new image_topic='/camera/color/image_raw'",
+        "event new image_topic=['/camera/color/image_raw']",
         "event new use_sim_time=False",
         "list ",
-        "get 1000 False '/camera/color/image_raw' False",
+        "get 1000 False ['/camera/color/image_raw'] False",
         "describe threshold type=3 read_only=False",
         "describe size type=2 read_only=True",
         "set True",
@@ -597,7 +598,7 @@ fn a_node_started_the_way_launch_ros_starts_it_is_a_ros_2_citizen() {
     assert_eq!(
         fast,
         vec![
-            "get [Integer(1000), String(\"/camera/color/image_raw\")]".to_string(),
+            "get [Integer(1000), StringArray([\"/camera/color/image_raw\"])]".to_string(),
             "set threshold 1 ".into(),
             format!(
                 "set size 0 parameter 'size' is {}",
