@@ -131,7 +131,10 @@ fn parameters_come_from_flags_then_p_rules_then_params_files() {
         "a list for a flag of numbers"
     );
     // a list parameter (one camera per entry)
-    assert_eq!(value_in(&out, "image_topic"), "[\"/camera/color/image_raw\"]");
+    assert_eq!(
+        value_in(&out, "image_topic"),
+        "[\"/camera/color/image_raw\"]"
+    );
     let (_, out) = resolved(&strs(&argv));
     assert_eq!(
         value_in(&out, "queue"),
