@@ -754,3 +754,56 @@ fn run_takes_several_cameras_paired_in_order() {
     ]);
     assert!(!ok && log.contains("reads one camera"), "{log}");
 }
+
+/// `stepp node` refuses cameras that do not pair, and the one-camera flags with several,
+/// naming the flag, before it loads anything or joins the network.
+#[test]
+fn node_refuses_cameras_that_do_not_pair() {
+    let node = |extra: &[&str]| {
+        let mut a = vec![
+            "node",
+            "--model",
+            "m.safetensors",
+            "--odom-topic",
+            "/odom",
+            "--image-topic",
+            "/front/image",
+            "--image-topic",
+            "/rear/image",
+        ];
+        a.extend(extra);
+        stepp(&a)
+    };
+    for (extra, want) in [
+        (
+            &["--depth-topic", "/front/depth"][..],
+            "1 --depth-topic for 2 --image-topic",
+        ),
+        (
+            &["--depth-topic", "/front/depth,/rear/depth", "--queue", "4"][..],
+            "--queue is for one camera",
+        ),
+        (
+            &[
+                "--depth-topic",
+                "/d1",
+                "--depth-topic",
+                "/d2",
+                "--intrinsics",
+                "1 1 1 1 2 2",
+            ][..],
+            "--intrinsics is for one camera",
+        ),
+        (
+            &["--depth-topic", "/d1,/d2", "--camera-name", "a,a"][..],
+            "two cameras are named 'a'",
+        ),
+        (
+            &["--depth-topic", "/d1,/d2", "--camera-weight", "1,0"][..],
+            "--camera-weight must be at least 1",
+        ),
+    ] {
+        let (ok, log) = node(extra);
+        assert!(!ok && log.contains(want), "{want}: {log}");
+    }
+}

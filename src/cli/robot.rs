@@ -400,6 +400,8 @@ pub struct NodeRos {
 
 impl NodeArgs {
     pub fn run(self, adapter: &Option<String>, ros: NodeRos) -> Result<()> {
+        // the cameras' flags checked before anything loads
+        let (first, more, names) = self.cameras()?;
         let run_cfg = match &self.config {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
@@ -437,7 +439,6 @@ impl NodeArgs {
             _ => None,
         };
         let setup = self.ros_setup(&engine, &net, ros, adapt.is_some())?;
-        let (first, more, names) = self.cameras()?;
         let opts = NodeOptions {
             camera_info_topic: self
                 .camera_info_topic
@@ -557,11 +558,12 @@ impl NodeArgs {
                 self.depth_camera.depth_intrinsics.is_some(),
             ),
             ("--foxglove", self.foxglove.is_some()),
+            ("--queue", self.queue != 1),
         ];
         for (flag, given) in one_camera {
             if given && n > 1 {
                 return Err(stepp::Error::Config(format!(
-                    "{flag} describes one camera: with several cameras each one's comes from TF and the CameraInfo beside its image or depth topic"
+                    "{flag} is for one camera: with several, each camera's CameraInfo and depth CameraInfo are the ones beside its image and depth topics, its extrinsic comes from TF, and each keeps its newest frame for the engine"
                 )));
             }
         }
