@@ -290,13 +290,34 @@ def fuzz(runs):
                   "slowest ms", "peak RSS MiB", "execs/s"], rows)
 
 
-KINDS = {"backbone": backbone, "kernels": kernels, "slic": slic, "cpu-only": cpu_only,
+def batched(runs):
+    """Two frames batched against two in turn, per backend and size (bench `batched`):
+    whole frames, and the backbone alone (the engine batches only where it measures
+    faster)."""
+    (name, run), = runs
+    rows = []
+    for i, r in enumerate(need(run, "batched", name)):
+        w = f"{name}: batched[{i}]"
+        pair = lambda a, b, s: (f"{f(need(r, a, w), 0)} / {f(need(r, b, w), 0)} ms"
+                                f" ({f(need(r, s, w), 2)}x)")
+        rows.append([
+            need(r, "backend", w), str(need(r, "size", w)), need(r, "precision", w),
+            pair("frames_batched_min_ms", "frames_in_turn_min_ms", "frames_speedup"),
+            pair("backbone_batched_min_ms", "backbone_in_turn_min_ms", "backbone_speedup"),
+            str(need(r, "rounds", w)),
+        ])
+    return table(["backend", "size", "precision",
+                  "two frames: batched / in turn, min (speed-up)",
+                  "the backbone alone: batched / in turn, min (speed-up)", "rounds"], rows)
+
+
+KINDS = {"batched": batched, "backbone": backbone, "kernels": kernels, "slic": slic, "cpu-only": cpu_only,
          "adaptation": adaptation, "kernel-runs": kernel_runs, "live": live,
          "slic-compare": slic_compare, "fuzz": fuzz}
 # the kinds made from what `stepp bench --json` writes (live: scripts/live_latency.sh's
 # figures, which it prints and does not write; slic-compare: scripts/compare_slic.py's;
 # fuzz: `stepp fuzz --json`'s reports)
-FROM_BENCH = {"backbone", "kernels", "slic", "cpu-only", "adaptation", "kernel-runs"}
+FROM_BENCH = {"batched", "backbone", "kernels", "slic", "cpu-only", "adaptation", "kernel-runs"}
 BENCH_FIELDS = set()
 PROVENANCE = ("machine", "date", "command")
 
