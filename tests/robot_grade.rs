@@ -1218,6 +1218,35 @@ fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
         ]
         .map(String::from),
     );
+    // an independent peer, Cyclone DDS, reads the rear camera's clouds as RViz would
+    struct Killed(std::process::Child);
+    impl Drop for Killed {
+        fn drop(&mut self) {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+    let cyclone_got = std::sync::Arc::new(std::sync::Mutex::new(0usize));
+    let _peer = cyclone().then(|| {
+        let mut p = Killed(
+            cyclone_peer(&["hold", "/stepp/rear/cloud", "cloud"], &dom, None)
+                .spawn()
+                .unwrap(),
+        );
+        let (g, stdout) = (cyclone_got.clone(), p.0.stdout.take().unwrap());
+        std::thread::spawn(move || {
+            use std::io::BufRead;
+            for line in std::io::BufReader::new(stdout)
+                .lines()
+                .map_while(|l| l.ok())
+            {
+                if line.starts_with("got ") {
+                    *g.lock().unwrap() += 1;
+                }
+            }
+        });
+        p
+    });
     let mut node = Proc::start(&strs(&args), &dom);
     assert!(
         node.wait_for_line("stepp node", Duration::from_secs(30)),
@@ -1267,6 +1296,12 @@ fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
         "a camera was starved: {counts:?}\n{log}"
     );
     assert!(take_all(&single, CLOUD_TOPIC).unwrap().is_empty());
+    if _peer.is_some() {
+        assert!(
+            *cyclone_got.lock().unwrap() > 0,
+            "Cyclone DDS got no rear cloud\n{log}"
+        );
+    }
     let both = take_all(&costmaps, COSTMAP_TOPIC)
         .unwrap()
         .iter()
