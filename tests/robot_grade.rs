@@ -1261,35 +1261,7 @@ fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
     assert!(ps.success(), "{plog}");
     // what the engine still has in hand, then the last status line
     std::thread::sleep(Duration::from_secs(3));
-    // the front camera's remembered terrain slides behind the base as the robot walks on,
-    // until the rear camera's view (from 1.9 m behind) takes it over: its points lie ahead
-    // on average and never behind that; the rear's always behind
-    let mut counts = [0usize; 2];
-    let mut mean_x = [0.0f64; 2];
-    for (side, r) in cloud_of.iter().enumerate() {
-        let (mut sum, mut n) = (0.0, 0usize);
-        for m in take_all(r, "cloud").unwrap() {
-            let t = cloud_stamp(&m.data);
-            let base = front_walk.trajectory.at(t).unwrap().inverse();
-            let pts = decode_pointcloud2(&m.data).unwrap();
-            counts[side] += !pts.is_empty() as usize;
-            for p in pts {
-                let q = base.apply(glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-                let own_side = match side {
-                    0 => q.x > -2.0,
-                    _ => q.x < -1.0,
-                };
-                assert!(
-                    q.z.abs() < 0.1 && own_side,
-                    "camera {side}: {q} (base frame) off the ground or on the other side"
-                );
-                sum += q.x;
-                n += 1;
-            }
-        }
-        mean_x[side] = sum / n.max(1) as f64;
-    }
-    assert!(mean_x[0] > 1.0 && mean_x[1] < -1.0, "{mean_x:?}");
+    let counts = clouds_on_their_sides(&cloud_of, &front_walk);
     let log = node.stderr();
     assert!(
         counts[0] > 0 && counts[1] > 0,
@@ -1331,4 +1303,40 @@ fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
     node.terminate();
     let (s, out) = node.wait(Duration::from_secs(10), "stepp node after SIGTERM");
     assert!(s.success(), "{out}");
+}
+
+/// The two cameras' clouds taken from `readers` (front, rear), each point checked on the
+/// ground and on its camera's side of the base at the cloud's stamp (`walk`'s odometry):
+/// the clouds with points, per camera.
+fn clouds_on_their_sides(readers: &[RawReader; 2], walk: &stepp::data::walk::Walk) -> [usize; 2] {
+    // the front camera's remembered terrain slides behind the base as the robot walks on,
+    // until the rear camera's view (from 1.9 m behind) takes it over: its points lie ahead
+    // on average and never behind that; the rear's always behind
+    let mut counts = [0usize; 2];
+    let mut mean_x = [0.0f64; 2];
+    for (side, r) in readers.iter().enumerate() {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for m in take_all(r, "cloud").unwrap() {
+            let t = cloud_stamp(&m.data);
+            let base = walk.trajectory.at(t).unwrap().inverse();
+            let pts = decode_pointcloud2(&m.data).unwrap();
+            counts[side] += !pts.is_empty() as usize;
+            for p in pts {
+                let q = base.apply(glam::DVec3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                let own_side = match side {
+                    0 => q.x > -2.0,
+                    _ => q.x < -1.0,
+                };
+                assert!(
+                    q.z.abs() < 0.1 && own_side,
+                    "camera {side}: {q} (base frame) off the ground or on the other side"
+                );
+                sum += q.x;
+                n += 1;
+            }
+        }
+        mean_x[side] = sum / n.max(1) as f64;
+    }
+    assert!(mean_x[0] > 1.0 && mean_x[1] < -1.0, "{mean_x:?}");
+    counts
 }
