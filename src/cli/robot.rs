@@ -16,7 +16,7 @@ use stepp::robot::play::{PlayOptions, play};
 use stepp::robot::ros::args::RosArgs;
 use stepp::robot::ros::node::RosSetup;
 use stepp::robot::ros::params::{Declared, LiveSettings};
-use stepp::robot::runner::{RunOptions, run_bag};
+use stepp::robot::runner::{RunCamera, RunOptions, run_cameras};
 use stepp::training::train::Split;
 use stepp::{Result, weights};
 
@@ -29,11 +29,21 @@ pub struct RunArgs {
     #[command(flatten)]
     pub walk: WalkArgs,
     /// Depth image, 16UC1 mm or 32FC1 m (default: the only such topic). Aligned to the
-    /// colour camera (its frame), or a camera of its own, reprojected into it.
+    /// colour camera (its frame), or a camera of its own, reprojected into it. Repeated
+    /// with --image-topic: one per camera, paired in order.
     #[arg(long)]
-    pub depth_topic: Option<String>,
+    pub depth_topic: Vec<String>,
     #[command(flatten)]
     pub depth_camera: DepthCameraArgs,
+    /// A camera's name, repeated in --image-topic's order (default: the image topic's
+    /// first segment, /front/color/image_raw -> front). With several cameras its outputs
+    /// are /stepp/<name>/cost, /stepp/<name>/cloud and /stepp/<name>/overlay.
+    #[arg(long)]
+    pub camera_name: Vec<String>,
+    /// With --realtime and several cameras: each camera's share of the engine (repeated in
+    /// --image-topic's order, integers >= 1; default all 1: round-robin).
+    #[arg(long)]
+    pub camera_weight: Vec<u32>,
     /// TOML: tolerance_ms and a [cloud] table (see README).
     #[arg(long)]
     pub config: Option<PathBuf>,
@@ -63,6 +73,8 @@ impl RunArgs {
             walk,
             depth_topic,
             depth_camera,
+            camera_name,
+            camera_weight,
             config,
             out,
             no_copy,
@@ -75,8 +87,18 @@ impl RunArgs {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
         };
+        let cams = RunCameras::new(&walk, &depth_topic, &depth_camera, &camera_name)?;
+        if !camera_weight.is_empty() && !realtime {
+            return Err(stepp::Error::Config(
+                "--camera-weight shares the engine under --realtime; without it every frame of every camera is processed".into(),
+            ));
+        }
         let (engine, start) = super::adapt::engine(&m, &adapt, adapter)?;
-        let wk = Walk::open(&bag, &walk.options()?)?;
+        let mut walks = vec![];
+        for o in &cams.walks {
+            walks.push(Walk::open(&bag, o)?);
+        }
+        let wk = &walks[0];
         let adaptation = match &start {
             Some((model, untrained)) => Some(Adaptation::new(
                 adapt.config(wk.require_camera_height()?, realtime),
@@ -93,18 +115,28 @@ impl RunArgs {
         }
         let pipeline = Arc::new(pipeline);
         let opts = RunOptions {
-            depth_topic,
-            depth_camera_info_topic: depth_camera.depth_camera_info_topic.clone(),
-            depth_intrinsics: depth_camera.intrinsics()?,
             copy_input: !no_copy,
             overlay,
             realtime,
-            skip_frames: 0,
-            keep_costs: false,
             failure_limit: max_failures,
+            camera_weights: camera_weight,
+            ..Default::default()
         };
+        let names = stepp::robot::cameras::camera_names(
+            &walks
+                .iter()
+                .map(|w| w.image_topic.clone())
+                .collect::<Vec<_>>(),
+            &camera_name,
+        )?;
+        let cameras: Vec<RunCamera> = walks
+            .iter()
+            .zip(names)
+            .zip(cams.depth)
+            .map(|((walk, name), depth)| RunCamera { name, walk, depth })
+            .collect();
         let mut bar: Option<super::progress::Progress> = None;
-        let s = run_bag(&bag, &out, pipeline, &wk, &opts, |done, total| {
+        let s = run_cameras(&bag, &out, pipeline, &cameras, &opts, |done, total| {
             bar.get_or_insert_with(|| {
                 super::progress::Progress::new("run: frames", Some(total as u64), false, false)
             })
@@ -121,6 +153,86 @@ impl RunArgs {
             println!("adapted model -> {}", p.display());
         }
         Ok(())
+    }
+}
+
+/// `stepp run`'s cameras from its flags: each camera's walk options and depth, paired in
+/// `--image-topic`'s order.
+struct RunCameras {
+    walks: Vec<stepp::data::walk::WalkOptions>,
+    depth: Vec<stepp::robot::source::DepthOptions>,
+}
+
+impl RunCameras {
+    fn new(
+        walk: &WalkArgs,
+        depth_topic: &[String],
+        depth_camera: &DepthCameraArgs,
+        names: &[String],
+    ) -> Result<RunCameras> {
+        let n = walk.image_topic.len().max(1);
+        for (i, t) in walk.image_topic.iter().enumerate() {
+            if walk.image_topic[..i].contains(t) {
+                return Err(stepp::Error::Config(format!(
+                    "--image-topic {t} is given twice: each camera once"
+                )));
+            }
+        }
+        let one_camera = [
+            ("--extrinsic", walk.extrinsic.is_some()),
+            ("--intrinsics", walk.intrinsics.is_some()),
+            (
+                "--depth-camera-info-topic",
+                depth_camera.depth_camera_info_topic.is_some(),
+            ),
+            (
+                "--depth-intrinsics",
+                depth_camera.depth_intrinsics.is_some(),
+            ),
+        ];
+        for (flag, given) in one_camera {
+            if given && n > 1 {
+                return Err(stepp::Error::Config(format!(
+                    "{flag} describes one camera: with several cameras each one's comes from TF and its CameraInfo (beside its image or depth topic)"
+                )));
+            }
+        }
+        if n > 1 && depth_topic.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for {n} --image-topic: with several cameras give each its depth, in the same order",
+                depth_topic.len()
+            )));
+        }
+        if depth_topic.len() > n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for one camera: give one per --image-topic",
+                depth_topic.len()
+            )));
+        }
+        if !names.is_empty() && names.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --camera-name for {n} cameras: give one name per --image-topic, in the same order",
+                names.len()
+            )));
+        }
+        let images = stepp::robot::cameras::paired(&walk.image_topic, n, "--image-topic")?;
+        let infos =
+            stepp::robot::cameras::paired(&walk.camera_info_topic, n, "--camera-info-topic")?;
+        let depths = stepp::robot::cameras::paired(depth_topic, n, "--depth-topic")?;
+        let mut cams = RunCameras {
+            walks: vec![],
+            depth: vec![],
+        };
+        for i in 0..n {
+            cams.walks
+                .push(walk.camera_options(images[i].as_ref(), infos[i].as_ref())?);
+            cams.depth.push(stepp::robot::source::DepthOptions {
+                topic: depths[i].clone(),
+                camera_info_topic: depth_camera.depth_camera_info_topic.clone(),
+                intrinsics: depth_camera.intrinsics()?,
+            });
+        }
+        Ok(cams)
     }
 }
 
@@ -178,13 +290,24 @@ impl Ros2Args {
 pub struct NodeArgs {
     #[command(flatten)]
     pub m: ModelArgs,
-    /// Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage).
-    #[arg(long)]
-    pub image_topic: String,
+    /// Camera image (sensor_msgs/Image; a topic ending in /compressed: CompressedImage);
+    /// repeated (or comma-separated; as a parameter a string array) for several cameras,
+    /// one engine serving them all.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub image_topic: Vec<String>,
     /// Depth image (16UC1 mm or 32FC1 m): aligned to the camera (its frame), or a camera
-    /// of its own, reprojected into it.
-    #[arg(long)]
-    pub depth_topic: String,
+    /// of its own, reprojected into it; one per --image-topic, paired in order.
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub depth_topic: Vec<String>,
+    /// A camera's name, one per --image-topic (default: the image topic's first segment);
+    /// with several cameras its outputs are ~/<name>/cost, ~/<name>/cloud,
+    /// ~/<name>/overlay and ~/<name>/camera_info.
+    #[arg(long, value_delimiter = ',')]
+    pub camera_name: Vec<String>,
+    /// With several cameras: each camera's share of the engine, one per --image-topic
+    /// (integers >= 1; default all 1: round-robin over each camera's newest frame).
+    #[arg(long, value_delimiter = ',')]
+    pub camera_weight: Vec<u32>,
     #[command(flatten)]
     pub depth_camera: DepthCameraArgs,
     /// CameraInfo (default: camera_info beside the image topic, image_transport's way).
@@ -277,6 +400,8 @@ pub struct NodeRos {
 
 impl NodeArgs {
     pub fn run(self, adapter: &Option<String>, ros: NodeRos) -> Result<()> {
+        // the cameras' flags checked before anything loads
+        let (first, more, names) = self.cameras()?;
         let run_cfg = match &self.config {
             Some(p) => RunConfig::load(p)?,
             None => RunConfig::default(),
@@ -318,7 +443,7 @@ impl NodeArgs {
             camera_info_topic: self
                 .camera_info_topic
                 .clone()
-                .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.image_topic)),
+                .unwrap_or_else(|| NodeOptions::camera_info_beside(&first.image_topic)),
             cost_topic: self.cost_topic,
             cloud_topic: self.cloud_topic,
             costmap_topic: self.costmap_topic,
@@ -333,7 +458,7 @@ impl NodeArgs {
                 .depth_camera
                 .depth_camera_info_topic
                 .clone()
-                .unwrap_or_else(|| NodeOptions::camera_info_beside(&self.depth_topic)),
+                .unwrap_or_else(|| NodeOptions::camera_info_beside(&first.depth_topic)),
             depth_intrinsics: self.depth_camera.intrinsics()?,
             extrinsic: walk.extrinsic,
             max_frames: self.frames,
@@ -343,7 +468,10 @@ impl NodeArgs {
             adapt,
             map_frame: self.map_frame.clone(),
             ros: Some(setup),
-            ..NodeOptions::with_topics(&self.image_topic, &self.depth_topic, &self.odom_topic)
+            more_cameras: more,
+            camera_names: names,
+            camera_weights: self.camera_weight.clone(),
+            ..NodeOptions::with_topics(&first.image_topic, &first.depth_topic, &self.odom_topic)
         };
         let s = run_node(engine, run_cfg, net, opts, stop, &|line: &str| {
             eprintln!("{line}")
@@ -401,6 +529,68 @@ impl NodeArgs {
 }
 
 impl NodeArgs {
+    /// The cameras from the flags: the first, the others, every name. Flags that describe
+    /// one camera are refused with several.
+    fn cameras(
+        &self,
+    ) -> Result<(
+        stepp::robot::live::NodeCamera,
+        Vec<stepp::robot::live::NodeCamera>,
+        Vec<String>,
+    )> {
+        let n = self.image_topic.len();
+        if self.depth_topic.len() != n {
+            return Err(stepp::Error::Config(format!(
+                "{} --depth-topic for {n} --image-topic: give each camera its depth, in the same order",
+                self.depth_topic.len()
+            )));
+        }
+        let one_camera = [
+            ("--camera-info-topic", self.camera_info_topic.is_some()),
+            ("--extrinsic", self.extrinsic.is_some()),
+            ("--intrinsics", self.intrinsics.is_some()),
+            (
+                "--depth-camera-info-topic",
+                self.depth_camera.depth_camera_info_topic.is_some(),
+            ),
+            (
+                "--depth-intrinsics",
+                self.depth_camera.depth_intrinsics.is_some(),
+            ),
+            ("--foxglove", self.foxglove.is_some()),
+            ("--queue", self.queue != 1),
+        ];
+        for (flag, given) in one_camera {
+            if given && n > 1 {
+                return Err(stepp::Error::Config(format!(
+                    "{flag} is for one camera: with several, each camera's CameraInfo and depth CameraInfo are the ones beside its image and depth topics, its extrinsic comes from TF, and each keeps its newest frame for the engine"
+                )));
+            }
+        }
+        for (i, t) in self.image_topic.iter().enumerate() {
+            if self.image_topic[..i].contains(t) {
+                return Err(stepp::Error::Config(format!(
+                    "--image-topic {t} is given twice: each camera once"
+                )));
+            }
+        }
+        let names = stepp::robot::cameras::camera_names(&self.image_topic, &self.camera_name)?;
+        stepp::robot::cameras::weights(&self.camera_weight, n)?;
+        let mut cams: Vec<stepp::robot::live::NodeCamera> = self
+            .image_topic
+            .iter()
+            .zip(&self.depth_topic)
+            .map(|(image, depth)| stepp::robot::live::NodeCamera {
+                image_topic: image.clone(),
+                depth_topic: depth.clone(),
+                camera_info_topic: NodeOptions::camera_info_beside(image),
+                depth_camera_info_topic: NodeOptions::camera_info_beside(depth),
+            })
+            .collect();
+        let first = cams.remove(0);
+        Ok((first, cams, names))
+    }
+
     /// The node's parameters and reporting: the resolved parameters with the threshold's
     /// value filled in, the live settings, `/rosout`'s level (`--log-level [logger:=]level`,
     /// the logger being rcl's name for the node).

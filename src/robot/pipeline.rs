@@ -127,6 +127,9 @@ pub struct Frame {
     /// The timeline the frame belongs to: it changes when stamps jump back, and the
     /// pipeline then forgets the terrain remembered from the old one.
     pub epoch: u64,
+    /// Which of the run's cameras took it (its index, 0 with one camera): its points are
+    /// that camera's in the shared terrain memory.
+    pub camera_index: usize,
 }
 
 impl Frame {
@@ -152,6 +155,7 @@ impl Frame {
             camera: Some(rig.0),
             depth_camera: rig.1,
             epoch,
+            camera_index: 0,
         })
     }
 }
@@ -231,7 +235,15 @@ impl Pipeline {
             out.features.expect("asked for"),
         );
         if learning {
-            a.observe_in(self.camera_of(f), f.epoch, f.stamp_ns, &f.camera_pose, seg);
+            let cam = self.camera_of(f);
+            a.observe_from(
+                f.camera_index,
+                cam,
+                f.epoch,
+                f.stamp_ns,
+                &f.camera_pose,
+                seg,
+            );
         }
         if !a.knows(cost.model) {
             cost.cost.fill(f32::NAN);
@@ -299,6 +311,11 @@ impl Pipeline {
     /// The rolling costmap around the frame's base, from the cloud `process` returned.
     pub fn costmap(&self, f: &Frame, cloud: &[CostPoint]) -> Grid {
         self.terrain.costmap(f, cloud)
+    }
+
+    /// Every camera's terrain in the shared memory (see `Terrain::fused_points`).
+    pub fn fused_points(&self) -> Vec<CostPoint> {
+        self.terrain.fused_points()
     }
 
     fn cloud(&self, f: &Frame, cost: CostFrame) -> Result<(CostFrame, Vec<CostPoint>)> {
@@ -387,8 +404,15 @@ impl Terrain {
         if mem.0 != f.epoch {
             *mem = (f.epoch, TerrainMemory::default());
         }
-        mem.1.update(&points, in_view, base, f.stamp_ns, cfg);
-        Ok((cost, mem.1.points()))
+        mem.1
+            .update_from(f.camera_index, &points, in_view, base, f.stamp_ns, cfg);
+        Ok((cost, mem.1.points_of(f.camera_index)))
+    }
+
+    /// Every camera's terrain in the memory (of the newest timeline): what the one
+    /// costmap is made of when several cameras share it.
+    pub fn fused_points(&self) -> Vec<CostPoint> {
+        hold(&self.memory).1.points()
     }
 }
 
