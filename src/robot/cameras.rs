@@ -10,6 +10,8 @@ use std::time::Duration;
 use crate::error::{Error, Result};
 use crate::gpu::hold;
 
+use super::queue::wait_until;
+
 /// A camera's default name: its image topic's first segment (`/front/color/image_raw`
 /// -> `front`, `/camera/color/image_raw` -> `camera`); a topic of one segment is its name.
 pub fn default_name(image_topic: &str) -> String {
@@ -205,16 +207,7 @@ impl<T> CameraQueue<T> {
             if g.closed {
                 return None;
             }
-            g = match deadline {
-                None => self.wake.wait(g).unwrap_or_else(|e| e.into_inner()),
-                Some(d) => {
-                    let left = d.checked_duration_since(std::time::Instant::now())?;
-                    self.wake
-                        .wait_timeout(g, left)
-                        .unwrap_or_else(|e| e.into_inner())
-                        .0
-                }
-            };
+            g = wait_until(&self.wake, g, deadline)?;
         }
     }
 

@@ -4,7 +4,7 @@
 //! live camera). A larger depth trades latency for losing nothing.
 
 use std::collections::VecDeque;
-use std::sync::{Condvar, Mutex};
+use std::sync::{Condvar, Mutex, MutexGuard};
 use std::time::Duration;
 
 use crate::gpu::hold;
@@ -79,16 +79,7 @@ impl<T> FrameQueue<T> {
             if g.closed {
                 return None;
             }
-            g = match deadline {
-                None => self.wake.wait(g).unwrap_or_else(|e| e.into_inner()),
-                Some(d) => {
-                    let left = d.checked_duration_since(std::time::Instant::now())?;
-                    self.wake
-                        .wait_timeout(g, left)
-                        .unwrap_or_else(|e| e.into_inner())
-                        .0
-                }
-            };
+            g = wait_until(&self.wake, g, deadline)?;
         }
     }
 
@@ -111,4 +102,23 @@ impl<T> FrameQueue<T> {
     pub fn dropped(&self) -> usize {
         hold(&self.state).dropped
     }
+}
+
+/// Wait on `wake` with `g` until notified, or until `deadline` (None: no deadline); None once
+/// the deadline has passed. A poisoned lock is taken as it is, as `hold` takes it. The
+/// queues' `take` loops (this one's and `cameras::CameraQueue`'s) share it.
+pub(crate) fn wait_until<'a, S>(
+    wake: &Condvar,
+    g: MutexGuard<'a, S>,
+    deadline: Option<std::time::Instant>,
+) -> Option<MutexGuard<'a, S>> {
+    Some(match deadline {
+        None => wake.wait(g).unwrap_or_else(|e| e.into_inner()),
+        Some(d) => {
+            let left = d.checked_duration_since(std::time::Instant::now())?;
+            wake.wait_timeout(g, left)
+                .unwrap_or_else(|e| e.into_inner())
+                .0
+        }
+    })
 }
