@@ -2193,3 +2193,97 @@ fn two_cameras_in_realtime_share_the_engine() {
         );
     }
 }
+
+/// Frames due together (both cameras' newest, waiting while the engine was busy: a test
+/// hook holds each engine call 40 ms while both cameras publish at 50 Hz) go to the engine
+/// in one call, batched through the backbone where the engine batches (forced on here:
+/// lavapipe measures no gain, so by itself it would serve them in turn). Each camera's
+/// cost images are those it gets from the engine one frame at a time. Where the engine
+/// does not batch, the frames are served one by one, the first not kept waiting for the
+/// others.
+#[test]
+fn frames_due_together_go_to_the_engine_in_one_call() {
+    let Some(gpu) = gpu() else { return };
+    let cfg = SynthConfig {
+        frames: 24,
+        width: 64,
+        height: 48,
+        rate: 50.0,
+        flat: true,
+        rear: true,
+        ..Default::default()
+    };
+    let (bag, front, rear) = two_camera_walk("due.mcap", &cfg);
+    let cams = two_cameras(&front, &rear);
+    let pipeline = |batch: Option<bool>| {
+        let vit = common::tiny_vit();
+        let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
+        let mut cfg = common::tiny_engine_config();
+        cfg.placement.batch = batch;
+        Arc::new(Pipeline::new(
+            Stepp::new(gpu.clone(), &vit, &ae, cfg).unwrap(),
+            front.camera.clone(),
+            RunConfig::default(),
+        ))
+    };
+    let run = |batch: Option<bool>, realtime: bool, name: &str| {
+        let opts = RunOptions {
+            copy_input: false,
+            realtime,
+            keep_costs: true,
+            ..Default::default()
+        };
+        let out = scratch(name);
+        runner::run_cameras(&bag, &out, pipeline(batch), &cams, &opts, |_, _| {}).unwrap()
+    };
+    // every frame, one at a time: each camera's cost images by stamp
+    let alone = run(Some(false), false, "due-alone.mcap");
+    assert_eq!(alone.processed, 48);
+    assert_eq!(alone.due_together, 0);
+    let slow = Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let s = slow.clone();
+    stepp::robot::supervise::set_test_hook("engine", move || {
+        if s.load(std::sync::atomic::Ordering::Relaxed) {
+            std::thread::sleep(std::time::Duration::from_millis(40));
+        }
+    });
+    let batched = run(Some(true), true, "due-batched.mcap");
+    let in_turn = run(Some(false), true, "due-in-turn.mcap");
+    slow.store(false, std::sync::atomic::Ordering::Relaxed);
+    assert!(
+        batched.due_together >= batched.processed / 2,
+        "{} of {} frames in calls of two",
+        batched.due_together,
+        batched.processed
+    );
+    assert_eq!(
+        in_turn.due_together, 0,
+        "the engine does not batch: one frame a call"
+    );
+    for c in &batched.cameras {
+        assert!(c.processed > 0, "{:?}", batched.cameras);
+    }
+    // a batched frame's cost is one of the two cameras' own at its stamp
+    for (stamp, cost) in &batched.costs {
+        let theirs: Vec<&stepp::engine::CostFrame> = alone
+            .costs
+            .iter()
+            .filter(|(t, _)| t == stamp)
+            .map(|(_, c)| c)
+            .collect();
+        assert_eq!(theirs.len(), 2, "both cameras at {stamp}");
+        let diff = |a: &stepp::engine::CostFrame| {
+            a.cost
+                .iter()
+                .zip(&cost.cost)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0f32, f32::max)
+        };
+        let best = theirs.iter().map(|c| diff(c)).fold(f32::INFINITY, f32::min);
+        // batched and single images run the same kernels on the same rows (f32)
+        assert!(
+            best <= 1e-5,
+            "cost at {stamp} differs by {best} from either camera's own"
+        );
+    }
+}

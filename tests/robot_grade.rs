@@ -1288,21 +1288,40 @@ fn one_node_serves_a_front_and_a_rear_camera_into_one_costmap() {
         .count();
     assert!(both > 0, "no costmap holds both cameras' terrain\n{log}");
     assert!(log.contains("cameras: front in"), "{log}");
-    let named: Vec<String> = take_all(&diags, "/diagnostics")
+    per_camera_diagnostics(&diags);
+    node.terminate();
+    let (s, out) = node.wait(Duration::from_secs(10), "stepp node after SIGTERM");
+    assert!(s.success(), "{out}");
+}
+
+/// `/diagnostics` of a node serving a front and a rear camera: a status per camera, and the
+/// node's own status counting the frames that went to the engine together (how many
+/// depends on how far the engine fell behind: not asserted here, see tests/robot.rs).
+fn per_camera_diagnostics(diags: &RawReader) {
+    use stepp::data::messages::DiagnosticArray;
+    let statuses: Vec<_> = take_all(diags, "/diagnostics")
         .unwrap()
         .iter()
         .flat_map(|m| {
             let mut r = stepp::data::cdr::CdrReader::new(&m.data, "diag").unwrap();
             DiagnosticArray::decode(&mut r).unwrap().status
         })
-        .map(|s| s.name)
         .collect();
+    let named: Vec<&str> = statuses.iter().map(|s| s.name.as_str()).collect();
     for want in ["stepp: camera front", "stepp: camera rear"] {
-        assert!(named.iter().any(|n| n == want), "{want}: {named:?}");
+        assert!(named.contains(&want), "{want}: {named:?}");
     }
-    node.terminate();
-    let (s, out) = node.wait(Duration::from_secs(10), "stepp node after SIGTERM");
-    assert!(s.success(), "{out}");
+    let node_status = statuses
+        .iter()
+        .find(|s| s.name == "stepp: traversability")
+        .expect("the node's status");
+    assert!(
+        node_status.values.iter().any(
+            |(k, v)| k == "frames due together (one engine call)" && v.parse::<usize>().is_ok()
+        ),
+        "{:?}",
+        node_status.values
+    );
 }
 
 /// The two cameras' clouds taken from `readers` (front, rear), each point checked on the

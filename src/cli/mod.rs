@@ -313,6 +313,12 @@ pub fn print_run_summary(s: &RunSummary, out: &Path) {
             })
             .collect();
         println!("cameras: {}", each.join("; "));
+        if s.due_together > 0 {
+            println!(
+                "{} frames went to the engine together with another camera's (one call each)",
+                s.due_together
+            );
+        }
     }
     print_reasons("skipped", &s.skipped);
     for (topic, n, e) in &s.bad_messages {

@@ -500,6 +500,12 @@ impl NodeArgs {
                 "{n} messages on {topic} dropped: a subscriber left the send window unacknowledged"
             );
         }
+        if s.due_together > 0 {
+            println!(
+                "{} frames went to the engine together with another camera's (one call each)",
+                s.due_together
+            );
+        }
         if s.time_jumps > 0 {
             println!(
                 "time jumped back {} times (buffers cleared each time)",

@@ -211,6 +211,35 @@ impl<T> CameraQueue<T> {
         }
     }
 
+    /// The frames due together, for one engine call: with `batch`, every camera whose turn
+    /// comes before any camera's second turn (its newest frame), in turn order; without,
+    /// the next camera's frame alone (`take`). A batch keeps the weights: with weights 2:1
+    /// and both cameras always waiting the calls are [a], [a, b], [a], [a, b], ..., so the
+    /// first is still served twice as often. None as for `take`.
+    pub fn take_due(&self, timeout: Option<Duration>, batch: bool) -> Option<Vec<(usize, T)>> {
+        let first = self.take(timeout)?;
+        let mut due = vec![first];
+        if !batch {
+            return Some(due);
+        }
+        let mut g = hold(&self.state);
+        loop {
+            let s = &mut *g;
+            // the turns as they would go on, a camera already due counting as waiting: the
+            // batch ends where one of them would be served again (or none waits)
+            let mut ahead = s.turns.clone();
+            let is_due = |i: usize| due.iter().any(|(c, _)| *c == i);
+            match ahead.next(|i| s.slots[i].is_some() || is_due(i)) {
+                Some(i) if !is_due(i) => {
+                    s.turns = ahead;
+                    let item = s.slots[i].take().expect("waiting");
+                    due.push((i, item));
+                }
+                _ => return Some(due),
+            }
+        }
+    }
+
     /// The sources are done; the worker drains what waits, then `take` returns None.
     pub fn close(&self) {
         hold(&self.state).closed = true;
@@ -272,6 +301,72 @@ mod tests {
         assert_eq!(served, vec![300, 100]);
         let served = simulate(vec![1, 2, 1], 400, 1);
         assert_eq!(served, vec![100, 200, 100]);
+    }
+
+    /// `simulate` with the engine taking the frames due together (`take_due`, batched):
+    /// the frames served per camera, and the calls' sizes.
+    fn simulate_batched(
+        weights: Vec<u32>,
+        ticks: usize,
+        serve_every: usize,
+    ) -> (Vec<usize>, Vec<usize>) {
+        let n = weights.len();
+        let q = CameraQueue::new(weights);
+        let (mut served, mut sizes) = (vec![0; n], vec![]);
+        for tick in 0..ticks {
+            for c in 0..n {
+                assert!(q.offer(c, tick));
+            }
+            if tick % serve_every == 0 {
+                let due = q
+                    .take_due(Some(Duration::ZERO), true)
+                    .expect("a frame waits");
+                let mut cams: Vec<usize> = due.iter().map(|(c, _)| *c).collect();
+                cams.sort();
+                cams.dedup();
+                assert_eq!(
+                    cams.len(),
+                    due.len(),
+                    "a camera twice in one call: {cams:?}"
+                );
+                for (c, t) in due {
+                    assert_eq!(t, tick, "the camera's newest frame is served");
+                    served[c] += 1;
+                }
+                sizes.push(cams.len());
+            }
+        }
+        (served, sizes)
+    }
+
+    #[test]
+    fn frames_due_together_are_every_cameras_newest_in_proportion_to_the_weights() {
+        // equal weights: every call holds both cameras' newest frames
+        let (served, sizes) = simulate_batched(vec![1, 1], 1000, 2);
+        assert_eq!(served, vec![500, 500]);
+        assert!(sizes.iter().all(|&n| n == 2), "{sizes:?}");
+        // weights 2:1: a call holds the first camera every time, the second every other
+        // time ([a, b], [a], ...), so the shares stay 2:1
+        let (served, sizes) = simulate_batched(vec![2, 1], 600, 1);
+        assert_eq!(served, vec![600, 300]);
+        assert_eq!(sizes.iter().sum::<usize>(), 900);
+        let (served, _) = simulate_batched(vec![1, 2, 1], 400, 1);
+        assert_eq!(served, vec![200, 400, 200]);
+        // a camera with nothing waiting is not waited for, and without `batch` one at a time
+        let q = CameraQueue::new(vec![1, 1]);
+        q.offer(1, 5);
+        assert_eq!(q.take_due(Some(Duration::ZERO), true), Some(vec![(1, 5)]));
+        q.offer(0, 6);
+        q.offer(1, 7);
+        assert_eq!(
+            q.take_due(Some(Duration::ZERO), false).map(|v| v.len()),
+            Some(1)
+        );
+        assert_eq!(
+            q.take_due(Some(Duration::ZERO), true).map(|v| v.len()),
+            Some(1)
+        );
+        assert_eq!(q.take_due(Some(Duration::ZERO), true), None);
     }
 
     #[test]

@@ -19,10 +19,13 @@ use ros2_client::dds::rustdds::mio1::{Events, Interest, Poll, Token};
 
 use super::adapt::{AdaptConfig, AdaptStatus, Adaptation};
 use super::cameras::CameraQueue;
+use super::cloud::CostPoint;
 use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
-use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, RunConfig, percentile};
+use super::pipeline::{
+    DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, RunConfig, percentile,
+};
 use super::queue::FrameQueue;
 pub use super::ros::diagnostics::CameraCounts;
 use super::ros::diagnostics::Snapshot;
@@ -38,7 +41,7 @@ use crate::data::messages::{
     CameraInfo, CompressedImage, DiagnosticArray, Image, Odometry, TfMessage,
 };
 use crate::data::walk::camera_info_beside;
-use crate::engine::Stepp;
+use crate::engine::{CostFrame, Stepp};
 use crate::error::{Error, Result};
 use crate::gpu::hold;
 
@@ -244,6 +247,10 @@ pub struct NodeSummary {
     pub published: usize,
     /// Frames dropped because the engine was busy (the queue was full).
     pub dropped: usize,
+    /// With several cameras: frames handed to the engine in one call with another
+    /// camera's (the frames due together; batched through the backbone where the engine
+    /// measured that faster).
+    pub due_together: usize,
     /// Messages DDS overwrote or lost before the node took them (sequence gaps per
     /// publisher): with `dropped`, the whole of what never reached the engine.
     pub lost_in_dds: usize,
@@ -410,10 +417,14 @@ impl Frames {
             }
         }
     }
-    fn take(&self) -> Option<Placed> {
+    /// The frames for the engine's next call: one, or with several cameras and `batch`
+    /// the newest of every camera due together (`CameraQueue::take_due`).
+    fn take_due(&self, batch: bool) -> Option<Vec<Placed>> {
         match self {
-            Frames::One(q) => q.take(None),
-            Frames::Several(q) => q.take(None).map(|(_, p)| p),
+            Frames::One(q) => q.take(None).map(|p| vec![p]),
+            Frames::Several(q) => q
+                .take_due(None, batch)
+                .map(|due| due.into_iter().map(|(_, p)| p).collect()),
         }
     }
     fn stop(&self) {
@@ -467,6 +478,8 @@ struct Progress {
     adapt: Option<AdaptStatus>,
     /// Frames published per camera.
     published_by: Vec<usize>,
+    /// Frames handed to the engine in one call with another camera's.
+    due_together: usize,
 }
 
 impl Progress {
@@ -626,8 +639,9 @@ pub fn run_node(
     let node = Node {
         worlds,
         frames,
-        // two encoded frames may wait for the publisher; older ones are dropped
-        messages: FrameQueue::new(2),
+        // two encoded frames (or one call's, with several cameras) may wait for the
+        // publisher; older ones are dropped
+        messages: FrameQueue::new(opts.cameras().len().max(2)),
         progress: Mutex::new(Progress {
             failures: [(); 3].map(|_| Failures::new(opts.failure_limit)),
             published_by: vec![0; opts.cameras().len()],
@@ -884,30 +898,58 @@ impl Node {
     /// pipeline, its messages encoded and handed to the publisher; a failed frame is
     /// counted and skipped, and so is one that panicked (supervised: said once, with the
     /// frame).
+    ///
+    /// With several cameras the frames due together (each camera's newest) go to the
+    /// engine in one call, which batches them through the backbone where that measures
+    /// faster; once the engine has found that a batch gains nothing here, each frame is
+    /// served alone, so that the first is published without waiting for the others.
     fn engine_thread(&self, pipeline: &Pipeline) {
-        while let Some(p) = self.frames.take() {
+        let cameras = self.opts.cameras().len();
+        'frames: while let Some(due) = self.frames.take_due(pipeline.takes_batches(cameras)) {
             let encoded = supervise::guard(|| {
                 supervise::point("engine");
-                self.encode_frame(pipeline, &p)
+                self.encode_frames(pipeline, &due)
             })
             .unwrap_or_else(|why| {
-                let image = &self.opts.cameras()[p.frame.camera_index].image_topic;
-                let unit = message(&self.on_network(image), p.header.stamp_ns);
-                Err(self.panicked(Worker::Engine, &unit, why))
+                let units: Vec<String> = due
+                    .iter()
+                    .map(|p| {
+                        let image = &self.opts.cameras()[p.frame.camera_index].image_topic;
+                        message(&self.on_network(image), p.header.stamp_ns)
+                    })
+                    .collect();
+                Err(self.panicked(Worker::Engine, &units.join(" and "), why))
             });
             match encoded {
-                Ok((m, adapt)) => {
+                Ok(done) => {
                     let mut progress = hold(&self.progress);
                     progress.ok(Worker::Engine);
                     progress.outside_points = pipeline.outside_points();
-                    progress.adapt = adapt;
+                    if due.len() > 1 {
+                        progress.due_together += due.len();
+                    }
+                    for (_, adapt) in &done {
+                        progress.adapt = adapt.clone();
+                    }
                     drop(progress);
-                    self.messages.offer((p.frame.camera_index, m, p.arrived));
+                    for (p, (m, _)) in due.iter().zip(done) {
+                        self.messages.offer((p.frame.camera_index, m, p.arrived));
+                    }
                 }
                 Err(e) => {
-                    if hold(&self.progress).failed(Worker::Engine, "processing the frame failed", e)
-                    {
-                        break;
+                    // every frame of the one call failed: the first with the error itself
+                    // (it may be unrecoverable), each other with its words
+                    let text = e.to_string();
+                    let mut e = Some(e);
+                    for _ in &due {
+                        let why = e.take().unwrap_or_else(|| Error::Input(text.clone()));
+                        if hold(&self.progress).failed(
+                            Worker::Engine,
+                            "processing the frame failed",
+                            why,
+                        ) {
+                            break 'frames;
+                        }
                     }
                 }
             }
@@ -920,17 +962,33 @@ impl Node {
         self.messages.close();
     }
 
-    /// One frame through the pipeline with the live parameters as they stand for it, its
-    /// messages encoded in the output frame (and adaptation's status).
+    /// Frames due together through the pipeline in one call, with the live parameters as
+    /// they stand for them, each one's messages encoded in its output frame (and
+    /// adaptation's status after it).
+    fn encode_frames(
+        &self,
+        pipeline: &Pipeline,
+        due: &[Placed],
+    ) -> Result<Vec<(FrameMessages, Option<AdaptStatus>)>> {
+        pipeline.set_learning(self.ros.live.adapt());
+        let frames: Vec<&Frame> = due.iter().map(|p| &p.frame).collect();
+        let done = pipeline.process_due(&frames)?;
+        due.iter()
+            .zip(done)
+            .map(|(p, (cost, cloud))| self.encode_frame(pipeline, p, cost, cloud))
+            .collect()
+    }
+
+    /// One frame's messages from its cost and cloud, in its output frame.
     fn encode_frame(
         &self,
         pipeline: &Pipeline,
         p: &Placed,
+        cost: CostFrame,
+        cloud: Vec<CostPoint>,
     ) -> Result<(FrameMessages, Option<AdaptStatus>)> {
         let (f, h) = (&p.frame, &p.header);
         let live = &self.ros.live;
-        pipeline.set_learning(live.adapt());
-        let (cost, cloud) = pipeline.process(f)?;
         let (frame, map_t_odom) = &p.output_frame;
         let base = f.base_pose.translation;
         let (cloud, base) = in_output_frame(cloud, base, map_t_odom.as_ref());
@@ -999,6 +1057,7 @@ impl Node {
             images_in: merged.images_in,
             published: p.published,
             dropped: self.frames.dropped(),
+            due_together: p.due_together,
             lost_in_dds: gaps.lost,
             skipped: merged.skipped,
             failed: p.reasons(),
@@ -1151,6 +1210,7 @@ impl Node {
             images_in: merged.images_in,
             published: p.published,
             dropped: self.frames.dropped(),
+            due_together: p.due_together,
             lost_in_dds: gaps.lost,
             lost_by_topic: gaps
                 .lost_by

@@ -220,35 +220,50 @@ impl Pipeline {
     /// (between frames), the frame's superpixels go to the adaptation, and a frame of the
     /// untrained start has no cost (NaN: unknown, never a guess).
     fn engine_frame(&self, f: &Frame) -> Result<CostFrame> {
+        let mut costs = self.engine_frames(&[f])?;
+        Ok(costs.pop().expect("one frame, one cost"))
+    }
+
+    /// `engine_frame` for frames due together (the cameras' newest), in one engine call:
+    /// the engine runs them through the backbone as one batch where that measures faster
+    /// (`engine::batching`), in turn otherwise. One model serves the whole call.
+    fn engine_frames(&self, frames: &[&Frame]) -> Result<Vec<CostFrame>> {
+        let rgb: Vec<&RgbImage> = frames.iter().map(|f| &f.rgb).collect();
         let Some(a) = &self.adaptation else {
-            let out = self.engine.process(&f.rgb, Want::COST)?;
-            return Ok(out.cost.expect("asked for"));
+            let out = self.engine.process(rgb.as_slice(), Want::COST)?;
+            return Ok(out
+                .into_iter()
+                .map(|o| o.cost.expect("asked for"))
+                .collect());
         };
         let learning = self.learning.load(std::sync::atomic::Ordering::Relaxed);
         if learning && let Some(m) = a.take_handover() {
             let v = self.engine.set_model(&m);
             a.installed(m, v);
         }
-        let out = self.engine.process(&f.rgb, Want::COST.with_features())?;
-        let (mut cost, seg) = (
-            out.cost.expect("asked for"),
-            out.features.expect("asked for"),
-        );
-        if learning {
-            let cam = self.camera_of(f);
-            a.observe_from(
-                f.camera_index,
-                cam,
-                f.epoch,
-                f.stamp_ns,
-                &f.camera_pose,
-                seg,
-            );
+        let out = self
+            .engine
+            .process(rgb.as_slice(), Want::COST.with_features())?;
+        let mut costs = vec![];
+        for (f, o) in frames.iter().zip(out) {
+            let (mut cost, seg) = (o.cost.expect("asked for"), o.features.expect("asked for"));
+            if learning {
+                let cam = self.camera_of(f);
+                a.observe_from(
+                    f.camera_index,
+                    cam,
+                    f.epoch,
+                    f.stamp_ns,
+                    &f.camera_pose,
+                    seg,
+                );
+            }
+            if !a.knows(cost.model) {
+                cost.cost.fill(f32::NAN);
+            }
+            costs.push(cost);
         }
-        if !a.knows(cost.model) {
-            cost.cost.fill(f32::NAN);
-        }
-        Ok(cost)
+        Ok(costs)
     }
 
     /// Points dropped so far because their cost was NaN or infinite (never given to the
@@ -273,6 +288,25 @@ impl Pipeline {
     pub fn process(&self, f: &Frame) -> Result<(CostFrame, Vec<CostPoint>)> {
         let cost = self.engine_frame(f)?;
         self.cloud(f, cost)
+    }
+
+    /// `process` for frames due together (the cameras' newest): one engine call (see
+    /// `engine_frames`), then each frame's cloud in order, as `process` would give them
+    /// one after another.
+    pub fn process_due(&self, frames: &[&Frame]) -> Result<Vec<(CostFrame, Vec<CostPoint>)>> {
+        let costs = self.engine_frames(frames)?;
+        frames
+            .iter()
+            .zip(costs)
+            .map(|(f, cost)| self.cloud(f, cost))
+            .collect()
+    }
+
+    /// Whether frames due together (`n` of them) should be handed to the engine in one
+    /// call: unless the engine has measured (or been told) that a batch gains nothing, in
+    /// which case each frame alone is served sooner.
+    pub fn takes_batches(&self, n: usize) -> bool {
+        n > 1 && !matches!(self.engine.batches(n), Ok(Some(false)))
     }
 
     /// `process` with per-stage times (ms) added into `stages`.

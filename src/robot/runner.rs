@@ -11,8 +11,9 @@ use std::time::{Duration, Instant};
 
 use super::adapt::AdaptStatus;
 use super::cameras::CameraQueue;
+use super::cloud::CostPoint;
 use super::costmap::Grid;
-use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Pipeline, Reasons, percentile};
+use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, percentile};
 use super::source::{BagSource, DepthOptions, SourceStats, stream_cameras};
 use super::world::Placed;
 use super::writer::{FrameMessages, RunWriter, adapt_message};
@@ -42,6 +43,10 @@ pub struct RunSummary {
     /// of its own): no cost to give them.
     pub outside_points: usize,
     pub dropped: usize,
+    /// With several cameras in `--realtime`: frames handed to the engine in one call with
+    /// another camera's (batched through the backbone where the engine measured that
+    /// faster).
+    pub due_together: usize,
     pub wall_s: f64,
     pub latencies_ms: Vec<f64>,
     /// (stamp, cost image) of each processed frame, with `RunOptions::keep_costs`.
@@ -133,6 +138,10 @@ struct Results {
     last_costmap: Option<(Grid, glam::DVec3)>,
     /// Frames processed per camera.
     per_camera: Vec<usize>,
+    /// Frames handed to the engine in one call with another camera's.
+    due_together: usize,
+    /// `RunOptions::skip_frames`: each camera's first images left out.
+    skip_frames: usize,
 }
 
 /// Run a bag through the pipeline into `out` (written to a temporary file, then renamed):
@@ -207,22 +216,18 @@ pub fn run_cameras(
         let mut res = Results {
             failures: Failures::new(opts.failure_limit),
             per_camera: vec![0; cameras.len()],
+            skip_frames: opts.skip_frames,
             ..Default::default()
         };
-        // The pipeline's side: one frame in, its outputs written; a frame that fails is
-        // counted and skipped (`Failures`), as on the robot.
-        let mut work = |i: usize, p: Placed, arrived: Instant, res: &mut Results| -> Result<()> {
+        // One frame's outputs written, once the engine has given its cost and cloud.
+        let mut write = |i: usize,
+                         p: Placed,
+                         arrived: Instant,
+                         cost: CostFrame,
+                         cloud: Vec<CostPoint>,
+                         res: &mut Results|
+         -> Result<()> {
             let (f, h, frame) = (p.frame, p.header, p.output_frame.0);
-            let done = if opts.realtime {
-                pipeline.process(&f)
-            } else {
-                pipeline.process_timed(&f, &mut res.stage_ms)
-            };
-            let (cost, cloud) = match done {
-                Ok(r) => r,
-                Err(e) => return res.failures.failed("processing the frame failed", e),
-            };
-            res.failures.ok();
             res.latencies_ms.push(arrived.elapsed().as_secs_f64() * 1e3);
             let t0 = Instant::now();
             let overlay = opts.overlay.then_some((&f.rgb, threshold));
@@ -251,11 +256,46 @@ pub fn run_cameras(
             progress(res.processed, total);
             Ok(())
         };
+        // The pipeline's side: frames in (one, or the cameras' newest due together in one
+        // engine call), their outputs written; a frame that fails is counted and skipped
+        // (`Failures`), as on the robot.
+        let mut work = |due: Vec<(usize, Placed, Instant)>, res: &mut Results| -> Result<()> {
+            crate::robot::supervise::point("engine");
+            let frames: Vec<&Frame> = due.iter().map(|(_, p, _)| &p.frame).collect();
+            if due.len() > 1 {
+                res.due_together += due.len();
+            }
+            let done = match (opts.realtime, frames.as_slice()) {
+                (false, [f]) => pipeline
+                    .process_timed(f, &mut res.stage_ms)
+                    .map(|r| vec![r]),
+                _ => pipeline.process_due(&frames),
+            };
+            let done = match done {
+                Ok(r) => r,
+                Err(e) => {
+                    // every frame of the one call failed: the first with the error itself
+                    let text = e.to_string();
+                    let mut e = Some(e);
+                    for _ in &due {
+                        let why = e.take().unwrap_or_else(|| Error::Input(text.clone()));
+                        res.failures.failed("processing the frame failed", why)?;
+                    }
+                    return Ok(());
+                }
+            };
+            res.failures.ok();
+            for ((i, p, arrived), (cost, cloud)) in due.into_iter().zip(done) {
+                write(i, p, arrived, cost, cloud, res)?;
+            }
+            Ok(())
+        };
         let start = Instant::now();
         let (stats, dropped) = if opts.realtime {
-            realtime(&sources, weights, copy, |i, p, t| work(i, p, t, &mut res))?
+            let batch = || pipeline.takes_batches(cameras.len());
+            realtime(&sources, weights, copy, batch, |due| work(due, &mut res))?
         } else {
-            let on_frame = |i, p| work(i, p, Instant::now(), &mut res);
+            let on_frame = |i, p| work(vec![(i, p, Instant::now())], &mut res);
             let stats = stream_cameras(&sources, copy, on_frame)?;
             (stats, vec![0; cameras.len()])
         };
@@ -268,43 +308,15 @@ pub fn run_cameras(
             Some(a) => a.save()?,
             None => None,
         };
-        let mut skipped = stats.unplaced.clone();
-        for (reason, (n, detail)) in &res.failures.by_reason.0 {
-            let e = skipped.0.entry(reason).or_default();
-            e.0 += n;
-            e.1 = detail.clone();
-        }
-        let per_camera = (0..cameras.len())
-            .map(|i| CameraCounts {
-                name: names[i].clone(),
-                frames_in: frames_in[i],
-                processed: res.per_camera[i],
-                dropped: dropped[i],
-            })
-            .collect();
-        Ok(RunSummary {
-            frames_in: cameras
-                .iter()
-                .map(|c| c.walk.image_stamps.len() + c.walk.skipped)
-                .sum(),
-            processed: res.processed,
-            unmatched: stats.unmatched + stats.unplaced.total(),
-            skipped,
-            bad_messages: stats.bad_messages,
-            time_jumps: stats.time_jumps,
-            notes: stats.notes,
-            nonfinite_points: pipeline.nonfinite_points(),
-            outside_points: pipeline.outside_points(),
-            dropped: dropped.iter().sum(),
-            wall_s: start.elapsed().as_secs_f64(),
-            latencies_ms: res.latencies_ms,
-            costs: res.costs,
-            stage_ms: res.stage_ms,
-            last_costmap: res.last_costmap,
-            adapt: pipeline.adaptation().map(|a| a.status()),
+        Ok(summary(
+            res,
+            stats,
+            dropped,
+            cameras,
+            &pipeline,
+            start.elapsed().as_secs_f64(),
             saved_model,
-            cameras: per_camera,
-        })
+        ))
     })();
     match result {
         Ok(s) => {
@@ -318,15 +330,69 @@ pub fn run_cameras(
     }
 }
 
+/// What a run did, from its results and its sources' statistics.
+fn summary(
+    res: Results,
+    stats: SourceStats,
+    dropped: Vec<usize>,
+    cameras: &[RunCamera],
+    pipeline: &Pipeline,
+    wall_s: f64,
+    saved_model: Option<std::path::PathBuf>,
+) -> RunSummary {
+    let mut skipped = stats.unplaced.clone();
+    for (reason, (n, detail)) in &res.failures.by_reason.0 {
+        let e = skipped.0.entry(reason).or_default();
+        e.0 += n;
+        e.1 = detail.clone();
+    }
+    let per_camera = cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| CameraCounts {
+            name: c.name.clone(),
+            frames_in: c.walk.image_stamps.len().saturating_sub(res.skip_frames),
+            processed: res.per_camera[i],
+            dropped: dropped[i],
+        })
+        .collect();
+    RunSummary {
+        due_together: res.due_together,
+        frames_in: cameras
+            .iter()
+            .map(|c| c.walk.image_stamps.len() + c.walk.skipped)
+            .sum(),
+        processed: res.processed,
+        unmatched: stats.unmatched + stats.unplaced.total(),
+        skipped,
+        bad_messages: stats.bad_messages,
+        time_jumps: stats.time_jumps,
+        notes: stats.notes,
+        nonfinite_points: pipeline.nonfinite_points(),
+        outside_points: pipeline.outside_points(),
+        dropped: dropped.iter().sum(),
+        wall_s,
+        latencies_ms: res.latencies_ms,
+        costs: res.costs,
+        stage_ms: res.stage_ms,
+        last_costmap: res.last_costmap,
+        adapt: pipeline.adaptation().map(|a| a.status()),
+        saved_model,
+        cameras: per_camera,
+    }
+}
+
 /// The sources on a feeder thread, offering each frame at its recorded time (relative to
 /// the first) to its camera's slot of one (`CameraQueue`: the newest frame of each camera,
-/// served in turn); `work` takes them on this thread. Returns the sources' statistics and
-/// the frames dropped per camera because the worker was still busy.
+/// served in turn); `work` takes them on this thread, the frames due together in one
+/// call while `batch()` says so. Returns the sources' statistics and the frames dropped per
+/// camera because the worker was still busy.
 fn realtime(
     sources: &[BagSource],
     weights: Vec<u32>,
     copy: impl FnMut(&BagMessage) -> Result<()> + Send,
-    mut work: impl FnMut(usize, Placed, Instant) -> Result<()>,
+    batch: impl Fn() -> bool,
+    mut work: impl FnMut(Vec<(usize, Placed, Instant)>) -> Result<()>,
 ) -> Result<(SourceStats, Vec<usize>)> {
     let queue = CameraQueue::new(weights);
     std::thread::scope(|scope| {
@@ -350,8 +416,8 @@ fn realtime(
             stats
         });
         let worked = (|| -> Result<()> {
-            while let Some((i, (p, arrived))) = queue.take(None) {
-                work(i, p, arrived)?;
+            while let Some(due) = queue.take_due(None, batch()) {
+                work(due.into_iter().map(|(i, (p, t))| (i, p, t)).collect())?;
             }
             Ok(())
         })();

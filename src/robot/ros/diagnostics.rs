@@ -22,6 +22,8 @@ pub struct Snapshot {
     pub images_in: usize,
     pub published: usize,
     pub dropped: usize,
+    /// Frames handed to the engine in one call with another camera's.
+    pub due_together: usize,
     pub lost_in_dds: usize,
     pub skipped: Reasons,
     pub failed: Reasons,
@@ -101,6 +103,12 @@ impl Diagnostics {
             ("latency p50 (ms)".into(), ms(0.5)),
             ("latency p95 (ms)".into(), ms(0.95)),
         ]);
+        if !s.cameras.is_empty() {
+            values.push((
+                "frames due together (one engine call)".into(),
+                s.due_together.to_string(),
+            ));
+        }
         for (kind, reasons) in [("skipped", &s.skipped), ("failed", &s.failed)] {
             for (reason, (n, _)) in &reasons.0 {
                 values.push((format!("{kind}: {reason}"), n.to_string()));
