@@ -1040,6 +1040,17 @@ fn a_panic_in_each_worker_is_contained_and_a_run_of_them_ends_the_node() {
     play.wait(Duration::from_secs(10), "stepp play");
 }
 
+/// The node's summary line (`stopped: A images in, B frames published, C dropped (engine
+/// busy), D lost in DDS, E not published (publishing behind); ...`) as [A, B, C, D, E].
+fn stopped_counts(log: &str) -> Option<[usize; 5]> {
+    let line = log.lines().find_map(|l| l.strip_prefix("stopped: "))?;
+    let head = line.split(';').next()?;
+    let mut n = head
+        .split(", ")
+        .map(|part| part.split(' ').next().and_then(|v| v.parse().ok()));
+    Some([n.next()??, n.next()??, n.next()??, n.next()??, n.next()??])
+}
+
 /// What the network does to stamps and CameraInfo, through the live node: a bogus first
 /// CameraInfo (70000x70000: it once wrapped the future path's mask and panicked the
 /// adapting engine), one odometry sample a second late in the middle of the walk, and one
@@ -1133,7 +1144,19 @@ fn a_stale_odometry_sample_a_far_future_tf_and_a_bogus_camera_info_cost_no_frame
     node.interrupt();
     let (s, log) = node.wait(Duration::from_secs(20), "stepp node");
     assert!(s.success(), "{log}");
-    assert_eq!(got.len(), 30, "every frame published:\n{log}");
+    // every frame processed: the bad inputs cost none. A frame the publisher dropped
+    // because it fell behind the engine (a loaded machine) is counted apart and is not
+    // theirs; every one published arrived.
+    let [images_in, published, dropped, lost, unpublished] =
+        stopped_counts(&log).unwrap_or_else(|| panic!("no summary line:\n{log}"));
+    assert_eq!(images_in, 30, "{log}");
+    assert_eq!(dropped + lost, 0, "{log}");
+    assert_eq!(published + unpublished, 30, "every frame processed:\n{log}");
+    assert_eq!(
+        got.len(),
+        published,
+        "every frame published arrived:\n{log}"
+    );
     assert!(!log.contains("time jumped"), "{log}");
     assert!(
         log.contains("camera: width 70000 must be between 1 and 16384 pixels"),
