@@ -196,9 +196,15 @@ fn voxels_keep_the_newest_observation_and_memory_decays() {
 }
 
 fn tiny_pipeline(gpu: Arc<stepp::gpu::Gpu>, cam: Camera) -> Pipeline {
+    tiny_pipeline_batching(gpu, cam, None)
+}
+
+/// `tiny_pipeline` with the engine's batching fixed (`Placement::batch`; None: measured).
+fn tiny_pipeline_batching(gpu: Arc<stepp::gpu::Gpu>, cam: Camera, batch: Option<bool>) -> Pipeline {
     let vit = common::tiny_vit();
     let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
-    let cfg = common::tiny_engine_config();
+    let mut cfg = common::tiny_engine_config();
+    cfg.placement.batch = batch;
     Pipeline::new(
         Stepp::new(gpu, &vit, &ae, cfg).unwrap(),
         cam,
@@ -2216,14 +2222,10 @@ fn frames_due_together_go_to_the_engine_in_one_call() {
     let (bag, front, rear) = two_camera_walk("due.mcap", &cfg);
     let cams = two_cameras(&front, &rear);
     let pipeline = |batch: Option<bool>| {
-        let vit = common::tiny_vit();
-        let ae = stepp::autoencoder::Autoencoder::seeded(&[64, 32, 64]);
-        let mut cfg = common::tiny_engine_config();
-        cfg.placement.batch = batch;
-        Arc::new(Pipeline::new(
-            Stepp::new(gpu.clone(), &vit, &ae, cfg).unwrap(),
+        Arc::new(tiny_pipeline_batching(
+            gpu.clone(),
             front.camera.clone(),
-            RunConfig::default(),
+            batch,
         ))
     };
     let run = |batch: Option<bool>, realtime: bool, name: &str| {

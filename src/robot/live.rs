@@ -24,7 +24,8 @@ use super::costmap::{GRID_MAP_SCHEMA, Grid, OCCUPANCY_GRID_SCHEMA};
 use super::foxglove::LiveView;
 use super::network::{Network, NetworkOptions, Qos, RawReader, RawWriter, publish, take_all};
 use super::pipeline::{
-    DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, RunConfig, percentile,
+    DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, RunConfig, each_frame_failed,
+    percentile,
 };
 use super::queue::FrameQueue;
 pub use super::ros::diagnostics::CameraCounts;
@@ -937,12 +938,8 @@ impl Node {
                     }
                 }
                 Err(e) => {
-                    // every frame of the one call failed: the first with the error itself
-                    // (it may be unrecoverable), each other with its words
-                    let text = e.to_string();
-                    let mut e = Some(e);
-                    for _ in &due {
-                        let why = e.take().unwrap_or_else(|| Error::Input(text.clone()));
+                    // every frame of the one call failed
+                    for why in each_frame_failed(e, due.len()) {
                         if hold(&self.progress).failed(
                             Worker::Engine,
                             "processing the frame failed",

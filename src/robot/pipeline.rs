@@ -548,3 +548,10 @@ impl Failures {
         self.by_reason.total()
     }
 }
+
+/// One failure for each of the `n` frames of a call that failed as a whole: the first is
+/// the error itself (it may be unrecoverable, which ends the run), the others its words.
+pub fn each_frame_failed(e: Error, n: usize) -> impl Iterator<Item = Error> {
+    let text = e.to_string();
+    std::iter::once(e).chain((1..n).map(move |_| Error::Input(text.clone())))
+}

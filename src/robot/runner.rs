@@ -13,7 +13,9 @@ use super::adapt::AdaptStatus;
 use super::cameras::CameraQueue;
 use super::cloud::CostPoint;
 use super::costmap::Grid;
-use super::pipeline::{DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, percentile};
+use super::pipeline::{
+    DEFAULT_FAILURE_LIMIT, Failures, Frame, Pipeline, Reasons, each_frame_failed, percentile,
+};
 use super::source::{BagSource, DepthOptions, SourceStats, stream_cameras};
 use super::world::Placed;
 use super::writer::{FrameMessages, RunWriter, adapt_message};
@@ -274,11 +276,8 @@ pub fn run_cameras(
             let done = match done {
                 Ok(r) => r,
                 Err(e) => {
-                    // every frame of the one call failed: the first with the error itself
-                    let text = e.to_string();
-                    let mut e = Some(e);
-                    for _ in &due {
-                        let why = e.take().unwrap_or_else(|| Error::Input(text.clone()));
+                    // every frame of the one call failed
+                    for why in each_frame_failed(e, due.len()) {
                         res.failures.failed("processing the frame failed", why)?;
                     }
                     return Ok(());
